@@ -1,0 +1,245 @@
+"""Offline sampled-data closed loop: controller at its real rate, plant in between.
+
+One compiled loop serves a single rollout and a whole swarm: rollouts form a
+leading batch dimension and run in parallel over the machine's cores. A single
+``simulate`` call is a batch of one that also records the trajectories.
+
+Sample k (t_k = k / rate): the plant state x_k and its GRF are measured, the
+controller computes u_k from them and the reference at t_k, the cost accumulates
+(x_k − r_k, u_k), and the plant integrates [t_k, t_k+1] with u_k held.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .controller import MONITOR_SIZE, MONITOR_SLICES, PAPER_GAINS, ControllerConfig, ControllerGains, controller_step
+from .cost import ACC_SIZE, TableII, accumulate_sample
+from .gait import GaitReference, load_gait
+from .impedance import ImpedanceModel
+from .model import N_PARAMS, ground_reaction, parameter_vector
+from .params import PAPER_X0, LegParams, TreadmillParams
+from .plant import PlantConfig, plant_step, sample_time
+
+X0_CHOICES = ("desired", "paper")
+
+
+@dataclass(frozen=True)
+class ClosedLoopSettings:
+    """How a trial is run.
+
+    A rollout is declared diverged when its state goes non-finite, the hip leaves
+    ±``hip_travel_bound_m``, or an effort exceeds ``effort_bound`` (N, N·m, N·m):
+    ten times anything the paper's trial commands.
+    """
+
+    rate_hz: float = 1000.0
+    duration_s: float = 4.0
+    substeps: int = 4
+    scale: float = 1.0
+    scale_geometry: bool = False
+    x0: str = "desired"
+    effort_bound: tuple[float, float, float] = (1.0e4, 1.0e4, 1.0e4)
+    hip_travel_bound_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "duration_s", "scale", "hip_travel_bound_m"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "effort_bound", tuple(float(b) for b in self.effort_bound))
+        PlantConfig(self.rate_hz, self.substeps)  # validates rate and sub-steps
+        if not (np.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"scale must be > 0, got {self.scale!r}")
+        if self.x0 not in X0_CHOICES:
+            raise ValueError(f"x0 must be one of {X0_CHOICES}, got {self.x0!r}")
+        if self.n_samples < 1:
+            raise ValueError("duration_s * rate_hz must give at least one sample")
+
+    @property
+    def n_samples(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def initial_state(self, gait: GaitReference) -> np.ndarray:
+        return np.array(PAPER_X0) if self.x0 == "paper" else gait.sample(0.0)[:6]
+
+    def to_dict(self) -> dict:
+        return {"rate_hz": self.rate_hz, "scale": self.scale, "duration_s": self.duration_s,
+                "substeps": self.substeps, "scale_geometry": self.scale_geometry, "x0": self.x0}
+
+
+@njit(parallel=True, cache=True)
+def _run_batch(x0, legs, treadmill, p_hat0, kd, lam, inv_mu, phi,
+               imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
+               reference, period, substeps, effort_bound, hip_travel_bound, record,
+               acc, diverged_step, x_log, u_log, grf_log, monitor_log):
+    n_batch = x0.shape[0]
+    n_samples = reference.shape[0]
+    for b in prange(n_batch):
+        p_true = np.empty(N_PARAMS)
+        parameter_vector(legs[b], p_true)
+        x = x0[b].copy()
+        x_next = np.empty(6)
+        grf = np.empty(2)
+        u = np.empty(3)
+        monitor = np.empty(MONITOR_SIZE)
+        deviation = np.zeros(6)
+        p_hat = p_hat0[b].copy()
+        diverged_step[b] = -1
+        for k in range(n_samples):
+            ground_reaction(x[:3], legs[b], treadmill, grf)
+            r = reference[k]
+            controller_step(x[:3], x[3:], grf[0], grf[1], r[:3], r[3:6], r[6:9],
+                            deviation, p_hat, kd[b], lam[b], inv_mu[b], phi[b],
+                            imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma,
+                            geometry, period, u, monitor)
+            bad = False
+            for j in range(3):
+                if not (abs(u[j]) <= effort_bound[j]):
+                    bad = True
+            if bad:
+                diverged_step[b] = k
+                break
+            if record:
+                x_log[b, k] = x
+                u_log[b, k] = u
+                grf_log[b, k] = grf
+                monitor_log[b, k] = monitor
+            accumulate_sample(acc[b], x, r, u)
+            plant_step(x, u, p_true, legs[b], treadmill, period, substeps, x_next)
+            for i in range(6):
+                if not np.isfinite(x_next[i]):
+                    bad = True
+            if bad or abs(x_next[0]) > hip_travel_bound:
+                diverged_step[b] = k + 1
+                break
+            x[:] = x_next
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """One recorded trial (like python-control's TimeResponseData: named arrays).
+
+    Arrays have one row per control sample that ran before any divergence.
+    """
+
+    t: np.ndarray  # (n,) s
+    x: np.ndarray  # (n, 6) [q, q̇]
+    reference: np.ndarray  # (n, 9) [qd, q̇d, q̈d]
+    u: np.ndarray  # (n, 3) effort applied over [t_k, t_k+1)
+    grf: np.ndarray  # (n, 2) Fx, Fz at x_k
+    qr: np.ndarray  # (n, 3) reference model
+    dqr: np.ndarray
+    s: np.ndarray  # (n, 3) sliding variable, Eq. 9
+    s_delta: np.ndarray  # (n, 3) Eq. 24
+    p_hat: np.ndarray  # (n, 8) estimate used at each sample
+    p_true: np.ndarray  # (8,) the plant's actual p
+    table: TableII
+    diverged: bool
+    diverged_at: float | None
+    settings: ClosedLoopSettings
+
+    def summary(self) -> dict:
+        """The keys of ``tuner evaluate --json``."""
+        return {**self.table.to_dict(), "diverged": self.diverged,
+                "diverged_at": self.diverged_at, **self.settings.to_dict()}
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Per-rollout costs of a batch; rows follow the order of the inputs."""
+
+    tables: list[TableII]
+    diverged_at: np.ndarray  # (B,) s, NaN where the rollout did not diverge
+    completed_fraction: np.ndarray  # (B,) share of the trial run before divergence
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return ~np.isnan(self.diverged_at)
+
+    @property
+    def cost(self) -> np.ndarray:
+        return np.array([t.cost for t in self.tables])
+
+
+def plant_for(settings: ClosedLoopSettings, scale: float, leg: LegParams) -> LegParams:
+    return leg.scaled(scale, geometry=settings.scale_geometry)
+
+
+def simulate_batch(gain_vectors, scales, settings: ClosedLoopSettings = ClosedLoopSettings(),
+                   gait: GaitReference | None = None, *, phi=(0.5, 0.5, 0.5),
+                   leg: LegParams = LegParams(), treadmill: TreadmillParams = TreadmillParams(),
+                   impedance: ImpedanceModel = ImpedanceModel(), record: bool = False):
+    """Run B rollouts at once: gain_vectors (B, 14) in PSO order, scales (B,).
+
+    Returns a BatchResult, and with ``record`` also the raw logs (dict of arrays).
+    ``settings.scale`` is ignored here: each rollout has its own scale.
+    """
+    gain_vectors = np.atleast_2d(np.asarray(gain_vectors, dtype=np.float64))
+    scales = np.broadcast_to(np.asarray(scales, dtype=np.float64), (gain_vectors.shape[0],))
+    n_batch, n_samples = gain_vectors.shape[0], settings.n_samples
+    gait = gait if gait is not None else load_gait()
+    config = ControllerConfig(impedance=impedance, model=leg, rate_hz=settings.rate_hz)
+    ref_phi, ref_gamma = impedance.discretise(settings.period_s)
+    reference = gait.grid(n_samples, settings.rate_hz)
+    legs = np.stack([plant_for(settings, s, leg).as_array() for s in scales])
+    x0 = np.tile(settings.initial_state(gait), (n_batch, 1))
+    p_hat0 = np.tile(config.initial_parameter_estimate(), (n_batch, 1))
+    mu = gain_vectors[:, :8]
+    if np.any(~np.isfinite(gain_vectors)) or np.any(gain_vectors <= 0):
+        raise ValueError("every gain (mu, Kd, lambda) must be finite and > 0")
+    phi = np.tile(np.asarray(phi, dtype=np.float64), (n_batch, 1))
+    acc = np.zeros((n_batch, ACC_SIZE))
+    diverged_step = np.empty(n_batch, dtype=np.int64)
+    n_log = n_samples if record else 0
+    logs = {"x": np.full((n_batch, n_log, 6), np.nan), "u": np.full((n_batch, n_log, 3), np.nan),
+            "grf": np.full((n_batch, n_log, 2), np.nan),
+            "monitor": np.full((n_batch, n_log, MONITOR_SIZE), np.nan)}
+    _run_batch(x0, legs, treadmill.as_array(), p_hat0,
+               np.ascontiguousarray(gain_vectors[:, 8:11]), np.ascontiguousarray(gain_vectors[:, 11:14]),
+               np.ascontiguousarray(1.0 / mu), phi,
+               np.array(impedance.mass), np.array(impedance.damping), np.array(impedance.stiffness),
+               ref_phi, ref_gamma, config.geometry(), reference, settings.period_s,
+               settings.substeps, np.array(settings.effort_bound, dtype=np.float64),
+               settings.hip_travel_bound_m, record,
+               acc, diverged_step, logs["x"], logs["u"], logs["grf"], logs["monitor"])
+    diverged_at = np.array([sample_time(int(k), settings.rate_hz) if k >= 0 else np.nan
+                            for k in diverged_step])
+    completed = np.where(diverged_step >= 0, diverged_step / n_samples, 1.0)
+    result = BatchResult([TableII.from_accumulator(a) for a in acc], diverged_at, completed)
+    if record:
+        logs.update(reference=reference, legs=legs, diverged_step=diverged_step)
+        return result, logs
+    return result
+
+
+def simulate(gains: ControllerGains = PAPER_GAINS,
+             settings: ClosedLoopSettings = ClosedLoopSettings(),
+             gait: GaitReference | None = None, *, leg: LegParams = LegParams(),
+             treadmill: TreadmillParams = TreadmillParams(),
+             impedance: ImpedanceModel = ImpedanceModel()) -> ClosedLoopResult:
+    """One recorded trial at ``settings.scale``: a batch of one."""
+    gait = gait if gait is not None else load_gait()
+    batch, logs = simulate_batch(gains.as_vector()[None, :], [settings.scale], settings, gait,
+                                 phi=gains.phi, leg=leg, treadmill=treadmill,
+                                 impedance=impedance, record=True)
+    step = int(logs["diverged_step"][0])
+    n = settings.n_samples if step < 0 else step
+    monitor = logs["monitor"][0, :n]
+    p_true = np.empty(N_PARAMS)
+    parameter_vector(logs["legs"][0], p_true)
+    diverged_at = None if step < 0 else float(batch.diverged_at[0])
+    return ClosedLoopResult(
+        t=np.array([sample_time(k, settings.rate_hz) for k in range(n)]),
+        x=logs["x"][0, :n], reference=logs["reference"][:n], u=logs["u"][0, :n],
+        grf=logs["grf"][0, :n],
+        **{name: monitor[:, sl] for name, sl in MONITOR_SLICES.items()},
+        p_true=p_true, table=batch.tables[0], diverged=step >= 0, diverged_at=diverged_at,
+        settings=settings)

@@ -1,0 +1,1 @@
+"""stack_common package."""

@@ -1,0 +1,1 @@
+"""Offline trials (`tuner evaluate`) and gain tuning of the adaptive impedance controller."""

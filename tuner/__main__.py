@@ -1,0 +1,29 @@
+"""``python -m tuner {evaluate,…}``: offline trials and gain tuning."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import evaluate
+
+SUBCOMMANDS = [evaluate]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m tuner", description=__doc__)
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for module in SUBCOMMANDS:
+        module.add_parser(subparsers)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    subparser = parser._subparsers._group_actions[0].choices[args.command]  # noqa: SLF001
+    return args.run(args, subparser)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""Argument parsing shared by the ``tuner`` subcommands: every value is checked
+before any work starts, and a bad one exits with status 2 and a message."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from prosthesis_core.closed_loop import X0_CHOICES
+from prosthesis_core.controller import PAPER_GAINS
+from prosthesis_core.gains_file import ParameterFileError, load_parameters
+from prosthesis_core.gait import GaitFileError, load_gait
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
+
+
+def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
+    """--rate, --duration, --substeps, --gait, --x0: how one trial is run."""
+    parser.add_argument("--rate", type=positive_float, default=1000.0, metavar="HZ",
+                        help="controller rate (default 1000)")
+    parser.add_argument("--duration", type=positive_float, default=4.0, metavar="S",
+                        help="trial length in seconds (default 4, the paper's)")
+    parser.add_argument("--substeps", type=positive_int, default=4, metavar="N",
+                        help="RK4 sub-steps of the plant per control period (default 4)")
+    parser.add_argument("--gait", type=Path, default=None, metavar="FILE.csv",
+                        help="desired gait CSV (t,q1,q2,q3[,dq…,ddq…]); default: bundled CSU data")
+    parser.add_argument("--x0", choices=X0_CHOICES, default="desired",
+                        help="initial state: [qd(0), q̇d(0)] (default) or the paper's x0")
+
+
+def resolve_gait(parser: argparse.ArgumentParser, path):
+    try:
+        return load_gait(path)
+    except GaitFileError as exc:
+        parser.error(str(exc))
+
+
+def resolve_gains(parser: argparse.ArgumentParser, value: str):
+    """'paper' or a ros__parameters YAML file: (gains, impedance or None)."""
+    if value == "paper":
+        return PAPER_GAINS, None
+    try:
+        params = load_parameters(value)
+    except ParameterFileError as exc:
+        parser.error(str(exc))
+    return params.gains, params.impedance

@@ -1,0 +1,57 @@
+"""``tuner evaluate``: one offline closed-loop trial and its Table II (Eqs. 30–34)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS
+from prosthesis_core.impedance import ImpedanceModel
+
+from .cli_common import add_trial_arguments, positive_float, resolve_gains, resolve_gait
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("evaluate", help="run one trial and print its Table II")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--gains", default="paper", metavar="paper|FILE.yaml",
+                        help="the paper's gains (default) or a ros__parameters file")
+    parser.add_argument("--scale", type=positive_float, default=1.0, metavar="K",
+                        help="scale m1 m2 m3 c2 c3 I2z I3z f b of the plant (default 1.0)")
+    parser.add_argument("--scale-geometry", action="store_true",
+                        help="also scale the link lengths l2, l3")
+    add_trial_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    gains, impedance = resolve_gains(parser, args.gains)
+    gait = resolve_gait(parser, args.gait)
+    try:
+        settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
+                                      substeps=args.substeps, scale=args.scale,
+                                      scale_geometry=args.scale_geometry, x0=args.x0)
+    except ValueError as exc:
+        parser.error(str(exc))
+    result = simulate(gains, settings, gait, impedance=impedance or ImpedanceModel())
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_table(summary, gait.source))
+    return 0
+
+
+def format_table(summary: dict, gait_source: str) -> str:
+    lines = [f"Table II  rate {summary['rate_hz']:g} Hz, {summary['duration_s']:g} s, "
+             f"scale {summary['scale']:g}, gait: {gait_source}"]
+    for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS), start=1):
+        lines.append(f"  RMSE{i} ({unit:5s}) {value:12.5g}")
+    for j, (value, unit) in enumerate(zip(summary["RMSU"], EFFORT_UNITS), start=1):
+        lines.append(f"  RMSU{j} ({unit:5s}) {value:12.5g}")
+    for key in ("CostE", "CostU", "Cost"):
+        lines.append(f"  {key:13s} {summary[key]:12.4f}")
+    status = f"DIVERGED at t = {summary['diverged_at']:.3f} s" if summary["diverged"] else "stable"
+    lines.append(f"  {status}")
+    return "\n".join(lines)
