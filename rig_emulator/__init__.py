@@ -1,0 +1,1 @@
+"""rig_emulator package."""
