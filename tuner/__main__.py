@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import evaluate
+from . import evaluate, pso_cli
 
-SUBCOMMANDS = [evaluate]
+SUBCOMMANDS = [evaluate, pso_cli]
 
 
 def build_parser() -> argparse.ArgumentParser:

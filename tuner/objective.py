@@ -1,0 +1,93 @@
+"""The PSO objective: the Cost of Eq. 34 from the core's batched closed loop.
+
+Each call runs every (particle, plant scale) pair as one batch of rollouts in
+``prosthesis_core.closed_loop.simulate_batch`` (one compiled loop, parallel over
+the cores), at the deployed controller rate, and returns one cost per particle.
+
+Diverged rollouts. Every term of Eqs. 32–33 is an RMS over a maximum, so it lies
+in [0, 1] and Cost = CostE + CostU lies in [0, 9] for any rollout that runs to
+the end. A rollout that diverges (see ``ClosedLoopSettings``) instead gets
+
+    penalty = 9 · (2 − completed_fraction)      ∈ (9, 18]
+
+finite, above every stable rollout's cost, and graded by how early it diverged:
+a rollout that fails at once costs 18, one that fails just before the end about 9.
+The grading gives the swarm a slope to climb out of unstable regions.
+
+Robust objective (``scales`` with more than one entry): each particle is run on
+every plant scale and the costs are combined with ``aggregate``:
+- ``worst`` (default): the maximum over the scales. The goal is gains that stay
+  stable and perform across the whole ±30% range, i.e. a guarantee for the worst
+  plant; with the penalty above it also ranks every particle that diverges on
+  any scale below every particle stable on all of them, which a mean does not
+  (a mean lets an excellent nominal cost hide a poor extreme).
+- ``mean``: the average over the scales, for expected performance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from prosthesis_core.closed_loop import BatchResult, ClosedLoopSettings, simulate_batch
+from prosthesis_core.gait import GaitReference, load_gait
+from prosthesis_core.impedance import ImpedanceModel
+
+COST_CEILING = 9.0  # six CostE terms and three CostU terms, each at most 1
+NOMINAL_SCALES = (1.0,)
+ROBUST_SCALES = (0.7, 1.0, 1.3)
+AGGREGATES = ("worst", "mean")
+
+
+def penalised_cost(batch: BatchResult) -> np.ndarray:
+    """Cost of each rollout, with the divergence penalty of the module docstring."""
+    cost = batch.cost
+    bad = batch.diverged | ~np.isfinite(cost)
+    penalty = COST_CEILING * (2.0 - batch.completed_fraction)
+    return np.where(bad, penalty, cost)
+
+
+@dataclass
+class RolloutObjective:
+    """Maps gain vectors (n, 14) in PSO order to costs (n,); counts its rollouts."""
+
+    settings: ClosedLoopSettings = field(default_factory=ClosedLoopSettings)
+    gait: GaitReference | None = None
+    scales: tuple[float, ...] = NOMINAL_SCALES
+    aggregate: str = "worst"
+    phi: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    impedance: ImpedanceModel = field(default_factory=ImpedanceModel)
+    rollouts: int = 0
+    diverged_rollouts: int = 0
+
+    def __post_init__(self) -> None:
+        self.scales = tuple(float(s) for s in self.scales)
+        if not self.scales or any(not (np.isfinite(s) and s > 0) for s in self.scales):
+            raise ValueError(f"scales must be a non-empty list of finite numbers > 0, got {self.scales}")
+        if self.aggregate not in AGGREGATES:
+            raise ValueError(f"aggregate must be one of {AGGREGATES}, got {self.aggregate!r}")
+        if self.gait is None:
+            self.gait = load_gait()
+
+    def per_scale(self, positions) -> tuple[np.ndarray, np.ndarray]:
+        """Penalised costs and divergence flags, both (n, n_scales)."""
+        positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
+        n, n_scales = positions.shape[0], len(self.scales)
+        # Particle-major: row i * n_scales + j is particle i on scale j.
+        gains = np.repeat(positions, n_scales, axis=0)
+        scales = np.tile(np.array(self.scales), n)
+        # Rollouts that diverge stop early; hand them out one at a time so
+        # no core idles while the other finishes a long list.
+        with numba.parallel_chunksize(1):
+            batch = simulate_batch(gains, scales, self.settings, self.gait, phi=self.phi,
+                                   impedance=self.impedance)
+        self.rollouts += gains.shape[0]
+        self.diverged_rollouts += int(np.count_nonzero(batch.diverged))
+        return (penalised_cost(batch).reshape(n, n_scales),
+                batch.diverged.reshape(n, n_scales))
+
+    def __call__(self, positions) -> np.ndarray:
+        cost, _ = self.per_scale(positions)
+        return cost.max(axis=1) if self.aggregate == "worst" else cost.mean(axis=1)

@@ -1,0 +1,300 @@
+"""``tuner pso``: tune the 14 gains with the paper's PSO on the batched closed loop.
+
+Writes FILE.yaml (``ros__parameters``, read by ``controller_node --params-file``
+and ``tuner evaluate --gains``) and beside it FILE_history.csv (one row per
+generation) and FILE_convergence.png (best cost per generation, like the
+paper's Fig. 4). Every option is checked before the first rollout.
+
+``--workers N`` is the number of numba threads the batched rollouts run on
+(``numba.set_num_threads``); at most the NUMBA_NUM_THREADS the process started
+with (by default the number of cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from prosthesis_core.closed_loop import ClosedLoopSettings
+from prosthesis_core.controller import ControllerGains
+from prosthesis_core.gains_file import NODE_PARAMETER_DEFAULTS, ControllerParameters, dump_parameters
+
+from .cli_common import add_trial_arguments, positive_float, resolve_gait
+from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
+from .pso import KD_BOUNDS, LAMBDA_BOUNDS, MU_BOUNDS, Generation, PSOOptions, optimise, paper_bounds
+
+OUTPUT_SUFFIXES = (".yaml", ".yml")
+
+
+def whole_number(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def bounds_pair(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not LOW,HIGH")
+    low, high = (positive_float(p.strip()) for p in parts)
+    if not low < high:
+        raise argparse.ArgumentTypeError(f"{text!r} is empty or inverted (LOW must be < HIGH)")
+    return low, high
+
+
+def scale_list(text: str) -> tuple[float, ...]:
+    values = tuple(positive_float(p.strip()) for p in text.split(","))
+    return values
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "pso", help="tune the gains with particle swarm optimisation",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, metavar="FILE.yaml",
+                        help="tuned gains (ros__parameters); history CSV and PNG go beside it")
+    parser.add_argument("--json", action="store_true", help="print one JSON object, no progress bar")
+    swarm = parser.add_argument_group("swarm (defaults: the paper's)")
+    swarm.add_argument("--population", type=whole_number, default=72, metavar="N",
+                       help="particles, >= 2 (default 72)")
+    swarm.add_argument("--iterations", type=whole_number, default=20, metavar="N",
+                       help="evaluated generations including the initial one, >= 1 (default 20)")
+    swarm.add_argument("--seed", type=whole_number, default=0, metavar="N",
+                       help="seed of the numpy Generator (default 0)")
+    swarm.add_argument("--phi1", type=positive_float, default=2.05, help="cognitive rate (default 2.05)")
+    swarm.add_argument("--phi2", type=positive_float, default=2.05, help="social rate (default 2.05)")
+    swarm.add_argument("--inertia-damping", type=positive_float, default=0.9, metavar="D",
+                       help="inertia w <- D w after each generation, w0 = chi (default 0.9)")
+    swarm.add_argument("--velocity-fraction", type=positive_float, default=0.1, metavar="F",
+                       help="velocity limit as a fraction of each bound's range (default 0.1)")
+    swarm.add_argument("--mu-bounds", type=bounds_pair, default=MU_BOUNDS, metavar="LOW,HIGH",
+                       help=f"bounds of mu1..8 (default {MU_BOUNDS[0]:g},{MU_BOUNDS[1]:g})")
+    swarm.add_argument("--kd-bounds", type=bounds_pair, default=KD_BOUNDS, metavar="LOW,HIGH",
+                       help=f"bounds of Kd1..3 (default {KD_BOUNDS[0]:g},{KD_BOUNDS[1]:g})")
+    swarm.add_argument("--lambda-bounds", type=bounds_pair, default=LAMBDA_BOUNDS, metavar="LOW,HIGH",
+                       help=f"bounds of lambda1..3 (default {LAMBDA_BOUNDS[0]:g},{LAMBDA_BOUNDS[1]:g})")
+    swarm.add_argument("--boundary-layer", type=positive_float, default=0.5, metavar="PHI",
+                       help="boundary-layer width phi1..3, not tuned (default 0.5)")
+    objective = parser.add_argument_group("objective")
+    objective.add_argument("--robust", action="store_true",
+                           help="tune over the plant scales of --robust-scales, not only the nominal plant")
+    objective.add_argument("--robust-scales", type=scale_list, default=ROBUST_SCALES, metavar="K,K,...",
+                           help="plant scales of --robust (default 0.7,1.0,1.3)")
+    objective.add_argument("--aggregate", choices=AGGREGATES, default="worst",
+                           help="combine the scales' costs by their worst (default) or mean")
+    objective.add_argument("--scale-geometry", action="store_true",
+                           help="the scaled plants also scale the link lengths l2, l3")
+    parser.add_argument("--workers", type=whole_number, default=None, metavar="N",
+                        help=f"numba threads for the rollouts, 1..{numba.config.NUMBA_NUM_THREADS} "
+                             "(default: all)")
+    add_trial_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def sidecar_paths(out: Path) -> tuple[Path, Path]:
+    stem = out.with_suffix("")
+    return stem.with_name(stem.name + "_history.csv"), stem.with_name(stem.name + "_convergence.png")
+
+
+def check_output(parser: argparse.ArgumentParser, out: Path) -> None:
+    if out.suffix not in OUTPUT_SUFFIXES:
+        parser.error(f"--out {out}: expected a .yaml or .yml file name")
+    parent = out.parent
+    if not parent.is_dir():
+        parser.error(f"--out {out}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        parser.error(f"--out {out}: directory {parent} is not writable")
+    for path in (out, *sidecar_paths(out)):
+        if path.is_dir():
+            parser.error(f"--out {out}: {path} is a directory")
+        if path.exists() and not os.access(path, os.W_OK):
+            parser.error(f"--out {out}: {path} exists and is not writable")
+
+
+def build_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> PSOOptions:
+    lower, upper = paper_bounds(args.mu_bounds, args.kd_bounds, args.lambda_bounds)
+    try:
+        return PSOOptions(population=args.population, iterations=args.iterations, phi1=args.phi1,
+                          phi2=args.phi2, inertia_damping=args.inertia_damping,
+                          velocity_fraction=args.velocity_fraction, lower=tuple(lower),
+                          upper=tuple(upper))
+    except ValueError as exc:
+        parser.error(str(exc))
+
+
+def set_workers(parser: argparse.ArgumentParser, workers: int | None) -> int:
+    limit = numba.config.NUMBA_NUM_THREADS
+    if workers is None:
+        workers = limit
+    if not 1 <= workers <= limit:
+        parser.error(f"--workers {workers}: must be between 1 and {limit} "
+                     f"(numba started with {limit} threads; set NUMBA_NUM_THREADS for more)")
+    numba.set_num_threads(workers)
+    return workers
+
+
+class ProgressBar:
+    """One line on a terminal, redrawn after every generation: best cost so far."""
+
+    def __init__(self, stream, total: int, width: int = 30) -> None:
+        self.stream, self.total, self.width = stream, total, width
+        self.start = time.perf_counter()
+
+    def __call__(self, generation: Generation) -> None:
+        done = round(self.width * generation.index / self.total)
+        bar = "#" * done + "-" * (self.width - done)
+        elapsed = time.perf_counter() - self.start
+        self.stream.write(f"\rpso [{bar}] {generation.index}/{self.total}  best {generation.best_cost:.4f}"
+                          f"  rollouts {generation.evaluations}  {elapsed:5.1f} s")
+        if generation.index == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def write_history(path: Path, history: list[Generation], rollouts_per_particle: int) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["iteration", "best_cost", "mean_cost", "inertia", "rollouts"])
+        for g in history:
+            writer.writerow([g.index, repr(g.best_cost), repr(g.mean_cost), repr(g.inertia),
+                             g.evaluations * rollouts_per_particle])
+
+
+def write_plot(path: Path, history: list[Generation], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.0, 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot([g.index for g in history], [g.best_cost for g in history], marker="o", lw=1.5)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("best cost (Eq. 34)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, alpha=0.4)
+    fig.savefig(path, dpi=120)
+
+
+def reproduce_command(args: argparse.Namespace) -> str:
+    """The command line that reruns this tuning (options that differ from the defaults)."""
+    parts = ["python", "-m", "tuner", "pso", "--population", str(args.population),
+             "--iterations", str(args.iterations), "--seed", str(args.seed),
+             "--rate", f"{args.rate:g}", "--duration", f"{args.duration:g}"]
+    if args.robust:
+        parts += ["--robust", "--robust-scales", ",".join(f"{s:g}" for s in args.robust_scales),
+                  "--aggregate", args.aggregate]
+    for flag, value, default in (("--mu-bounds", args.mu_bounds, MU_BOUNDS),
+                                 ("--kd-bounds", args.kd_bounds, KD_BOUNDS),
+                                 ("--lambda-bounds", args.lambda_bounds, LAMBDA_BOUNDS)):
+        if tuple(value) != tuple(default):
+            parts += [flag, f"{value[0]:g},{value[1]:g}"]
+    for flag, value, default in (("--phi1", args.phi1, 2.05), ("--phi2", args.phi2, 2.05),
+                                 ("--inertia-damping", args.inertia_damping, 0.9),
+                                 ("--velocity-fraction", args.velocity_fraction, 0.1),
+                                 ("--boundary-layer", args.boundary_layer, 0.5),
+                                 ("--substeps", args.substeps, 4)):
+        if value != default:
+            parts += [flag, f"{value:g}"]
+    if args.x0 != "desired":
+        parts += ["--x0", args.x0]
+    if args.scale_geometry:
+        parts.append("--scale-geometry")
+    if args.gait is not None:
+        parts += ["--gait", str(args.gait)]
+    return shlex.join(parts + ["--out", str(args.out)])
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    options = build_options(parser, args)
+    check_output(parser, args.out)
+    gait = resolve_gait(parser, args.gait)
+    try:
+        settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
+                                      substeps=args.substeps, scale_geometry=args.scale_geometry,
+                                      x0=args.x0)
+        phi = (args.boundary_layer,) * 3
+        ControllerGains.from_vector(np.array(options.lower), phi=phi)  # validates phi
+        scales = tuple(args.robust_scales) if args.robust else (1.0,)
+        objective = RolloutObjective(settings, gait, scales, args.aggregate, phi)
+    except ValueError as exc:
+        parser.error(str(exc))
+    workers = set_workers(parser, args.workers)
+
+    rng = np.random.default_rng(args.seed)
+    show_bar = not args.json and sys.stderr.isatty()
+    callback = ProgressBar(sys.stderr, options.iterations) if show_bar else None
+    start = time.perf_counter()
+    result = optimise(objective, options, rng, callback)
+    wall_s = time.perf_counter() - start
+
+    gains = ControllerGains.from_vector(result.best_position, phi=phi)
+    check = RolloutObjective(settings, gait, scales, args.aggregate, phi)
+    best_costs, best_diverged = (a[0] for a in check.per_scale(result.best_position))
+    per_scale = [{"scale": s, "cost": float(c), "diverged": bool(d)}
+                 for s, c, d in zip(scales, best_costs, best_diverged, strict=True)]
+    history_path, plot_path = sidecar_paths(args.out)
+    command = reproduce_command(args)
+    mode = f"robust ({args.aggregate} of scales {','.join(f'{s:g}' for s in scales)})" \
+        if args.robust else "nominal plant"
+    comment = (f"Tuned by the paper's PSO (tuner pso), {mode}, seed {args.seed}\n"
+               f"{options.population} particles x {options.iterations} generations, "
+               f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}\n"
+               f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f}), "
+               f"{objective.rollouts} rollouts\nreproduce: {command}")
+    node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": settings.rate_hz}  # the rate it was tuned for
+    dump_parameters(ControllerParameters(gains=gains, node=node), args.out, comment=comment)
+    write_history(history_path, result.history, len(scales))
+    write_plot(plot_path, result.history,
+               f"PSO, {mode}: {result.initial_best_cost:.3f} -> {result.best_cost:.3f}")
+
+    summary = {
+        "initial_best_cost": result.initial_best_cost,
+        "best_cost": result.best_cost,
+        "history": [g.best_cost for g in result.history],
+        "gains": gains.to_dict(),
+        "rollouts": objective.rollouts,
+        "wall_s": wall_s,
+        "diverged_rollouts": objective.diverged_rollouts,
+        "best_per_scale": per_scale,
+        "seed": args.seed,
+        "robust": args.robust,
+        "scales": list(scales),
+        "aggregate": args.aggregate,
+        "workers": workers,
+        "pso": options.to_dict(),
+        **{k: v for k, v in settings.to_dict().items() if k != "scale"},
+        "out": str(args.out), "history_csv": str(history_path), "plot_png": str(plot_path),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def format_summary(summary: dict) -> str:
+    first, best = summary["initial_best_cost"], summary["best_cost"]
+    gains = summary["gains"]
+    lines = [f"PSO {'robust' if summary['robust'] else 'nominal'}: cost {first:.4f} (first generation)"
+             f" -> {best:.4f}, {100 * (first - best) / first:.1f}% lower",
+             f"  {summary['rollouts']} rollouts ({summary['diverged_rollouts']} diverged) "
+             f"in {summary['wall_s']:.1f} s on {summary['workers']} thread(s)",
+             "  Kd     " + " ".join(f"{v:9.3f}" for v in gains["Kd"]),
+             "  lambda " + " ".join(f"{v:9.3f}" for v in gains["lambda"]),
+             "  mu     " + " ".join(f"{v:9.5f}" for v in gains["mu"])]
+    for row in summary["best_per_scale"]:
+        status = "DIVERGED" if row["diverged"] else "stable"
+        lines.append(f"  scale {row['scale']:g}: cost {row['cost']:.4f} {status}")
+    lines.append(f"  wrote {summary['out']}, {summary['history_csv']}, {summary['plot_png']}")
+    return "\n".join(lines)
