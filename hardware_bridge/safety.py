@@ -1,0 +1,292 @@
+"""The bridge's safety layer, in front of the rig (pure, no rclpy, no sockets).
+
+A stateful object fed with the controller's commands and the rig's states, asked once
+per rig period what effort may go to the rig. Its rules, in order of precedence:
+
+1. **Position limits** (latched): a joint outside [lower, upper] sets a latched fault;
+   the output is zero effort until ``reset`` succeeds (only with every joint back inside).
+2. **Command watchdog**: no valid command for ``watchdog_s`` (default 10 ms) → zero
+   effort (``watchdog_mode="zero"``) or pure damping −D q̇ (``"damping"``) from the next
+   period on; it resumes only on a command received after the trip.
+3. **Command validation**: a command that is not 3 finite numbers is rejected and
+   counted; the previous valid command stays in force until the watchdog expires.
+4. **Effort limits**: per joint |u| ≤ limit; ``effort_mode="clamp"`` clamps the command
+   (and counts it), ``"reject"`` refuses the whole command (rule 3 applies).
+
+``StateMonitor`` checks the rig's packets: sequence gaps, duplicates and out-of-order
+packets, rig restarts (a new session id), and a rig that went silent (stale).
+Every counter is in ``status()``, which the bridge publishes on /diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from .protocol import StatePacket, seq_delta
+
+JOINTS = ("hip_vertical", "thigh", "knee")
+EFFORT_MODES = ("clamp", "reject")
+WATCHDOG_MODES = ("zero", "damping")
+
+
+def _triple(owner: str, name: str, values, *, positive: bool) -> tuple[float, float, float]:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.shape != (3,):
+        raise ValueError(f"{owner}.{name} must have 3 entries (hip_vertical, thigh, knee), got {values!r}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{owner}.{name} must be finite, got {values!r}")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"{owner}.{name} must be > 0, got {values!r}")
+    if not positive and np.any(arr < 0):
+        raise ValueError(f"{owner}.{name} must be >= 0, got {values!r}")
+    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits in joint units: effort N | N·m, positions m | rad, damping N·s/m | N·m·s/rad.
+
+    The defaults leave the paper's 4 s trial untouched (its peaks: 3752 N, 201 N·m,
+    145 N·m; q1 ∈ ±0.02 m, q2 ∈ [1.13, 1.73], q3 ∈ [0.09, 1.14] rad) and stop a leg that
+    runs away from it.
+    """
+
+    effort_limit: tuple[float, float, float] = (5000.0, 300.0, 250.0)
+    effort_mode: str = "clamp"
+    position_lower: tuple[float, float, float] = (-0.15, 0.5, -0.2)
+    position_upper: tuple[float, float, float] = (0.15, 2.4, 2.0)
+    watchdog_s: float = 0.010
+    watchdog_mode: str = "zero"
+    damping: tuple[float, float, float] = (200.0, 5.0, 2.0)
+    stale_state_s: float = 0.010
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "effort_limit",
+                           _triple("SafetyConfig", "effort_limit", self.effort_limit, positive=True))
+        object.__setattr__(self, "damping", _triple("SafetyConfig", "damping", self.damping, positive=False))
+        lower = np.asarray(self.position_lower, dtype=np.float64)
+        upper = np.asarray(self.position_upper, dtype=np.float64)
+        for name, arr in (("position_lower", lower), ("position_upper", upper)):
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"SafetyConfig.{name} must be 3 finite numbers, got {arr.tolist()}")
+        if np.any(lower >= upper):
+            raise ValueError(f"SafetyConfig.position_lower {lower.tolist()} must be below "
+                             f"position_upper {upper.tolist()} for every joint")
+        object.__setattr__(self, "position_lower", tuple(float(v) for v in lower))
+        object.__setattr__(self, "position_upper", tuple(float(v) for v in upper))
+        if self.effort_mode not in EFFORT_MODES:
+            raise ValueError(f"SafetyConfig.effort_mode must be one of {EFFORT_MODES}, "
+                             f"got {self.effort_mode!r}")
+        if self.watchdog_mode not in WATCHDOG_MODES:
+            raise ValueError(f"SafetyConfig.watchdog_mode must be one of {WATCHDOG_MODES}, "
+                             f"got {self.watchdog_mode!r}")
+        for name in ("watchdog_s", "stale_state_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"SafetyConfig.{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SafeOutput:
+    """What may be sent to the rig now, and why (``reason`` is "ok" when the command passes)."""
+
+    effort: tuple[float, float, float]
+    reason: str  # ok | no_command | watchdog | position_limit
+
+    @property
+    def safe_hold(self) -> bool:
+        return self.reason != "ok"
+
+
+class SafetyLayer:
+    """Command validation, effort and position limits, and the command watchdog.
+
+    Times are seconds on one monotonic clock, passed in by the caller (so tests are exact).
+    """
+
+    def __init__(self, config: SafetyConfig = SafetyConfig()) -> None:
+        self.config = config
+        self._limit = np.array(config.effort_limit)
+        self._lower = np.array(config.position_lower)
+        self._upper = np.array(config.position_upper)
+        self._damping = np.array(config.damping)
+        self._command = np.zeros(3)
+        self._last_command_s: float | None = None
+        self._dq = np.zeros(3)
+        self.latched: str | None = None  # description of the latched fault, None if clear
+        self.watchdog_tripped = False
+        self.rejected: Counter[str] = Counter()
+        self.clamped = [0, 0, 0]
+        self.accepted = 0
+        self.watchdog_trips = 0
+        self.position_faults = 0
+        self.resets = 0
+
+    # --- inputs -------------------------------------------------------------------------
+    def on_command(self, values, now_s: float) -> str:
+        """A command from the controller. Returns "ok", "clamped" or the rejection reason."""
+        arr = np.asarray(values, dtype=np.float64) if _is_numeric(values) else None
+        if arr is None or arr.ndim != 1:
+            return self._reject("not_numeric")
+        if arr.shape != (3,):
+            return self._reject("wrong_length")
+        if not np.all(np.isfinite(arr)):
+            return self._reject("non_finite")
+        over = np.abs(arr) > self._limit
+        if np.any(over):
+            if self.config.effort_mode == "reject":
+                return self._reject("over_limit")
+            for j in np.flatnonzero(over):
+                self.clamped[j] += 1
+            arr = np.clip(arr, -self._limit, self._limit)
+        self._command = arr.copy()
+        self._last_command_s = now_s
+        self.watchdog_tripped = False
+        self.accepted += 1
+        return "clamped" if np.any(over) else "ok"
+
+    def on_state(self, q, dq) -> bool:
+        """A rig state; returns False (and latches a fault) if a joint is outside its limits."""
+        q = np.asarray(q, dtype=np.float64)
+        self._dq = np.asarray(dq, dtype=np.float64).copy()
+        outside = (q < self._lower) | (q > self._upper) | ~np.isfinite(q)
+        if np.any(outside):
+            if self.latched is None:
+                self.position_faults += 1
+                j = int(np.flatnonzero(outside)[0])
+                self.latched = (f"{JOINTS[j]} at {q[j]:.4g} outside "
+                                f"[{self._lower[j]:.4g}, {self._upper[j]:.4g}]")
+            return False
+        return True
+
+    # --- output -------------------------------------------------------------------------
+    def output(self, now_s: float) -> SafeOutput:
+        """The effort allowed now: the command, or the safe hold with its reason."""
+        if self.latched is not None:
+            return SafeOutput((0.0, 0.0, 0.0), "position_limit")
+        if self._last_command_s is None:
+            return SafeOutput((0.0, 0.0, 0.0), "no_command")
+        if self.watchdog_tripped or now_s - self._last_command_s > self.config.watchdog_s:
+            if not self.watchdog_tripped:
+                self.watchdog_trips += 1
+                self.watchdog_tripped = True
+            if self.config.watchdog_mode == "damping":
+                u = np.clip(-self._damping * self._dq, -self._limit, self._limit)
+                return SafeOutput(tuple(float(v) for v in u), "watchdog")
+            return SafeOutput((0.0, 0.0, 0.0), "watchdog")
+        return SafeOutput(tuple(float(v) for v in self._command), "ok")
+
+    def reset(self, q) -> tuple[bool, str]:
+        """Clear a latched position fault, if every joint is back inside its limits."""
+        if self.latched is None:
+            return True, "no latched fault"
+        q = np.asarray(q, dtype=np.float64)
+        outside = (q < self._lower) | (q > self._upper) | ~np.isfinite(q)
+        if np.any(outside):
+            j = int(np.flatnonzero(outside)[0])
+            return False, (f"refused: {JOINTS[j]} still at {q[j]:.4g}, outside "
+                           f"[{self._lower[j]:.4g}, {self._upper[j]:.4g}]")
+        cleared = self.latched
+        self.latched = None
+        # A reset never re-arms an old command: the output resumes on a fresh one.
+        self._last_command_s = None
+        self._command = np.zeros(3)
+        self.resets += 1
+        return True, f"cleared: {cleared}"
+
+    def status(self) -> dict[str, str]:
+        """Counters and state for /diagnostics (all values strings)."""
+        out = {"latched_fault": self.latched or "none",
+               "watchdog_tripped": str(self.watchdog_tripped).lower(),
+               "watchdog_trips": str(self.watchdog_trips),
+               "position_faults": str(self.position_faults),
+               "fault_resets": str(self.resets),
+               "commands_accepted": str(self.accepted),
+               "commands_rejected": str(sum(self.rejected.values()))}
+        for reason, n in sorted(self.rejected.items()):
+            out[f"commands_rejected.{reason}"] = str(n)
+        for j, name in enumerate(JOINTS):
+            out[f"effort_clamped.{name}"] = str(self.clamped[j])
+        return out
+
+    def _reject(self, reason: str) -> str:
+        self.rejected[reason] += 1
+        return reason
+
+
+def _is_numeric(values) -> bool:
+    try:
+        np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+class StateMonitor:
+    """Sequence and freshness checks on the rig's state packets.
+
+    ``accept(packet, now_s)`` returns "ok", "restart" (a new rig session: counters of
+    the old one are kept, sequence tracking starts over), "duplicate" or "out_of_order"
+    (not to be used); gaps in the sequence are counted as lost packets.
+    """
+
+    def __init__(self, stale_s: float = 0.010) -> None:
+        self.stale_s = stale_s
+        self.session: int | None = None
+        self.last_seq: int | None = None
+        self.last_step: int | None = None
+        self.last_rx_s: float | None = None
+        self.received = 0
+        self.lost = 0
+        self.gaps = 0
+        self.duplicates = 0
+        self.out_of_order = 0
+        self.restarts = 0
+        self.stale_events = 0
+        self._stale = True
+
+    def accept(self, packet: StatePacket, now_s: float) -> str:
+        if self.session is not None and packet.session != self.session:
+            self.restarts += 1
+            verdict = "restart"
+        elif self.last_seq is None:
+            verdict = "ok"
+        else:
+            d = seq_delta(packet.seq, self.last_seq)
+            if d == 0:
+                self.duplicates += 1
+                return "duplicate"
+            if d < 0 or packet.step <= (self.last_step or 0):
+                self.out_of_order += 1
+                return "out_of_order"
+            if d > 1:
+                self.gaps += 1
+                self.lost += d - 1
+            verdict = "ok"
+        self.session = packet.session
+        self.last_seq = packet.seq
+        self.last_step = packet.step
+        self.last_rx_s = now_s
+        self.received += 1
+        self._stale = False
+        return verdict
+
+    def stale(self, now_s: float) -> bool:
+        """True when no good state arrived within ``stale_s``; counts each onset once."""
+        fresh = self.last_rx_s is not None and now_s - self.last_rx_s <= self.stale_s
+        if not fresh and not self._stale:
+            self.stale_events += 1
+        self._stale = not fresh
+        return self._stale
+
+    def status(self) -> dict[str, str]:
+        return {"rig_session": f"{self.session:#010x}" if self.session is not None else "none",
+                "states_received": str(self.received), "states_lost": str(self.lost),
+                "sequence_gaps": str(self.gaps), "states_duplicate": str(self.duplicates),
+                "states_out_of_order": str(self.out_of_order), "rig_restarts": str(self.restarts),
+                "rig_stale_events": str(self.stale_events),
+                "rig_stale": str(self._stale).lower()}

@@ -1,0 +1,123 @@
+"""``python -m rig_emulator --port N [...]``: the emulated rig as its own process.
+
+Every flag is checked before the rig starts; a bad one exits 2 with a message.
+SIGINT and SIGTERM stop it cleanly (the ``--stats`` and ``--record`` files are written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+
+from hardware_bridge.realtime import tune_process
+
+from .emulator import EmulatorConfig, RigEmulator
+
+
+def _nonneg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _nonneg(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = _nonneg(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a probability in [0, 1)")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= value < 65536:
+        raise argparse.ArgumentTypeError(f"{text!r} must be 0..65535 (0: any free port)")
+    return value
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
+    return host, _port(port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m rig_emulator", description=__doc__.splitlines()[0])
+    p.add_argument("--port", type=_port, required=True, help="UDP port to listen on (0: any free port)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--peer", type=_address, default=None, metavar="HOST:PORT",
+                   help="send states here (default: to the sender of the newest valid command)")
+    p.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="rig rate (default 1000)")
+    p.add_argument("--substeps", type=int, default=4, metavar="N",
+                   help="RK4 sub-steps per period (default 4)")
+    p.add_argument("--watchdog-ms", type=_positive, default=10.0, metavar="MS",
+                   help="zero effort after this long without a valid command (default 10)")
+    p.add_argument("--scale", type=_positive, default=1.0, metavar="K",
+                   help="scale the uncertain leg parameters, as in `tuner evaluate` (default 1)")
+    p.add_argument("--x0", choices=("desired", "paper"), default="desired",
+                   help="initial state: [qd(0), q̇d(0)] of the gait (default) or the paper's x0")
+    p.add_argument("--gait", default=None, metavar="FILE.csv", help="gait for x0=desired (default: bundled)")
+    p.add_argument("--loss", type=_probability, default=0.0, metavar="P",
+                   help="drop each datagram, either direction, with probability P (default 0)")
+    p.add_argument("--delay-ms", type=_nonneg, default=0.0, metavar="D",
+                   help="hold each datagram, either direction, D ms (default 0)")
+    p.add_argument("--jitter-ms", type=_nonneg, default=0.0, metavar="J",
+                   help="plus a uniform random 0..J ms (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the loss/delay generator (default 0)")
+    p.add_argument("--duration", type=_nonneg, default=0.0, metavar="S",
+                   help="stop after S s (0: run until stopped)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run SCHED_FIFO at priority N (1..99) if allowed (default 0: normal)")
+    p.add_argument("--stats", default=None, metavar="FILE.json", help="write counters here at exit")
+    p.add_argument("--record", default=None, metavar="FILE.npz", help="record every sample here at exit")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not 0 <= args.rt_priority <= 99:
+        parser.error(f"--rt-priority must be 0..99, got {args.rt_priority}")
+    try:
+        config = EmulatorConfig(
+            port=args.port, host=args.host, peer=args.peer, rate_hz=args.rate, substeps=args.substeps,
+            watchdog_s=args.watchdog_ms / 1e3, scale=args.scale, x0=args.x0, gait=args.gait,
+            loss=args.loss, delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, seed=args.seed,
+            duration_s=args.duration, record=args.record, stats=args.stats)
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    try:
+        rig = RigEmulator(config)
+    except OSError as exc:
+        parser.error(f"cannot bind {args.host}:{args.port}: {exc}")
+    except ValueError as exc:  # e.g. a bad gait file
+        parser.error(str(exc))
+    for problem in tune_process(args.rt_priority):
+        print(f"rig_emulator: warning: {problem}", file=sys.stderr, flush=True)
+    signal.signal(signal.SIGTERM, lambda *_: rig.stop())
+    signal.signal(signal.SIGINT, lambda *_: rig.stop())
+    print(f"rig_emulator: listening on {args.host}:{rig.port}, session {rig.session:#010x}", flush=True)
+    stats = rig.run()
+    print(f"rig_emulator: stopped after {stats.steps} steps, {stats.missed_periods} missed periods, "
+          f"{stats.watchdog_trips} watchdog trips", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,337 @@
+"""A rig controller in software: the leg model in real time at 1 kHz behind the UDP protocol.
+
+It stands in for the test robot's real-time target so the hardware bridge runs against
+something real here. Each period it integrates the plant (``prosthesis_core.plant``,
+Eq. 1 with RK4) over the period that just ended with the newest valid command, then sends
+the state of the new sample to its peer (the sender of the newest valid command, or a
+fixed address). Like the sim's realtime mode, a command that arrives within a period is
+applied over that whole period (the sub-period latency is not modelled); a later one is
+applied from the next period on.
+
+Its own watchdog applies zero effort when no valid command arrived for ``watchdog_s``
+and resumes on the next fresh command. A late tick is caught up (the plant is stepped
+once per missed period, so rig time stays wall time) and counted as missed periods.
+
+Fault injection, seeded: each datagram in either direction is dropped with probability
+``loss`` and held ``delay_s`` (+ uniform ``jitter_s``) before it is sent or handled.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import os
+import select
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hardware_bridge import protocol
+from prosthesis_core.closed_loop import ClosedLoopSettings
+from prosthesis_core.gait import load_gait
+from prosthesis_core.params import LegParams, TreadmillParams
+from prosthesis_core.plant import PlantConfig, PlantSimulator
+
+MAX_DRAIN_PER_WAKE = 256  # datagrams handled per wake-up, so a flood cannot starve the tick
+LATENCY_RING = 4096  # state send times kept to measure command round trips
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """How the emulated rig runs; times in seconds, ``duration_s`` 0 means until stopped."""
+
+    port: int
+    host: str = "127.0.0.1"
+    peer: tuple[str, int] | None = None
+    rate_hz: float = 1000.0
+    substeps: int = 4
+    watchdog_s: float = 0.010
+    scale: float = 1.0
+    x0: str = "desired"
+    gait: str | None = None
+    loss: float = 0.0
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    seed: int = 0
+    duration_s: float = 0.0
+    record: str | None = None
+    stats: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.port, int) and 0 <= self.port < 65536):
+            raise ValueError(f"port must be 0..65535, got {self.port!r}")
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"loss must be a probability in [0, 1), got {self.loss!r}")
+        for name in ("delay_s", "jitter_s", "duration_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        if not (math.isfinite(self.watchdog_s) and self.watchdog_s > 0):
+            raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
+        # Validates rate, sub-steps, scale and x0 with the core's own rules.
+        ClosedLoopSettings(rate_hz=self.rate_hz, substeps=self.substeps, scale=self.scale, x0=self.x0)
+
+
+@dataclass
+class EmulatorStats:
+    """Counters written as JSON at exit (``--stats``)."""
+
+    steps: int = 0
+    ticks: int = 0
+    missed_periods: int = 0
+    overruns: int = 0
+    states_sent: int = 0
+    datagrams_received: int = 0
+    commands_applied: int = 0
+    commands_rejected: dict = field(default_factory=dict)
+    commands_stale: int = 0
+    peers: int = 0
+    watchdog_trips: int = 0
+    watchdog_periods: int = 0
+    dropped_in: int = 0
+    dropped_out: int = 0
+    max_abs_effort: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    latency_ns: dict = field(default_factory=dict)
+    session: int = 0
+
+
+class _Impairment:
+    """Seeded loss and delay for one direction."""
+
+    def __init__(self, loss: float, delay_s: float, jitter_s: float, rng: np.random.Generator) -> None:
+        self.loss, self.rng = loss, rng
+        self.delay_ns, self.jitter_ns = int(delay_s * 1e9), int(jitter_s * 1e9)
+
+    @property
+    def active(self) -> bool:
+        return self.loss > 0 or self.delay_ns > 0 or self.jitter_ns > 0
+
+    def due(self, now_ns: int) -> int | None:
+        """When to deliver a datagram seen now, or None to drop it."""
+        if self.loss > 0 and self.rng.random() < self.loss:
+            return None
+        extra = int(self.rng.random() * self.jitter_ns) if self.jitter_ns else 0
+        return now_ns + self.delay_ns + extra
+
+
+class RigEmulator:
+    """The emulated rig; ``run()`` blocks until the duration ends or ``stop()`` is called."""
+
+    def __init__(self, config: EmulatorConfig) -> None:
+        self.config = config
+        gait = load_gait(config.gait)
+        settings = ClosedLoopSettings(rate_hz=config.rate_hz, substeps=config.substeps,
+                                      scale=config.scale, x0=config.x0)
+        self.plant = PlantSimulator(LegParams().scaled(config.scale), TreadmillParams(),
+                                    PlantConfig(config.rate_hz, config.substeps),
+                                    settings.initial_state(gait))
+        PlantSimulator(self.plant.leg, self.plant.treadmill, self.plant.config,
+                       self.plant.state).step(np.zeros(3))  # compile/load the kernels before t0
+        self.period_ns = int(round(1e9 / config.rate_hz))
+        rng = np.random.default_rng(config.seed)
+        self._in = _Impairment(config.loss, config.delay_s, config.jitter_s, rng)
+        self._out = _Impairment(config.loss, config.delay_s, config.jitter_s, rng)
+        # The session id tells the bridge that the rig restarted; it must differ across
+        # restarts even with the same seed, so it does not come from the seeded stream.
+        self.session = int.from_bytes(os.urandom(4), "little") or 1
+        self.stats = EmulatorStats(session=self.session)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.sock.bind((config.host, config.port))
+        self.port = self.sock.getsockname()[1]
+        self._stop = False
+        self._queue: list = []  # (due_ns, n, direction, payload, addr)
+        self._n = 0
+        self._peer = config.peer
+        self._peer_session: int | None = None
+        self._last_cmd_seq = 0
+        self._effort = np.zeros(3)
+        self._cmd_seq_applied = 0
+        self._cmd_rx_ns: int | None = None
+        self._cmd_latency_ns = protocol.LATENCY_UNKNOWN
+        self._sent_ns = np.zeros(LATENCY_RING, dtype=np.int64)
+        self._sent_seq = np.zeros(LATENCY_RING, dtype=np.int64)
+        self._latencies: list[int] = []
+        self._bad_since_state = False
+        self._tripped = False
+        self._seq = 0
+        self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "q": [],
+                                      "cmd_seq": [], "faults": []}
+
+    def stop(self) -> None:
+        self._stop = True
+
+    # --- receiving ------------------------------------------------------------------------
+    def _handle(self, data: bytes, addr, now_ns: int) -> None:
+        self.stats.datagrams_received += 1
+        try:
+            packet = protocol.decode(data)
+        except protocol.PacketError as exc:
+            self._reject(exc.reason)
+            return
+        if not isinstance(packet, protocol.CommandPacket):
+            self._reject("not_a_command")
+            return
+        if packet.session != self._peer_session:
+            self._peer_session = packet.session  # a new (or restarted) bridge
+            self._last_cmd_seq = 0
+            self.stats.peers += 1
+        elif protocol.seq_delta(packet.seq, self._last_cmd_seq) <= 0:
+            self.stats.commands_stale += 1
+            return
+        self._last_cmd_seq = packet.seq
+        if self.config.peer is None:
+            self._peer = addr
+        self._effort = np.array(packet.effort)
+        self._cmd_rx_ns = now_ns
+        self._tripped = False
+        slot = packet.answers_seq % LATENCY_RING
+        if packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
+            self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
+            self._latencies.append(self._cmd_latency_ns)
+
+    def _reject(self, reason: str) -> None:
+        self.stats.commands_rejected[reason] = self.stats.commands_rejected.get(reason, 0) + 1
+        self._bad_since_state = True
+
+    def _receive(self, now_ns: int) -> None:
+        for _ in range(MAX_DRAIN_PER_WAKE):
+            try:
+                data, addr = self.sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable surfaced on Linux; not fatal
+                continue
+            if self._in.active:
+                due = self._in.due(now_ns)
+                if due is None:
+                    self.stats.dropped_in += 1
+                else:
+                    self._push(due, "in", data, addr)
+            else:
+                self._handle(data, addr, now_ns)
+
+    def _push(self, due: int, direction: str, data: bytes, addr) -> None:
+        self._n += 1
+        heapq.heappush(self._queue, (due, self._n, direction, data, addr))
+
+    def _release(self, now_ns: int) -> None:
+        while self._queue and self._queue[0][0] <= now_ns:
+            _, _, direction, data, addr = heapq.heappop(self._queue)
+            if direction == "in":
+                self._handle(data, addr, now_ns)
+            else:
+                self._sendto(data, addr)
+
+    def _sendto(self, data: bytes, addr) -> None:
+        try:
+            self.sock.sendto(data, addr)
+            self.stats.states_sent += 1
+        except OSError:
+            pass  # a peer that went away; the watchdog covers it
+
+    # --- the period -----------------------------------------------------------------------
+    def _tick(self, now_ns: int, periods: int) -> None:
+        """Integrate ``periods`` periods with the effort in force, then send the new state."""
+        faults = 0
+        if self._cmd_rx_ns is None or now_ns - self._cmd_rx_ns > self.config.watchdog_s * 1e9:
+            if self._cmd_rx_ns is not None and not self._tripped:
+                self.stats.watchdog_trips += 1
+            self._tripped = self._cmd_rx_ns is not None
+            effort = np.zeros(3)
+            faults |= protocol.FAULT_WATCHDOG
+            self.stats.watchdog_periods += periods
+            applied_seq = 0
+        else:
+            effort = self._effort
+            applied_seq = self._last_cmd_seq
+        if periods > 1:
+            faults |= protocol.FAULT_OVERRUN
+            self.stats.overruns += 1
+            self.stats.missed_periods += periods - 1
+        if self._bad_since_state:
+            faults |= protocol.FAULT_BAD_PACKET
+            self._bad_since_state = False
+        for _ in range(periods):
+            self.plant.step(effort)
+        self.stats.steps = self.plant.steps
+        self.stats.ticks += 1
+        if applied_seq:
+            self.stats.commands_applied += 1
+        for j in range(3):
+            self.stats.max_abs_effort[j] = max(self.stats.max_abs_effort[j], abs(float(effort[j])))
+        self._send_state(now_ns, effort, faults, applied_seq)
+
+    def _send_state(self, now_ns: int, effort, faults: int, applied_seq: int) -> None:
+        self._seq = protocol.seq_next(self._seq)
+        x = self.plant.state
+        packet = protocol.StatePacket(
+            session=self.session, seq=self._seq, step=self.plant.steps, rig_time_ns=now_ns,
+            q=(float(x[0]), float(x[1]), float(x[2])), dq=(float(x[3]), float(x[4]), float(x[5])),
+            effort=(float(effort[0]), float(effort[1]), float(effort[2])),
+            grf=(float(self.plant.grf[0]), float(self.plant.grf[1])), faults=faults,
+            cmd_seq=applied_seq,
+            cmd_latency_ns=self._cmd_latency_ns if applied_seq else protocol.LATENCY_UNKNOWN)
+        slot = self._seq % LATENCY_RING
+        self._sent_ns[slot] = now_ns
+        self._sent_seq[slot] = self._seq
+        if self.config.record:
+            log = self._log
+            log["step"].append(self.plant.steps)
+            log["rig_time_ns"].append(now_ns)
+            log["effort"].append(packet.effort)
+            log["q"].append(packet.q)
+            log["cmd_seq"].append(applied_seq)
+            log["faults"].append(faults)
+        if self._peer is None:
+            return
+        data = protocol.encode_state(packet)
+        if self._out.active:
+            due = self._out.due(now_ns)
+            if due is None:
+                self.stats.dropped_out += 1
+            else:
+                self._push(due, "out", data, self._peer)
+        else:
+            self._sendto(data, self._peer)
+
+    def run(self) -> EmulatorStats:
+        period = self.period_ns
+        t0 = time.monotonic_ns()
+        end = t0 + int(self.config.duration_s * 1e9) if self.config.duration_s > 0 else None
+        self._send_state(t0, np.zeros(3), 0, 0)  # sample 0
+        next_tick = t0 + period
+        try:
+            while not self._stop:
+                now = time.monotonic_ns()
+                self._release(now)
+                if now >= next_tick:
+                    periods = 1 + (now - next_tick) // period
+                    next_tick += periods * period
+                    self._tick(now, periods)
+                    if end is not None and now >= end:
+                        break
+                    continue
+                wake = next_tick if not self._queue else min(next_tick, self._queue[0][0])
+                timeout = max(0.0, (wake - now) / 1e9)
+                # select() sleeps with µs resolution; epoll and socket timeouts round up to 1 ms.
+                if select.select((self.sock,), (), (), timeout)[0]:
+                    self._receive(time.monotonic_ns())
+        finally:
+            self._finish()
+        return self.stats
+
+    def _finish(self) -> None:
+        self.sock.close()
+        if self._latencies:
+            lat = np.array(self._latencies, dtype=np.float64)
+            self.stats.latency_ns = {"count": int(lat.size), "p50": float(np.percentile(lat, 50)),
+                                     "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        if self.config.stats:
+            Path(self.config.stats).write_text(json.dumps(asdict(self.stats), indent=1))
+        if self.config.record:
+            np.savez(self.config.record, **{k: np.array(v) for k, v in self._log.items()})

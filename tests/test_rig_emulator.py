@@ -1,0 +1,136 @@
+"""The rig emulator as its own process, over loopback UDP only (127.0.0.1)."""
+
+import json
+import math
+import select
+import socket
+import struct
+import subprocess
+import sys
+import time
+import zlib
+
+import numpy as np
+import pytest
+
+from hardware_bridge import protocol as P
+from rig_emulator.process import REPO, EmulatorProcess
+
+
+class Client:
+    """Plays the bridge: a loopback socket that answers each state with a command."""
+
+    def __init__(self, rig: EmulatorProcess, session: int = 99) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.addr = (rig.host, rig.port)
+        self.session = session
+        self.seq = 0
+
+    def send(self, effort, answers=0, flags=0, seq=None):
+        self.seq = P.seq_next(self.seq) if seq is None else seq
+        self.sock.sendto(P.encode_command(P.CommandPacket(self.session, self.seq, 0, answers,
+                                                          tuple(effort), flags)), self.addr)
+
+    def states(self, duration_s, answer=None):
+        """Receive states for ``duration_s``; ``answer(state)`` gives an effort to send back."""
+        out = []
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            if select.select([self.sock], [], [], 0.02)[0]:
+                state = P.decode(self.sock.recv(2048))
+                out.append(state)
+                if answer is not None:
+                    self.send(answer(state), answers=state.seq)
+        return out
+
+    def close(self):
+        self.sock.close()
+
+
+def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
+    stats = tmp_path / "stats.json"
+    with EmulatorProcess("--stats", str(stats)) as rig:
+        c = Client(rig)
+        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)  # hello: registers us as the peer
+        states = c.states(0.5, answer=lambda s: (100.0, 2.0, 1.0))
+        c.close()
+    assert len(states) > 100
+    steps = [s.step for s in states]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+    assert all(s.session == rig.session for s in states)
+    answered = [s for s in states[10:] if s.cmd_seq]
+    assert answered and all(s.effort == (100.0, 2.0, 1.0) for s in answered)
+    assert any(s.cmd_latency_ns != P.LATENCY_UNKNOWN for s in answered)
+    summary = json.loads(stats.read_text())
+    assert summary["latency_ns"]["count"] > 50
+    assert summary["max_abs_effort"] == [100.0, 2.0, 1.0]
+
+
+def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
+    rec = tmp_path / "rec.npz"
+    with EmulatorProcess("--watchdog-ms", "10", "--record", str(rec)) as rig:
+        c = Client(rig)
+        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+        c.states(0.2, answer=lambda s: (50.0, 0.0, 0.0))
+        silent_from = time.monotonic_ns()
+        quiet = c.states(0.1)  # no answers
+        resumed = c.states(0.2, answer=lambda s: (20.0, 0.0, 0.0))
+        c.close()
+    assert quiet[-1].faults & P.FAULT_WATCHDOG and quiet[-1].effort == (0.0, 0.0, 0.0)
+    assert resumed[-1].effort == (20.0, 0.0, 0.0) and not resumed[-1].faults & P.FAULT_WATCHDOG
+    log = np.load(rec)
+    t = log["rig_time_ns"]
+    # Rig side: once the watchdog time (plus one period) has passed, effort is exactly zero.
+    late = (t > silent_from + 11_000_000) & (t < silent_from + 90_000_000)
+    assert late.sum() > 50 and np.all(log["effort"][late] == 0.0)
+
+
+def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
+    stats = tmp_path / "stats.json"
+    rng = np.random.default_rng(3)
+    with EmulatorProcess("--stats", str(stats)) as rig:
+        c = Client(rig)
+        c.send((1.0, 1.0, 1.0))
+        c.states(0.05)
+        # NaN effort with a valid checksum, random bytes, a state packet, an old sequence number.
+        head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_COMMAND, P.COMMAND_SIZE, c.session, 1000)
+        body = P.COMMAND_BODY.pack(0, 0, math.nan, 0.0, 0.0, 0)
+        c.sock.sendto(head + body + struct.pack("<I", zlib.crc32(head + body)), c.addr)
+        for _ in range(200):
+            c.sock.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(), c.addr)
+        state = P.StatePacket(1, 1, 1, 0, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0))
+        c.sock.sendto(P.encode_state(state), c.addr)
+        c.send((1e6, 1e6, 1e6), seq=1)  # older than the newest: ignored
+        states = c.states(0.05)
+        c.close()
+    summary = json.loads(stats.read_text())
+    assert sum(summary["commands_rejected"].values()) == 202
+    assert summary["commands_rejected"]["non_finite"] == 1
+    assert summary["commands_rejected"]["not_a_command"] == 1
+    assert summary["commands_stale"] == 1
+    assert summary["max_abs_effort"] == [1.0, 1.0, 1.0]
+    assert any(s.faults & P.FAULT_BAD_PACKET for s in states)
+
+
+def test_emulator_loss_and_delay_are_seeded_and_take_effect():
+    with EmulatorProcess("--loss", "0.3", "--delay-ms", "3", "--seed", "1") as rig:
+        c = Client(rig)
+        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+        states = c.states(1.0, answer=lambda s: (1.0, 0.0, 0.0))
+        c.close()
+    steps = np.array([s.step for s in states])
+    received = len(np.unique(steps)) / (steps.max() - steps.min() + 1)
+    assert 0.55 < received < 0.85  # 70 % expected
+    latencies = [s.cmd_latency_ns for s in states if s.cmd_seq and s.cmd_latency_ns != P.LATENCY_UNKNOWN]
+    assert latencies and min(latencies) >= 6_000_000  # 3 ms each way
+
+
+@pytest.mark.parametrize("args", [["--port", "70000"], ["--port", "0", "--loss", "1.5"],
+                                  ["--port", "0", "--delay-ms", "-1"], ["--port", "0", "--rate", "0"],
+                                  ["--port", "0", "--x0", "sideways"], ["--port", "0", "--peer", "nohost"],
+                                  ["--port", "0", "--substeps", "0"], []])
+def test_bad_flags_exit_2_with_a_message(args):
+    r = subprocess.run([sys.executable, "-m", "rig_emulator", *args], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "error" in r.stderr
