@@ -12,6 +12,7 @@ the end. A rollout that diverges (see ``ClosedLoopSettings``) instead gets
 
 finite, above every stable rollout's cost, and graded by how early it diverged:
 a rollout that fails at once costs 18, one that fails just before the end about 9.
+(Any non-finite cost of a rollout not flagged as diverged would also get 18.)
 The grading gives the swarm a slope to climb out of unstable regions.
 
 Robust objective (``scales`` with more than one entry): each particle is run on
@@ -44,9 +45,11 @@ AGGREGATES = ("worst", "mean")
 def penalised_cost(batch: BatchResult) -> np.ndarray:
     """Cost of each rollout, with the divergence penalty of the module docstring."""
     cost = batch.cost
-    bad = batch.diverged | ~np.isfinite(cost)
-    penalty = COST_CEILING * (2.0 - batch.completed_fraction)
-    return np.where(bad, penalty, cost)
+    graded = COST_CEILING * (2.0 - batch.completed_fraction)
+    # A non-finite cost without a divergence flag cannot come out of the loop;
+    # should it ever, it gets the worst penalty rather than reaching the swarm.
+    cost = np.where(np.isfinite(cost), cost, 2.0 * COST_CEILING)
+    return np.where(batch.diverged, graded, cost)
 
 
 @dataclass

@@ -175,10 +175,12 @@ def write_plot(path: Path, history: list[Generation], title: str) -> None:
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     fig = Figure(figsize=(6.0, 4.0), layout="constrained")
     ax = fig.add_subplot()
     ax.plot([g.index for g in history], [g.best_cost for g in history], marker="o", lw=1.5)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("iteration")
     ax.set_ylabel("best cost (Eq. 34)")
     ax.set_title(title, fontsize=9)

@@ -1,0 +1,55 @@
+"""The committed PSO gain files at the deployed rate (1 kHz, the full 4 s trial):
+the robustly tuned gains are stable over the whole ±30% range, the paper's are not."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate_batch
+from prosthesis_core.controller import PAPER_GAINS
+from prosthesis_core.gains_file import load_parameters
+from tuner.pso import PSOOptions
+
+CONFIG = Path(__file__).resolve().parents[1] / "ros2_ws" / "config"
+SCALES = np.round(np.arange(0.7, 1.3001, 0.1), 2)  # 0.7, 0.8, ..., 1.3
+DEPLOYED = ClosedLoopSettings(rate_hz=1000.0, duration_s=4.0)
+
+
+def run_scales(gains, gait):
+    return simulate_batch(np.tile(gains.as_vector(), (len(SCALES), 1)), SCALES, DEPLOYED, gait,
+                          phi=gains.phi)
+
+
+def test_robust_gains_never_diverge_from_minus_to_plus_30_percent(csu_gait):
+    params = load_parameters(CONFIG / "pso_robust_gains.yaml")
+    assert params.node["rate_hz"] == 1000.0
+    batch = run_scales(params.gains, csu_gait)
+    assert len(SCALES) == 7
+    assert not batch.diverged.any(), dict(zip(SCALES.tolist(), batch.diverged_at.tolist(), strict=True))
+    assert np.all(batch.cost < 9.0)
+
+
+def test_papers_gains_diverge_at_minus_30_percent(csu_gait):
+    batch = run_scales(PAPER_GAINS, csu_gait)
+    assert batch.diverged[0] and batch.diverged_at[0] < 0.1
+    assert not batch.diverged[SCALES == 1.0].any()
+
+
+def test_nominally_tuned_gains_are_not_robust(csu_gait):
+    """What docs/tuning.md reports: tuning on the nominal plant alone picks gains
+    that diverge at 0.7, so robustness has to be in the objective."""
+    params = load_parameters(CONFIG / "pso_nominal_gains.yaml")
+    batch = run_scales(params.gains, csu_gait)
+    assert batch.diverged[0]
+    assert not batch.diverged[SCALES == 1.0].any()
+
+
+@pytest.mark.parametrize("name", ["pso_nominal_gains", "pso_robust_gains"])
+def test_committed_gains_lie_in_the_papers_box(name):
+    vector = load_parameters(CONFIG / f"{name}.yaml").gains.as_vector()
+    options = PSOOptions()
+    assert np.all(vector >= options.lower) and np.all(vector <= options.upper)
+    history = np.genfromtxt(CONFIG / f"{name}_history.csv", delimiter=",", names=True)
+    assert len(history) == 20 and np.all(np.diff(history["best_cost"]) <= 0)
+    assert (CONFIG / f"{name}_convergence.png").stat().st_size > 0
