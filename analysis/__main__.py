@@ -1,0 +1,121 @@
+"""``python -m analysis {report,robustness}``: Table II and the paper's figures from recorded bags.
+
+    python -m analysis report BAG [--json] [--plots DIR] [--compare BAG ...]
+    python -m analysis robustness NOMINAL MINUS30 PLUS30 --out DIR
+
+Exit status: 0 done, 1 a bag that cannot be analysed (message on stderr), 2 a bad
+command line. Warnings (a truncated file, skipped samples) go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from .bag import BagError, open_bag
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    rep = sub.add_parser("report", help="Table II (and figures) of one bag, or several compared")
+    rep.add_argument("bag", type=Path, metavar="BAG", help="bag directory or .mcap file")
+    rep.add_argument("--json", action="store_true",
+                     help="print the keys of `tuner evaluate --json` (a list with --compare)")
+    rep.add_argument("--plots", type=Path, metavar="DIR", help="write Figs. 5–10 and report.md here")
+    rep.add_argument("--compare", type=Path, nargs="+", default=[], metavar="BAG",
+                     help="more bags to overlay and tabulate beside BAG")
+    rep.add_argument("--label", action="append", default=None, metavar="TEXT",
+                     help="legend label per bag, in order (repeat)")
+    rep.add_argument("--scale", type=_scale, metavar="K",
+                     help="the plant's scale, when the bag's metadata does not say (for the true p)")
+    rep.add_argument("--scale-geometry", action="store_true", default=None,
+                     help="the plant's l2, l3 were scaled too")
+    rob = sub.add_parser("robustness", help="the ±30 %% study's table and overlaid figures")
+    rob.add_argument("bags", type=Path, nargs=3, metavar="BAG", help="nominal, −30 %%, +30 %% bags")
+    rob.add_argument("--out", type=Path, required=True, metavar="DIR")
+    rob.add_argument("--command", default="", help="the command that made the bags (for the report)")
+    return parser
+
+
+def _analyse(paths, scale=None, scale_geometry=None):
+    from .trial import analyse
+
+    trials = []
+    for path in paths:
+        bag = open_bag(path)
+        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry)
+        for warning in trial.warnings:
+            print(f"warning: {path}: {warning}", file=sys.stderr)
+        trials.append(trial)
+    return trials
+
+
+def run_report(args, parser) -> int:
+    paths = [args.bag, *args.compare]
+    if args.label and len(args.label) != len(paths):
+        parser.error(f"--label given {len(args.label)} time(s) for {len(paths)} bag(s)")
+    if args.plots is not None and args.plots.exists() and not args.plots.is_dir():
+        parser.error(f"--plots {args.plots}: exists and is not a directory")
+    for path in paths:
+        if not path.exists():
+            parser.error(f"{path}: no such file or directory")
+    trials = _analyse(paths, args.scale, args.scale_geometry)
+    if args.plots is not None:
+        from .figures import write_figures
+        from .report import write_markdown
+
+        write_figures(trials, args.plots, args.label)
+        report = write_markdown(trials, args.plots, args.label)
+        print(f"figures and {report} written", file=sys.stderr)
+    if args.json:
+        summaries = [t.summary() for t in trials]
+        print(json.dumps(summaries[0] if len(summaries) == 1 else summaries))
+    else:
+        from .report import format_text
+
+        print(format_text(trials))
+    return 0
+
+
+def run_robustness(args, parser) -> int:
+    from .robustness import write_study
+
+    for path in args.bags:
+        if not path.exists():
+            parser.error(f"{path}: no such file or directory")
+    trials = _analyse(args.bags)
+    report = write_study(trials, args.out, command=args.command)
+    print(report.read_text())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sub = parser._subparsers._group_actions[0].choices[args.command]  # noqa: SLF001
+    try:
+        return (run_report if args.command == "report" else run_robustness)(args, sub)
+    except BagError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Contract-conformant bags written from the core's offline closed loop, for tests and benchmarks.
+
+The bag is written with the ``rosbags`` package's rosbag2 writer (storage mcap, zstd
+chunks, ros2msg schemas, cdr), an implementation independent of ours, with the
+topics, types and stamps of ``ros2_ws/INTERFACES.md``. The real stack's recorder
+writes the same thing; these bags let the analysis be tested without the ROS graph.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from prosthesis_core.closed_loop import ClosedLoopResult
+from prosthesis_core.controller import ControllerConfig
+from prosthesis_core.model import grf_joint_torque
+
+from . import cdr
+from .trial import CONTRACT, JOINTS
+
+STATE_LABEL = ",".join(
+    ["t_s"] + [f"qr_{j}" for j in JOINTS] + [f"dqr_{j}" for j in JOINTS] + [f"s_{j}" for j in JOINTS]
+    + [f"s_delta_{j}" for j in JOINTS] + [f"p_hat_{i}" for i in range(1, 9)]
+    + [f"u_{j}" for j in JOINTS] + [f"te_hat_{j}" for j in JOINTS])
+COMMAND_LABEL = ",".join(JOINTS)
+
+
+def stamp_ns(k: int, rate_hz: float) -> int:
+    return int(round(k * 1e9 / rate_hz))
+
+
+def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead: int = 1):
+    """(topic, log_time_ns, payload) for every sample of the trial, in recording order.
+
+    ``repeat`` > 1 plays the same trial again with later stamps (a long bag, cheaply).
+    """
+    rate = result.settings.rate_hz
+    geometry = ControllerConfig().geometry()
+    te = np.empty(3)
+    n = len(result.t)
+    for rep in range(repeat):
+        for i in range(n):
+            k = rep * n + i
+            t_ns = stamp_ns(k, rate)
+            q, dq = result.x[i, :3], result.x[i, 3:]
+            fx, fz = result.grf[i]
+            grf_joint_torque(np.ascontiguousarray(q), fx, fz, geometry[0], geometry[1], te)
+            r = result.reference[i]
+            yield "/reference", max(t_ns - reference_lead * 1_000_000, 0), cdr.encode_joint_trajectory(
+                t_ns, JOINTS, [(r[:3], r[3:6], r[6:9], (), 0)])
+            yield "/clock", t_ns, cdr.encode_clock(t_ns)
+            yield "/joint_states", t_ns, cdr.encode_joint_state(
+                t_ns, JOINTS, q, dq, result.u[i - 1] if i else np.zeros(3))
+            yield "/grf", t_ns, cdr.encode_wrench_stamped(t_ns, (-fx, 0.0, fz), frame_id="treadmill")
+            yield "/effort_controller/commands", t_ns + 1000, cdr.encode_float64_multi_array(
+                result.u[i], [COMMAND_LABEL], [3], [3])
+            state = np.concatenate([[k / rate], result.qr[i], result.dqr[i], result.s[i],
+                                    result.s_delta[i], result.p_hat[i], result.u[i], te])
+            yield "/controller/state", t_ns + 2000, cdr.encode_float64_multi_array(
+                state, [STATE_LABEL], [state.size], [state.size])
+            if i % 100 == 0:
+                yield "/diagnostics", t_ns + 3000, cdr.encode_diagnostic_array(
+                    t_ns, [(0, "controller_node", "ok", "", [("rate_hz", f"{rate:g}")])])
+
+
+def write_trial_bag(path, result: ClosedLoopResult, *, repeat: int = 1, custom_data: dict | None = None,
+                    topics=None, compress: bool = True) -> Path:
+    """A rosbag2 bag directory at ``path`` holding ``result`` on the contract's topics.
+
+    ``custom_data`` defaults to the trial's settings (the keys of ``tuner evaluate --json``).
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    from rosbags.typesys import Stores, get_typestore
+
+    path = Path(path)
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    topics = tuple(topics) if topics is not None else tuple(CONTRACT)
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compress:
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    if custom_data is None:
+        custom_data = {k: json.dumps(v) for k, v in result.settings.to_dict().items()}
+    with writer:
+        for key, value in custom_data.items():
+            writer.set_custom_data(key, value)
+        connections = {t: writer.add_connection(t, CONTRACT[t], typestore=typestore) for t in topics}
+        for topic, log_time, payload in trial_messages(result, repeat=repeat):
+            if topic in connections:
+                writer.write(connections[topic], log_time, payload)
+    return path
