@@ -222,10 +222,15 @@ def load_gait_csv(path, harmonics: int = 10) -> GaitReference:
     allowed = ("t",) + POSITION_COLUMNS + VELOCITY_COLUMNS + ACCELERATION_COLUMNS
     for name in ("t",) + POSITION_COLUMNS:
         if name not in header:
-            raise GaitFileError(f"{path}: column {name!r} missing (header must start t,q1,q2,q3)")
+            raise GaitFileError(f"{path}: row 1 (header), column {name!r} missing "
+                                f"(header must start t,q1,q2,q3)")
     unknown = [h for h in header if h not in allowed]
     if unknown:
-        raise GaitFileError(f"{path}: unknown column(s) {unknown}; allowed: {', '.join(allowed)}")
+        raise GaitFileError(f"{path}: row 1 (header), unknown column(s) {unknown}; "
+                            f"allowed: {', '.join(allowed)}")
+    repeated = sorted({h for h in header if header.count(h) > 1})
+    if repeated:
+        raise GaitFileError(f"{path}: row 1 (header), column(s) {repeated} appear more than once")
     has_dq = any(c in header for c in VELOCITY_COLUMNS)
     has_ddq = any(c in header for c in ACCELERATION_COLUMNS)
     groups = [("t",), POSITION_COLUMNS]
@@ -233,12 +238,13 @@ def load_gait_csv(path, harmonics: int = 10) -> GaitReference:
         groups.append(VELOCITY_COLUMNS)
     if has_ddq:
         if not has_dq:
-            raise GaitFileError(f"{path}: ddq columns need the dq columns too")
+            raise GaitFileError(f"{path}: row 1 (header), columns {', '.join(ACCELERATION_COLUMNS)} "
+                                f"need {', '.join(VELOCITY_COLUMNS)} too")
         groups.append(ACCELERATION_COLUMNS)
     for group in groups:
         for name in group:
             if name not in header:
-                raise GaitFileError(f"{path}: column {name!r} missing")
+                raise GaitFileError(f"{path}: row 1 (header), column {name!r} missing")
     if len(rows) < MIN_CSV_ROWS:
         raise GaitFileError(f"{path}: {len(rows)} data rows, at least {MIN_CSV_ROWS} needed")
     index = {name: header.index(name) for group in groups for name in group}

@@ -35,6 +35,16 @@ def _require_finite(owner: str, name: str, value: float, *, positive: bool) -> N
         raise ValueError(f"{owner}.{name} must be >= 0, got {value!r}")
 
 
+def _from_text(owner: str, name: str, value):
+    """A mapping's value as a float; an error names the field (bools pass to validation)."""
+    if isinstance(value, bool):
+        return value
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}") from None
+
+
 @dataclass(frozen=True)
 class LegParams:
     """Table I of the paper: masses kg, lengths m, f N, b N·m·s, inertias kg·m², g m/s²."""
@@ -57,7 +67,7 @@ class LegParams:
             _require_finite("LegParams", name, getattr(self, name),
                             positive=name not in ("f", "b"))
 
-    def scaled(self, factor: float, *, geometry: bool = False) -> "LegParams":
+    def scaled(self, factor: float, *, geometry: bool = False) -> LegParams:
         """The robustness study's plant: uncertain parameters times ``factor``.
 
         Geometry (l2, l3) is scaled only when asked (EQUATIONS.md reading).
@@ -70,11 +80,11 @@ class LegParams:
         return np.array([getattr(self, n) for n in LEG_FIELDS], dtype=np.float64)
 
     @classmethod
-    def from_mapping(cls, values: dict) -> "LegParams":
+    def from_mapping(cls, values: dict) -> LegParams:
         unknown = set(values) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown leg parameter(s): {sorted(unknown)}")
-        return cls(**{k: float(v) for k, v in values.items()})
+        return cls(**{k: _from_text("LegParams", k, v) for k, v in values.items()})
 
 
 @dataclass(frozen=True)
@@ -94,11 +104,11 @@ class TreadmillParams:
         return np.array([getattr(self, n) for n in TREADMILL_FIELDS], dtype=np.float64)
 
     @classmethod
-    def from_mapping(cls, values: dict) -> "TreadmillParams":
+    def from_mapping(cls, values: dict) -> TreadmillParams:
         unknown = set(values) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown treadmill parameter(s): {sorted(unknown)}")
-        return cls(**{k: float(v) for k, v in values.items()})
+        return cls(**{k: _from_text("TreadmillParams", k, v) for k, v in values.items()})
 
 
 PAPER_X0 = (0.019, 1.13, 0.09, 0.09, 0.0, 1.6)  # the paper's initial state, Simulation Results
