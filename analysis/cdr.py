@@ -168,9 +168,8 @@ class Diagnostics:
 
 
 def _finish(reader: _Reader, msgtype: str, value):
-    # Trailing padding up to 3 bytes is legal (rmw pads to 4); more is a wrong type.
-    if reader.end - reader.pos > 7:
-        raise CdrError(f"{reader.end - reader.pos} bytes left over after a {msgtype}")
+    # Trailing bytes are not an error: rmw_fastrtps pads the serialised buffer (up to
+    # 12 bytes seen from rclpy), so the message type is judged by the schema name.
     return value
 
 

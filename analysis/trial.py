@@ -275,8 +275,9 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
             rate = float(round(rate))
         settings.infer("rate_hz", rate)
     if rate is None or not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+        cut = f"; {bag.warnings[-1]}" if bag.truncated else ""
         raise TrialError(f"{bag.path}: cannot tell the sample rate (fewer than two /joint_states "
-                         f"samples, and no rate_hz in the bag's metadata)")
+                         f"samples, and no rate_hz in the bag's metadata){cut}")
     rate = float(rate)
     settings.values["rate_hz"] = rate
 
@@ -476,8 +477,10 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
         raise TrialError(f"{bag.path}: missing topic(s) {', '.join(missing)} (topics with messages: "
                          f"{present}); need {', '.join(REQUIRED_TOPICS)}")
     if counters["paired"] == 0:
+        cut = f"; {bag.warnings[-1]}" if bag.truncated else ""
         raise TrialError(f"{bag.path}: no sample has all of /joint_states, /reference and "
-                         f"/controller/state with the same stamp ({rejections.total} messages rejected)")
+                         f"/controller/state with the same stamp ({rejections.total} messages "
+                         f"rejected){cut}")
     if counters["incomplete"]:
         warnings.append(f"{counters['incomplete']} sample(s) lacked a partner on one of "
                         f"{', '.join(REQUIRED_TOPICS)} and were skipped")
