@@ -183,7 +183,16 @@ def simulate_batch(gain_vectors, scales, settings: ClosedLoopSettings = ClosedLo
     ``settings.scale`` is ignored here: each rollout has its own scale.
     """
     gain_vectors = np.atleast_2d(np.asarray(gain_vectors, dtype=np.float64))
-    scales = np.broadcast_to(np.asarray(scales, dtype=np.float64), (gain_vectors.shape[0],))
+    # The compiled loop does not bounds-check: a short row would read past its end.
+    if gain_vectors.ndim != 2 or gain_vectors.shape[1] != 14:
+        raise ValueError(f"gain_vectors must be (B, 14) (mu 8, Kd 3, lambda 3), got {gain_vectors.shape}")
+    scales = np.asarray(scales, dtype=np.float64)
+    if scales.ndim > 1 or scales.size not in (1, gain_vectors.shape[0]):
+        raise ValueError(f"scales must be one number or {gain_vectors.shape[0]}, got shape {scales.shape}")
+    scales = np.broadcast_to(scales.reshape(-1), (gain_vectors.shape[0],))
+    phi_arr = np.asarray(phi, dtype=np.float64)
+    if phi_arr.shape != (3,) or not np.all(np.isfinite(phi_arr)) or np.any(phi_arr <= 0):
+        raise ValueError(f"phi must be 3 finite numbers > 0, got {phi!r}")
     n_batch, n_samples = gain_vectors.shape[0], settings.n_samples
     gait = gait if gait is not None else load_gait()
     config = ControllerConfig(impedance=impedance, model=leg, rate_hz=settings.rate_hz)

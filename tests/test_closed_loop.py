@@ -161,3 +161,23 @@ def test_batch_rejects_bad_gains(csu_gait):
     vector[9] = -1.0
     with pytest.raises(ValueError, match="gain"):
         simulate_batch(vector[None, :], [1.0], ClosedLoopSettings(duration_s=0.01), csu_gait)
+
+
+@pytest.mark.parametrize(("vectors", "scales", "phi", "word"), [
+    (PAPER_GAINS.as_vector()[None, :13], [1.0], (0.5, 0.5, 0.5), "14"),  # would read past the row
+    (np.tile(PAPER_GAINS.as_vector(), (2, 1)), [1.0, 0.9, 0.8], (0.5, 0.5, 0.5), "scales"),
+    (PAPER_GAINS.as_vector()[None, :], [1.0], (0.5, 0.5), "phi"),
+    (PAPER_GAINS.as_vector()[None, :], [1.0], (0.5, 0.0, 0.5), "phi"),
+])
+def test_batch_rejects_bad_shapes(csu_gait, vectors, scales, phi, word):
+    with pytest.raises(ValueError, match=word):
+        simulate_batch(vectors, scales, ClosedLoopSettings(duration_s=0.01), csu_gait, phi=phi)
+
+
+def test_batch_broadcasts_one_scale(csu_gait):
+    vectors = np.tile(PAPER_GAINS.as_vector(), (3, 1))
+    settings = ClosedLoopSettings(duration_s=0.05)
+    one = simulate_batch(vectors, 1.1, settings, csu_gait)
+    each = simulate_batch(vectors, [1.1, 1.1, 1.1], settings, csu_gait)
+    np.testing.assert_array_equal(one.cost, each.cost)
+    assert one.cost[0] == one.cost[2]
