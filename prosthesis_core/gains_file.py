@@ -6,6 +6,7 @@ and the files ``tuner pso`` writes. Unknown keys are an error.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,8 +61,32 @@ def parameters_from_mapping(values: dict, origin: str = "parameters") -> Control
                                    merged["impedance_stiffness"])
     except (TypeError, ValueError) as exc:
         raise ParameterFileError(f"{origin}: {exc}") from None
-    node = {k: merged[k] for k in NODE_PARAMETER_DEFAULTS}
+    node = _validated_node_values({k: merged[k] for k in NODE_PARAMETER_DEFAULTS}, origin)
     return ControllerParameters(gains, impedance, node)
+
+
+def _validated_node_values(node: dict, origin: str) -> dict:
+    """The controller node's own parameters: rates and timeouts > 0, three effort limits > 0."""
+    out = dict(node)
+    for key in ("rate_hz", "state_timeout_s", "max_state_age_s", "reference_timeout_s"):
+        value = node[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value) or value <= 0:
+            raise ParameterFileError(f"{origin}: {key} must be a finite number > 0, got {value!r}")
+        out[key] = float(value)
+    limit = node["effort_limit"]
+    try:
+        values = [float(v) for v in limit]
+    except (TypeError, ValueError):
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values) \
+            or any(isinstance(v, bool) for v in limit):
+        raise ParameterFileError(f"{origin}: effort_limit must be 3 finite numbers > 0 "
+                                 f"(N, N·m, N·m), got {limit!r}")
+    out["effort_limit"] = values
+    if not isinstance(node["use_sim_time"], bool):
+        raise ParameterFileError(f"{origin}: use_sim_time must be true or false, got {node['use_sim_time']!r}")
+    return out
 
 
 def load_parameters(path) -> ControllerParameters:

@@ -1,0 +1,191 @@
+"""controller_node: the adaptive impedance controller (Eqs. 8–12, 21, 24, 27) at 1 kHz.
+
+A thin skin over :class:`prosthesis_core.controller.AdaptiveImpedanceController`:
+messages are validated and converted to arrays (joints by name, stack_common),
+:class:`controller_node.session.ControllerSession` pairs state, GRF and reference of
+one sample and steps the core, and the node publishes the effort and the
+controller's internals. Every gain, φ, impedance matrix, rate, limit and timeout
+is a ROS parameter (``--params-file ros2_ws/config/paper_gains.yaml``), validated on
+set by the core's :func:`prosthesis_core.gains_file.parameters_from_mapping`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from prosthesis_core.gains_file import (
+    ALL_KEYS, ControllerParameters, ParameterFileError, parameters_from_mapping,
+)
+from prosthesis_core.plant import sample_time
+from stack_common import contract as c
+from stack_common.conversions import (
+    MessageRejected, command_msg, controller_state_msg, grf_from_msg, joint_state_from_msg,
+    reference_from_msg,
+)
+from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
+from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.ros_time import matched, steady_clock
+
+from .session import DUPLICATE, ControllerSession
+
+GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
+NODE_ONLY_DEFAULTS = {
+    # Matched readers of /effort_controller/commands before the first answer (the plant,
+    # plus the recorder when one runs), so no answer is lost to discovery.
+    "wait_for_subscribers": 1,
+    "watchdog_period_s": 0.005,
+}
+
+
+def validate_gains(values: dict) -> ControllerParameters:
+    try:
+        return parameters_from_mapping(values, origin="controller_node")
+    except ParameterFileError as exc:
+        raise ValueError(str(exc)) from None
+
+
+class ControllerNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(c.CONTROLLER_NODE, **kwargs)
+        defaults = {k: v for k, v in ControllerParameters().to_ros_parameters().items() if k in GAIN_PARAMETERS}
+        declare_mapping(self, defaults)
+        declare_mapping(self, NODE_ONLY_DEFAULTS)
+        names = GAIN_PARAMETERS + ("use_sim_time",)
+        params = validate_gains(read_mapping(self, names))
+        self.session = ControllerSession(params)
+        install_validation(self, names, validate_gains, self.session.update_parameters)
+        wait = self.get_parameter("wait_for_subscribers").value
+        if isinstance(wait, bool) or not isinstance(wait, int) or wait < 0:
+            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {wait!r}")
+        self.wait_for_subscribers = wait
+        self.ready = wait == 0
+        self.rejects = RejectCounter(self.get_logger().warning)
+        self.latency = LatencyStats()
+        self.commands = RateMeter()
+        self.duplicates = 0
+        self.watchdog_message = None
+        self.watchdog_events = 0
+
+        self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
+        self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.STATE_QOS)
+        self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference, c.REFERENCE_QOS)
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.STATE_QOS)
+        clock = steady_clock()
+        period = self.get_parameter("watchdog_period_s").value
+        self.create_timer(float(period), self._on_watchdog, clock=clock)
+        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        g = params.gains
+        self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
+                               f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")
+
+    # --- inputs ------------------------------------------------------------------------
+    def _on_state(self, msg: JointState) -> None:
+        t0 = time.perf_counter()
+        try:
+            sample = joint_state_from_msg(msg, self.session.rate_hz)
+        except MessageRejected as exc:
+            self.rejects.reject(exc.reason, exc.detail)
+            return
+        answer, rejected = self.session.on_state(sample, time.monotonic(), self._is_ready())
+        self._report(rejected)
+        self._answer(answer, t0)
+
+    def _on_grf(self, msg: WrenchStamped) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.session.on_grf(grf_from_msg(msg, self.session.rate_hz))
+        except MessageRejected as exc:
+            self.rejects.reject(exc.reason, exc.detail)
+            return
+        self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
+
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.session.on_reference(reference_from_msg(msg, self.session.rate_hz))
+        except MessageRejected as exc:
+            self.rejects.reject("reference_" + exc.reason, exc.detail)
+            return
+        self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
+
+    def _is_ready(self) -> bool:
+        if not self.ready:
+            self.ready = matched({"cmd": self.pub_cmd}, {"cmd": self.wait_for_subscribers})
+        return self.ready
+
+    def _report(self, rejected) -> None:
+        for reason, detail in rejected:
+            if reason == DUPLICATE:
+                self.duplicates += 1
+            else:
+                self.rejects.reject(reason, detail)
+
+    # --- outputs -----------------------------------------------------------------------
+    def _answer(self, answer, t0: float) -> None:
+        if answer is None:  # waiting for GRF / reference, or for the plant's reader to match
+            return
+        self.pub_cmd.publish(command_msg(answer.effort))
+        self.latency.add(time.perf_counter() - t0)
+        self.commands.tick()
+        if answer.stepped:
+            self.watchdog_message = None
+            self.pub_state.publish(controller_state_msg(sample_time(answer.k, self.session.rate_hz),
+                                                        answer.monitor, answer.effort, answer.te_hat))
+
+    def _on_watchdog(self) -> None:
+        now = time.monotonic()
+        if self.session.pending is not None and self._is_ready():
+            self._answer(self.session.try_step(now), time.perf_counter())
+        answer, rejected, message = self.session.watchdog(now)
+        self._report(rejected)
+        if message is not None:
+            self.watchdog_events += 1
+            self.watchdog_message = message
+            self.get_logger().warning(message, throttle_duration_sec=1.0)
+        if answer is not None:
+            self.pub_cmd.publish(command_msg(answer.effort))
+
+    def _publish_diagnostics(self) -> None:
+        s = self.session
+        level, message = OK, "running" if s.last_answered >= 0 else "waiting for states"
+        if self.rejects.total:
+            level, message = WARN, f"{self.rejects.total} message(s) rejected"
+        if self.watchdog_message:
+            level, message = WARN, self.watchdog_message
+        if s.faulted:
+            level, message = ERROR, "controller produced a non-finite effort: zero effort"
+        steps = s.controller.steps
+        values = {"rate_hz": f"{s.rate_hz:g}", "command_rate_hz": f"{self.commands.rate():.1f}",
+                  "samples_answered": steps, "last_sample": s.last_answered,
+                  "duplicates_resent": self.duplicates, "watchdog_events": self.watchdog_events,
+                  "zero_effort": str(bool(self.watchdog_message) or s.faulted).lower(),
+                  "adaptation_active": str(steps > 0 and s.adaptation_active_samples > 0
+                                           and self._adapting_now()).lower(),
+                  "adaptation_active_fraction": f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
+                  "effort_clamped_samples": s.clamped_samples,
+                  **self.latency.values("state_to_command_latency"), **self.rejects.values()}
+        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,
+                                               level, message, values))
+
+    def _adapting_now(self) -> bool:
+        return bool((self.session.controller.monitor[9:12] != 0.0).any())
+
+
+def main(args=None) -> int:
+    from stack_common.node_main import run_node
+
+    return run_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""recorder: every topic of the stack into a rosbag2-compatible MCAP bag.
+
+Subscriptions are raw (serialized CDR bytes straight into the bag, nothing decoded
+in the hot path). Each channel carries the QoS its publishers offer, as
+``ros2 bag record`` stores it. SIGINT or SIGTERM: stop taking new work, drain what
+the middleware already holds (until quiet), then finalise the MCAP summary and
+metadata.yaml; a second signal finalises at once.
+
+``python -m recorder --ros-args -p bag:=bags/demo``
+"""
+
+from __future__ import annotations
+
+import importlib
+import signal
+import sys
+import time
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rclpy.signals import SignalHandlerOptions
+
+from stack_common import contract as c
+from stack_common.node_main import make_executor
+from stack_common.parameters import declare_mapping, read_mapping
+
+from .bag import INFINITE_NSEC, INFINITE_SEC, BagWriter, QosRecord
+
+RECORD_DEPTH = 10000  # the recorder's reader history: it may lag, it must not drop
+DEFAULT_TOPICS = [topic for topic, _, _ in c.TOPICS]
+TOPIC_TYPES = {topic: msg_type for topic, msg_type, _ in c.TOPICS}
+TOPIC_QOS = {topic: qos for topic, _, qos in c.TOPICS}
+RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd",
+                     "drain_quiet_s": 0.3, "drain_max_s": 10.0}
+
+
+def message_class(msg_type: str):
+    package, namespace, name = msg_type.split("/")
+    return getattr(importlib.import_module(f"{package}.{namespace}"), name)
+
+
+def _duration(d) -> tuple[int, int]:
+    ns = d.nanoseconds
+    if ns >= 2147483647 * 1_000_000_000:  # the middlewares' "infinite"
+        return INFINITE_SEC, INFINITE_NSEC
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def qos_record(profile: QoSProfile) -> QosRecord:
+    return QosRecord(history=profile.history.name.lower(), depth=int(profile.depth),
+                     reliability=profile.reliability.name.lower(),
+                     durability=profile.durability.name.lower(),
+                     deadline=_duration(profile.deadline), lifespan=_duration(profile.lifespan),
+                     liveliness=profile.liveliness.name.lower(),
+                     liveliness_lease_duration=_duration(profile.liveliness_lease_duration),
+                     avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
+def recording_qos(topic: str) -> QoSProfile:
+    """Reliable, deep, and transient-local where the publisher offers it."""
+    offered = TOPIC_QOS.get(topic, c.STATE_QOS)
+    return QoSProfile(history=offered.history, depth=max(RECORD_DEPTH, offered.depth),
+                      reliability=offered.reliability, durability=offered.durability)
+
+
+class RecorderNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(c.RECORDER_NODE, **kwargs)
+        declare_mapping(self, RECORDER_DEFAULTS)
+        values = read_mapping(self, RECORDER_DEFAULTS)
+        if not values["bag"]:
+            raise ValueError("parameter 'bag' (the bag directory) is required")
+        unknown = [t for t in values["topics"] if t not in TOPIC_TYPES]
+        if unknown:
+            raise ValueError(f"unknown topic(s) {unknown}; the stack's topics: {DEFAULT_TOPICS}")
+        if values["compression"] not in ("zstd", "lz4", "none"):
+            raise ValueError(f"compression must be zstd, lz4 or none, got {values['compression']!r}")
+        self.drain_quiet_s = float(values["drain_quiet_s"])
+        self.drain_max_s = float(values["drain_max_s"])
+        self.bag = BagWriter(values["bag"], compression=values["compression"])
+        self.last_message_time = time.monotonic()
+        self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        for topic in values["topics"]:
+            self.create_subscription(message_class(TOPIC_TYPES[topic]), topic,
+                                     self._callback_for(topic), recording_qos(topic), raw=True)
+        self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
+
+    def _callback_for(self, topic: str):
+        msg_type = TOPIC_TYPES[topic]
+        state = {"topic": None}
+
+        # One-argument callback: the EventsExecutor does not deliver MessageInfo, so the
+        # receive time is taken here (publish_time = log_time, as the ROS clock sees it).
+        def on_message(data: bytes) -> None:
+            bag_topic = state["topic"]
+            if bag_topic is None:
+                offered = [qos_record(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
+                bag_topic = state["topic"] = self.bag.add_topic(topic, msg_type, offered)
+            received = self.get_clock().now().nanoseconds if self._use_sim_time else time.time_ns()
+            self.bag.write(bag_topic, data, received, received)
+            self.last_message_time = time.monotonic()
+
+        return on_message
+
+    def close(self) -> None:
+        self.bag.close()
+        counts = {t.name: t.count for t in self.bag.topics.values()}
+        self.get_logger().info(f"bag finalised: {self.bag.directory} ({self.bag.message_count} messages: {counts})")
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signals = []
+
+    def on_signal(signum, _frame) -> None:
+        signals.append(signum)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = None
+    code = 0
+    try:
+        try:
+            node = RecorderNode()
+        except (ValueError, FileExistsError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        executor = make_executor()
+        executor.add_node(node)
+        while not signals:
+            executor.spin_once(timeout_sec=0.1)
+        drain_start = time.monotonic()
+        while len(signals) < 2:
+            now = time.monotonic()
+            if now - node.last_message_time > node.drain_quiet_s or now - drain_start > node.drain_max_s:
+                break
+            executor.spin_once(timeout_sec=0.02)
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

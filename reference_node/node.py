@@ -1,0 +1,113 @@
+"""reference_node: the desired gait qd(t) (bundled CSU data or a user CSV), looped.
+
+Publishes one /reference message per control sample, stamped t_k, ``lookahead``
+samples ahead of the plant (it follows /clock, or /joint_states for a plant that
+publishes no clock), on a transient-local topic: the controller always has the
+reference for the sample it is about to answer, so the reference stays off the
+lockstep critical path. Values come from :meth:`GaitReference.sample` at t_k = k / rate,
+bit-identical to the offline loop's grid.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from prosthesis_core.gait import GaitFileError, load_gait
+from prosthesis_core.plant import sample_time
+from stack_common import contract as c
+from stack_common.conversions import reference_msg, sample_from_stamp
+from stack_common.diagnostics import OK, RateMeter, diagnostic_array
+from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.ros_time import steady_clock
+
+FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
+REFERENCE_DEFAULTS = {
+    "gait_csv": "",  # "" = the bundled CSU gait
+    "rate_hz": c.DEFAULT_RATE_HZ,
+    "lookahead": 500,  # samples published ahead of the plant's newest sample (< REFERENCE_QOS depth)
+    "follow_topic": c.CLOCK,
+}
+
+
+class ReferenceConfig:
+    def __init__(self, values: dict) -> None:
+        rate = values["rate_hz"]
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+            raise ValueError(f"rate_hz must be a number > 0, got {rate!r}")
+        lookahead = values["lookahead"]
+        depth = c.REFERENCE_QOS.depth
+        if isinstance(lookahead, bool) or not isinstance(lookahead, int) or not 1 <= lookahead < depth:
+            raise ValueError(f"lookahead must be an integer in [1, {depth - 1}], got {lookahead!r}")
+        if values["follow_topic"] not in FOLLOW_TOPICS:
+            raise ValueError(f"follow_topic must be one of {FOLLOW_TOPICS}, got {values['follow_topic']!r}")
+        try:
+            self.gait = load_gait(values["gait_csv"] or None)
+        except GaitFileError as exc:
+            raise ValueError(str(exc)) from None
+        self.rate_hz = float(rate)
+        self.lookahead = lookahead
+        self.follow_topic = values["follow_topic"]
+
+
+class ReferenceNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(c.REFERENCE_NODE, **kwargs)
+        declare_mapping(self, REFERENCE_DEFAULTS)
+        self.config = ReferenceConfig(read_mapping(self, REFERENCE_DEFAULTS))
+        install_validation(self, REFERENCE_DEFAULTS, self._validate_set, lambda cfg: None)
+        self.next_k = 0
+        self.newest_plant_k = -1
+        self.published = RateMeter()
+        self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        if self.config.follow_topic == c.CLOCK:
+            self.create_subscription(Clock, c.CLOCK, lambda m: self._follow(m.clock), c.CLOCK_QOS)
+        else:
+            self.create_subscription(JointState, c.JOINT_STATES, lambda m: self._follow(m.header.stamp),
+                                     c.STATE_QOS)
+        self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
+        self._publish_up_to(self.config.lookahead - 1)
+        self.get_logger().info(f"{self.config.gait.source}, stride {self.config.gait.period_s:.4f} s, "
+                               f"{self.config.lookahead} samples ahead of {self.config.follow_topic}")
+
+    def _validate_set(self, values: dict):
+        if values != read_mapping(self, REFERENCE_DEFAULTS):
+            raise ValueError("reference_node parameters are fixed at startup; restart the node to change them")
+
+    def _follow(self, stamp) -> None:
+        k = sample_from_stamp(stamp, self.config.rate_hz)
+        if k > self.newest_plant_k:
+            self.newest_plant_k = k
+            self._publish_up_to(k + self.config.lookahead)
+
+    def _publish_up_to(self, last_k: int) -> None:
+        rate = self.config.rate_hz
+        gait = self.config.gait
+        while self.next_k <= last_k:
+            k = self.next_k
+            self.pub.publish(reference_msg(k, rate, gait.sample(sample_time(k, rate))))
+            self.published.tick()
+            self.next_k += 1
+
+    def _publish_diagnostics(self) -> None:
+        values = {"rate_hz": f"{self.published.rate():.1f}", "published": self.published.count,
+                  "next_sample": self.next_k, "plant_sample": self.newest_plant_k,
+                  "lookahead": self.config.lookahead, "gait": self.config.gait.source}
+        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.REFERENCE_NODE, OK,
+                                               "publishing ahead", values))
+
+
+def main(args=None) -> int:
+    from stack_common.node_main import run_node
+
+    return run_node(ReferenceNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+#!/usr/bin/env bash
+# Launch the prosthesis stack: plant, controller, gait reference and recorder, each its own
+# process; wait for the trial; stop everything; finalise the bag; print a summary.
+#
+#   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|EXECUTABLE]
+#                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
+#                     [--compose]
+#
+# The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
+# nodes and still leaves a finalised bag. A node that dies makes this script exit 1 naming
+# it; a bad option exits 2 before anything starts. See docs/ros_stack.md.
+set -u
+set -m  # each node in its own process group: Ctrl-C reaches this script, which stops them in order
+
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+ROOT="$(dirname "$HERE")"
+PY="${PYTHON:-$ROOT/.venv/bin/python}"
+
+DURATION=4
+MODE=lockstep
+PLANT=sim
+PARAMS="$HERE/config/paper_gains.yaml"
+SCALE=1.0
+GAIT=""
+BAG=""
+DOMAIN_ID=0
+COMPOSE=0
+
+usage() {
+    sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+}
+die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
+is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
+need_value() { [[ $# -ge 2 && -n "$2" ]] || die_usage "$1 needs a value"; }
+
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --duration) need_value "$@"; DURATION="$2"; shift 2 ;;
+        --mode) need_value "$@"; MODE="$2"; shift 2 ;;
+        --plant) need_value "$@"; PLANT="$2"; shift 2 ;;
+        --params) need_value "$@"; PARAMS="$2"; shift 2 ;;
+        --scale) need_value "$@"; SCALE="$2"; shift 2 ;;
+        --gait) need_value "$@"; GAIT="$2"; shift 2 ;;
+        --bag) need_value "$@"; BAG="$2"; shift 2 ;;
+        --domain-id) need_value "$@"; DOMAIN_ID="$2"; shift 2 ;;
+        --compose) COMPOSE=1; shift ;;
+        -h|--help) usage; exit 0 ;;
+        *) die_usage "unknown option '$1'" ;;
+    esac
+done
+
+is_positive_number "$DURATION" || die_usage "--duration must be a number of seconds > 0, got '$DURATION'"
+is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SCALE'"
+[[ "$MODE" == lockstep || "$MODE" == realtime ]] || die_usage "--mode must be lockstep or realtime, got '$MODE'"
+[[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )) || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
+[[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
+[[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
+PLANT_CMD=()
+case "$PLANT" in
+    sim) PLANT_CMD=("$PY" -m sim_node) ;;
+    *)
+        if [[ -x "$PLANT" && -f "$PLANT" ]]; then PLANT_CMD=("$PLANT")
+        elif command -v "$PLANT" >/dev/null 2>&1; then PLANT_CMD=("$(command -v "$PLANT")")
+        else die_usage "--plant must be 'sim' or an executable, '$PLANT' is neither"; fi ;;
+esac
+(( COMPOSE == 0 )) || [[ "$PLANT" == sim ]] || die_usage "--compose runs the sim in-process; it cannot be combined with --plant EXECUTABLE"
+[[ -x "$PY" ]] || die_usage "no Python at $PY (run 'make test' once, or set PYTHON)"
+[[ -n "$BAG" ]] || BAG="$ROOT/bags/run_$(date +%Y%m%d_%H%M%S)"
+case "$BAG" in /*) ;; *) BAG="$PWD/$BAG" ;; esac
+
+cd "$ROOT" || exit 2
+preflight=("$PY" -m stack_common.preflight --params "$PARAMS" --bag "$BAG")
+[[ -n "$GAIT" ]] && preflight+=(--gait "$GAIT")
+RATE="$("${preflight[@]}")" || exit 2
+
+export ROS_DOMAIN_ID="$DOMAIN_ID"
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export PYTHONUNBUFFERED=1
+LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
+
+# --- the command line of each node ------------------------------------------------------------
+# Shared: the rate from the parameter file, sim time from the plant's /clock.
+COMMON=(-p "rate_hz:=$RATE")
+GAIT_ARG=()
+[[ -n "$GAIT" ]] && GAIT_ARG=(-p "gait_csv:=$(cd "$(dirname "$GAIT")" && pwd)/$(basename "$GAIT")")
+# In lockstep the plant waits for the controller, so its watchdogs must not fire on a busy
+# machine (they would inject zero effort and break the equality with tuner evaluate).
+WATCHDOG=()
+[[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0)
+
+PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
+            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
+CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
+                 "${WATCHDOG[@]}")
+REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}")
+RECORDER_ARGS=(--ros-args -p "bag:=$BAG")
+
+NAMES=()
+PIDS=()
+start_node() {  # start_node NAME COMMAND...: own process group, log in $LOGS/NAME.log
+    local name="$1"; shift
+    "$@" >"$LOGS/$name.log" 2>&1 &
+    NAMES+=("$name"); PIDS+=("$!")
+}
+pid_of() { local i; for i in "${!NAMES[@]}"; do [[ "${NAMES[$i]}" == "$1" ]] && echo "${PIDS[$i]}"; done; }
+alive() { kill -0 "$1" 2>/dev/null; }
+
+stop_node() {  # stop_node NAME [SECONDS]: SIGINT, then SIGTERM, then SIGKILL
+    local pid; pid="$(pid_of "$1")"; local wait_s="${2:-5}"
+    [[ -n "$pid" ]] || return 0
+    alive "$pid" || { wait "$pid" 2>/dev/null; return 0; }
+    kill -INT "$pid" 2>/dev/null
+    local t=0
+    while alive "$pid" && (( t < wait_s * 10 )); do sleep 0.1; t=$((t + 1)); done
+    if alive "$pid"; then kill -TERM "$pid" 2>/dev/null; sleep 1; fi
+    if alive "$pid"; then echo "launch.sh: $1 did not stop; killed" >&2; kill -KILL "$pid" 2>/dev/null; fi
+    wait "$pid" 2>/dev/null
+    return 0
+}
+
+STOPPING=0
+stop_all() {  # the recorder last: it drains what the others sent, then finalises the bag
+    (( STOPPING )) && return
+    STOPPING=1
+    local name
+    for name in "${NAMES[@]}"; do [[ "$name" == recorder ]] || stop_node "$name" 5; done
+    stop_node recorder 20
+}
+
+INTERRUPTED=0
+trap 'INTERRUPTED=1' INT TERM
+
+echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID"
+echo "launch.sh: bag $BAG, logs $LOGS"
+if (( COMPOSE )); then
+    start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
+        --params "$PARAMS" --bag "$BAG" ${GAIT:+--gait "$GAIT"}
+    PLANT_NAME=composed
+else
+    start_node recorder "$PY" -m recorder "${RECORDER_ARGS[@]}"
+    start_node reference_node "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
+    start_node controller_node "$PY" -m controller_node "${CONTROLLER_ARGS[@]}"
+    PLANT_NAME=plant
+    [[ "$PLANT" == sim ]] && PLANT_NAME=sim_node
+    start_node "$PLANT_NAME" "${PLANT_CMD[@]}" "${PLANT_ARGS[@]}"
+fi
+
+# --- wait: the plant ends the run; any other node ending first is a failure ------------------------
+STATUS=0
+FAILED=""
+while (( ! INTERRUPTED )); do
+    for i in "${!NAMES[@]}"; do
+        if ! alive "${PIDS[$i]}"; then
+            wait "${PIDS[$i]}"; code=$?
+            if [[ "${NAMES[$i]}" == "$PLANT_NAME" && $code -eq 0 ]]; then
+                break 2
+            fi
+            FAILED="${NAMES[$i]}"; STATUS=1
+            echo "launch.sh: error: $FAILED exited with status $code before the run ended; its log:" >&2
+            tail -n 25 "$LOGS/$FAILED.log" >&2
+            break 2
+        fi
+    done
+    sleep 0.1
+done
+(( INTERRUPTED )) && { echo "launch.sh: interrupted, stopping all nodes" >&2; STATUS=130; }
+stop_all
+trap - INT TERM
+
+if [[ -f "$BAG/metadata.yaml" ]]; then
+    "$PY" -m recorder.summary "$BAG" || { echo "launch.sh: the bag could not be read back" >&2; STATUS=1; }
+else
+    echo "launch.sh: error: no finalised bag at $BAG (recorder log: $LOGS/recorder.log)" >&2
+    [[ -f "$LOGS/recorder.log" ]] && tail -n 25 "$LOGS/recorder.log" >&2
+    STATUS=1
+fi
+[[ -n "$FAILED" ]] && echo "launch.sh: FAILED: $FAILED died" >&2
+exit "$STATUS"

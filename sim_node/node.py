@@ -1,0 +1,298 @@
+"""sim_node: the simulated leg on the treadmill, a thin skin over PlantSimulator.
+
+Publishes sample k (/joint_states, /grf, /clock, all stamped t_k = k / rate) and
+integrates one period with the command held (zero-order hold), as the offline loop
+of :mod:`prosthesis_core.closed_loop` does:
+
+* ``lockstep`` (default): sample k+1 is published only after the command answering
+  sample k has arrived, so a run equals ``tuner evaluate`` sample for sample;
+* ``realtime``: a 1 kHz wall-clock loop applies the newest command, like a rig, and
+  counts missed periods, late commands and the state→command latency.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import fields
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from geometry_msgs.msg import WrenchStamped
+from std_msgs.msg import Float64MultiArray
+from diagnostic_msgs.msg import DiagnosticArray
+
+from prosthesis_core.closed_loop import ClosedLoopSettings, plant_for
+from prosthesis_core.gait import GaitFileError, load_gait
+from prosthesis_core.params import LegParams, TreadmillParams
+from prosthesis_core.plant import PlantConfig, PlantSimulator
+from stack_common import contract as c
+from stack_common.conversions import (
+    MessageRejected, clock_msg, command_from_msg, grf_msg, joint_state_msg, stamp_for_sample,
+)
+from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
+from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.ros_time import matched, steady_clock
+
+MODES = ("lockstep", "realtime")
+
+SIM_DEFAULTS = {
+    "mode": "lockstep",
+    "rate_hz": c.DEFAULT_RATE_HZ,
+    "substeps": 4,
+    "duration_s": 4.0,  # 0: run until stopped
+    "scale": 1.0,
+    "scale_geometry": False,
+    "x0": "desired",  # or "paper"; ``initial_state`` (6 numbers) overrides both
+    "initial_state": [0.0],  # [0.0] (one entry) means "not given"
+    "gait_csv": "",  # "" = the bundled CSU gait (x0 = desired needs qd(0))
+    "wait_for_subscribers": 1,  # matched readers of /joint_states and /grf before sample 0
+    "wait_timeout_s": 30.0,
+    **{f"leg.{f.name}": float(f.default) for f in fields(LegParams)},
+    **{f"treadmill.{f.name}": float(f.default) for f in fields(TreadmillParams)},
+}
+
+
+class SimConfig:
+    """The validated sim parameters (built from the flat ROS mapping)."""
+
+    def __init__(self, values: dict) -> None:
+        mode = values["mode"]
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.mode = mode
+        duration = float(values["duration_s"])
+        if not (math.isfinite(duration) and duration >= 0):
+            raise ValueError(f"duration_s must be >= 0 (0 = until stopped), got {duration!r}")
+        substeps = values["substeps"]
+        if isinstance(substeps, bool) or not isinstance(substeps, int):
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        for key in ("wait_for_subscribers",):
+            if isinstance(values[key], bool) or not isinstance(values[key], int) or values[key] < 0:
+                raise ValueError(f"{key} must be an integer >= 0, got {values[key]!r}")
+        self.wait_for_subscribers = values["wait_for_subscribers"]
+        self.wait_timeout_s = float(values["wait_timeout_s"])
+        self.settings = ClosedLoopSettings(
+            rate_hz=float(values["rate_hz"]), duration_s=duration if duration > 0 else 1.0,
+            substeps=substeps, scale=float(values["scale"]),
+            scale_geometry=bool(values["scale_geometry"]), x0=values["x0"])
+        self.duration_s = duration
+        self.n_samples = self.settings.n_samples if duration > 0 else None
+        leg = LegParams.from_mapping({k[4:]: v for k, v in values.items() if k.startswith("leg.")})
+        self.treadmill = TreadmillParams.from_mapping(
+            {k[10:]: v for k, v in values.items() if k.startswith("treadmill.")})
+        self.plant_leg = plant_for(self.settings, self.settings.scale, leg)
+        initial = np.asarray(values["initial_state"], dtype=np.float64)
+        if initial.shape == (6,):
+            if not np.all(np.isfinite(initial)):
+                raise ValueError(f"initial_state must be 6 finite numbers, got {initial.tolist()}")
+            self.x0 = initial
+        elif initial.shape == (1,):
+            try:
+                gait = load_gait(values["gait_csv"] or None)
+            except GaitFileError as exc:
+                raise ValueError(str(exc)) from None
+            self.x0 = self.settings.initial_state(gait)
+        else:
+            raise ValueError(f"initial_state must have 6 entries, got {initial.size}")
+
+    @property
+    def rate_hz(self) -> float:
+        return self.settings.rate_hz
+
+
+class SimNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(c.SIM_NODE, **kwargs)
+        declare_mapping(self, SIM_DEFAULTS)
+        self.config = SimConfig(read_mapping(self, SIM_DEFAULTS))
+        install_validation(self, SIM_DEFAULTS, self._validate_set, lambda cfg: None)
+        cfg = self.config
+        self.plant = PlantSimulator(cfg.plant_leg, cfg.treadmill,
+                                    PlantConfig(cfg.rate_hz, cfg.settings.substeps), cfg.x0)
+        self.done = Future()
+        self.exit_code = 0
+        self.k = 0
+        self.effort = np.zeros(3)  # applied over the period that ended at sample k
+        self.started = False
+        self.finished = False
+        self.rejects = RejectCounter(self.get_logger().warning)
+        self.latency = LatencyStats()
+        self.steps = RateMeter()
+        self.missed_periods = 0
+        self.late_commands = 0
+        self.commands_received = 0
+        self._sent_at: deque[tuple[int, float]] = deque()
+        self._newest_command = np.zeros(3)
+        self._lock = threading.Lock()
+        self._t_start = 0.0
+        self._t_end = None
+        self._wait_started = time.monotonic()
+
+        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
+        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
+        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
+                                                c.COMMAND_QOS)
+        clock = steady_clock()
+        self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
+        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        self.get_logger().info(
+            f"{cfg.mode}, {cfg.rate_hz:g} Hz, {cfg.settings.substeps} RK4 sub-steps, scale "
+            f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
+
+    def _validate_set(self, values: dict):
+        if values != read_mapping(self, SIM_DEFAULTS):
+            raise ValueError("sim_node parameters are fixed at startup; restart the node to change them")
+        return None
+
+    # --- start-up: wait until the readers are matched, so sample 0 is not lost ----------
+    def _try_start(self) -> None:
+        if self.started:
+            return
+        need = self.config.wait_for_subscribers
+        ready = matched({"state": self.pub_state, "grf": self.pub_grf}, {"state": need, "grf": need}) \
+            and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
+        if not ready:
+            if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
+                self.get_logger().error(
+                    f"no controller after {self.config.wait_timeout_s:g} s: /joint_states has "
+                    f"{self.pub_state.get_subscription_count()} reader(s), need {need}; "
+                    f"/effort_controller/commands has {self.sub_cmd.get_publisher_count()} writer(s)")
+                self._finish(1)
+            return
+        self._start_timer.cancel()
+        self.started = True
+        self._t_start = time.perf_counter()
+        if self.config.mode == "lockstep":
+            self._publish_sample()
+        else:
+            threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
+
+    def _publish_sample(self) -> None:
+        k, rate = self.k, self.config.rate_hz
+        self.pub_grf.publish(grf_msg(k, rate, self.plant.grf[0], self.plant.grf[1]))
+        with self._lock:
+            self._sent_at.append((k, time.perf_counter()))
+        self.pub_state.publish(joint_state_msg(k, rate, self.plant.state, self.effort))
+        self.pub_clock.publish(clock_msg(k, rate))
+
+    def _advance(self, effort: np.ndarray) -> None:
+        """Integrate one period with ``effort`` held: sample k → k + 1 (Eq. 1, RK4)."""
+        self.plant.step(effort)
+        self.effort = effort
+        self.k += 1
+        self.steps.tick()
+
+    def _run_complete(self) -> bool:
+        return self.config.n_samples is not None and self.k >= self.config.n_samples
+
+    # --- commands -------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        now = time.perf_counter()
+        try:
+            effort = command_from_msg(msg)
+        except MessageRejected as exc:
+            self.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
+            effort = np.zeros(3)
+        with self._lock:
+            if self._sent_at:
+                _, sent = self._sent_at.popleft()
+                self.latency.add(now - sent)
+            self.commands_received += 1
+            self._newest_command = effort
+        if self.config.mode != "lockstep" or not self.started or self.finished:
+            return
+        self._advance(effort)
+        if self._run_complete():
+            self._finish(0)
+        else:
+            self._publish_sample()
+
+    # --- realtime -------------------------------------------------------------------------
+    def _realtime_loop(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        self._publish_sample()
+        deadline = time.perf_counter() + period
+        while not self.finished:
+            now = time.perf_counter()
+            if deadline - now > 0:
+                time.sleep(deadline - now)
+                now = time.perf_counter()
+            late = now - deadline
+            if late > period:
+                self.missed_periods += 1
+                if late > 50 * period:  # the schedule is lost (e.g. stopped): restart it
+                    deadline = now
+            with self._lock:
+                answered = self.commands_received >= self.k + 1
+                effort = self._newest_command.copy()
+            if not answered:
+                self.late_commands += 1
+            self._advance(effort)
+            if self._run_complete():
+                self._finish(0)
+                return
+            self._publish_sample()
+            deadline += period
+
+    # --- reports --------------------------------------------------------------------------
+    def summary(self) -> dict:
+        wall = (self._t_end or time.perf_counter()) - self._t_start if self.started else 0.0
+        sim_time = self.k / self.config.rate_hz
+        return {"node": c.SIM_NODE, "mode": self.config.mode, "steps": self.k,
+                "sim_time_s": sim_time, "wall_time_s": wall,
+                "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
+                "missed_periods": self.missed_periods, "late_commands": self.late_commands,
+                "rejected": dict(self.rejects.counts), **self.latency.percentiles_us()}
+
+    def _publish_diagnostics(self, final: bool = False) -> None:
+        s = self.summary()
+        level = OK
+        if self.rejects.total or self.missed_periods or self.late_commands:
+            level = WARN
+        if self.exit_code:
+            level = ERROR
+        state = "finished" if self.finished else ("running" if self.started else "waiting for the controller")
+        values = {"mode": s["mode"], "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
+                  "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.steps.rate():.1f}",
+                  "real_time_factor": f"{s['real_time_factor']:.4f}",
+                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
+                  **self.latency.values("state_to_command_latency"), **self.rejects.values(),
+                  "final": str(final).lower()}
+        self.pub_diag.publish(diagnostic_array(stamp_for_sample(self.k, self.config.rate_hz),
+                                               c.SIM_NODE, level, state, values))
+
+    def _finish(self, code: int) -> None:
+        if self.finished:
+            return
+        self.finished = True
+        self.exit_code = code
+        self._t_end = time.perf_counter()
+        self._publish_diagnostics(final=True)
+        # Every reader (the recorder above all) has the last samples before we go.
+        from rclpy.duration import Duration
+
+        for pub in (self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag):
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+        print("SIM_SUMMARY " + json.dumps(self.summary()), flush=True)
+        self.get_logger().info(f"done: {self.summary()}")
+        self.done.set_result(code)
+
+
+def main(args=None) -> int:
+    from stack_common.node_main import run_node
+
+    return run_node(SimNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,266 @@
+"""Message <-> array conversion for the contract's topics, joints matched by NAME.
+
+Sample k of the loop is at t_k = k / rate; its stamp is ``round(k · 1e9 / rate)`` ns
+and a receiver recovers k by rounding (INTERFACES.md). Every ``*_from_msg`` reader
+validates what it reads and raises :class:`MessageRejected` with a short machine
+``reason`` (used as a counter key in /diagnostics) and a human ``detail``; it never
+returns a non-finite number.
+
+Writers build messages; readers return numpy arrays in the contract's joint order
+(hip_vertical, thigh, knee), whatever order the sender used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import WrenchStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from .contract import (
+    COMMAND_LABEL, CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE, GRF_FRAME, JOINT_INDEX,
+    JOINT_NAMES, N_JOINTS,
+)
+
+# Rejection reasons (the keys of the rejected-message counters).
+NON_FINITE = "non_finite"
+WRONG_LENGTH = "wrong_length"
+UNKNOWN_JOINT = "unknown_joint"
+MISSING_JOINT = "missing_joint"
+DUPLICATE_JOINT = "duplicate_joint"
+BAD_FRAME = "bad_frame"
+BAD_LAYOUT = "bad_layout"
+
+
+class MessageRejected(ValueError):
+    """A message that breaks the contract: ``reason`` (counter key) and ``detail``."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# --- time ----------------------------------------------------------------------------
+
+def stamp_ns(k: int, rate_hz: float) -> int:
+    """Stamp of sample k in nanoseconds."""
+    return int(round(k * 1e9 / rate_hz))
+
+
+def stamp_for_sample(k: int, rate_hz: float) -> Time:
+    ns = stamp_ns(k, rate_hz)
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def time_to_ns(stamp: Time) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def sample_from_ns(ns: int, rate_hz: float) -> int:
+    return int(round(ns * rate_hz / 1e9))
+
+
+def sample_from_stamp(stamp: Time, rate_hz: float) -> int:
+    """The sample index k a stamp stands for (nearest sample)."""
+    return sample_from_ns(time_to_ns(stamp), rate_hz)
+
+
+def clock_msg(k: int, rate_hz: float) -> Clock:
+    return Clock(clock=stamp_for_sample(k, rate_hz))
+
+
+# --- helpers ---------------------------------------------------------------------------
+
+def _finite_array(values, what: str) -> np.ndarray:
+    arr = np.array(values, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise MessageRejected(NON_FINITE, f"{what} has a non-finite entry {arr.tolist()}")
+    return arr
+
+
+def _joint_order(names, what: str) -> list[int]:
+    """Index into the sender's arrays for each contract joint, or MessageRejected."""
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise MessageRejected(DUPLICATE_JOINT, f"{what} names a joint twice: {names}")
+    unknown = [n for n in names if n not in JOINT_INDEX]
+    if unknown:
+        raise MessageRejected(UNKNOWN_JOINT, f"{what} has unknown joint(s) {unknown}; "
+                              f"expected {list(JOINT_NAMES)}")
+    missing = [n for n in JOINT_NAMES if n not in names]
+    if missing:
+        raise MessageRejected(MISSING_JOINT, f"{what} lacks joint(s) {missing}")
+    return [names.index(n) for n in JOINT_NAMES]
+
+
+# --- /joint_states ---------------------------------------------------------------------
+
+def joint_state_msg(k: int, rate_hz: float, state, effort) -> JointState:
+    """Sample k: state = [q(3), q̇(3)], effort = the effort applied over the last period."""
+    msg = JointState()
+    msg.header.stamp = stamp_for_sample(k, rate_hz)
+    msg.name = list(JOINT_NAMES)
+    state = np.asarray(state, dtype=np.float64)
+    msg.position = state[:3].tolist()
+    msg.velocity = state[3:6].tolist()
+    msg.effort = np.asarray(effort, dtype=np.float64).tolist()
+    return msg
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """One validated /joint_states sample in the contract's joint order."""
+
+    k: int
+    stamp_ns: int
+    q: np.ndarray  # (3,) m, rad, rad
+    dq: np.ndarray  # (3,)
+    effort: np.ndarray | None  # (3,) or None when the sender left effort empty
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.concatenate([self.q, self.dq])
+
+
+def joint_state_from_msg(msg: JointState, rate_hz: float) -> JointSample:
+    order = _joint_order(msg.name, "/joint_states")
+    n = len(msg.name)
+    for field in ("position", "velocity"):
+        if len(getattr(msg, field)) != n:
+            raise MessageRejected(WRONG_LENGTH, f"/joint_states {field} has "
+                                  f"{len(getattr(msg, field))} entries for {n} names")
+    if len(msg.effort) not in (0, n):
+        raise MessageRejected(WRONG_LENGTH, f"/joint_states effort has {len(msg.effort)} "
+                              f"entries for {n} names (must be {n} or empty)")
+    q = _finite_array(msg.position, "/joint_states position")[order]
+    dq = _finite_array(msg.velocity, "/joint_states velocity")[order]
+    effort = _finite_array(msg.effort, "/joint_states effort")[order] if len(msg.effort) else None
+    ns = time_to_ns(msg.header.stamp)
+    return JointSample(sample_from_ns(ns, rate_hz), ns, q, dq, effort)
+
+
+# --- /grf ------------------------------------------------------------------------------
+
+def grf_msg(k: int, rate_hz: float, fx: float, fz: float) -> WrenchStamped:
+    """The belt's force on the foot in the treadmill frame: force.x = −Fx, force.z = +Fz."""
+    msg = WrenchStamped()
+    msg.header.stamp = stamp_for_sample(k, rate_hz)
+    msg.header.frame_id = GRF_FRAME
+    msg.wrench.force.x = -float(fx)
+    msg.wrench.force.z = float(fz)
+    return msg
+
+
+@dataclass(frozen=True)
+class GrfSample:
+    k: int
+    stamp_ns: int
+    fx: float  # N, the paper's Fx = β Fz ≥ 0 (Eq. 4)
+    fz: float  # N, the paper's Fz ≥ 0 (Eq. 3)
+
+
+def grf_from_msg(msg: WrenchStamped, rate_hz: float) -> GrfSample:
+    if msg.header.frame_id != GRF_FRAME:
+        raise MessageRejected(BAD_FRAME, f"/grf frame_id {msg.header.frame_id!r}, expected {GRF_FRAME!r}")
+    f = msg.wrench.force
+    values = (f.x, f.y, f.z, msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z)
+    if not all(math.isfinite(v) for v in values):
+        raise MessageRejected(NON_FINITE, f"/grf has a non-finite component {list(values)}")
+    ns = time_to_ns(msg.header.stamp)
+    return GrfSample(sample_from_ns(ns, rate_hz), ns, -f.x, f.z)
+
+
+# --- /effort_controller/commands -----------------------------------------------------------
+
+def _layout(msg: Float64MultiArray, label: str, size: int) -> None:
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)]
+    msg.layout.data_offset = 0
+
+
+def command_msg(effort) -> Float64MultiArray:
+    """[f_hip N, τ_thigh N·m, τ_knee N·m], labelled with the joint names."""
+    msg = Float64MultiArray()
+    _layout(msg, COMMAND_LABEL, N_JOINTS)
+    msg.data = np.asarray(effort, dtype=np.float64).tolist()
+    return msg
+
+
+def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
+    """The effort in contract order; a labelled layout is honoured (joints by name)."""
+    data = msg.data
+    if msg.layout.dim and msg.layout.dim[0].label:
+        names = msg.layout.dim[0].label.split(",")
+        order = _joint_order(names, "command layout")
+        if len(data) != len(names):
+            raise MessageRejected(WRONG_LENGTH, f"command has {len(data)} values for {len(names)} labels")
+        return _finite_array(data, "command")[order]
+    if len(data) != N_JOINTS:
+        raise MessageRejected(WRONG_LENGTH, f"command has {len(data)} values, expected {N_JOINTS}")
+    return _finite_array(data, "command")
+
+
+# --- /reference ---------------------------------------------------------------------------
+
+def reference_msg(k: int, rate_hz: float, reference) -> JointTrajectory:
+    """One point: positions qd, velocities q̇d, accelerations q̈d (reference = (9,))."""
+    ref = np.asarray(reference, dtype=np.float64)
+    msg = JointTrajectory()
+    msg.header.stamp = stamp_for_sample(k, rate_hz)
+    msg.joint_names = list(JOINT_NAMES)
+    point = JointTrajectoryPoint()
+    point.positions = ref[0:3].tolist()
+    point.velocities = ref[3:6].tolist()
+    point.accelerations = ref[6:9].tolist()
+    msg.points = [point]
+    return msg
+
+
+@dataclass(frozen=True)
+class ReferenceSample:
+    k: int
+    reference: np.ndarray  # (9,) [qd, q̇d, q̈d]
+
+
+def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
+    order = _joint_order(msg.joint_names, "/reference")
+    if len(msg.points) != 1:
+        raise MessageRejected(WRONG_LENGTH, f"/reference has {len(msg.points)} points, expected 1")
+    point = msg.points[0]
+    n = len(msg.joint_names)
+    parts = []
+    for field in ("positions", "velocities", "accelerations"):
+        values = getattr(point, field)
+        if len(values) != n:
+            raise MessageRejected(WRONG_LENGTH, f"/reference {field} has {len(values)} entries for {n} joints")
+        parts.append(_finite_array(values, f"/reference {field}")[order])
+    return ReferenceSample(sample_from_stamp(msg.header.stamp, rate_hz), np.concatenate(parts))
+
+
+# --- /controller/state -------------------------------------------------------------------
+
+def controller_state_msg(t_s: float, monitor, effort, te_hat) -> Float64MultiArray:
+    """t_k, the core's monitor vector (qr, q̇r, s, s∆, p̂), effort u and T̂e."""
+    msg = Float64MultiArray()
+    _layout(msg, CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE)
+    data = np.empty(CONTROLLER_STATE_SIZE)
+    data[0] = t_s
+    data[1:21] = monitor
+    data[21:24] = effort
+    data[24:27] = te_hat
+    msg.data = data.tolist()
+    return msg
+
+
+def controller_state_from_msg(msg: Float64MultiArray) -> np.ndarray:
+    if not msg.layout.dim or msg.layout.dim[0].label != CONTROLLER_STATE_LABEL:
+        raise MessageRejected(BAD_LAYOUT, "/controller/state layout label does not match the contract")
+    if len(msg.data) != CONTROLLER_STATE_SIZE:
+        raise MessageRejected(WRONG_LENGTH, f"/controller/state has {len(msg.data)} values")
+    return np.array(msg.data, dtype=np.float64)

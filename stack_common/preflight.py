@@ -1,0 +1,41 @@
+"""Check launch inputs before any node starts: exit 2 with a message naming the problem.
+
+``python -m stack_common.preflight [--params FILE.yaml] [--gait FILE.csv] [--bag DIR]``
+prints the controller rate (Hz) from the parameter file on success, for the launch
+script to hand to the plant and the reference node.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from prosthesis_core.gains_file import ParameterFileError, load_parameters
+from prosthesis_core.gait import GaitFileError, load_gait
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="launch.sh preflight")
+    parser.add_argument("--params", type=Path)
+    parser.add_argument("--gait", type=Path)
+    parser.add_argument("--bag", type=Path)
+    args = parser.parse_args(argv)
+    rate = 1000.0
+    try:
+        if args.params is not None:
+            rate = load_parameters(args.params).node["rate_hz"]
+        if args.gait is not None:
+            load_gait(args.gait)
+    except (ParameterFileError, GaitFileError) as exc:
+        print(f"launch.sh: {exc}", file=sys.stderr)
+        return 2
+    if args.bag is not None and args.bag.exists() and (not args.bag.is_dir() or any(args.bag.iterdir())):
+        print(f"launch.sh: --bag {args.bag} exists and is not an empty directory", file=sys.stderr)
+        return 2
+    print(f"{rate:g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
