@@ -151,3 +151,12 @@ def test_progress_bar_shows_the_best_cost():
     bar = ProgressBar(stream, total=4, width=8)
     bar(Generation(2, 3.14159, 4.0, 0.7, 20))
     assert stream.getvalue().startswith("\rpso [####----] 2/4  best 3.1416  rollouts 20")
+
+
+def test_interrupt_writes_nothing(tmp_path, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(tuner.objective, "simulate_batch", interrupted)
+    assert main(["pso", *SMALL, "--out", str(tmp_path / "i.yaml")]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

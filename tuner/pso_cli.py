@@ -237,7 +237,11 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     show_bar = not args.json and sys.stderr.isatty()
     callback = ProgressBar(sys.stderr, options.iterations) if show_bar else None
     start = time.perf_counter()
-    result = optimise(objective, options, rng, callback)
+    try:
+        result = optimise(objective, options, rng, callback)
+    except KeyboardInterrupt:
+        print(("\n" if show_bar else "") + "pso: interrupted, nothing written", file=sys.stderr)
+        return 130
     wall_s = time.perf_counter() - start
 
     gains = ControllerGains.from_vector(result.best_position, phi=phi)
