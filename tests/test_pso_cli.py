@@ -5,6 +5,7 @@ import io
 import json
 import re
 
+import numba
 import numpy as np
 import pytest
 
@@ -15,6 +16,14 @@ from tuner.pso import PSOOptions
 from tuner.pso_cli import ProgressBar
 
 SMALL = ["--population", "4", "--iterations", "2", "--duration", "0.2"]
+
+
+@pytest.fixture(autouse=True)
+def restore_threads():
+    """--workers sets numba's thread count for the process; give it back."""
+    threads = numba.get_num_threads()
+    yield
+    numba.set_num_threads(threads)
 
 
 @pytest.fixture

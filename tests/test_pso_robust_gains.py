@@ -53,3 +53,16 @@ def test_committed_gains_lie_in_the_papers_box(name):
     history = np.genfromtxt(CONFIG / f"{name}_history.csv", delimiter=",", names=True)
     assert len(history) == 20 and np.all(np.diff(history["best_cost"]) <= 0)
     assert (CONFIG / f"{name}_convergence.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("name", ["pso_nominal_gains", "pso_robust_gains"])
+def test_committed_gains_parse_as_ros_parameters(name):
+    """What controller_node --params-file gets: rcl's YAML parser sees the same gains."""
+    from rclpy.parameter import parameter_dict_from_yaml_file
+
+    path = CONFIG / f"{name}.yaml"
+    ros = parameter_dict_from_yaml_file(str(path))
+    gains = load_parameters(path).gains.to_dict()
+    for key in ("Kd", "lambda", "mu", "phi"):
+        assert list(ros[key].value.double_array_value) == gains[key]
+    assert ros["rate_hz"].value.double_value == 1000.0
