@@ -79,6 +79,18 @@ def test_batch_agrees_with_single_runs(csu_gait):
             assert batch.completed_fraction[i] == 1.0
 
 
+def test_batch_agrees_with_single_runs_with_scaled_geometry(csu_gait):
+    """Each rollout's own leg (lengths too) sets its GRF, not the first rollout's."""
+    settings = ClosedLoopSettings(duration_s=SHORT, scale_geometry=True)
+    scales = [1.0, 0.97, 1.03]
+    batch = simulate_batch(np.tile(PAPER_GAINS.as_vector(), (3, 1)), scales, settings, csu_gait)
+    for i, scale in enumerate(scales):
+        single = simulate(PAPER_GAINS, ClosedLoopSettings(duration_s=SHORT, scale=scale, scale_geometry=True),
+                          csu_gait)
+        assert batch.cost[i] == pytest.approx(single.table.cost, rel=1e-12)
+    assert len(set(batch.cost)) == 3
+
+
 def test_same_call_twice_gives_identical_arrays(csu_gait):
     settings = ClosedLoopSettings(duration_s=SHORT, scale=1.2)
     a, b = simulate(PAPER_GAINS, settings, csu_gait), simulate(PAPER_GAINS, settings, csu_gait)
@@ -135,6 +147,27 @@ def test_effort_bound_flags_divergence_at_the_first_violation(csu_gait):
     capped = simulate(PAPER_GAINS, ClosedLoopSettings(duration_s=SHORT, effort_bound=bound), csu_gait)
     assert capped.diverged and capped.diverged_at == pytest.approx(first / 1000.0)
     np.testing.assert_array_equal(capped.u, free.u[:first])
+
+
+def test_non_finite_state_is_divergence_at_that_sample(csu_gait):
+    """No effort or travel bound: the −30 % run blows up; diverged_at is the first sample
+    whose state is non-finite (found here by stepping the plant and controller by hand)."""
+    unbounded = dict(effort_bound=(math.inf,) * 3, hip_travel_bound_m=math.inf)
+    result = simulate(PAPER_GAINS, ClosedLoopSettings(scale=0.7, duration_s=0.2, **unbounded), csu_gait)
+    plant = PlantSimulator(LegParams().scaled(0.7), TreadmillParams(), PlantConfig(1000.0, 4),
+                           csu_gait.sample(0.0)[:6])
+    ctrl = AdaptiveImpedanceController(ControllerConfig())
+    first_bad = None
+    with np.errstate(all="ignore"):
+        for k in range(200):
+            r = csu_gait.sample(k / 1000.0)
+            plant.step(ctrl.step(plant.state[:3], plant.state[3:], plant.grf, r[:3], r[3:6], r[6:9]))
+            if not np.all(np.isfinite(plant.state)):
+                first_bad = k + 1
+                break
+    assert first_bad is not None
+    assert result.diverged and result.diverged_at == pytest.approx(first_bad / 1000.0)
+    assert np.all(np.isfinite(result.x)) and len(result.x) == first_bad
 
 
 def test_default_substeps_are_converged_in_the_loop(csu_gait):

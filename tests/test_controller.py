@@ -214,3 +214,53 @@ def test_gains_reject_bad_values(kwargs, name):
 def test_controller_config_rejects_bad_rate(rate):
     with pytest.raises(ValueError, match="rate_hz"):
         ControllerConfig(rate_hz=rate)
+
+
+def integrate_eq8(gait, te_samples, rate_hz, substeps, hold_reference):
+    """qr at each sample from a fine RK4 of Eq. 8 itself, Mr(q̈r − q̈d) + Br(q̇r − q̇d) + Kr(qr − qd) = −Te,
+    with T̂e held over each period. ``hold_reference`` freezes qd, q̇d, q̈d at the sample (a staircase)."""
+    imp = ImpedanceModel()
+    m, b, k = (np.array(v) for v in (imp.mass, imp.damping, imp.stiffness))
+    period = 1.0 / rate_hz
+    h = period / substeps
+    x = gait.sample(0.0)[:6].copy()  # qr(0) = qd(0), q̇r(0) = q̇d(0)
+    out = []
+    for n, te in enumerate(te_samples):
+        out.append(x[:3].copy())
+        t0 = n * period
+        held = gait.sample(t0)
+
+        def f(t, state, te=te, held=held):
+            ref = held if hold_reference else gait.sample(t)
+            ddqr = ref[6:9] - (b * (state[3:] - ref[3:6]) + k * (state[:3] - ref[:3]) + te) / m
+            return np.concatenate([state[3:], ddqr])
+
+        for i in range(substeps):
+            t = t0 + i * h
+            k1 = f(t, x)
+            k2 = f(t + h / 2, x + h / 2 * k1)
+            k3 = f(t + h / 2, x + h / 2 * k2)
+            k4 = f(t + h, x + h * k3)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return np.array(out)
+
+
+def test_reference_model_follows_the_moving_gait_within_each_period(csu_gait):
+    """qr from the controller equals a fine integration of Eq. 8 with qd(t) moving inside
+    each period; a staircase (qd held over the period) would be off by far more."""
+    rate, n = 1000.0, 120
+    ctrl = AdaptiveImpedanceController(ControllerConfig(rate_hz=rate))
+    q = np.array([0.0, 1.3, 0.4])
+    grfs = [np.array([0.2, 1.0]) * 300.0 * (1 + math.sin(k / 15)) for k in range(n)]
+    te_samples = [independent_te(q, *g) for g in grfs]
+    qr = []
+    for k, grf in enumerate(grfs):
+        r = csu_gait.sample(k / rate)
+        ctrl.step(q, np.zeros(3), grf, r[:3], r[3:6], r[6:9])
+        qr.append(ctrl.monitor[MONITOR_SLICES["qr"]].copy())
+    exact = integrate_eq8(csu_gait, te_samples, rate, 40, hold_reference=False)
+    staircase = integrate_eq8(csu_gait, te_samples, rate, 40, hold_reference=True)
+    error = np.max(np.abs(np.array(qr) - exact), axis=0)
+    staircase_error = np.max(np.abs(staircase - exact), axis=0)
+    assert np.all(error < 1e-8), error
+    assert np.all(staircase_error > 100 * error + 1e-6), (error, staircase_error)
