@@ -60,6 +60,7 @@ BLOCK = 4096  # samples per accumulate_chunk call
 PAIRING_WINDOW = 5000  # samples: a sample still incomplete this far behind the newest is dropped
 PLOT_POINTS = 20000  # at most this many samples kept for the figures (decimated beyond)
 RATE_LOOKAHEAD = 64  # /joint_states messages used to infer the rate when the bag does not say
+RATE_LOOKAHEAD_MESSAGES = 20000  # ... read from at most this many first messages
 
 SETTING_KEYS = ("rate_hz", "scale", "duration_s", "substeps", "scale_geometry", "x0")
 
@@ -212,6 +213,14 @@ class _Settings:
                 self.values[key] = value
                 self.source[key] = "command line"
 
+    def from_diagnostics(self, diagnostics: dict) -> None:
+        """Settings a node reported in /diagnostics (the sim first), where the metadata is silent."""
+        for node in sorted(diagnostics, key=lambda n: n != "sim_node"):
+            for key in SETTING_KEYS:
+                if key in diagnostics[node] and key not in self.values:
+                    self.values[key] = parse_custom_value(diagnostics[node][key])
+                    self.source[key] = f"/diagnostics of {node}"
+
     def get(self, key):
         return self.values.get(key)
 
@@ -259,25 +268,31 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     lookahead: list = []
     rate = settings.get("rate_hz")
     if rate is None:
-        stamps = []
+        stamps: dict[str, list[int]] = {"/joint_states": [], "/reference": []}
+        decoders = {"/joint_states": cdr.decode_joint_state, "/reference": cdr.decode_joint_trajectory}
         for item in stream:
             lookahead.append(item)
-            if item[0].name == "/joint_states":
+            name = item[0].name
+            if name in stamps and item[0].msgtype == CONTRACT[name]:
                 try:
-                    stamps.append(cdr.decode_joint_state(item[2]).stamp_ns)
+                    stamps[name].append(decoders[name](item[2]).stamp_ns)
                 except cdr.CdrError:
                     continue
-                if len(stamps) >= RATE_LOOKAHEAD:
-                    break
-        diffs = np.diff(np.unique(stamps))
-        rate = 1e9 / float(np.median(diffs)) if len(diffs) else None
+            if len(stamps["/joint_states"]) >= RATE_LOOKAHEAD or len(lookahead) >= RATE_LOOKAHEAD_MESSAGES:
+                break
+        rate = None
+        for name in ("/joint_states", "/reference"):  # the reference too, for a run cut very short
+            diffs = np.diff(np.unique(stamps[name]))
+            if len(diffs):
+                rate = 1e9 / float(np.median(diffs))
+                break
         if rate is not None and abs(rate - round(rate)) < 1e-6 * rate:
             rate = float(round(rate))
         settings.infer("rate_hz", rate)
     if rate is None or not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
         cut = f"; {bag.warnings[-1]}" if bag.truncated else ""
         raise TrialError(f"{bag.path}: cannot tell the sample rate (fewer than two /joint_states "
-                         f"samples, and no rate_hz in the bag's metadata){cut}")
+                         f"or /reference samples, and no rate_hz in the bag's metadata){cut}")
     rate = float(rate)
     settings.values["rate_hz"] = rate
 
@@ -324,7 +339,9 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
             x = rows[:, COLUMNS["x"]]
             u = rows[:, COLUMNS["u"]]
             bad_x = ~np.all(np.isfinite(x), axis=1) | ~(np.abs(x[:, 0]) <= hip_bound)
-            bad_u = ~np.all(np.abs(u) <= bound_u, axis=1)
+            # |u| at the bound: the controller node clamped an effort the closed loop
+            # would have refused (its effort_limit defaults to the same 1e4)
+            bad_u = ~np.all(np.abs(u) < bound_u, axis=1)
             bad = bad_x | bad_u
             stop = int(np.argmax(bad)) if bad.any() else n_block
             if stop:
@@ -496,6 +513,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     # A bare .mcap carries its metadata at the end: read the settings again now.
     inferred_rate = settings.source.get("rate_hz") == "inferred"
     settings = _Settings(bag, {"scale": scale, "scale_geometry": scale_geometry})
+    settings.from_diagnostics(diagnostics)
     if "rate_hz" not in settings.values:
         settings.infer("rate_hz", rate)
     elif inferred_rate and float(settings.values["rate_hz"]) != rate:
@@ -520,7 +538,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     series = {name: plots.column(name).copy() for name in COLUMNS}
     return TrialAnalysis(
         path=str(bag.path), table=table,
-        settings={k: settings.values.get(k) for k in SETTING_KEYS},
+        settings={k: _coerce(k, settings.values.get(k)) for k in SETTING_KEYS},
         settings_source={k: settings.source.get(k, "unknown") for k in SETTING_KEYS},
         divergence=divergence[0] if divergence else None, samples=table.samples,
         paired=counters["paired"], incomplete=counters["incomplete"], rejections=rejections,
@@ -544,7 +562,7 @@ def _divergence(row, bad_x: bool, bound_u, hip_bound: float, p_hat0) -> Divergen
     else:
         j = int(np.argmax(np.where(np.isfinite(u), np.abs(u) / bound_u, np.inf)))
         reason = (f"effort u{j + 1} ({EFFORT_NAMES[j]}) = {u[j]:.4g} {EFFORT_UNITS[j]} "
-                  f"beyond ±{bound_u[j]:g}")
+                  f"{'at' if abs(u[j]) == bound_u[j] else 'beyond'} the bound ±{bound_u[j]:g}")
     if not bad_x or np.all(np.isfinite(x)):
         scaled = np.abs(errors) / np.asarray(PAPER_NOMINAL_RMSE)
         worst = int(np.argmax(np.where(np.isfinite(scaled), scaled, -1.0)))
@@ -553,6 +571,22 @@ def _divergence(row, bad_x: bool, bound_u, hip_bound: float, p_hat0) -> Divergen
         with np.errstate(divide="ignore", invalid="ignore"):
             change = row[COLUMNS["p_hat"]] / p_hat0 - 1.0
     return Divergence(float(row[0]), reason, errors, worst, change)
+
+
+def _coerce(key: str, value):
+    """Metadata strings to the types of `tuner evaluate --json`; anything odd is kept as it is."""
+    if value is None:
+        return None
+    try:
+        if key in ("rate_hz", "scale", "duration_s"):
+            return float(value)
+        if key == "substeps":
+            return int(value)
+        if key == "scale_geometry":
+            return value if isinstance(value, bool) else {"true": True, "false": False}[str(value).lower()]
+    except (TypeError, ValueError, KeyError):
+        return value
+    return value
 
 
 def _infer_x0(first: np.ndarray) -> str:

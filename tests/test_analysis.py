@@ -20,7 +20,6 @@ import pytest
 
 from analysis import cdr
 from analysis import trial as trial_module
-from analysis.__main__ import main
 from analysis.bag import open_bag
 from analysis.figures import FIGURES, write_figures
 from analysis.report import write_markdown
@@ -218,11 +217,12 @@ def test_pairing_by_stamp_not_by_arrival(nominal, tmp_path):
         window = others[start:start + 60]
         shuffled += [window[i] for i in rng.permutation(len(window))]
     # references arrive in bursts up to 900 samples ahead (transient local, depth 1000)
-    ordered = refs[:900] + [m for pair in zip(shuffled, refs[900:] + [None] * len(shuffled))
-                             for m in pair if m is not None]
+    late_refs = refs[900:] + [None] * (len(shuffled) - len(refs[900:]))
+    pairs = zip(shuffled, late_refs, strict=True)
+    ordered = refs[:900] + [m for pair in pairs for m in pair if m is not None]
     bag = _write_messages(tmp_path / "shuffled", ordered)
     result = analyse(open_bag(bag))
-    assert result.settings_source["rate_hz"] == "inferred"  # this bag has no custom_data
+    assert result.settings_source["rate_hz"] == "/diagnostics of controller_node"  # no custom_data
     want = nominal.table.to_dict()
     got = result.table.to_dict()
     for key in want:
@@ -233,7 +233,7 @@ def test_settings_inferred_without_metadata(nominal, tmp_path):
     bag = write_trial_bag(tmp_path / "bare", nominal, custom_data={})
     result = analyse(open_bag(bag))
     s, src = result.settings, result.settings_source
-    assert s["rate_hz"] == 1000.0 and src["rate_hz"] == "inferred"
+    assert s["rate_hz"] == 1000.0 and src["rate_hz"] == "/diagnostics of controller_node"
     assert s["duration_s"] == 1.0 and src["duration_s"] == "inferred"
     assert s["x0"] == "desired" and src["x0"] == "inferred"
     assert s["scale"] is None and src["scale"] == "unknown"
@@ -403,8 +403,8 @@ def test_malformed_messages_are_counted_not_used(nominal, tmp_path):
 
 
 def test_bad_flags_exit_2(nominal_bag):
-    for args in (["report", nominal_bag, "--scale", "-1"], ["report", nominal_bag, "--label", "a", "--label", "b"],
-                 ["report"], ["frobnicate"]):
+    for args in (["report", nominal_bag, "--scale", "-1"], ["report"], ["frobnicate"],
+                 ["report", nominal_bag, "--label", "a", "--label", "b"]):
         proc = run_cli(*args)
         assert proc.returncode == 2 and "usage:" in proc.stderr
 
@@ -441,7 +441,8 @@ def test_memory_does_not_grow_with_bag_length(nominal, tmp_path, monkeypatch):
 # --- figures and reports ----------------------------------------------------------------
 
 def test_figures_and_markdown_report(nominal_bag, nominal, tmp_path):
-    other = write_trial_bag(tmp_path / "scaled", simulate(settings=ClosedLoopSettings(duration_s=1.0, scale=1.3)))
+    scaled = simulate(settings=ClosedLoopSettings(duration_s=1.0, scale=1.3))
+    other = write_trial_bag(tmp_path / "scaled", scaled)
     proc = run_cli("report", nominal_bag, "--compare", other, "--plots", tmp_path / "plots")
     assert proc.returncode == 0, proc.stderr
     for name in FIGURES:
@@ -456,7 +457,8 @@ def test_robustness_table_reports_divergence(nominal, tmp_path):
     bags = [write_trial_bag(tmp_path / "n", nominal)]
     bags.append(write_trial_bag(tmp_path / "m", dataclasses.replace(
         _with_rows(nominal, u=(15, [0, 0, 3e4])), settings=ClosedLoopSettings(duration_s=1.0, scale=0.7))))
-    bags.append(write_trial_bag(tmp_path / "p", simulate(settings=ClosedLoopSettings(duration_s=1.0, scale=1.3))))
+    plus = simulate(settings=ClosedLoopSettings(duration_s=1.0, scale=1.3))
+    bags.append(write_trial_bag(tmp_path / "p", plus))
     trials = [analyse(open_bag(b)) for b in bags]
     path = write_study(trials, tmp_path / "study", command="ros2_ws/robustness.sh --out X")
     text = path.read_text()
