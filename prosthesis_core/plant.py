@@ -135,6 +135,9 @@ class PlantSimulator:
 
     def step(self, effort) -> None:
         u = np.asarray(effort, dtype=np.float64)
+        # The kernel reads u[0..2] unchecked; a short or non-finite effort must not get there.
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"effort must be 3 finite numbers (N, N·m, N·m), got {effort!r}")
         plant_step(self.state, u, self._p, self._leg, self._treadmill,
                    self.config.period_s, self.config.substeps, self._next)
         self.state, self._next = self._next, self.state

@@ -267,3 +267,12 @@ def test_plant_config_rejects_bad_values(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):
         PlantConfig(**kwargs)
+
+
+@pytest.mark.parametrize("effort", [np.zeros(2), np.zeros(4), [0.0, math.nan, 0.0], [math.inf, 0.0, 0.0]])
+def test_step_rejects_bad_efforts_and_keeps_the_state(effort):
+    sim = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), X_SWING)
+    with pytest.raises(ValueError, match="effort"):
+        sim.step(effort)
+    np.testing.assert_array_equal(sim.state, X_SWING)
+    assert sim.steps == 0
