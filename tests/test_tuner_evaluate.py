@@ -53,10 +53,14 @@ def test_json_reports_the_pinned_divergence():
     assert 0.0 < out["diverged_at"] < 0.1
 
 
-def test_rate_and_x0_flags_reach_the_trial():
-    out = evaluate_json("--duration", "0.05", "--rate", "2000", "--x0", "paper")
+def test_rate_substeps_and_x0_flags_reach_the_trial(csu_gait):
+    out = evaluate_json("--duration", "0.05", "--rate", "2000", "--x0", "paper", "--substeps", "2")
     assert out["rate_hz"] == 2000.0 and out["duration_s"] == 0.05
-    assert out.get("x0", "paper") == "paper"
+    settings = ClosedLoopSettings(duration_s=0.05, rate_hz=2000.0, x0="paper", substeps=2)
+    core = simulate(settings=settings, gait=csu_gait)
+    assert out["Cost"] == pytest.approx(core.table.cost, rel=1e-12)
+    default = simulate(settings=ClosedLoopSettings(duration_s=0.05, rate_hz=2000.0), gait=csu_gait)
+    assert default.table.cost != core.table.cost
 
 
 def test_readable_table_prints():
@@ -109,6 +113,20 @@ def test_bad_flags_exit_2_with_a_message(args, words):
     assert proc.stdout == ""  # no work, no partial output
     for word in words:
         assert word in proc.stderr
+
+
+def test_user_gait_file_is_used(tmp_path):
+    lines = ["t,q1,q2,q3"]
+    for k in range(100):
+        t = k / 100
+        w = 2 * math.pi * t
+        lines.append(f"{t},{0.01 * math.sin(w)},{1.4 + 0.25 * math.cos(w)},{0.6 - 0.5 * math.cos(w)}")
+    path = write(tmp_path / "lab.csv", "\n".join(lines) + "\n")
+    out = evaluate_json("--gait", str(path), "--duration", "0.3")
+    bundled = evaluate_json("--duration", "0.3")
+    assert out["diverged"] is False and out["Cost"] != bundled["Cost"]
+    table = evaluate("--gait", str(path), "--duration", "0.3")
+    assert table.returncode == 0 and str(path) in table.stdout
 
 
 def test_bad_gait_file_exits_2_naming_the_file(tmp_path):
