@@ -259,10 +259,14 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f}), "
                f"{objective.rollouts} rollouts\nreproduce: {command}")
     node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": settings.rate_hz}  # the rate it was tuned for
-    dump_parameters(ControllerParameters(gains=gains, node=node), args.out, comment=comment)
-    write_history(history_path, result.history, len(scales))
-    write_plot(plot_path, result.history,
-               f"PSO, {mode}: {result.initial_best_cost:.3f} -> {result.best_cost:.3f}")
+    try:
+        dump_parameters(ControllerParameters(gains=gains, node=node), args.out, comment=comment)
+        write_history(history_path, result.history, len(scales))
+        write_plot(plot_path, result.history,
+                   f"PSO, {mode}: {result.initial_best_cost:.3f} -> {result.best_cost:.3f}")
+    except OSError as exc:
+        print(f"pso: cannot write the results ({exc})", file=sys.stderr)
+        return 1
 
     summary = {
         "initial_best_cost": result.initial_best_cost,
