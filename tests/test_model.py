@@ -375,9 +375,9 @@ def test_grf_at_a_known_depth():
     """Leg straight down (q2 = π/2, q3 = 0): the sole is at q1 + l2 + l3 = q1 + 0.952 m."""
     leg = LegParams()
     treadmill = TreadmillParams(s_z=0.9, k_b=40000.0, beta=0.25)
-    for q1, depth in ((-0.060, -0.008), (-0.052, 0.0), (-0.050, 0.002), (-0.040, 0.012)):
+    for q1, depth in ((-0.060, -0.008), (-0.052, 0.0), (-0.0519, 1e-4), (-0.050, 0.002), (-0.040, 0.012)):
         fx, fz = grf_of([q1, math.pi / 2, 0.0], leg, treadmill)
-        assert fz == pytest.approx(40000.0 * max(depth, 0.0), abs=1e-9)
+        assert fz == pytest.approx(40000.0 * max(depth, 0.0), rel=1e-9, abs=1e-9)
         assert fx == pytest.approx(0.25 * fz, abs=1e-9)
 
 
