@@ -47,17 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
     rob = sub.add_parser("robustness", help="the ±30 %% study's table and overlaid figures")
     rob.add_argument("bags", type=Path, nargs=3, metavar="BAG", help="nominal, −30 %%, +30 %% bags")
     rob.add_argument("--out", type=Path, required=True, metavar="DIR")
-    rob.add_argument("--command", default="", help="the command that made the bags (for the report)")
+    rob.add_argument("--made-with", default="", metavar="TEXT",
+                     help="the command that made the bags (for the report)")
     return parser
 
 
-def _analyse(paths, scale=None, scale_geometry=None):
+def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None):
     from .trial import analyse
 
     trials = []
-    for path in paths:
+    for n, path in enumerate(paths):
         bag = open_bag(path)
-        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry)
+        assumed = {"scale": assumed_scales[n]} if assumed_scales else None
+        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry, assumed=assumed)
         for warning in trial.warnings:
             print(f"warning: {path}: {warning}", file=sys.stderr)
         trials.append(trial)
@@ -92,13 +94,13 @@ def run_report(args, parser) -> int:
 
 
 def run_robustness(args, parser) -> int:
-    from .robustness import write_study
+    from .robustness import EXPECTED_SCALES, write_study
 
     for path in args.bags:
         if not path.exists():
             parser.error(f"{path}: no such file or directory")
-    trials = _analyse(args.bags)
-    report = write_study(trials, args.out, command=args.command)
+    trials = _analyse(args.bags, assumed_scales=EXPECTED_SCALES)
+    report = write_study(trials, args.out, command=args.made_with)
     print(report.read_text())
     return 0
 

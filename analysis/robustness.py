@@ -22,7 +22,10 @@ def study_labels(trials: list[TrialAnalysis]) -> list[str]:
     for trial, expected in zip(trials, EXPECTED_SCALES, strict=False):
         scale = trial.settings.get("scale")
         scale = scale if isinstance(scale, (int, float)) else expected
-        labels.append("nominal" if abs(scale - 1.0) < 1e-12 else f"{100 * (scale - 1):+.0f} %")
+        label = "nominal" if abs(scale - 1.0) < 1e-12 else f"{100 * (scale - 1):+.0f} %".replace("-", "−")
+        if trial.divergence is not None:
+            label += f" (diverged at {trial.divergence.t:.3f} s)"
+        labels.append(label)
     return labels
 
 
@@ -39,7 +42,8 @@ def write_study(trials: list[TrialAnalysis], out_dir, command: str = "") -> Path
     intro = ("The plant's uncertain parameters (m1, m2, m3, c2, c3, I2z, I3z, f, b) scaled by 0.7, 1.0 "
              "and 1.3 (EQUATIONS.md reading), the controller unchanged, each run through the ROS stack "
              "in lockstep and recorded. Δ columns: change against the nominal run. The paper reports "
-             "+7.7 % (−30 %) and +10 % (+30 %) in Cost.")
+             "+7.7 % (−30 %) and +10 % (+30 %) in Cost. The column of a run that diverged holds "
+             "its samples before the divergence only.")
     if command:
         intro += f"\n\nMade with:\n\n```sh\n{command}\n```"
     if warnings:

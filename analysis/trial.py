@@ -62,6 +62,7 @@ PLOT_POINTS = 20000  # at most this many samples kept for the figures (decimated
 RATE_LOOKAHEAD = 64  # /joint_states messages used to infer the rate when the bag does not say
 RATE_LOOKAHEAD_MESSAGES = 20000  # ... read from at most this many first messages
 
+PLANT_NODE = "sim_node"
 SETTING_KEYS = ("rate_hz", "scale", "duration_s", "substeps", "scale_geometry", "x0")
 
 
@@ -214,8 +215,11 @@ class _Settings:
                 self.source[key] = "command line"
 
     def from_diagnostics(self, diagnostics: dict) -> None:
-        """Settings a node reported in /diagnostics (the sim first), where the metadata is silent."""
-        for node in sorted(diagnostics, key=lambda n: n != "sim_node"):
+        """Settings the plant reported in /diagnostics, where the metadata is silent.
+
+        Only ``sim_node``: it owns the trial; other nodes' ``rate_hz`` is a measured rate.
+        """
+        for node in [n for n in diagnostics if n == PLANT_NODE]:
             for key in SETTING_KEYS:
                 if key in diagnostics[node] and key not in self.values:
                     self.values[key] = parse_custom_value(diagnostics[node][key])
@@ -249,10 +253,12 @@ def _check_topics(bag: Bag) -> None:
 
 
 def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None = None,
-            closed_loop: ClosedLoopSettings | None = None) -> TrialAnalysis:
+            closed_loop: ClosedLoopSettings | None = None, assumed: dict | None = None) -> TrialAnalysis:
     """Stream the bag once and return its Table II, divergence and figure data.
 
-    ``closed_loop`` supplies the divergence bounds (default: ClosedLoopSettings()).
+    ``scale``/``scale_geometry`` override the bag; ``assumed`` settings apply only where
+    the bag says nothing (robustness.sh knows the scale it ran). ``closed_loop`` supplies
+    the divergence bounds (default: ClosedLoopSettings()).
     """
     closed_loop = closed_loop or ClosedLoopSettings()
     _check_topics(bag)
@@ -302,7 +308,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     block = np.empty((BLOCK, ROW))
     n_block = 0
     plots = _Decimated(PLOT_POINTS)
-    counters = {"paired": 0, "incomplete": 0, "late": 0, "counted": 0}
+    counters = {"paired": 0, "incomplete": 0, "late": 0, "counted": 0, "reference_only": 0}
     heel: list[float] = []
     last_fz = [math.nan]
     divergence: list[Divergence] = []
@@ -358,7 +364,11 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
         nonlocal n_block
         row, have_x, have_ref, have_state, _ = entry
         if not (have_x and have_ref and have_state):
-            counters["incomplete"] += 1
+            beyond = state["last_js_k"] is None or round(row[0] * rate) > state["last_js_k"]
+            if have_ref and not (have_x or have_state) and beyond:
+                counters["reference_only"] += 1  # published ahead of a run that ended: expected
+            else:
+                counters["incomplete"] += 1
             return
         counters["paired"] += 1
         if not p_hat0:
@@ -514,6 +524,10 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     inferred_rate = settings.source.get("rate_hz") == "inferred"
     settings = _Settings(bag, {"scale": scale, "scale_geometry": scale_geometry})
     settings.from_diagnostics(diagnostics)
+    for key, value in (assumed or {}).items():
+        if key not in settings.values and value is not None:
+            settings.values[key] = value
+            settings.source[key] = "assumed by the caller"
     if "rate_hz" not in settings.values:
         settings.infer("rate_hz", rate)
     elif inferred_rate and float(settings.values["rate_hz"]) != rate:

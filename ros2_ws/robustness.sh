@@ -78,5 +78,5 @@ done
 
 made_with="ros2_ws/robustness.sh${gains:+ --gains $gains} --out $out --duration $duration"
 cd "$repo"
-"$python" -m analysis robustness "${bags[@]}" --out "$out" --command "$made_with"
+"$python" -m analysis robustness "${bags[@]}" --out "$out" --made-with "$made_with"
 echo "robustness.sh: wrote $out/robustness.md" >&2

@@ -222,7 +222,7 @@ def test_pairing_by_stamp_not_by_arrival(nominal, tmp_path):
     ordered = refs[:900] + [m for pair in pairs for m in pair if m is not None]
     bag = _write_messages(tmp_path / "shuffled", ordered)
     result = analyse(open_bag(bag))
-    assert result.settings_source["rate_hz"] == "/diagnostics of controller_node"  # no custom_data
+    assert result.settings_source["rate_hz"] == "inferred"  # this bag has no custom_data
     want = nominal.table.to_dict()
     got = result.table.to_dict()
     for key in want:
@@ -233,7 +233,7 @@ def test_settings_inferred_without_metadata(nominal, tmp_path):
     bag = write_trial_bag(tmp_path / "bare", nominal, custom_data={})
     result = analyse(open_bag(bag))
     s, src = result.settings, result.settings_source
-    assert s["rate_hz"] == 1000.0 and src["rate_hz"] == "/diagnostics of controller_node"
+    assert s["rate_hz"] == 1000.0 and src["rate_hz"] == "inferred"
     assert s["duration_s"] == 1.0 and src["duration_s"] == "inferred"
     assert s["x0"] == "desired" and src["x0"] == "inferred"
     assert s["scale"] is None and src["scale"] == "unknown"
