@@ -41,11 +41,14 @@ MAX_PACKET_SIZE = max(STATE_SIZE, COMMAND_SIZE)
 SEQ_MODULO = 1 << 32
 LATENCY_UNKNOWN = 0xFFFFFFFF  # cmd_latency_ns when no command has been applied yet
 
-# Rig fault flags (state packets); any set bit means the rig applied a safe effort.
+# Rig fault and status flags (state packets).
 FAULT_WATCHDOG = 1 << 0  # no valid command within the rig's own watchdog time: zero effort
 FAULT_BAD_PACKET = 1 << 1  # the rig rejected a packet since its previous state
 FAULT_OVERRUN = 1 << 2  # the rig missed at least one period since its previous state
-FAULT_NAMES = {FAULT_WATCHDOG: "watchdog", FAULT_BAD_PACKET: "bad_packet", FAULT_OVERRUN: "overrun"}
+RIG_HELD = 1 << 3  # status: the leg is on its stand (not yet enabled by a non-safe command)
+FAULT_END_STOP = 1 << 4  # the leg ran into its end stops and is caught there (emulator: until restart)
+FAULT_NAMES = {FAULT_WATCHDOG: "watchdog", FAULT_BAD_PACKET: "bad_packet", FAULT_OVERRUN: "overrun",
+               RIG_HELD: "held", FAULT_END_STOP: "end_stop"}
 
 # Command flags.
 COMMAND_SAFE = 1 << 0  # the bridge's safety layer is holding this effort (zero or damping)

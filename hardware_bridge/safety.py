@@ -124,6 +124,7 @@ class SafetyLayer:
         self.accepted = 0
         self.watchdog_trips = 0
         self.position_faults = 0
+        self.other_faults = 0
         self.resets = 0
 
     # --- inputs -------------------------------------------------------------------------
@@ -180,6 +181,16 @@ class SafetyLayer:
             return SafeOutput((0.0, 0.0, 0.0), "watchdog")
         return SafeOutput(tuple(float(v) for v in self._command), "ok")
 
+    def reject(self, reason: str) -> str:
+        """Count a command refused before it got here (e.g. bad joint labels)."""
+        return self._reject(reason)
+
+    def latch(self, description: str) -> None:
+        """Latch a fault from outside the position rule (e.g. a rig restart)."""
+        if self.latched is None:
+            self.latched = description
+            self.other_faults += 1
+
     def reset(self, q) -> tuple[bool, str]:
         """Clear a latched position fault, if every joint is back inside its limits."""
         if self.latched is None:
@@ -204,6 +215,7 @@ class SafetyLayer:
                "watchdog_tripped": str(self.watchdog_tripped).lower(),
                "watchdog_trips": str(self.watchdog_trips),
                "position_faults": str(self.position_faults),
+               "other_faults": str(self.other_faults),
                "fault_resets": str(self.resets),
                "commands_accepted": str(self.accepted),
                "commands_rejected": str(sum(self.rejected.values()))}

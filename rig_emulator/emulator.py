@@ -8,6 +8,14 @@ fixed address). Like the sim's realtime mode, a command that arrives within a pe
 applied over that whole period (the sub-period latency is not modelled); a later one is
 applied from the next period on.
 
+Until the first command that is not flagged SAFE arrives, the leg is held on its stand
+at x0 (states are sent, flagged RIG_HELD, the plant is not integrated): a trial starts
+from x0 whenever the bridge starts, as the lockstep sim does.
+
+The emulated leg has end stops: if its state leaves the travel of the offline loop's
+divergence test (|q1| > 0.5 m) or goes non-finite, it is caught at the last good state,
+at rest, flagged FAULT_END_STOP, and stays there until the emulator is restarted.
+
 Its own watchdog applies zero effort when no valid command arrived for ``watchdog_s``
 and resumes on the next fresh command. A late tick is caught up (the plant is stepped
 once per missed period, so rig time stays wall time) and counted as missed periods.
@@ -81,6 +89,7 @@ class EmulatorStats:
     """Counters written as JSON at exit (``--stats``)."""
 
     steps: int = 0
+    plant_steps: int = 0
     ticks: int = 0
     missed_periods: int = 0
     overruns: int = 0
@@ -91,6 +100,7 @@ class EmulatorStats:
     commands_stale: int = 0
     peers: int = 0
     watchdog_trips: int = 0
+    end_stops: int = 0
     watchdog_periods: int = 0
     dropped_in: int = 0
     dropped_out: int = 0
@@ -158,8 +168,12 @@ class RigEmulator:
         self._latencies: list[int] = []
         self._bad_since_state = False
         self._tripped = False
+        self._held = True
+        self._end_stop = False
+        self._travel_m = ClosedLoopSettings().hip_travel_bound_m
         self._seq = 0
-        self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "q": [],
+        self._step = 0  # rig tick index (time), not the plant's step count
+        self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
                                       "cmd_seq": [], "faults": []}
 
     def stop(self) -> None:
@@ -188,6 +202,8 @@ class RigEmulator:
             self._peer = addr
         self._effort = np.array(packet.effort)
         self._cmd_rx_ns = now_ns
+        if not packet.flags & protocol.COMMAND_SAFE:
+            self._held = False
         self._tripped = False
         slot = packet.answers_seq % LATENCY_RING
         if packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
@@ -256,9 +272,29 @@ class RigEmulator:
         if self._bad_since_state:
             faults |= protocol.FAULT_BAD_PACKET
             self._bad_since_state = False
-        for _ in range(periods):
-            self.plant.step(effort)
-        self.stats.steps = self.plant.steps
+        self._step += periods
+        if self._held or self._end_stop:
+            faults |= protocol.RIG_HELD if self._held else protocol.FAULT_END_STOP
+            effort = np.zeros(3)
+            applied_seq = 0
+        else:
+            for _ in range(periods):
+                last_good = self.plant.state.copy()
+                self.plant.step(effort)
+                x = self.plant.state
+                if not (np.all(np.isfinite(x)) and abs(x[0]) <= self._travel_m):
+                    self._end_stop = True
+                    self.stats.end_stops += 1
+                    last_good[3:] = 0.0
+                    steps = self.plant.steps
+                    self.plant.reset(last_good)  # also recomputes the GRF for the caught state
+                    self.plant.steps = steps
+                    faults |= protocol.FAULT_END_STOP
+                    effort = np.zeros(3)
+                    applied_seq = 0
+                    break
+        self.stats.steps = self._step
+        self.stats.plant_steps = self.plant.steps
         self.stats.ticks += 1
         if applied_seq:
             self.stats.commands_applied += 1
@@ -270,7 +306,7 @@ class RigEmulator:
         self._seq = protocol.seq_next(self._seq)
         x = self.plant.state
         packet = protocol.StatePacket(
-            session=self.session, seq=self._seq, step=self.plant.steps, rig_time_ns=now_ns,
+            session=self.session, seq=self._seq, step=self._step, rig_time_ns=now_ns,
             q=(float(x[0]), float(x[1]), float(x[2])), dq=(float(x[3]), float(x[4]), float(x[5])),
             effort=(float(effort[0]), float(effort[1]), float(effort[2])),
             grf=(float(self.plant.grf[0]), float(self.plant.grf[1])), faults=faults,
@@ -281,10 +317,10 @@ class RigEmulator:
         self._sent_seq[slot] = self._seq
         if self.config.record:
             log = self._log
-            log["step"].append(self.plant.steps)
+            log["step"].append(self._step)
             log["rig_time_ns"].append(now_ns)
             log["effort"].append(packet.effort)
-            log["q"].append(packet.q)
+            log["x"].append(packet.q + packet.dq)
             log["cmd_seq"].append(applied_seq)
             log["faults"].append(faults)
         if self._peer is None:
@@ -303,7 +339,7 @@ class RigEmulator:
         period = self.period_ns
         t0 = time.monotonic_ns()
         end = t0 + int(self.config.duration_s * 1e9) if self.config.duration_s > 0 else None
-        self._send_state(t0, np.zeros(3), 0, 0)  # sample 0
+        self._send_state(t0, np.zeros(3), protocol.RIG_HELD, 0)  # sample 0
         next_tick = t0 + period
         try:
             while not self._stop:

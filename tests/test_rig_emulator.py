@@ -26,9 +26,11 @@ class Client:
         self.addr = (rig.host, rig.port)
         self.session = session
         self.seq = 0
+        self.sent = {}  # seq -> effort
 
     def send(self, effort, answers=0, flags=0, seq=None):
         self.seq = P.seq_next(self.seq) if seq is None else seq
+        self.sent[self.seq] = tuple(float(v) for v in effort)
         self.sock.sendto(P.encode_command(P.CommandPacket(self.session, self.seq, 0, answers,
                                                           tuple(effort), flags)), self.addr)
 
@@ -48,23 +50,34 @@ class Client:
         self.sock.close()
 
 
+def hold(state):
+    """A stiff PD about the initial posture with the leg's weight carried: keeps it in travel."""
+    q0 = (0.0147, 1.17, 0.12)
+    return (-505.0 - 20000.0 * (state.q[0] - q0[0]) - 500.0 * state.dq[0],
+            -200.0 * (state.q[1] - q0[1]) - 10.0 * state.dq[1],
+            -100.0 * (state.q[2] - q0[2]) - 5.0 * state.dq[2])
+
+
 def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
     stats = tmp_path / "stats.json"
     with EmulatorProcess("--stats", str(stats)) as rig:
         c = Client(rig)
         c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)  # hello: registers us as the peer
-        states = c.states(0.5, answer=lambda s: (100.0, 2.0, 1.0))
+        states = c.states(0.5, answer=hold)
         c.close()
     assert len(states) > 100
     steps = [s.step for s in states]
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
     assert all(s.session == rig.session for s in states)
-    answered = [s for s in states[10:] if s.cmd_seq]
-    assert answered and all(s.effort == (100.0, 2.0, 1.0) for s in answered)
+    assert states[0].faults & P.RIG_HELD  # on its stand until the first real command
+    answered = [s for s in states if s.cmd_seq and not s.faults & P.RIG_HELD]
+    assert len(answered) > 100 and not any(s.faults & P.FAULT_END_STOP for s in states)
+    assert all(s.effort == c.sent[s.cmd_seq] for s in answered)  # the effort applied is echoed
     assert any(s.cmd_latency_ns != P.LATENCY_UNKNOWN for s in answered)
     summary = json.loads(stats.read_text())
     assert summary["latency_ns"]["count"] > 50
-    assert summary["max_abs_effort"] == [100.0, 2.0, 1.0]
+    peak = np.max(np.abs([c.sent[s.cmd_seq] for s in answered]), axis=0)
+    assert np.all(np.array(summary["max_abs_effort"]) >= peak)
 
 
 def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
@@ -72,13 +85,14 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
     with EmulatorProcess("--watchdog-ms", "10", "--record", str(rec)) as rig:
         c = Client(rig)
         c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
-        c.states(0.2, answer=lambda s: (50.0, 0.0, 0.0))
+        c.states(0.2, answer=hold)
         silent_from = time.monotonic_ns()
         quiet = c.states(0.1)  # no answers
-        resumed = c.states(0.2, answer=lambda s: (20.0, 0.0, 0.0))
+        resumed = c.states(0.1, answer=hold)
         c.close()
     assert quiet[-1].faults & P.FAULT_WATCHDOG and quiet[-1].effort == (0.0, 0.0, 0.0)
-    assert resumed[-1].effort == (20.0, 0.0, 0.0) and not resumed[-1].faults & P.FAULT_WATCHDOG
+    last = resumed[-1]
+    assert last.cmd_seq and last.effort == c.sent[last.cmd_seq] and not last.faults & P.FAULT_WATCHDOG
     log = np.load(rec)
     t = log["rig_time_ns"]
     # Rig side: once the watchdog time (plus one period) has passed, effort is exactly zero.

@@ -1,0 +1,492 @@
+"""hardware_bridge: the plant node for a real rig, behind the same contract as sim_node.
+
+A thin skin: the rig's UDP state packets become /joint_states, /grf and /clock (stamped
+with the rig's sample time t_k), and each /effort_controller/commands message goes
+through the safety layer (:mod:`hardware_bridge.safety`) before it is sent to the rig.
+
+Time: a rig has wall time only, so the bridge is realtime only (no lockstep). It
+publishes /clock = t_k of the rig sample, like sim_node in realtime mode, so the rest
+of the stack runs unchanged with ``use_sim_time``; the bridge's own watchdog and timers
+run on the steady clock. k counts rig periods since the bridge's first sample and keeps
+counting across a rig restart, so stamps are strictly increasing; a lost packet or a
+missed rig period is a gap in k, never a shifted sample.
+
+Threads: a UDP thread receives states (select() with µs timeouts), publishes them and
+enforces the watchdog at every rig period; the executor thread handles commands (sent
+at once), the reset service and diagnostics. The safety layer is shared under a lock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import select
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from stack_common import contract as c
+from stack_common.conversions import (
+    MessageRejected,
+    clock_msg,
+    command_from_msg,
+    grf_msg,
+    joint_state_msg,
+    stamp_for_sample,
+)
+from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
+from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.ros_time import matched, steady_clock
+
+from . import protocol
+from .realtime import tune_process
+from .safety import SafetyConfig, SafetyLayer, StateMonitor
+
+NODE_NAME = "hardware_bridge"
+_SAFETY = SafetyConfig()
+
+BRIDGE_DEFAULTS = {
+    "rig_host": "127.0.0.1",
+    "rig_port": 0,  # required
+    "local_port": 0,  # 0: any free port
+    "rate_hz": c.DEFAULT_RATE_HZ,  # the rig's period; stamps are k / rate_hz
+    "duration_s": 0.0,  # 0: run until stopped
+    "wait_for_subscribers": 1,
+    "wait_timeout_s": 30.0,
+    "hello_period_s": 0.01,  # SAFE zero commands while the rig is silent, so it knows its peer
+    "latch_on_rig_restart": True,
+    "rt_priority": 0,
+    "safety.effort_limit": list(_SAFETY.effort_limit),
+    "safety.effort_mode": _SAFETY.effort_mode,
+    "safety.position_lower": list(_SAFETY.position_lower),
+    "safety.position_upper": list(_SAFETY.position_upper),
+    "safety.watchdog_s": _SAFETY.watchdog_s,
+    "safety.watchdog_mode": _SAFETY.watchdog_mode,
+    "safety.damping": list(_SAFETY.damping),
+    "safety.stale_state_s": _SAFETY.stale_state_s,
+}
+
+
+class BridgeConfig:
+    """The validated bridge parameters (from the flat ROS mapping)."""
+
+    def __init__(self, values: dict) -> None:
+        host = values["rig_host"]
+        if not isinstance(host, str) or not host:
+            raise ValueError(f"rig_host must be a host name or address, got {host!r}")
+        try:
+            address = socket.gethostbyname(host)
+            self.rig_addr = (address, _port("rig_port", values["rig_port"], allow_zero=False))
+        except socket.gaierror as exc:
+            raise ValueError(f"rig_host {host!r} does not resolve: {exc}") from None
+        self.local_port = _port("local_port", values["local_port"], allow_zero=True)
+        self.rate_hz = _positive("rate_hz", values["rate_hz"])
+        self.duration_s = float(values["duration_s"])
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise ValueError(f"duration_s must be >= 0 (0 = until stopped), got {values['duration_s']!r}")
+        self.n_samples = int(round(self.duration_s * self.rate_hz)) if self.duration_s > 0 else None
+        n = values["wait_for_subscribers"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {n!r}")
+        self.wait_for_subscribers = n
+        self.wait_timeout_s = _positive("wait_timeout_s", values["wait_timeout_s"])
+        self.hello_period_s = _positive("hello_period_s", values["hello_period_s"])
+        if not isinstance(values["latch_on_rig_restart"], bool):
+            raise ValueError("latch_on_rig_restart must be true or false, "
+                             f"got {values['latch_on_rig_restart']!r}")
+        self.latch_on_rig_restart = values["latch_on_rig_restart"]
+        prio = values["rt_priority"]
+        if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
+            raise ValueError(f"rt_priority must be an integer 0..99, got {prio!r}")
+        self.rt_priority = prio
+        self.safety = SafetyConfig(**{k[len("safety."):]: (tuple(v) if isinstance(v, list) else v)
+                                      for k, v in values.items() if k.startswith("safety.")})
+
+
+def _port(name: str, value, *, allow_zero: bool) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not (0 if allow_zero else 1) <= value < 65536:
+        raise ValueError(f"{name} must be an integer {'0' if allow_zero else '1'}..65535, got {value!r}")
+    return value
+
+
+def _positive(name: str, value) -> float:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+class HardwareBridge(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        declare_mapping(self, BRIDGE_DEFAULTS)
+        self.config = cfg = BridgeConfig(read_mapping(self, BRIDGE_DEFAULTS))
+        install_validation(self, BRIDGE_DEFAULTS, self._validate_set, lambda _: None)
+        for problem in tune_process(cfg.rt_priority):
+            self.get_logger().warning(f"realtime tuning: {problem}")
+        self.safety = SafetyLayer(cfg.safety)
+        self.link = StateMonitor(cfg.safety.stale_state_s)
+        self.done = Future()
+        self.exit_code = 0
+        self.started = False
+        self.finished = False
+        self._lock = threading.RLock()  # _event publishes diagnostics from under the lock
+        self._session = protocol.seq_next(int.from_bytes(np.random.default_rng().bytes(4), "little"))
+        self._seq = 0
+        self.k = -1  # the newest published sample
+        self._k_offset: int | None = None  # k = rig step + offset
+        self._newest: protocol.StatePacket | None = None
+        self._newest_k = -1
+        self._newest_pub_s = 0.0
+        self._answered_k = -1
+        self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
+        self.rig_faults: Counter[str] = Counter()
+        self.rejected_packets: Counter[str] = Counter()
+        self.latency = LatencyStats()  # bridge: /joint_states published -> command received
+        self.round_trip = LatencyStats()  # rig clock: state sent -> command received
+        self.rate = RateMeter()
+        self.commands_sent = 0
+        self.safe_commands_sent = 0
+        self.missed_periods = 0
+        self.late_commands = 0
+        self.held_samples = 0
+        self._last_hello = 0.0
+        self._trips_seen = 0
+        self._held_for = 0
+        self._was_stale = True
+        self._events: list[str] = []
+        self._t_start = 0.0
+        self._t_end: float | None = None
+        self._wait_started = time.monotonic()
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("0.0.0.0" if cfg.rig_addr[0] != "127.0.0.1" else "127.0.0.1", cfg.local_port))
+        self.sock.setblocking(False)
+        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
+        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
+        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
+                                                c.COMMAND_QOS)
+        self.create_service(Trigger, "~/reset_fault", self._on_reset)
+        clock = steady_clock()
+        self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
+        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        self._stop_io = threading.Event()
+        self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
+        self._io.start()
+        self.get_logger().info(
+            f"rig {cfg.rig_addr[0]}:{cfg.rig_addr[1]} from local port {self.sock.getsockname()[1]}, "
+            f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "
+            f"effort {cfg.safety.effort_mode} at {list(cfg.safety.effort_limit)}, "
+            + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
+
+    def _validate_set(self, values: dict):
+        if values != read_mapping(self, BRIDGE_DEFAULTS):
+            raise ValueError("hardware_bridge parameters (rig address, safety limits) are fixed at "
+                             "startup; restart the node to change them")
+        return None
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    # --- start-up ---------------------------------------------------------------------------
+    def _try_start(self) -> None:
+        if self.started or self.finished:
+            return
+        need = self.config.wait_for_subscribers
+        ready = matched({"state": self.pub_state, "grf": self.pub_grf}, {"state": need, "grf": need}) \
+            and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
+        if not ready:
+            if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
+                self.get_logger().error(f"no controller after {self.config.wait_timeout_s:g} s")
+                self._finish(1)
+            return
+        self._start_timer.cancel()
+        self._t_start = time.perf_counter()
+        self.started = True  # the UDP thread publishes from the next rig sample on
+
+    # --- the UDP thread ----------------------------------------------------------------------
+    def _io_loop(self) -> None:
+        try:
+            self._io_periods()
+        except Exception as exc:  # noqa: BLE001 - the bridge must not go on without its UDP thread
+            self.get_logger().error(f"UDP thread failed, stopping (the rig's watchdog holds it safe): "
+                                    f"{exc!r}")
+            self._finish(1)
+            raise
+
+    def _io_periods(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        while not self._stop_io.is_set():
+            try:
+                ready = select.select((self.sock,), (), (), period)[0]
+            except (OSError, ValueError):
+                return  # socket closed at shutdown
+            now = time.monotonic()
+            if ready:
+                for _ in range(256):  # bounded: a flood cannot starve the watchdog
+                    try:
+                        data, addr = self.sock.recvfrom(2048)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        continue  # ICMP unreachable from a rig that is down
+                    self._on_datagram(data, addr, now)
+            self._guard(now)
+
+    def _on_datagram(self, data: bytes, addr, now: float) -> None:
+        if addr != self.config.rig_addr:
+            self.rejected_packets["wrong_source"] += 1
+            return
+        try:
+            packet = protocol.decode(data)
+        except protocol.PacketError as exc:
+            self.rejected_packets[exc.reason] += 1
+            return
+        if not isinstance(packet, protocol.StatePacket):
+            self.rejected_packets["not_a_state"] += 1
+            return
+        with self._lock:
+            verdict = self.link.accept(packet, now)
+            if verdict in ("duplicate", "out_of_order"):
+                return
+            if verdict == "restart":
+                self._on_rig_restart(packet)
+            self._on_state(packet, now)
+
+    def _on_rig_restart(self, packet: protocol.StatePacket) -> None:
+        self._event(f"rig restarted (session {packet.session:#010x})")
+        if self._newest is not None:
+            self._k_offset = self._newest_k + 1 - packet.step
+        self._answers.clear()
+        if self.config.latch_on_rig_restart:
+            self.safety.latch(f"rig restarted (session {packet.session:#010x}); reset to resume")
+
+    def _on_state(self, p: protocol.StatePacket, now: float) -> None:
+        prev = self._newest
+        latched_before = self.safety.latched
+        self.safety.on_state(p.q, p.dq)
+        if self.safety.latched and latched_before is None:
+            self._event(f"fault latched: {self.safety.latched}")
+        for name in protocol.fault_names(p.faults):
+            self.rig_faults[name] += 1
+        if p.cmd_seq and p.cmd_latency_ns != protocol.LATENCY_UNKNOWN:
+            self.round_trip.add(p.cmd_latency_ns * 1e-9)
+        self._newest = p
+        if not self.started or self.finished:
+            return
+        if self._k_offset is None:
+            self._k_offset = -p.step  # this sample is k = 0
+        k = p.step + self._k_offset
+        if k <= self.k:  # cannot happen for one session; guards the contract's monotonic stamps
+            return
+        if prev is not None and self.k >= 0 and p.session == prev.session:
+            jump = p.step - prev.step
+            lost_here = protocol.seq_delta(p.seq, prev.seq) - 1
+            self.missed_periods += max(0, jump - 1 - lost_here)
+        if p.faults & protocol.RIG_HELD:
+            self.held_samples += 1
+        elif self.k >= 0 and p.cmd_seq:
+            answered = self._answers.get(p.cmd_seq)
+            if answered is None or answered < self.k:
+                self.late_commands += 1
+        rate = self.config.rate_hz
+        self.k = k
+        self._newest_k = k
+        self._newest_pub_s = time.perf_counter()
+        self.pub_grf.publish(grf_msg(k, rate, p.grf[0], p.grf[1]))
+        self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
+        self.pub_clock.publish(clock_msg(k, rate))
+        self.rate.tick()
+        if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
+            threading.Thread(target=self._finish, args=(0,), daemon=True).start()
+
+    def _guard(self, now: float) -> None:
+        """Every rig period: a safe hold goes to the rig at once; a silent rig gets hellos."""
+        with self._lock:
+            stale = self.link.stale(now)
+            out = self.safety.output(now)
+            if out.reason == "watchdog" and self.safety.watchdog_trips > self._trips_seen:
+                self._trips_seen = self.safety.watchdog_trips
+                self._event(f"watchdog: no valid command for {self.config.safety.watchdog_s * 1e3:g} ms, "
+                            f"{self.config.safety.watchdog_mode} effort")
+            if stale and self.started and not self._was_stale:
+                self._event(f"rig silent for {self.config.safety.stale_state_s * 1e3:g} ms")
+            self._was_stale = stale
+            if stale:
+                # The controller is blind too, so its commands stop and the watchdog holds the
+                # rig safe; a safe hold is repeated as a hello so a (restarted) rig learns our address.
+                if out.safe_hold and now - self._last_hello >= self.config.hello_period_s:
+                    self._last_hello = now
+                    self._send(out.effort, safe=True)
+            elif out.safe_hold and self._newest is not None and self._newest.seq != self._held_for:
+                self._held_for = self._newest.seq  # one safe command per rig state
+                self._send(out.effort, safe=True)
+
+    def _send(self, effort, *, safe: bool) -> None:
+        """Caller holds the lock."""
+        self._seq = protocol.seq_next(self._seq)
+        answers = self._newest.seq if self._newest is not None else 0
+        stamp = protocol.CommandPacket(
+            session=self._session, seq=self._seq,
+            stamp_ns=int(round(max(self._newest_k, 0) * 1e9 / self.config.rate_hz)), answers_seq=answers,
+            effort=tuple(float(v) for v in effort), flags=protocol.COMMAND_SAFE if safe else 0)
+        try:
+            self.sock.sendto(protocol.encode_command(stamp), self.config.rig_addr)
+        except OSError:
+            return  # the rig is unreachable: its own watchdog holds it safe
+        if safe:
+            self.safe_commands_sent += 1
+        else:
+            self.commands_sent += 1
+            self._answers[self._seq] = self._newest_k
+            if len(self._answers) > 4096:
+                for key in list(self._answers)[:2048]:
+                    del self._answers[key]
+
+    # --- executor thread ---------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        now = time.monotonic()
+        try:
+            values = command_from_msg(msg)
+        except MessageRejected as exc:
+            values = None
+            reason = exc.reason
+        with self._lock:
+            if values is None:
+                self.safety.reject(reason)
+                return
+            if self._answered_k < self._newest_k:
+                self._answered_k = self._newest_k
+                self.latency.add(time.perf_counter() - self._newest_pub_s)
+            verdict = self.safety.on_command(values, now)
+            if verdict not in ("ok", "clamped"):
+                return
+            out = self.safety.output(now)
+            self._send(out.effort, safe=out.safe_hold)
+
+    def _on_reset(self, request, response):
+        with self._lock:
+            q = self._newest.q if self._newest is not None else (math.nan,) * 3
+            ok, message = self.safety.reset(q)
+        response.success, response.message = ok, message
+        self._event(f"reset_fault: {message}")
+        return response
+
+    def _event(self, text: str) -> None:
+        """A safety event: logged, and in /diagnostics at once (so it is in the bag)."""
+        self.get_logger().warning(text)
+        self._events.append(text)
+        self._events = self._events[-5:]
+        if self.started:
+            self._publish_diagnostics()
+
+    # --- reports ------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        wall = (self._t_end or time.perf_counter()) - self._t_start if self.started else 0.0
+        steps = self.k + 1
+        sim_time = steps / self.config.rate_hz
+        return {"node": NODE_NAME, "mode": "realtime", "steps": steps, "sim_time_s": sim_time,
+                "wall_time_s": wall, "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
+                "missed_periods": self.missed_periods, "late_commands": self.late_commands,
+                "states_lost": self.link.lost, "rig_restarts": self.link.restarts,
+                "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
+                "rejected_packets": dict(self.rejected_packets),
+                "rejected_commands": dict(self.safety.rejected),
+                **self.latency.percentiles_us(),
+                **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}}
+
+    def _publish_diagnostics(self, final: bool = False) -> None:
+        with self._lock:
+            s = self.summary()
+            safety = self.safety.status()
+            link = self.link.status()
+            out = self.safety.output(time.monotonic())
+        level = OK
+        if (out.reason == "watchdog" or self.rejected_packets or self.safety.rejected or self.link.lost
+                or self.missed_periods or self.late_commands):
+            level = WARN
+        if self.safety.latched or (self.started and link["rig_stale"] == "true") or self.exit_code:
+            level = ERROR
+        if self.finished:
+            state = "finished"
+        elif not self.started:
+            state = "waiting for the controller"
+        elif self.safety.latched:
+            state = f"FAULT latched, zero effort: {self.safety.latched}"
+        elif link["rig_stale"] == "true":
+            state = "rig silent"
+        else:
+            state = {"ok": "running", "no_command": "running, zero effort until the first command",
+                     "watchdog": "WATCHDOG: no valid command, safe effort"}[out.reason]
+        values = {"mode": "realtime", "rig": f"{self.config.rig_addr[0]}:{self.config.rig_addr[1]}",
+                  "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
+                  "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.rate.rate():.1f}",
+                  "real_time_factor": f"{s['real_time_factor']:.4f}", "output": out.reason,
+                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
+                  "held_samples": self.held_samples, "commands_sent": self.commands_sent,
+                  "safe_commands_sent": self.safe_commands_sent,
+                  **self.latency.values("state_to_command_latency"),
+                  **self.round_trip.values("rig_round_trip"), **safety, **link,
+                  "rejected_packets_total": sum(self.rejected_packets.values()),
+                  **{f"rejected_packets.{k}": v for k, v in sorted(self.rejected_packets.items())},
+                  **{f"rig_flags.{k}": v for k, v in sorted(self.rig_faults.items())},
+                  "last_events": " | ".join(self._events) or "none", "final": str(final).lower()}
+        self.pub_diag.publish(diagnostic_array(stamp_for_sample(max(self.k, 0), self.config.rate_hz),
+                                               NODE_NAME, level, state, values))
+
+    def _finish(self, code: int) -> None:
+        with self._lock:
+            if self.finished:
+                return
+            self.finished = True
+            self.exit_code = code
+            self._t_end = time.perf_counter()
+        # Leave the rig safe: zero effort now (its own watchdog would do it within its timeout).
+        with self._lock:
+            self._send((0.0, 0.0, 0.0), safe=True)
+        self._publish_diagnostics(final=True)
+        from rclpy.duration import Duration
+
+        for pub in (self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag):
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+        with self._lock:  # the UDP thread still adds latency samples
+            summary = self.summary()
+        print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
+        self.get_logger().info(f"done: {summary}")
+        if not self.done.done():
+            self.done.set_result(code)
+
+    def destroy_node(self) -> None:
+        self._stop_io.set()
+        if self._io.is_alive():
+            self._io.join(timeout=1.0)
+        if not self.finished:
+            with self._lock:
+                self._send((0.0, 0.0, 0.0), safe=True)
+        self.sock.close()
+        super().destroy_node()
+
+
+def main(args=None) -> int:
+    from stack_common.node_main import run_node
+
+    return run_node(HardwareBridge, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
