@@ -75,52 +75,60 @@ class ClosedLoopSettings:
                 "substeps": self.substeps, "scale_geometry": self.scale_geometry, "x0": self.x0}
 
 
+@njit(cache=True)
+def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
+             imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
+             reference, period, substeps, effort_bound, hip_travel_bound, record,
+             acc, x_log, u_log, grf_log, monitor_log):
+    """One trial; returns the sample at which it diverged, or −1."""
+    p_true = np.empty(N_PARAMS)
+    parameter_vector(leg, p_true)
+    x = x0.copy()
+    q, dq = x[:3], x[3:]
+    x_next = np.empty(6)
+    grf = np.empty(2)
+    u = np.empty(3)
+    monitor = np.empty(MONITOR_SIZE)
+    deviation = np.zeros(6)
+    p_hat = p_hat0.copy()
+    for k in range(reference.shape[0]):
+        ground_reaction(q, leg, treadmill, grf)
+        r = reference[k]
+        controller_step(q, dq, grf[0], grf[1], r[:3], r[3:6], r[6:9],
+                        deviation, p_hat, kd, lam, inv_mu, phi,
+                        imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma,
+                        geometry, period, u, monitor)
+        for j in range(3):
+            if not (abs(u[j]) <= effort_bound[j]):
+                return k
+        if record:
+            x_log[k] = x
+            u_log[k] = u
+            grf_log[k] = grf
+            monitor_log[k] = monitor
+        accumulate_sample(acc, x, r, u)
+        plant_step(x, u, p_true, leg, treadmill, period, substeps, x_next)
+        for i in range(6):
+            if not np.isfinite(x_next[i]):
+                return k + 1
+        if abs(x_next[0]) > hip_travel_bound:
+            return k + 1
+        x[:] = x_next
+    return -1
+
+
 @njit(parallel=True, cache=True)
 def _run_batch(x0, legs, treadmill, p_hat0, kd, lam, inv_mu, phi,
                imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
                reference, period, substeps, effort_bound, hip_travel_bound, record,
                acc, diverged_step, x_log, u_log, grf_log, monitor_log):
-    n_batch = x0.shape[0]
-    n_samples = reference.shape[0]
-    for b in prange(n_batch):
-        p_true = np.empty(N_PARAMS)
-        parameter_vector(legs[b], p_true)
-        x = x0[b].copy()
-        x_next = np.empty(6)
-        grf = np.empty(2)
-        u = np.empty(3)
-        monitor = np.empty(MONITOR_SIZE)
-        deviation = np.zeros(6)
-        p_hat = p_hat0[b].copy()
-        diverged_step[b] = -1
-        for k in range(n_samples):
-            ground_reaction(x[:3], legs[b], treadmill, grf)
-            r = reference[k]
-            controller_step(x[:3], x[3:], grf[0], grf[1], r[:3], r[3:6], r[6:9],
-                            deviation, p_hat, kd[b], lam[b], inv_mu[b], phi[b],
-                            imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma,
-                            geometry, period, u, monitor)
-            bad = False
-            for j in range(3):
-                if not (abs(u[j]) <= effort_bound[j]):
-                    bad = True
-            if bad:
-                diverged_step[b] = k
-                break
-            if record:
-                x_log[b, k] = x
-                u_log[b, k] = u
-                grf_log[b, k] = grf
-                monitor_log[b, k] = monitor
-            accumulate_sample(acc[b], x, r, u)
-            plant_step(x, u, p_true, legs[b], treadmill, period, substeps, x_next)
-            for i in range(6):
-                if not np.isfinite(x_next[i]):
-                    bad = True
-            if bad or abs(x_next[0]) > hip_travel_bound:
-                diverged_step[b] = k + 1
-                break
-            x[:] = x_next
+    """``_rollout`` for every row of the batch, spread over the cores."""
+    for b in prange(x0.shape[0]):
+        diverged_step[b] = _rollout(
+            x0[b], legs[b], treadmill, p_hat0[b], kd[b], lam[b], inv_mu[b], phi[b],
+            imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
+            reference, period, substeps, effort_bound, hip_travel_bound, record,
+            acc[b], x_log[b], u_log[b], grf_log[b], monitor_log[b])
 
 
 @dataclass(frozen=True)
