@@ -16,7 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from .controller import MONITOR_SIZE, MONITOR_SLICES, PAPER_GAINS, ControllerConfig, ControllerGains, controller_step
+from .controller import (
+    MONITOR_SIZE,
+    MONITOR_SLICES,
+    PAPER_GAINS,
+    ControllerConfig,
+    ControllerGains,
+    controller_step,
+)
 from .cost import ACC_SIZE, TableII, accumulate_sample
 from .gait import GaitReference, load_gait
 from .impedance import ImpedanceModel

@@ -126,7 +126,7 @@ class ControllerGains:
         return np.concatenate([self.mu, self.Kd, self.lam])
 
     @classmethod
-    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5)) -> "ControllerGains":
+    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5)) -> ControllerGains:
         vector = np.asarray(vector, dtype=np.float64)
         if vector.shape != (14,):
             raise ValueError(f"a gain vector has 14 entries (mu 8, Kd 3, lambda 3), got {vector.shape}")

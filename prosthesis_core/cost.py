@@ -65,7 +65,7 @@ class TableII:
     samples: int
 
     @classmethod
-    def from_accumulator(cls, acc: np.ndarray) -> "TableII":
+    def from_accumulator(cls, acc: np.ndarray) -> TableII:
         n = acc[ACC_COUNT]
         if n == 0:
             nan = float("nan")
@@ -79,7 +79,7 @@ class TableII:
                    cost_e + cost_u, int(n))
 
     @classmethod
-    def from_arrays(cls, x, reference, u) -> "TableII":
+    def from_arrays(cls, x, reference, u) -> TableII:
         acc = new_accumulator()
         accumulate_chunk(acc, np.ascontiguousarray(x, dtype=np.float64),
                          np.ascontiguousarray(reference, dtype=np.float64),

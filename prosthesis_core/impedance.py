@@ -38,7 +38,7 @@ class ImpedanceModel:
     def poles(self) -> np.ndarray:
         """Roots of Mr s² + Br s + Kr per joint, shape (3, 2)."""
         return np.array([np.sort(np.roots([m, b, k]))
-                         for m, b, k in zip(self.mass, self.damping, self.stiffness)])
+                         for m, b, k in zip(self.mass, self.damping, self.stiffness, strict=True)])
 
     def discretise(self, period_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Exact zero-order-hold map [ε, ε̇]ₖ₊₁ = Φ [ε, ε̇]ₖ + Γ T̂eₖ per joint.
@@ -47,7 +47,7 @@ class ImpedanceModel:
         """
         phi = np.empty((3, 2, 2))
         gamma = np.empty((3, 2))
-        for j, (m, b, k) in enumerate(zip(self.mass, self.damping, self.stiffness)):
+        for j, (m, b, k) in enumerate(zip(self.mass, self.damping, self.stiffness, strict=True)):
             augmented = np.array([[0.0, 1.0, 0.0],
                                   [-k / m, -b / m, -1.0 / m],
                                   [0.0, 0.0, 0.0]]) * period_s

@@ -16,8 +16,21 @@ import numpy as np
 from numba import njit
 
 from .params import (
-    BELT_STIFFNESS, C2, C3, DAMPING, FRICTION, FRICTION_RATIO, GRAVITY, I2Z, I3Z,
-    L2, L3, M1, M2, M3, STANDOFF,
+    BELT_STIFFNESS,
+    C2,
+    C3,
+    DAMPING,
+    FRICTION,
+    FRICTION_RATIO,
+    GRAVITY,
+    I2Z,
+    I3Z,
+    L2,
+    L3,
+    M1,
+    M2,
+    M3,
+    STANDOFF,
 )
 
 N_JOINTS = 3

@@ -14,8 +14,15 @@ import numpy as np
 from numba import njit
 
 from .model import (
-    N_PARAMS, coriolis_matrix, friction_vector, grf_joint_torque, gravity_vector,
-    ground_reaction, mass_matrix, parameter_vector, solve_spd3,
+    N_PARAMS,
+    coriolis_matrix,
+    friction_vector,
+    gravity_vector,
+    grf_joint_torque,
+    ground_reaction,
+    mass_matrix,
+    parameter_vector,
+    solve_spd3,
 )
 from .params import GRAVITY, L2, L3, LegParams, TreadmillParams
 

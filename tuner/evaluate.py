@@ -46,9 +46,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def format_table(summary: dict, gait_source: str) -> str:
     lines = [f"Table II  rate {summary['rate_hz']:g} Hz, {summary['duration_s']:g} s, "
              f"scale {summary['scale']:g}, gait: {gait_source}"]
-    for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS), start=1):
+    for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS, strict=True), start=1):
         lines.append(f"  RMSE{i} ({unit:5s}) {value:12.5g}")
-    for j, (value, unit) in enumerate(zip(summary["RMSU"], EFFORT_UNITS), start=1):
+    for j, (value, unit) in enumerate(zip(summary["RMSU"], EFFORT_UNITS, strict=True), start=1):
         lines.append(f"  RMSU{j} ({unit:5s}) {value:12.5g}")
     for key in ("CostE", "CostU", "Cost"):
         lines.append(f"  {key:13s} {summary[key]:12.4f}")
