@@ -37,7 +37,7 @@ FIGURES = {
 }
 
 
-def true_parameters(trial: TrialAnalysis) -> np.ndarray | None:
+def true_parameters(trial) -> np.ndarray | None:
     """p of Eq. 14 for the plant the trial ran: LegParams().scaled(scale)."""
     scale = trial.settings.get("scale")
     if not isinstance(scale, (int, float)):
@@ -73,11 +73,28 @@ def _finish(fig, axes, path: Path, title: str, legend: bool) -> None:
     plt.close(fig)
 
 
+class _Shown:
+    """A trial's figure data up to and including its diverging sample (as the offline loop stops)."""
+
+    def __init__(self, trial: TrialAnalysis) -> None:
+        t = trial.series["t"][:, 0]
+        n = len(t) if trial.divergence is None else int(np.searchsorted(t, trial.divergence.t, "right"))
+        self.series = {name: values[:n] for name, values in trial.series.items()}
+        self.heel_strikes = trial.heel_strikes[trial.heel_strikes <= (t[n - 1] if n else -1.0)]
+        self.divergence = trial.divergence
+        self.settings = trial.settings
+        self.phi = trial.phi
+
+
 def write_figures(trials: list[TrialAnalysis], out_dir, labels=None) -> list[Path]:
-    """Write Figs. 5–10 for one trial or several overlaid; returns the paths."""
+    """Write Figs. 5–10 for one trial or several overlaid; returns the paths.
+
+    A diverged trial is drawn up to its diverging sample, marked by a red dotted line.
+    """
+    labels = [run_label(t, lab) for t, lab in zip(trials, labels or [None] * len(trials), strict=False)]
+    trials = [_Shown(t) for t in trials]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    labels = [run_label(t, lab) for t, lab in zip(trials, labels or [None] * len(trials), strict=False)]
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     style = [dict(color=colours[(i + 1) % len(colours)], lw=1.0) for i in range(len(trials))]
     desired = dict(color="k", lw=1.0, ls="--")

@@ -37,6 +37,10 @@ def _num(value: float, key: str) -> str:
     return f"{value:.4f}" if key.startswith("Cost") else f"{value:.5g}"
 
 
+def _percent(value: float, base: float) -> str:
+    return f"{100 * (value - base) / base:+.1f} %".replace("-", "−")
+
+
 def _setting(value) -> str:
     if value is None:
         return "unknown"
@@ -76,7 +80,7 @@ def markdown_table(trials: list[TrialAnalysis], labels: list[str], *, paper: boo
     summaries = [t.summary() for t in trials]
     header = ["", *labels]
     if change:
-        header += [f"Δ {lab} vs {labels[0]}" for lab in labels[1:]]
+        header += [f"Δ {lab.split(' (')[0]} vs {labels[0]}" for lab in labels[1:]]
     if paper:
         header += ["paper nominal", "paper −30 %", "paper +30 %", "paper Δ −30 %", "paper Δ +30 %"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -92,11 +96,11 @@ def markdown_table(trials: list[TrialAnalysis], labels: list[str], *, paper: boo
                 elif trials[0].divergence is not None or not base:
                     cells.append("—")
                 else:
-                    cells.append(f"{100 * (v - base) / base:+.1f} %")
+                    cells.append(_percent(v, base))
         if paper:
             nominal, low, high = PAPER_TABLE[key]
             cells += [f"{v:g}" for v in PAPER_TABLE[key]]
-            cells += [f"{100 * (v - nominal) / nominal:+.1f} %" for v in (low, high)]
+            cells += [_percent(v, nominal) for v in (low, high)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -39,6 +39,8 @@ while [[ $# -gt 0 ]]; do
     esac
 done
 
+gains_given="$gains"
+out_given="$out"
 if [[ -n "$gains" ]]; then
     [[ -f "$gains" ]] || die "--gains $gains: no such file"
     gains="$(cd "$(dirname "$gains")" && pwd)/$(basename "$gains")"
@@ -76,7 +78,8 @@ for scale in 1.0 0.7 1.3; do
     bags+=("$bag")
 done
 
-made_with="ros2_ws/robustness.sh${gains:+ --gains $gains} --out $out --duration $duration"
+made_with="ros2_ws/robustness.sh${gains_given:+ --gains $gains_given} --out $out_given"
+[[ "$duration" == 4 ]] || made_with+=" --duration $duration"
 cd "$repo"
 "$python" -m analysis robustness "${bags[@]}" --out "$out" --made-with "$made_with"
 echo "robustness.sh: wrote $out/robustness.md" >&2

@@ -465,7 +465,7 @@ def test_robustness_table_reports_divergence(nominal, tmp_path):
     assert "| Cost" in text and "diverged at 0.015 s" in text and "+7.7 %" in text and "+10.0 %" in text
     assert "ros2_ws/robustness.sh --out X" in text
     cost = [t.table.cost for t in trials]
-    assert f"{100 * (cost[2] - cost[0]) / cost[0]:+.1f} %" in text
+    assert f"{100 * (cost[2] - cost[0]) / cost[0]:+.1f} %".replace("-", "−") in text
     assert all((tmp_path / "study" / name).exists() for name in FIGURES)
 
 
