@@ -89,6 +89,7 @@ class RecorderNode(Node):
     def _callback_for(self, topic: str):
         msg_type = TOPIC_TYPES[topic]
         state = {"topic": None}
+        counts_for_drain = topic != c.DIAGNOSTICS  # periodic reports never go quiet
 
         # One-argument callback: the EventsExecutor does not deliver MessageInfo, so the
         # receive time is taken here (publish_time = log_time, as the ROS clock sees it).
@@ -99,7 +100,8 @@ class RecorderNode(Node):
                 bag_topic = state["topic"] = self.bag.add_topic(topic, msg_type, offered)
             received = self.get_clock().now().nanoseconds if self._use_sim_time else time.time_ns()
             self.bag.write(bag_topic, data, received, received)
-            self.last_message_time = time.monotonic()
+            if counts_for_drain:
+                self.last_message_time = time.monotonic()
 
         return on_message
 

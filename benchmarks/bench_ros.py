@@ -1,0 +1,175 @@
+"""ROS stack speed figures (printed, never asserted): see docs/ros_stack.md.
+
+    .venv/bin/python benchmarks/bench_ros.py [--domain-id N] [--duration S] [--realtime-s S]
+                                             [--skip-realtime] [--json]
+
+1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
+   reliable, Float64MultiArray of 3): the middleware's own round-trip limit here.
+2. ``lockstep``: ros2_ws/launch.sh, every node its own process, with the recorder;
+   steps per second, real-time factor, and the ratio to the ping-pong rate.
+3. ``composed``: the same, all nodes in one process (launch.sh --compose).
+4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz: missed periods,
+   late commands, state→command latency p50/p99/max.
+
+Targets (issue 3): lockstep ≥ 2× real time and ≥ half the ping-pong rate;
+realtime ≤ 0.1 % missed periods and p99 latency ≤ 0.5 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+PY = sys.executable
+LAUNCH = ROOT / "ros2_ws" / "launch.sh"
+
+
+def _pong(domain_id: int) -> None:
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.task import Future
+    from std_msgs.msg import Float64MultiArray
+
+    from stack_common.contract import COMMAND_QOS
+    from stack_common.node_main import _StopSignals, make_executor, spin_until_done
+
+    rclpy.init(domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _StopSignals()
+    node = rclpy.create_node("bench_pong")
+    pub = node.create_publisher(Float64MultiArray, "/bench/pong", COMMAND_QOS)
+    node.create_subscription(Float64MultiArray, "/bench/ping", pub.publish, COMMAND_QOS)
+    executor = make_executor()
+    executor.add_node(node)
+    spin_until_done(executor, Future(), stop)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def pingpong(domain_id: int, n: int = 5000) -> dict:
+    """Round trips per second between this process and a pong process."""
+    import rclpy
+    from rclpy.task import Future
+    from std_msgs.msg import Float64MultiArray
+
+    from stack_common.contract import COMMAND_QOS
+    from stack_common.node_main import make_executor
+
+    child = subprocess.Popen([PY, __file__, "_pong", "--domain-id", str(domain_id)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=domain_id)
+        node = rclpy.create_node("bench_ping", context=context)
+        pub = node.create_publisher(Float64MultiArray, "/bench/ping", COMMAND_QOS)
+        done = Future()
+        state = {"count": 0, "t0": 0.0}
+        msg = Float64MultiArray(data=[1.0, 2.0, 3.0])
+
+        def on_pong(_msg) -> None:
+            state["count"] += 1
+            if state["count"] == 100:
+                state["t0"] = time.perf_counter()
+            if state["count"] >= n + 100:
+                done.set_result(time.perf_counter() - state["t0"])
+            else:
+                pub.publish(msg)
+
+        node.create_subscription(Float64MultiArray, "/bench/pong", on_pong, COMMAND_QOS)
+        deadline = time.monotonic() + 30
+        while (pub.get_subscription_count() < 1 or node.count_publishers("/bench/pong") < 1) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # both sides matched
+        executor = make_executor(context)
+        executor.add_node(node)
+        pub.publish(msg)
+        executor.spin_until_future_complete(done, timeout_sec=120)
+        elapsed = done.result() if done.done() else float("nan")
+        node.destroy_node()
+        context.try_shutdown()
+        return {"round_trips": n, "seconds": elapsed, "rate_hz": n / elapsed}
+    finally:
+        child.terminate()
+        try:
+            child.wait(10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def launch(domain_id: int, duration: float, *extra: str) -> dict:
+    bag = Path(tempfile.mkdtemp(prefix="bench_ros_")) / "bag"
+    cmd = ["bash", str(LAUNCH), "--duration", str(duration), "--domain-id", str(domain_id),
+           "--bag", str(bag), *extra]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600 + 5 * duration)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
+    summary = json.loads(subprocess.run([PY, "-m", "recorder.summary", str(bag), "--json"], cwd=ROOT,
+                                        capture_output=True, text=True, check=True).stdout)
+    sim = summary["sim"]
+    return {"command": " ".join(cmd), "steps": int(sim["steps"]),
+            "step_rate_hz": int(sim["steps"]) / float(sim["wall_time_s"]),
+            "real_time_factor": float(sim["real_time_factor"]),
+            "missed_periods": int(sim["missed_periods"]), "late_commands": int(sim["late_commands"]),
+            "latency_p50_us": float(sim["state_to_command_latency_p50_us"]),
+            "latency_p99_us": float(sim["state_to_command_latency_p99_us"]),
+            "latency_max_us": float(sim["state_to_command_latency_max_us"]),
+            "bag_messages": sum(summary["counts"].values()), "cost": summary["Cost"],
+            "launch_wall_s": wall}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("mode", nargs="?", default="all", choices=("all", "_pong"))
+    parser.add_argument("--domain-id", type=int, default=int(os.environ.get("BENCH_ROS_DOMAIN_ID", 57)))
+    parser.add_argument("--duration", type=float, default=4.0, help="lockstep trial length (s)")
+    parser.add_argument("--realtime-s", type=float, default=60.0)
+    parser.add_argument("--skip-realtime", action="store_true")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if args.mode == "_pong":
+        _pong(args.domain_id)
+        return 0
+    results = {"load_average": os.getloadavg()}
+    results["pingpong"] = pingpong(args.domain_id)
+    results["lockstep"] = launch(args.domain_id, args.duration)
+    results["lockstep"]["ratio_to_pingpong"] = (results["lockstep"]["step_rate_hz"]
+                                                / results["pingpong"]["rate_hz"])
+    results["composed"] = launch(args.domain_id, args.duration, "--compose")
+    results["composed"]["ratio_to_pingpong"] = (results["composed"]["step_rate_hz"]
+                                                / results["pingpong"]["rate_hz"])
+    if not args.skip_realtime:
+        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime")
+        rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
+        results["realtime"] = rt
+    if args.json:
+        print(json.dumps(results, indent=2))
+        return 0
+    pp, ls, co = results["pingpong"], results["lockstep"], results["composed"]
+    print(f"load average {results['load_average']}")
+    print(f"ping-pong, 2 processes: {pp['rate_hz']:.0f} round trips/s")
+    for name, r in (("lockstep, separate processes + recorder", ls), ("lockstep, composed", co)):
+        print(f"{name}: {r['step_rate_hz']:.0f} steps/s, real-time factor {r['real_time_factor']:.2f} "
+              f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
+              f"round trip p50 {r['latency_p50_us']:.0f} us")
+    if "realtime" in results:
+        rt = results["realtime"]
+        print(f"realtime {rt['steps']} steps: missed periods {rt['missed_periods']} "
+              f"({100 * rt['missed_fraction']:.3f} %, target <= 0.1 %), late commands {rt['late_commands']}, "
+              f"state->command latency p50 {rt['latency_p50_us']:.0f} us, p99 {rt['latency_p99_us']:.0f} us "
+              f"(target <= 500), max {rt['latency_max_us']:.0f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

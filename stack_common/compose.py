@@ -1,0 +1,114 @@
+"""The whole stack in one process: sim, controller, reference and recorder nodes on
+one executor (``launch.sh --compose``; also what the in-process tests run).
+
+Same nodes, same parameters and topics as the multi-process launch; only the
+process boundary is gone. ``python -m stack_common.compose --bag DIR [...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
+
+from .node_main import make_executor
+
+
+def _overrides(values: dict) -> list[Parameter]:
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, scale: float = 1.0,
+                controller: ControllerParameters | None = None, gait_csv: str = "",
+                bag: str | None = None, sim_extra: dict | None = None,
+                controller_extra: dict | None = None) -> dict:
+    """Create the nodes in ``context``; returns {name: node}. The recorder only with ``bag``."""
+    from controller_node.node import GAIN_PARAMETERS, ControllerNode
+    from recorder.node import RecorderNode
+    from reference_node.node import ReferenceNode
+    from sim_node.node import SimNode
+
+    controller = controller or ControllerParameters()
+    rate = controller.node["rate_hz"]
+    readers = 2 if bag else 1
+    gains = {k: v for k, v in controller.to_ros_parameters().items() if k in GAIN_PARAMETERS}
+    watchdog = {"state_timeout_s": 2.0, "reference_timeout_s": 2.0} if mode == "lockstep" else {}
+    nodes = {}
+    if bag:
+        nodes["recorder"] = RecorderNode(context=context, parameter_overrides=_overrides({"bag": str(bag)}))
+    nodes["reference_node"] = ReferenceNode(context=context, parameter_overrides=_overrides(
+        {"rate_hz": rate, "gait_csv": gait_csv, "use_sim_time": True}))
+    nodes["controller_node"] = ControllerNode(context=context, parameter_overrides=_overrides(
+        {**gains, **watchdog, "use_sim_time": True, "wait_for_subscribers": readers,
+         **(controller_extra or {})}))
+    nodes["sim_node"] = SimNode(context=context, parameter_overrides=_overrides(
+        {"mode": mode, "duration_s": float(duration_s), "scale": float(scale), "rate_hz": rate,
+         "gait_csv": gait_csv, "wait_for_subscribers": readers, **(sim_extra or {})}))
+    return nodes
+
+
+def spin_stack(executor, nodes: dict, *, timeout_s: float = 600.0, stop=lambda: False) -> int:
+    """Spin until the sim finishes (or ``stop()``), drain the recorder, close the bag."""
+    sim = nodes["sim_node"]
+    deadline = time.monotonic() + timeout_s
+    while not sim.done.done() and not stop() and time.monotonic() < deadline:
+        executor.spin_until_future_complete(sim.done, timeout_sec=0.1)
+    for name, node in nodes.items():  # as launch.sh: the others stop, then the recorder drains
+        if name != "recorder":
+            executor.remove_node(node)
+    recorder = nodes.get("recorder")
+    if recorder is not None:
+        drain_start = time.monotonic()
+        while time.monotonic() - recorder.last_message_time < recorder.drain_quiet_s \
+                and time.monotonic() - drain_start < recorder.drain_max_s:
+            executor.spin_once(timeout_sec=0.02)
+        recorder.close()
+    return sim.exit_code if sim.done.done() else 1
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m stack_common.compose", description=__doc__)
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--duration", type=float, default=4.0)
+    parser.add_argument("--scale", type=float, default=1.0)
+    parser.add_argument("--params", type=Path)
+    parser.add_argument("--gait", default="")
+    parser.add_argument("--bag", required=True)
+    args = parser.parse_args(argv)
+    try:
+        controller = load_parameters(args.params) if args.params else ControllerParameters()
+    except ParameterFileError as exc:
+        parser.error(str(exc))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    signals: list[int] = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda s, _f: signals.append(s))
+    nodes = {}
+    try:
+        context = rclpy.get_default_context()
+        nodes = build_stack(context, mode=args.mode, duration_s=args.duration, scale=args.scale,
+                            controller=controller, gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
+                            bag=args.bag)
+        executor = make_executor(context)
+        for node in nodes.values():
+            executor.add_node(node)
+        code = spin_stack(executor, nodes, stop=lambda: bool(signals))
+        print("SIM_SUMMARY " + json.dumps(nodes["sim_node"].summary()), flush=True)
+        return code
+    finally:
+        for node in nodes.values():
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,228 @@
+"""The controller node against bad input, in-process: every malformed or untimely
+message is rejected, counted and reported on /diagnostics, and no command is ever
+non-finite or beyond ``effort_limit``; no valid state for ``state_timeout_s`` gives
+zero effort; invalid parameter sets are refused with the reason, old values kept.
+
+The test node plays plant and reference. ROS domain ids 25–29 are this file's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from controller_node.node import ControllerNode
+from prosthesis_core.gait import load_gait
+from stack_common import contract as c
+from stack_common.conversions import command_from_msg, grf_msg, joint_state_msg, reference_msg
+from tests.ros_helpers import executor_for, ros_context, spin_for, spin_until
+
+RATE = 1000.0
+TIMEOUT_S = 1.0
+
+
+class FakePlant(Node):
+    def __init__(self, context) -> None:
+        super().__init__("fake_plant", context=context)
+        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
+        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
+        self.pub_ref = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
+        self.commands: list[np.ndarray] = []
+        self.raw_commands: list[list[float]] = []
+        self.diagnostics: dict = {}
+        self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command, c.COMMAND_QOS)
+        self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self._on_diag, c.DIAGNOSTICS_QOS)
+        self.gait = load_gait()
+
+    def _on_command(self, msg) -> None:
+        self.raw_commands.append(list(msg.data))
+        self.commands.append(command_from_msg(msg))
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if status.name == c.CONTROLLER_NODE:
+                self.diagnostics = {"message": status.message, **{kv.key: kv.value for kv in status.values}}
+
+    def references(self, first: int, last: int) -> None:
+        for k in range(first, last + 1):
+            self.pub_ref.publish(reference_msg(k, RATE, self.gait.sample(k / RATE)))
+
+    def state(self, k: int, grf: bool = True, msg: JointState | None = None) -> None:
+        x = self.gait.sample(k / RATE)[:6]
+        if grf:
+            self.pub_grf.publish(grf_msg(k, RATE, 10.0, 50.0))
+        self.pub_state.publish(msg if msg is not None else joint_state_msg(k, RATE, x, np.zeros(3)))
+
+    def bad_state(self, k: int, **changes) -> JointState:
+        msg = joint_state_msg(k, RATE, self.gait.sample(k / RATE)[:6], np.zeros(3))
+        for name, value in changes.items():
+            setattr(msg, name, value)
+        return msg
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with ros_context(25) as context:
+        controller = ControllerNode(context=context, parameter_overrides=[
+            Parameter("state_timeout_s", value=TIMEOUT_S), Parameter("reference_timeout_s", value=TIMEOUT_S),
+            Parameter("max_state_age_s", value=0.05)])
+        plant = FakePlant(context)
+        with executor_for(context, controller, plant) as executor:
+            assert spin_until(executor, lambda: controller.pub_cmd.get_subscription_count() >= 1
+                              and plant.pub_state.get_subscription_count() >= 1
+                              and plant.pub_ref.get_subscription_count() >= 1)
+            plant.references(0, 400)
+            yield controller, plant, executor
+
+
+def settle(executor, seconds: float = 0.15) -> None:
+    spin_for(executor, seconds)
+
+
+def rejected(controller, reason: str) -> int:
+    return controller.rejects.counts.get(reason, 0)
+
+
+def test_valid_state_is_answered(rig):
+    controller, plant, executor = rig
+    plant.state(0)
+    assert spin_until(executor, lambda: len(plant.commands) == 1)
+    assert controller.session.last_answered == 0
+    assert np.all(np.isfinite(plant.commands[0]))
+
+
+@pytest.mark.parametrize(("changes", "reason"), [
+    ({"position": [0.0, math.nan, 0.1]}, "non_finite"),
+    ({"velocity": [0.0, math.inf, 0.1]}, "non_finite"),
+    ({"effort": [0.0, -math.inf, 0.0]}, "non_finite"),
+    ({"position": [0.0, 1.0]}, "wrong_length"),
+    ({"velocity": [0.0, 1.0, 2.0, 3.0]}, "wrong_length"),
+    ({"name": ["hip_vertical", "thigh", "ankle"]}, "unknown_joint"),
+    ({"name": ["hip_vertical", "thigh"], "position": [0.0, 1.0], "velocity": [0.0, 0.0],
+      "effort": [0.0, 0.0]}, "missing_joint"),
+    ({"name": ["thigh", "thigh", "knee"]}, "duplicate_joint"),
+])
+def test_malformed_states_are_rejected_and_counted(rig, changes, reason):
+    controller, plant, executor = rig
+    before, steps = rejected(controller, reason), controller.session.controller.steps
+    plant.state(1, msg=plant.bad_state(1, **changes))
+    assert spin_until(executor, lambda: rejected(controller, reason) == before + 1)
+    settle(executor)
+    assert controller.session.controller.steps == steps  # a rejected state is never stepped
+    assert controller.session.last_answered == 0
+
+
+def test_joints_matched_by_name_not_position(rig):
+    controller, plant, executor = rig
+    x = plant.gait.sample(2 / RATE)[:6]
+    msg = JointState(name=["knee", "hip_vertical", "thigh"], position=[x[2], x[0], x[1]],
+                     velocity=[x[5], x[3], x[4]], effort=[])
+    msg.header.stamp = joint_state_msg(2, RATE, x, np.zeros(3)).header.stamp
+    n = len(plant.commands)
+    plant.state(2, msg=msg)
+    assert spin_until(executor, lambda: len(plant.commands) == n + 1)
+    assert controller.session.last_answered == 2
+
+
+def test_duplicate_state_resends_without_stepping(rig):
+    controller, plant, executor = rig
+    steps, n = controller.session.controller.steps, len(plant.commands)
+    plant.state(2)
+    assert spin_until(executor, lambda: len(plant.commands) == n + 1)
+    np.testing.assert_array_equal(plant.commands[-1], plant.commands[-2])
+    assert controller.session.controller.steps == steps and controller.duplicates == 1
+
+
+def test_out_of_order_and_stale_states_are_rejected(rig):
+    controller, plant, executor = rig
+    steps = controller.session.controller.steps
+    plant.state(1)
+    assert spin_until(executor, lambda: rejected(controller, "out_of_order") == 1)
+    plant.pub_grf.publish(grf_msg(200, RATE, 10.0, 50.0))  # the newest stamp is now 0.2 s
+    settle(executor, 0.05)
+    plant.state(3)  # 0.197 s older than the newest stamp
+    assert spin_until(executor, lambda: rejected(controller, "stale") == 1)
+    settle(executor)
+    assert controller.session.controller.steps == steps
+
+
+def test_state_without_grf_is_rejected_when_superseded(rig):
+    controller, plant, executor = rig
+    n = len(plant.commands)
+    plant.state(201, grf=False)
+    settle(executor, 0.05)
+    plant.state(202)
+    assert spin_until(executor, lambda: len(plant.commands) == n + 1)
+    assert rejected(controller, "missing_grf") == 1
+    assert controller.session.last_answered == 202
+
+
+def test_non_finite_grf_is_rejected(rig):
+    controller, plant, executor = rig
+    msg = grf_msg(203, RATE, 10.0, 50.0)
+    msg.wrench.force.z = math.nan
+    plant.pub_grf.publish(msg)
+    assert spin_until(executor, lambda: rejected(controller, "non_finite") >= 4)
+
+
+def test_no_valid_state_gives_zero_effort_and_says_so(rig):
+    controller, plant, executor = rig
+    n = len(plant.commands)
+    assert spin_until(executor, lambda: len(plant.commands) > n, timeout_s=3 * TIMEOUT_S + 1)
+    np.testing.assert_array_equal(plant.commands[-1], np.zeros(3))
+    assert spin_until(executor, lambda: plant.diagnostics.get("zero_effort") == "true", timeout_s=2)
+    assert "no valid state" in plant.diagnostics["message"]
+
+
+def test_diagnostics_report_rejections_by_reason(rig):
+    controller, plant, executor = rig
+    assert spin_until(executor, lambda: plant.diagnostics.get("rejected_total") == str(controller.rejects.total),
+                      timeout_s=2)
+    for reason in ("non_finite", "wrong_length", "unknown_joint", "missing_joint", "stale",
+                   "out_of_order", "missing_grf"):
+        assert int(plant.diagnostics[f"rejected.{reason}"]) >= 1, reason
+
+
+def test_invalid_parameter_sets_are_refused_keeping_old_values(rig):
+    controller, _, _ = rig
+    old_kd = list(controller.get_parameter("Kd").value)
+    for name, value, words in [("Kd", [-1.0, 117.0, 103.0], "Kd"), ("mu", [0.01] * 7, "mu"),
+                               ("phi", [0.5, math.nan, 0.5], "phi"),
+                               ("effort_limit", [100.0, -1.0, 100.0], "effort_limit"),
+                               ("state_timeout_s", 0.0, "state_timeout_s"),
+                               ("impedance_mass", [10.0, 0.0, 10.0], "mass")]:
+        result = controller.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful, name
+        assert words in result.reason, result.reason
+    assert list(controller.get_parameter("Kd").value) == old_kd
+    assert controller.session.params.gains.Kd == tuple(old_kd)
+
+
+def test_valid_parameter_set_applies_and_limits_the_effort(rig):
+    controller, plant, executor = rig
+    p_hat = controller.session.controller.p_hat.copy()
+    result = controller.set_parameters([Parameter("effort_limit", value=[1.0, 1.0, 1.0]),
+                                        Parameter("Kd", value=[90.0, 110.0, 100.0])])
+    assert all(r.successful for r in result)
+    assert controller.session.params.gains.Kd == (90.0, 110.0, 100.0)
+    np.testing.assert_array_equal(controller.session.controller.p_hat, p_hat)  # state kept
+    n = len(plant.commands)
+    plant.state(300)
+    assert spin_until(executor, lambda: len(plant.commands) > n)
+    assert np.all(np.abs(plant.commands[-1]) <= 1.0)
+    assert controller.session.clamped_samples >= 1
+
+
+def test_every_command_was_finite_and_within_the_limit(rig):
+    _, plant, _ = rig
+    data = np.array(plant.raw_commands)
+    assert data.shape[1] == 3 and np.all(np.isfinite(data)) and np.all(np.abs(data) <= 1e4)

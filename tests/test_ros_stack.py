@@ -1,0 +1,69 @@
+"""All nodes in one process (private context, own domain): a 0.5 s lockstep trial must
+equal the offline simulation sample for sample, and its bag Table II ``tuner evaluate``.
+
+ROS domain ids 20–24 are this file's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from recorder.summary import read_bag
+from stack_common import contract as c
+from stack_common.compose import build_stack, spin_stack
+from tests.ros_helpers import executor_for, ros_context
+
+DURATION_S = 0.5
+
+
+@pytest.fixture(scope="module")
+def lockstep_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("stack") / "bag"
+    with ros_context(20) as context:
+        nodes = build_stack(context, mode="lockstep", duration_s=DURATION_S, bag=str(bag))
+        with executor_for(context, *nodes.values()) as executor:
+            code = spin_stack(executor, nodes, timeout_s=120)
+            sim_summary = nodes["sim_node"].summary()
+            controller_steps = nodes["controller_node"].session.controller.steps
+    assert code == 0
+    return bag, sim_summary, controller_steps
+
+
+@pytest.fixture(scope="module")
+def offline():
+    return simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
+
+
+def test_lockstep_runs_every_sample_once(lockstep_bag):
+    bag, sim, controller_steps = lockstep_bag
+    n = int(DURATION_S * 1000)
+    assert sim["steps"] == n and controller_steps == n
+    traj = read_bag(bag)
+    assert traj.missing == []
+    assert traj.k.tolist() == list(range(n))
+    for topic in (c.JOINT_STATES, c.GRF, c.CLOCK, c.CONTROLLER_STATE, c.COMMANDS):
+        assert traj.counts[topic] == n, topic
+    assert traj.counts[c.REFERENCE] >= n
+
+
+def test_lockstep_trajectories_equal_the_offline_loop(lockstep_bag, offline):
+    traj = read_bag(lockstep_bag[0])
+    np.testing.assert_array_equal(traj.x, offline.x)
+    np.testing.assert_array_equal(traj.reference, offline.reference)
+    np.testing.assert_array_equal(traj.u, offline.u)
+    np.testing.assert_array_equal(traj.commands, offline.u)  # the commands, in arrival order
+    np.testing.assert_array_equal(traj.grf, offline.grf)
+    cs = traj.controller_state
+    for name in ("qr", "dqr", "s", "s_delta", "p_hat"):
+        np.testing.assert_array_equal(cs[:, c.CONTROLLER_STATE_SLICES[name]], getattr(offline, name), name)
+    np.testing.assert_array_equal(cs[:, 0], offline.t)
+
+
+def test_bag_table_ii_equals_tuner_evaluate(lockstep_bag, offline):
+    table = read_bag(lockstep_bag[0]).table()
+    ours = np.array([*table.rmse, *table.rmsu, table.cost_e, table.cost_u, table.cost])
+    ref = offline.table
+    theirs = np.array([*ref.rmse, *ref.rmsu, ref.cost_e, ref.cost_u, ref.cost])
+    np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=0)
