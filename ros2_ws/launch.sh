@@ -2,9 +2,9 @@
 # Launch the prosthesis stack: plant, controller, gait reference and recorder, each its own
 # process; wait for the trial; stop everything; finalise the bag; print a summary.
 #
-#   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|EXECUTABLE]
+#   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
 #                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
-#                     [--compose]
+#                     [--compose] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
 # nodes and still leaves a finalised bag. A node that dies makes this script exit 1 naming
@@ -25,18 +25,20 @@ GAIT=""
 BAG=""
 DOMAIN_ID=0
 COMPOSE=0
+MODE_SET=0  # --plant hardware defaults to realtime
+RIG=""
 
 usage() {
     sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
-need_value() { [[ $# -ge 2 && -n "$2" ]] || die_usage "$1 needs a value"; }
+need_value() { [[ $# -ge 2 && -n "$2" && "$2" != --* ]] || die_usage "$1 needs a value"; }
 
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) need_value "$@"; DURATION="$2"; shift 2 ;;
-        --mode) need_value "$@"; MODE="$2"; shift 2 ;;
+        --mode) need_value "$@"; MODE="$2"; MODE_SET=1; shift 2 ;;
         --plant) need_value "$@"; PLANT="$2"; shift 2 ;;
         --params) need_value "$@"; PARAMS="$2"; shift 2 ;;
         --scale) need_value "$@"; SCALE="$2"; shift 2 ;;
@@ -44,6 +46,7 @@ while [[ $# -gt 0 ]]; do
         --bag) need_value "$@"; BAG="$2"; shift 2 ;;
         --domain-id) need_value "$@"; DOMAIN_ID="$2"; shift 2 ;;
         --compose) COMPOSE=1; shift ;;
+        --rig) need_value "$@"; RIG="$2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
     esac
@@ -58,11 +61,56 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
 PLANT_CMD=()
 case "$PLANT" in
     sim) PLANT_CMD=("$PY" -m sim_node) ;;
+    hardware) PLANT_CMD=("$PY" -m hardware_bridge) ;;
     *)
         if [[ -x "$PLANT" && -f "$PLANT" ]]; then PLANT_CMD=("$PLANT")
         elif command -v "$PLANT" >/dev/null 2>&1; then PLANT_CMD=("$(command -v "$PLANT")")
         else die_usage "--plant must be 'sim' or an executable, '$PLANT' is neither"; fi ;;
 esac
+# --- --plant hardware: the hardware bridge in front of a rig or the rig emulator (docs/hardware.md) ---
+RIG_HOST=""
+RIG_PORT=""
+if [[ "$PLANT" == hardware ]]; then
+    (( MODE_SET )) || MODE=realtime
+    [[ "$MODE" == realtime ]] || die_usage "--plant hardware is realtime only (a rig has wall time), got --mode $MODE"
+    [[ -n "$RIG" ]] || RIG=emulator
+    if [[ "$RIG" != emulator ]]; then
+        [[ "$RIG" =~ ^([A-Za-z0-9._-]+):([0-9]+)$ ]] && (( BASH_REMATCH[2] >= 1 && BASH_REMATCH[2] <= 65535 )) \
+            || die_usage "--rig must be HOST:PORT (port 1..65535) or 'emulator', got '$RIG'"
+        RIG_HOST="${BASH_REMATCH[1]}"
+        RIG_PORT="${BASH_REMATCH[2]}"
+    fi
+elif [[ -n "$RIG" ]]; then
+    die_usage "--rig needs --plant hardware"
+fi
+start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags, e.g. fault injection)
+    if [[ "$RIG" == emulator ]]; then
+        local gait=() line="" t=0
+        [[ ${#GAIT_ARG[@]} -gt 0 ]] && gait=(--gait "${GAIT_ARG[1]#gait_csv:=}")
+        # shellcheck disable=SC2086  # RIG_EMULATOR_ARGS is split into flags on purpose
+        start_node rig_emulator "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
+            --stats "$LOGS/rig_emulator_stats.json" ${RIG_EMULATOR_ARGS:-}
+        while (( t < 600 )) && [[ -z "$line" ]]; do
+            line="$(grep -m1 -o 'listening on [0-9.]*:[0-9]*' "$LOGS/rig_emulator.log" 2>/dev/null)"
+            [[ -n "$line" ]] || { alive "$(pid_of rig_emulator)" || break; sleep 0.1; t=$((t + 1)); }
+        done
+        if [[ -z "$line" ]]; then
+            echo "launch.sh: error: the rig emulator did not start; its log:" >&2
+            tail -n 25 "$LOGS/rig_emulator.log" >&2
+            return 1
+        fi
+        line="${line#listening on }"
+        RIG_HOST="${line%:*}"
+        RIG_PORT="${line##*:}"
+    fi
+    PLANT_ARGS+=(-p "rig_host:=$RIG_HOST" -p "rig_port:=$RIG_PORT")
+    echo "launch.sh: rig $RIG_HOST:$RIG_PORT ($RIG)"
+}
+rig_report() {  # after the run: what the emulator saw (its counters are in its stats file)
+    [[ "$PLANT" == hardware && "$RIG" == emulator && -f "$LOGS/rig_emulator.log" ]] || return 0
+    grep -h "rig_emulator: stopped" "$LOGS/rig_emulator.log" || true
+}
+# --- end of --plant hardware ---------------------------------------------------------------------
 (( COMPOSE == 0 )) || [[ "$PLANT" == sim ]] || die_usage "--compose runs the sim in-process; it cannot be combined with --plant EXECUTABLE"
 [[ -x "$PY" ]] || die_usage "no Python at $PY (run 'make test' once, or set PYTHON)"
 [[ -n "$BAG" ]] || BAG="$ROOT/bags/run_$(date +%Y%m%d_%H%M%S)"
@@ -142,6 +190,10 @@ else
     start_node controller_node "$PY" -m controller_node "${CONTROLLER_ARGS[@]}"
     PLANT_NAME=plant
     [[ "$PLANT" == sim ]] && PLANT_NAME=sim_node
+    if [[ "$PLANT" == hardware ]]; then
+        PLANT_NAME=hardware_bridge
+        start_rig || { stop_all; exit 1; }
+    fi
     start_node "$PLANT_NAME" "${PLANT_CMD[@]}" "${PLANT_ARGS[@]}"
 fi
 
@@ -166,6 +218,7 @@ done
 (( INTERRUPTED )) && { echo "launch.sh: interrupted, stopping all nodes" >&2; STATUS=130; }
 stop_all
 trap - INT TERM
+rig_report
 
 if [[ -f "$BAG/metadata.yaml" ]]; then
     "$PY" -m recorder.summary "$BAG" || { echo "launch.sh: the bag could not be read back" >&2; STATUS=1; }

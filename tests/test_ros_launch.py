@@ -1,0 +1,188 @@
+"""End to end: ros2_ws/launch.sh (every node its own process) for 1 s, then the bag is read
+back with readers other than the recorder: ``rosbags`` (rosbag2 Reader, its CDR
+deserializer and the bag's own message definitions) and the ``mcap`` package.
+Also: bad options exit 2 before anything starts, a dying plant makes the script exit
+non-zero naming it, and Ctrl-C still leaves a readable bag.
+
+ROS domain ids 30–39 are this file's.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Reader
+
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from prosthesis_core.cost import TableII
+from stack_common import contract as c
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / "ros2_ws" / "launch.sh"
+ENV = {**os.environ, "PYTHON": sys.executable}
+
+
+def launch(*args, timeout=180):
+    return subprocess.run(["bash", str(LAUNCH), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=ENV, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("launch") / "trial"
+    out = launch("--duration", "1", "--domain-id", 30, "--bag", path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return path, out.stdout
+
+
+def test_launch_prints_the_summary(bag):
+    _, stdout = bag
+    assert "steps 1000 (lockstep)" in stdout and "real-time factor" in stdout
+    assert "Table II from the bag (1000 samples, 0 missing)" in stdout
+
+
+def test_metadata_yaml_is_rosbag2_version_9(bag):
+    path, _ = bag
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["storage_identifier"] == "mcap" and meta["ros_distro"] == "jazzy"
+    assert meta["relative_file_paths"] == ["trial_0.mcap"] and (path / "trial_0.mcap").is_file()
+    topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    assert set(topics) == {t for t, _, _ in c.TOPICS}
+    js = topics[c.JOINT_STATES]
+    assert js["message_count"] == 1000
+    assert js["topic_metadata"]["type"] == "sensor_msgs/msg/JointState"
+    assert js["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
+    qos = js["topic_metadata"]["offered_qos_profiles"][0]
+    assert qos["reliability"] == "reliable" and qos["durability"] == "volatile"
+    ref_qos = topics[c.REFERENCE]["topic_metadata"]["offered_qos_profiles"][0]
+    assert ref_qos["durability"] == "transient_local"
+    assert meta["message_count"] == sum(t["message_count"] for t in topics.values())
+
+
+def test_mcap_follows_the_ros2_profile(bag):
+    path, _ = bag
+    with open(path / "trial_0.mcap", "rb") as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        assert header.profile == "ros2"
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {ch.message_encoding for ch in summary.channels.values()} == {"cdr"}
+        for ch in summary.channels.values():
+            profiles = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+            assert isinstance(profiles, list) and profiles[0]["reliability"] == "reliable", ch.topic
+            assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
+        assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+        assert summary.statistics.message_count == sum(1 for _ in reader.iter_messages())
+        js_schema = next(s for s in summary.schemas.values() if s.name == "sensor_msgs/msg/JointState")
+        text = js_schema.data.decode()
+        assert "=" * 80 + "\nMSG: std_msgs/Header\n" in text and "MSG: builtin_interfaces/Time" in text
+        assert any(m.name == "rosbag2" for m in reader.iter_metadata())
+
+
+def test_rosbags_reads_and_decodes_the_bag(bag):
+    path, _ = bag
+    with Reader(path) as plain:
+        assert plain.message_count == sum(x.msgcount for x in plain.connections)
+    with AnyReader([path]) as reader:  # types from the bag's own definitions
+        by_topic = {conn.topic: conn for conn in reader.connections}
+        counts = {t: conn.msgcount for t, conn in by_topic.items()}
+        assert counts[c.JOINT_STATES] == counts[c.GRF] == counts[c.CLOCK] == 1000
+        assert counts[c.CONTROLLER_STATE] == 1000 and counts[c.COMMANDS] >= 1000
+        assert counts[c.REFERENCE] >= 1000 and counts[c.DIAGNOSTICS] >= 3
+        states, refs, ctrl, grf = {}, {}, {}, {}
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == c.JOINT_STATES:
+                assert list(msg.name) == list(c.JOINT_NAMES)
+                k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
+                states[k] = np.concatenate([msg.position, msg.velocity])
+            elif conn.topic == c.REFERENCE:
+                k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
+                p = msg.points[0]
+                refs[k] = np.concatenate([p.positions, p.velocities, p.accelerations])
+            elif conn.topic == c.CONTROLLER_STATE:
+                assert msg.layout.dim[0].label == c.CONTROLLER_STATE_LABEL
+                ctrl[int(round(msg.data[0] * 1000))] = np.array(msg.data)
+            elif conn.topic == c.GRF:
+                assert msg.header.frame_id == "treadmill" and msg.wrench.force.x <= 0 <= msg.wrench.force.z
+                k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
+                grf[k] = (-msg.wrench.force.x, msg.wrench.force.z)
+    ks = range(1000)
+    x = np.array([states[k] for k in ks])
+    r = np.array([refs[k] for k in ks])
+    u = np.array([ctrl[k][c.CONTROLLER_STATE_SLICES["u"]] for k in ks])
+    offline = simulate(settings=ClosedLoopSettings(duration_s=1.0))
+    np.testing.assert_array_equal(x, offline.x)
+    np.testing.assert_array_equal(np.array([grf[k] for k in ks]), offline.grf)
+    ours, theirs = TableII.from_arrays(x, r, u), offline.table
+    np.testing.assert_allclose([*ours.rmse, *ours.rmsu, ours.cost], [*theirs.rmse, *theirs.rmsu, theirs.cost],
+                               rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--mode", "fast"], "--mode"),
+    (["--duration", "-1"], "--duration"),
+    (["--duration", "abc"], "--duration"),
+    (["--scale", "0"], "--scale"),
+    (["--domain-id", "x"], "--domain-id"),
+    (["--params", "/nonexistent.yaml"], "--params"),
+    (["--gait", "/nonexistent.csv"], "--gait"),
+    (["--plant", "/nonexistent/plant"], "--plant"),
+    (["--bogus"], "unknown option"),
+    (["--duration"], "needs a value"),
+])
+def test_bad_options_exit_2_before_starting(tmp_path, args, words):
+    out = launch(*args, "--bag", tmp_path / "never", timeout=60)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert words in out.stderr
+    assert not (tmp_path / "never").exists()
+
+
+def test_invalid_parameter_file_exits_2(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("controller_node:\n  ros__parameters:\n    Kd: [-1.0, 117.0, 103.0]\n")
+    out = launch("--params", bad, "--bag", tmp_path / "never", timeout=60)
+    assert out.returncode == 2 and "Kd" in out.stderr
+    assert not (tmp_path / "never").exists()
+
+
+def test_a_dying_plant_fails_the_launch_naming_it(tmp_path):
+    plant = tmp_path / "dying_plant.sh"
+    plant.write_text("#!/bin/sh\nsleep 1\necho 'plant: rig lost' >&2\nexit 3\n")
+    plant.chmod(0o755)
+    out = launch("--plant", plant, "--domain-id", 31, "--bag", tmp_path / "bag")
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "plant exited with status 3" in out.stderr and "FAILED: plant" in out.stderr
+    assert (tmp_path / "bag" / "metadata.yaml").is_file()  # the bag is still finalised
+
+
+def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "600", "--mode", "realtime",
+                             "--domain-id", "32", "--bag", str(tmp_path / "bag")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(tmp_path.glob("bag/*.mcap")):
+            time.sleep(0.2)
+        time.sleep(3)  # running
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stderr
+    with AnyReader([tmp_path / "bag"]) as reader:
+        counts = {conn.topic: conn.msgcount for conn in reader.connections}
+    assert counts[c.JOINT_STATES] > 100 and counts[c.COMMANDS] > 100
