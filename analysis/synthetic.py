@@ -91,3 +91,25 @@ def write_trial_bag(path, result: ClosedLoopResult, *, repeat: int = 1, custom_d
             if topic in connections:
                 writer.write(connections[topic], log_time, payload)
     return path
+
+
+def write_trial_mcap(path, result: ClosedLoopResult, *, repeat: int = 1, chunk_size: int = 64 * 1024) -> Path:
+    """A bare ``.mcap`` (profile ros2, zstd chunks of ``chunk_size``) holding ``result``.
+
+    Written with the ``mcap`` package's writer, for chunk sizes the rosbags writer does
+    not offer; the schema texts are left empty (the analysis goes by schema name).
+    """
+    from mcap.writer import CompressionType, Writer
+
+    path = Path(path)
+    with path.open("wb") as handle:
+        writer = Writer(handle, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile="ros2")
+        channels = {}
+        for topic, msgtype in CONTRACT.items():
+            schema = writer.register_schema(msgtype, "ros2msg", b"")
+            channels[topic] = writer.register_channel(topic, "cdr", schema)
+        for topic, log_time, payload in trial_messages(result, repeat=repeat):
+            writer.add_message(channels[topic], log_time, payload, log_time)
+        writer.finish()
+    return path

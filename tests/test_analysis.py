@@ -24,7 +24,7 @@ from analysis.bag import open_bag
 from analysis.figures import FIGURES, write_figures
 from analysis.report import write_markdown
 from analysis.robustness import write_study
-from analysis.synthetic import STATE_LABEL, trial_messages, write_trial_bag
+from analysis.synthetic import STATE_LABEL, trial_messages, write_trial_bag, write_trial_mcap
 from analysis.trial import COLUMNS, ROW, _Decimated, analyse, state_layout
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 
@@ -422,19 +422,22 @@ def test_decimated_copy_is_bounded_and_evenly_spaced():
     np.testing.assert_array_equal(t, np.arange(0, 1037, 16))
 
 
-def test_memory_does_not_grow_with_bag_length(nominal, tmp_path, monkeypatch):
-    """A 20 s bag needs no more memory than a 2 s one (streaming, decimated figure data)."""
-    monkeypatch.setattr(trial_module, "PLOT_POINTS", 1500)
-    short = write_trial_bag(tmp_path / "short", nominal, repeat=2, custom_data={})
-    long = write_trial_bag(tmp_path / "long", nominal, repeat=20, custom_data={})
+def test_memory_does_not_grow_with_bag_length(tmp_path, monkeypatch):
+    """A 7.2 s bag needs no more memory than a 1.2 s one (streaming, decimated figure data)."""
+    monkeypatch.setattr(trial_module, "PLOT_POINTS", 400)
+    monkeypatch.setattr(trial_module, "BLOCK", 512)  # both bags fill whole blocks
+    piece = simulate(settings=ClosedLoopSettings(duration_s=0.3))
+    # small chunks, so that one decompressed chunk is not what the peak measures
+    short = write_trial_mcap(tmp_path / "short.mcap", piece, repeat=4)
+    long = write_trial_mcap(tmp_path / "long.mcap", piece, repeat=24)
     peaks = []
     for bag in (short, long):
         tracemalloc.start()
         result = analyse(open_bag(bag))
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
-        assert result.series["t"].shape[0] <= 1500
-    assert result.samples == 20_000 and result.plot_stride == 16
+        assert result.series["t"].shape[0] <= 400
+    assert result.samples == 7200 and result.plot_stride == 32
     assert peaks[1] < 1.3 * peaks[0], peaks
 
 
