@@ -22,17 +22,24 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from prosthesis_core.gains_file import (
-    ALL_KEYS, ControllerParameters, ParameterFileError, parameters_from_mapping,
+    ALL_KEYS,
+    ControllerParameters,
+    ParameterFileError,
+    parameters_from_mapping,
 )
 from prosthesis_core.plant import sample_time
 from stack_common import contract as c
 from stack_common.conversions import (
-    MessageRejected, command_msg, controller_state_msg, grf_from_msg, joint_state_from_msg,
+    MessageRejected,
+    command_msg,
+    controller_state_msg,
+    grf_from_msg,
+    joint_state_from_msg,
     reference_from_msg,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import matched, steady_clock
+from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from .session import DUPLICATE, ControllerSession
 
@@ -42,6 +49,7 @@ NODE_ONLY_DEFAULTS = {
     # plus the recorder when one runs), so no answer is lost to discovery.
     "wait_for_subscribers": 1,
     "watchdog_period_s": 0.005,
+    "fifo_priority": 0,  # > 0: SCHED_FIFO for the whole process (realtime runs on a rig)
 }
 
 
@@ -55,7 +63,8 @@ def validate_gains(values: dict) -> ControllerParameters:
 class ControllerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(c.CONTROLLER_NODE, **kwargs)
-        defaults = {k: v for k, v in ControllerParameters().to_ros_parameters().items() if k in GAIN_PARAMETERS}
+        defaults = {k: v for k, v in ControllerParameters().to_ros_parameters().items()
+                    if k in GAIN_PARAMETERS}
         declare_mapping(self, defaults)
         declare_mapping(self, NODE_ONLY_DEFAULTS)
         names = GAIN_PARAMETERS + ("use_sim_time",)
@@ -77,13 +86,15 @@ class ControllerNode(Node):
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
-        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.STATE_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS)
         self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference, c.REFERENCE_QOS)
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.STATE_QOS)
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS)
         clock = steady_clock()
         period = self.get_parameter("watchdog_period_s").value
         self.create_timer(float(period), self._on_watchdog, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        set_fifo_priority(int(self.get_parameter("fifo_priority").value), self.get_logger().warning,
+                          all_threads=True)
         g = params.gains
         self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
                                f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")
@@ -171,7 +182,8 @@ class ControllerNode(Node):
                   "zero_effort": str(bool(self.watchdog_message) or s.faulted).lower(),
                   "adaptation_active": str(steps > 0 and s.adaptation_active_samples > 0
                                            and self._adapting_now()).lower(),
-                  "adaptation_active_fraction": f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
+                  "adaptation_active_fraction":
+                      f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
                   "effort_clamped_samples": s.clamped_samples,
                   **self.latency.values("state_to_command_latency"), **self.rejects.values()}
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,

@@ -102,7 +102,7 @@ class ControllerSession:
             return None, [(STALE, f"state of sample {sample.k} is {age:.4f} s older than the newest "
                            f"stamp (max_state_age_s {self.params.node['max_state_age_s']:g})")]
         if self.pending is not None and self.pending.k != sample.k:
-            rejected.append(self._drop_pending("superseded by sample %d" % sample.k))
+            rejected.append(self._drop_pending(f"superseded by sample {sample.k}"))
         if self.pending is None or self.pending.k != sample.k:
             self.pending = sample
             self.pending_since = now

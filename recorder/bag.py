@@ -148,7 +148,8 @@ class BagWriter:
                 lines += [f"{i}  - topic_metadata:", f"{i}      name: {t.name}", f"{i}      type: {t.type}",
                           f"{i}      serialization_format: cdr", f"{i}      offered_qos_profiles:"]
                 lines += _qos_lines(t.qos, f"{i}        ")
-                lines += [f"{i}      type_description_hash: {t.type_hash}", f"{i}    message_count: {t.count}"]
+                lines += [f"{i}      type_description_hash: {t.type_hash}",
+                          f"{i}    message_count: {t.count}"]
         else:
             lines.append(f"{i}topics_with_message_count: []")
         lines += [f'{i}compression_format: ""', f'{i}compression_mode: ""',

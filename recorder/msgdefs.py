@@ -13,9 +13,8 @@ import json
 import os
 import re
 import sys
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
-
 
 DELIMITER = "=" * 80 + "\n"
 PRIMITIVES = frozenset({"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16",
@@ -43,7 +42,7 @@ def _share(package: str) -> Path:
     raise LookupError(f"interface package {package!r} not found under {prefixes + [sys.prefix]}")
 
 
-@lru_cache(maxsize=None)
+@cache
 def msg_text(type_name: str) -> str:
     package, namespace, name = _split(type_name)
     path = _share(package) / namespace / f"{name}.msg"
@@ -82,7 +81,7 @@ def full_definition(type_name: str) -> str:
     return expand(type_name, 0)
 
 
-@lru_cache(maxsize=None)
+@cache
 def type_hash(type_name: str) -> str:
     """The RIHS01 type description hash of ``pkg/msg/Type`` ('' if unknown)."""
     package, namespace, name = _split(type_name)

@@ -108,7 +108,8 @@ class RecorderNode(Node):
     def close(self) -> None:
         self.bag.close()
         counts = {t.name: t.count for t in self.bag.topics.values()}
-        self.get_logger().info(f"bag finalised: {self.bag.directory} ({self.bag.message_count} messages: {counts})")
+        self.get_logger().info(f"bag finalised: {self.bag.directory} "
+                               f"({self.bag.message_count} messages: {counts})")
 
 
 def main(args=None) -> int:

@@ -22,7 +22,11 @@ from rclpy.serialization import deserialize_message
 from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS, TableII
 from stack_common import contract as c
 from stack_common.conversions import (
-    command_from_msg, controller_state_from_msg, grf_from_msg, joint_state_from_msg, reference_from_msg,
+    command_from_msg,
+    controller_state_from_msg,
+    grf_from_msg,
+    joint_state_from_msg,
+    reference_from_msg,
 )
 
 from .node import message_class
@@ -111,18 +115,20 @@ def format_summary(s: dict) -> str:
     sim, ctrl = s["sim"], s["controller"]
     lines = [f"bag {s['bag']}: {sum(s['counts'].values())} messages",
              "  " + ", ".join(f"{t} {n}" for t, n in sorted(s["counts"].items())),
-             f"steps {sim.get('steps', '?')} ({sim.get('mode', '?')}), sim time {sim.get('sim_time_s', '?')} s, "
+             f"steps {sim.get('steps', '?')} ({sim.get('mode', '?')}), "
+             f"sim time {sim.get('sim_time_s', '?')} s, "
              f"wall {sim.get('wall_time_s', '?')} s, real-time factor {sim.get('real_time_factor', '?')}",
-             f"missed periods {sim.get('missed_periods', '?')}, late commands {sim.get('late_commands', '?')}, "
+             f"missed periods {sim.get('missed_periods', '?')}, "
+             f"late commands {sim.get('late_commands', '?')}, "
              f"state->command latency p50 {sim.get('state_to_command_latency_p50_us', '?')} us, "
              f"p99 {sim.get('state_to_command_latency_p99_us', '?')} us, "
              f"max {sim.get('state_to_command_latency_max_us', '?')} us",
              f"controller: {ctrl.get('message', '?')}; rejected {ctrl.get('rejected_total', '?')}, "
              f"compute latency p99 {ctrl.get('state_to_command_latency_p99_us', '?')} us",
              f"Table II from the bag ({s['samples']} samples, {s['missing_samples']} missing):"]
-    for i, (v, unit) in enumerate(zip(s["RMSE"], STATE_UNITS), start=1):
+    for i, (v, unit) in enumerate(zip(s["RMSE"], STATE_UNITS, strict=True), start=1):
         lines.append(f"  RMSE{i} ({unit:5s}) {v:12.5g}")
-    for j, (v, unit) in enumerate(zip(s["RMSU"], EFFORT_UNITS), start=1):
+    for j, (v, unit) in enumerate(zip(s["RMSU"], EFFORT_UNITS, strict=True), start=1):
         lines.append(f"  RMSU{j} ({unit:5s}) {v:12.5g}")
     for key in ("CostE", "CostU", "Cost"):
         lines.append(f"  {key:13s} {s[key]:12.4f}")

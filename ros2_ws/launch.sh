@@ -4,11 +4,13 @@
 #
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
 #                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
-#                     [--compose] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
+#                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
-# nodes and still leaves a finalised bag. A node that dies makes this script exit 1 naming
-# it; a bad option exits 2 before anything starts. See docs/ros_stack.md.
+# nodes and still leaves a finalised bag. --compose runs all nodes in one process;
+# --rt-priority N (realtime) runs the plant loop and the controller SCHED_FIFO at N.
+# A node that dies makes this script exit 1 naming it; a bad option exits 2 before
+# anything starts. See docs/ros_stack.md.
 set -u
 set -m  # each node in its own process group: Ctrl-C reaches this script, which stops them in order
 
@@ -25,6 +27,7 @@ GAIT=""
 BAG=""
 DOMAIN_ID=0
 COMPOSE=0
+RT_PRIORITY=0
 MODE_SET=0  # --plant hardware defaults to realtime
 RIG=""
 
@@ -46,6 +49,7 @@ while [[ $# -gt 0 ]]; do
         --bag) need_value "$@"; BAG="$2"; shift 2 ;;
         --domain-id) need_value "$@"; DOMAIN_ID="$2"; shift 2 ;;
         --compose) COMPOSE=1; shift ;;
+        --rt-priority) need_value "$@"; RT_PRIORITY="$2"; shift 2 ;;
         --rig) need_value "$@"; RIG="$2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
@@ -56,6 +60,7 @@ is_positive_number "$DURATION" || die_usage "--duration must be a number of seco
 is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SCALE'"
 [[ "$MODE" == lockstep || "$MODE" == realtime ]] || die_usage "--mode must be lockstep or realtime, got '$MODE'"
 [[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )) || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
+[[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )) || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
 PLANT_CMD=()
@@ -137,9 +142,9 @@ WATCHDOG=()
 [[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0)
 
 PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
-            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
+            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY")
 CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
-                 "${WATCHDOG[@]}")
+                 "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}")
 RECORDER_ARGS=(--ros-args -p "bag:=$BAG")
 

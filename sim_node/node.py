@@ -21,13 +21,13 @@ from collections import deque
 from dataclasses import fields
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import Float64MultiArray
-from diagnostic_msgs.msg import DiagnosticArray
 
 from prosthesis_core.closed_loop import ClosedLoopSettings, plant_for
 from prosthesis_core.gait import GaitFileError, load_gait
@@ -35,11 +35,16 @@ from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 from stack_common import contract as c
 from stack_common.conversions import (
-    MessageRejected, clock_msg, command_from_msg, grf_msg, joint_state_msg, stamp_for_sample,
+    MessageRejected,
+    clock_msg,
+    command_from_msg,
+    grf_msg,
+    joint_state_msg,
+    stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import matched, steady_clock
+from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
 
@@ -55,6 +60,7 @@ SIM_DEFAULTS = {
     "gait_csv": "",  # "" = the bundled CSU gait (x0 = desired needs qd(0))
     "wait_for_subscribers": 1,  # matched readers of /joint_states and /grf before sample 0
     "wait_timeout_s": 30.0,
+    "fifo_priority": 0,  # realtime: > 0 runs the 1 kHz plant thread SCHED_FIFO
     **{f"leg.{f.name}": float(f.default) for f in fields(LegParams)},
     **{f"treadmill.{f.name}": float(f.default) for f in fields(TreadmillParams)},
 }
@@ -79,6 +85,7 @@ class SimConfig:
                 raise ValueError(f"{key} must be an integer >= 0, got {values[key]!r}")
         self.wait_for_subscribers = values["wait_for_subscribers"]
         self.wait_timeout_s = float(values["wait_timeout_s"])
+        self.fifo_priority = int(values["fifo_priority"])
         self.settings = ClosedLoopSettings(
             rate_hz=float(values["rate_hz"]), duration_s=duration if duration > 0 else 1.0,
             substeps=substeps, scale=float(values["scale"]),
@@ -131,10 +138,14 @@ class SimNode(Node):
         self.commands_received = 0
         self._sent_at: deque[tuple[int, float]] = deque()
         self._newest_command = np.zeros(3)
+        self._sent_times: dict[int, float] = {}
+        self._last_command_time = 0.0
+        self.answered_k = -1
         self._lock = threading.Lock()
         self._t_start = 0.0
         self._t_end = None
         self._wait_started = time.monotonic()
+        self._rt_thread_started = False
 
         self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
         self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
@@ -142,6 +153,10 @@ class SimNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
                                                 c.COMMAND_QOS)
+        if cfg.mode == "realtime":
+            # The command has no stamp; /controller/state (t_s) says which sample it answered.
+            self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
+                                     c.CONTROLLER_STATE_QOS)
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
@@ -172,16 +187,18 @@ class SimNode(Node):
         self._start_timer.cancel()
         self.started = True
         self._t_start = time.perf_counter()
-        if self.config.mode == "lockstep":
-            self._publish_sample()
-        else:
-            threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
+        # Sample 0 waits for its answer in both modes; realtime then runs on the wall clock.
+        self._publish_sample()
 
     def _publish_sample(self) -> None:
         k, rate = self.k, self.config.rate_hz
         self.pub_grf.publish(grf_msg(k, rate, self.plant.grf[0], self.plant.grf[1]))
         with self._lock:
-            self._sent_at.append((k, time.perf_counter()))
+            sent = time.perf_counter()
+            if self.config.mode == "lockstep":
+                self._sent_at.append((k, sent))
+            else:
+                self._sent_times[k] = sent
         self.pub_state.publish(joint_state_msg(k, rate, self.plant.state, self.effort))
         self.pub_clock.publish(clock_msg(k, rate))
 
@@ -204,12 +221,18 @@ class SimNode(Node):
             self.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
             effort = np.zeros(3)
         with self._lock:
-            if self._sent_at:
+            if self.config.mode == "lockstep" and self._sent_at:  # one command per state
                 _, sent = self._sent_at.popleft()
                 self.latency.add(now - sent)
             self.commands_received += 1
+            self._last_command_time = now
             self._newest_command = effort
-        if self.config.mode != "lockstep" or not self.started or self.finished:
+        if not self.started or self.finished:
+            return
+        if self.config.mode == "realtime":
+            if not self._rt_thread_started:  # the controller is up: start the 1 kHz loop
+                self._rt_thread_started = True
+                threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
             return
         self._advance(effort)
         if self._run_complete():
@@ -218,10 +241,24 @@ class SimNode(Node):
             self._publish_sample()
 
     # --- realtime -------------------------------------------------------------------------
+    def _on_controller_state(self, msg: Float64MultiArray) -> None:
+        """Latency of sample k: its state published → the command that answered it arrived."""
+        if not msg.data:
+            return
+        k = int(round(msg.data[0] * self.config.rate_hz))
+        with self._lock:
+            sent = self._sent_times.pop(k, None)
+            for old in [key for key in self._sent_times if key < k]:
+                del self._sent_times[old]
+            if sent is not None and self._last_command_time >= sent:
+                self.latency.add(self._last_command_time - sent)
+                self.answered_k = max(self.answered_k, k)
+
     def _realtime_loop(self) -> None:
         period = 1.0 / self.config.rate_hz
-        self._publish_sample()
-        deadline = time.perf_counter() + period
+        self._commands_at_last_tick = 0
+        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, all_threads=True)
+        deadline = time.perf_counter()  # sample 0 is answered: step now
         while not self.finished:
             now = time.perf_counter()
             if deadline - now > 0:
@@ -233,7 +270,8 @@ class SimNode(Node):
                 if late > 50 * period:  # the schedule is lost (e.g. stopped): restart it
                     deadline = now
             with self._lock:
-                answered = self.commands_received >= self.k + 1
+                answered = self.commands_received > self._commands_at_last_tick
+                self._commands_at_last_tick = self.commands_received
                 effort = self._newest_command.copy()
             if not answered:
                 self.late_commands += 1

@@ -96,7 +96,8 @@ def main(argv=None) -> int:
     try:
         context = rclpy.get_default_context()
         nodes = build_stack(context, mode=args.mode, duration_s=args.duration, scale=args.scale,
-                            controller=controller, gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
+                            controller=controller,
+                            gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
                             bag=args.bag)
         executor = make_executor(context)
         for node in nodes.values():

@@ -42,6 +42,10 @@ def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
 
 
 STATE_QOS = _reliable(100)  # /joint_states and /grf
+# The controller reads states and GRFs with a history of one: in lockstep at most one is
+# in flight; in realtime a controller that fell behind answers the newest sample instead
+# of working through a backlog of stale ones.
+CONTROLLER_INPUT_QOS = _reliable(1)
 COMMAND_QOS = _reliable(100)
 REFERENCE_QOS = _reliable(1000, DurabilityPolicy.TRANSIENT_LOCAL)
 CONTROLLER_STATE_QOS = _reliable(100)

@@ -24,8 +24,13 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .contract import (
-    COMMAND_LABEL, CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE, GRF_FRAME, JOINT_INDEX,
-    JOINT_NAMES, N_JOINTS,
+    COMMAND_LABEL,
+    CONTROLLER_STATE_LABEL,
+    CONTROLLER_STATE_SIZE,
+    GRF_FRAME,
+    JOINT_INDEX,
+    JOINT_NAMES,
+    N_JOINTS,
 )
 
 # Rejection reasons (the keys of the rejected-message counters).
@@ -238,7 +243,8 @@ def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
     for field in ("positions", "velocities", "accelerations"):
         values = getattr(point, field)
         if len(values) != n:
-            raise MessageRejected(WRONG_LENGTH, f"/reference {field} has {len(values)} entries for {n} joints")
+            raise MessageRejected(WRONG_LENGTH,
+                                  f"/reference {field} has {len(values)} entries for {n} joints")
         parts.append(_finite_array(values, f"/reference {field}")[order])
     return ReferenceSample(sample_from_stamp(msg.header.stamp, rate_hz), np.concatenate(parts))
 

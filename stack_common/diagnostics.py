@@ -5,6 +5,7 @@ Plain Python (no rclpy) except :func:`diagnostic_array`, which builds the messag
 
 from __future__ import annotations
 
+import threading
 import time
 from array import array
 from collections import Counter
@@ -44,21 +45,27 @@ class RejectCounter:
 
 
 class LatencyStats:
-    """Latencies (s) of a whole run; percentiles in µs for the reports."""
+    """Latencies (s) of a whole run; percentiles in µs for the reports.
+
+    Thread-safe: a realtime loop adds while the report timer reads.
+    """
 
     def __init__(self) -> None:
         self._samples = array("d")
+        self._lock = threading.Lock()
 
     def add(self, seconds: float) -> None:
-        self._samples.append(seconds)
+        with self._lock:
+            self._samples.append(seconds)
 
     def __len__(self) -> int:
         return len(self._samples)
 
     def percentiles_us(self) -> dict[str, float]:
-        if not self._samples:
+        with self._lock:
+            arr = np.array(self._samples, dtype=np.float64) * 1e6
+        if arr.size == 0:
             return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
-        arr = np.frombuffer(self._samples, dtype=np.float64) * 1e6
         p50, p99 = np.percentile(arr, [50.0, 99.0])
         return {"p50_us": float(p50), "p99_us": float(p99), "max_us": float(arr.max())}
 

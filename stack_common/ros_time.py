@@ -22,3 +22,21 @@ def matched(publishers_or_subscriptions: dict, minimum: dict) -> bool:
         if count < need:
             return False
     return True
+
+
+def set_fifo_priority(priority: int, log, all_threads: bool = False) -> bool:
+    """SCHED_FIFO at ``priority`` (1–99) for the calling thread, or every thread of the
+    process (the middleware's too), as a rig's control loop would run. Best effort: says
+    why when the system refuses. 0 leaves the scheduling alone."""
+    if priority <= 0:
+        return False
+    import os
+
+    tasks = [int(t) for t in os.listdir("/proc/self/task")] if all_threads else [0]
+    try:
+        for task in tasks:
+            os.sched_setscheduler(task, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        log(f"SCHED_FIFO priority {priority} refused ({exc}); running at normal priority")
+        return False
+    return True

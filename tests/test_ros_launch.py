@@ -168,14 +168,14 @@ def test_a_dying_plant_fails_the_launch_naming_it(tmp_path):
 
 
 def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
-    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "600", "--mode", "realtime",
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "600",
                              "--domain-id", "32", "--bag", str(tmp_path / "bag")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list(tmp_path.glob("bag/*.mcap")):
             time.sleep(0.2)
-        time.sleep(3)  # running
+        time.sleep(5)  # running
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=90)
     finally:
@@ -185,4 +185,5 @@ def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
     assert "interrupted" in stderr
     with AnyReader([tmp_path / "bag"]) as reader:
         counts = {conn.topic: conn.msgcount for conn in reader.connections}
-    assert counts[c.JOINT_STATES] > 100 and counts[c.COMMANDS] > 100
+    assert counts[c.JOINT_STATES] > 100
+    assert counts[c.COMMANDS] >= counts[c.JOINT_STATES] - 1  # lockstep: every state answered
