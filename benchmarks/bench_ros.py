@@ -1,7 +1,7 @@
 """ROS stack speed figures (printed, never asserted): see docs/ros_stack.md.
 
     .venv/bin/python benchmarks/bench_ros.py [--domain-id N] [--duration S] [--realtime-s S]
-                                             [--skip-realtime] [--json]
+                                             [--skip-realtime] [--rt-priority N] [--json]
 
 1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
    reliable, Float64MultiArray of 3): the middleware's own round-trip limit here.
@@ -129,12 +129,15 @@ def launch(domain_id: int, duration: float, *extra: str) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("mode", nargs="?", default="all", choices=("all", "_pong"))
     parser.add_argument("--domain-id", type=int, default=int(os.environ.get("BENCH_ROS_DOMAIN_ID", 57)))
     parser.add_argument("--duration", type=float, default=4.0, help="lockstep trial length (s)")
     parser.add_argument("--realtime-s", type=float, default=60.0)
     parser.add_argument("--skip-realtime", action="store_true")
+    parser.add_argument("--rt-priority", type=int, default=50,
+                        help="SCHED_FIFO priority of the realtime run (0: normal scheduling)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.mode == "_pong":
@@ -149,7 +152,8 @@ def main(argv=None) -> int:
     results["composed"]["ratio_to_pingpong"] = (results["composed"]["step_rate_hz"]
                                                 / results["pingpong"]["rate_hz"])
     if not args.skip_realtime:
-        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime")
+        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime",
+                    "--rt-priority", str(args.rt_priority))
         rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
         results["realtime"] = rt
     if args.json:

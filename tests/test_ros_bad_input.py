@@ -185,8 +185,8 @@ def test_no_valid_state_gives_zero_effort_and_says_so(rig):
 
 def test_diagnostics_report_rejections_by_reason(rig):
     controller, plant, executor = rig
-    assert spin_until(executor, lambda: plant.diagnostics.get("rejected_total") == str(controller.rejects.total),
-                      timeout_s=2)
+    total = controller.rejects.total
+    assert spin_until(executor, lambda: plant.diagnostics.get("rejected_total") == str(total), timeout_s=2)
     for reason in ("non_finite", "wrong_length", "unknown_joint", "missing_joint", "stale",
                    "out_of_order", "missing_grf"):
         assert int(plant.diagnostics[f"rejected.{reason}"]) >= 1, reason
@@ -226,3 +226,35 @@ def test_every_command_was_finite_and_within_the_limit(rig):
     _, plant, _ = rig
     data = np.array(plant.raw_commands)
     assert data.shape[1] == 3 and np.all(np.isfinite(data)) and np.all(np.abs(data) <= 1e4)
+
+
+class FakeController(Node):
+    def __init__(self, context) -> None:
+        super().__init__("fake_controller", context=context)
+        self.pub = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
+        self.states: list[JointState] = []
+        self.create_subscription(JointState, c.JOINT_STATES, self.states.append, c.STATE_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, lambda m: None, c.STATE_QOS)
+
+
+def test_sim_rejects_a_bad_command_and_applies_zero_effort():
+    from sim_node.node import SimNode
+
+    with ros_context(26) as context:
+        sim = SimNode(context=context, parameter_overrides=[Parameter("duration_s", value=0.01)])
+        ctl = FakeController(context)
+        with executor_for(context, sim, ctl) as executor:
+            assert spin_until(executor, lambda: len(ctl.states) == 1)
+            ctl.pub.publish(Float64MultiArray(data=[1.0, math.nan, 2.0]))
+            assert spin_until(executor, lambda: len(ctl.states) == 2)
+            ctl.pub.publish(Float64MultiArray(data=[1.0, 2.0]))
+            assert spin_until(executor, lambda: len(ctl.states) == 3)
+            ctl.pub.publish(Float64MultiArray(data=[5.0, 6.0, 7.0]))
+            assert spin_until(executor, lambda: len(ctl.states) == 4)
+            assert sim.rejects.counts["non_finite"] == 1 and sim.rejects.counts["wrong_length"] == 1
+            assert list(ctl.states[1].effort) == [0.0, 0.0, 0.0]  # zero effort applied instead
+            assert list(ctl.states[2].effort) == [0.0, 0.0, 0.0]
+            assert list(ctl.states[3].effort) == [5.0, 6.0, 7.0]
+            result = sim.set_parameters([Parameter("scale", value=1.3)])[0]
+            assert not result.successful and "fixed at startup" in result.reason
+            assert sim.get_parameter("scale").value == 1.0
