@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the plant's scale, when the bag's metadata does not say (for the true p)")
     rep.add_argument("--scale-geometry", action="store_true", default=None,
                      help="the plant's l2, l3 were scaled too")
+    rep.add_argument("--effort", choices=("command", "applied"), default="command",
+                     help="u_k of Table II: the command for sample k (default; what tuner evaluate "
+                          "counts) or the effort the plant applied (/joint_states of k+1; realtime runs)")
     rob = sub.add_parser("robustness", help="the ±30 %% study's table and overlaid figures")
     rob.add_argument("bags", type=Path, nargs=3, metavar="BAG", help="nominal, −30 %%, +30 %% bags")
     rob.add_argument("--out", type=Path, required=True, metavar="DIR")
@@ -52,14 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None):
+def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None, effort="command"):
     from .trial import analyse
 
     trials = []
     for n, path in enumerate(paths):
         bag = open_bag(path)
         assumed = {"scale": assumed_scales[n]} if assumed_scales else None
-        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry, assumed=assumed)
+        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry, assumed=assumed, effort=effort)
         for warning in trial.warnings:
             print(f"warning: {path}: {warning}", file=sys.stderr)
         trials.append(trial)
@@ -75,7 +78,7 @@ def run_report(args, parser) -> int:
     for path in paths:
         if not path.exists():
             parser.error(f"{path}: no such file or directory")
-    trials = _analyse(paths, args.scale, args.scale_geometry)
+    trials = _analyse(paths, args.scale, args.scale_geometry, effort=args.effort)
     if args.plots is not None:
         from .figures import write_figures
         from .report import write_markdown

@@ -8,7 +8,7 @@ from pathlib import Path
 from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS
 
 from .figures import FIGURES, run_label
-from .trial import TrialAnalysis
+from .trial import EFFORT_SOURCES, TrialAnalysis
 
 # Paper Table II (EQUATIONS.md): nominal, −30 %, +30 %.
 PAPER_TABLE = {
@@ -61,7 +61,7 @@ def format_text(trials: list[TrialAnalysis]) -> str:
     for n, trial in enumerate(trials, 1):
         s = trial.settings
         lines.append(f"[{n}] {trial.path}: rate {_setting(s['rate_hz'])} Hz, {_setting(s['duration_s'])} s, "
-                     f"scale {_setting(s['scale'])}, {trial.samples} samples")
+                     f"scale {_setting(s['scale'])}, {trial.samples} samples, effort: {trial.effort}")
     head = "Table II" + "".join(f"  {'[' + str(n) + ']':>12s}" for n in range(1, len(trials) + 1))
     lines.append(head)
     summaries = [t.summary() for t in trials]
@@ -110,6 +110,7 @@ def _trial_details(trial: TrialAnalysis, label: str) -> list[str]:
     lines = [f"### {label}", "", f"- bag: `{trial.path}`",
              "- settings: " + ", ".join(f"{k} = {_setting(s[k])} ({src[k]})" for k in s),
              f"- status: {status_line(trial)}",
+             f"- effort in Table II: {EFFORT_SOURCES[trial.effort]}",
              f"- samples in Table II: {trial.samples} (paired {trial.paired}, skipped {trial.incomplete}, "
              f"messages rejected {trial.rejections.total})",
              f"- boundary layer φ = {', '.join(f'{v:g}' for v in trial.phi)} ({trial.phi_source})",

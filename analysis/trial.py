@@ -49,11 +49,17 @@ REQUIRED_TOPICS = ("/joint_states", "/reference", "/controller/state")
 # naming the state that ran away in a diverged run.
 PAPER_NOMINAL_RMSE = (0.0014, 0.0078, 0.0049, 0.0089, 0.0683, 0.0317)
 
-# One row per sample: [t, x(6), r(9), u(3), grf Fx Fz (2), qr(3), dqr(3), s(3), s∆(3), p̂(8), T̂e(3)]
+# One row per sample: [t, x(6), r(9), u(3), grf Fx Fz (2), qr(3), dqr(3), s(3), s∆(3), p̂(8), T̂e(3),
+# u applied (3)]; u is the effort Table II uses (the command, or the applied effort).
 COLUMNS = {"t": slice(0, 1), "x": slice(1, 7), "ref": slice(7, 16), "u": slice(16, 19),
            "grf": slice(19, 21), "qr": slice(21, 24), "dqr": slice(24, 27), "s": slice(27, 30),
-           "s_delta": slice(30, 33), "p_hat": slice(33, 41), "te_hat": slice(41, 44)}
-ROW = 44
+           "s_delta": slice(30, 33), "p_hat": slice(33, 41), "te_hat": slice(41, 44),
+           "u_applied": slice(44, 47)}
+ROW = 47
+EFFORT_SOURCES = {
+    "command": "the command for sample k (u of /controller/state)",
+    "applied": "the effort applied over [t_k, t_k+1) (effort of /joint_states at k+1)",
+}
 STATE_GROUPS = (("qr", 3), ("dqr", 3), ("s_delta", 3), ("s", 3), ("p_hat", 8), ("u", 3), ("te_hat", 3))
 
 BLOCK = 4096  # samples per accumulate_chunk call
@@ -168,6 +174,7 @@ class TrialAnalysis:
     topic_counts: dict
     diagnostics: dict  # node -> {key: value} of its last DiagnosticStatus
     warnings: list[str]
+    effort: str = "command"  # a key of EFFORT_SOURCES
     ended_early: float | None = None  # t of the last sample when the bag stops short of duration_s
 
     def summary(self) -> dict:
@@ -234,7 +241,7 @@ class _Settings:
             self.source[key] = "inferred" if value is not None else "unknown"
 
 
-def _check_topics(bag: Bag) -> None:
+def _check_topics(bag: Bag, required) -> None:
     declared = bag.metadata.get("topics_with_message_count")
     if not isinstance(declared, list):
         return
@@ -242,10 +249,10 @@ def _check_topics(bag: Bag) -> None:
     for entry in declared:
         meta = entry.get("topic_metadata", {}) if isinstance(entry, dict) else {}
         names[meta.get("name")] = (meta.get("type"), entry.get("message_count"))
-    missing = [t for t in REQUIRED_TOPICS if t not in names]
+    missing = [t for t in required if t not in names]
     if missing:
         raise TrialError(f"{bag.path}: missing topic(s) {', '.join(missing)} (metadata.yaml lists "
-                         f"{', '.join(sorted(n for n in names if n))}); need {', '.join(REQUIRED_TOPICS)}")
+                         f"{', '.join(sorted(n for n in names if n))}); need {', '.join(required)}")
     for topic, msgtype in CONTRACT.items():
         if topic in names and names[topic][0] not in (None, msgtype):
             raise TrialError(f"{bag.path}: topic {topic} has type {names[topic][0]}, "
@@ -253,15 +260,22 @@ def _check_topics(bag: Bag) -> None:
 
 
 def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None = None,
-            closed_loop: ClosedLoopSettings | None = None, assumed: dict | None = None) -> TrialAnalysis:
+            closed_loop: ClosedLoopSettings | None = None, assumed: dict | None = None,
+            effort: str = "command") -> TrialAnalysis:
     """Stream the bag once and return its Table II, divergence and figure data.
 
     ``scale``/``scale_geometry`` override the bag; ``assumed`` settings apply only where
     the bag says nothing (robustness.sh knows the scale it ran). ``closed_loop`` supplies
-    the divergence bounds (default: ClosedLoopSettings()).
+    the divergence bounds (default: ClosedLoopSettings()). ``effort`` picks u_k for
+    Table II (EFFORT_SOURCES): the same in lockstep; in a realtime run the plant applies
+    the newest command, which ``applied`` follows and ``command`` does not.
     """
+    if effort not in EFFORT_SOURCES:
+        raise ValueError(f"effort must be one of {tuple(EFFORT_SOURCES)}, got {effort!r}")
+    applied_mode = effort == "applied"
+    required = REQUIRED_TOPICS[:2] if applied_mode else REQUIRED_TOPICS
     closed_loop = closed_loop or ClosedLoopSettings()
-    _check_topics(bag)
+    _check_topics(bag, required)
     settings = _Settings(bag, {"scale": scale, "scale_geometry": scale_geometry})
     rejections = Rejections()
     topic_counts: dict[str, int] = {}
@@ -302,7 +316,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     rate = float(rate)
     settings.values["rate_hz"] = rate
 
-    pending: dict[int, list] = {}  # k -> [row, have x, have ref, have state, have grf]
+    pending: dict[int, list] = {}  # k -> [row, have x, have ref, have state, have grf, have applied]
     state = {"next_k": None, "max_k": -1, "first_k": None, "last_js_k": None}
     acc = new_accumulator()
     block = np.empty((BLOCK, ROW))
@@ -325,7 +339,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
         if entry is None:
             row = np.full(ROW, np.nan)
             row[0] = k / rate
-            entry = pending[k] = [row, False, False, False, False]
+            entry = pending[k] = [row, False, False, False, False, False]
         if k > state["max_k"]:
             state["max_k"] = k
         return entry
@@ -362,8 +376,10 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
 
     def emit(entry: list) -> None:
         nonlocal n_block
-        row, have_x, have_ref, have_state, _ = entry
-        if not (have_x and have_ref and have_state):
+        row, have_x, have_ref, have_state, _, have_applied = entry
+        if applied_mode and have_applied:
+            row[COLUMNS["u"]] = row[COLUMNS["u_applied"]]
+        if not (have_x and have_ref and (have_state or (applied_mode and have_applied))):
             beyond = state["last_js_k"] is None or round(row[0] * rate) > state["last_js_k"]
             if have_ref and not (have_x or have_state) and beyond:
                 counters["reference_only"] += 1  # published ahead of a run that ended: expected
@@ -392,7 +408,8 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
                     state["next_k"] = min(pending) if k < min(pending) else k + 1
                     continue
                 return
-            complete = entry[1] and entry[2] and entry[3] and (entry[4] or "/grf" not in bag.topics)
+            complete = (entry[1] and entry[2] and (entry[3] or "/controller/state" not in bag.topics)
+                        and (entry[4] or "/grf" not in bag.topics) and (entry[5] or not applied_mode))
             if not complete and not final and state["max_k"] - k <= PAIRING_WINDOW:
                 return
             emit(pending.pop(k))
@@ -440,6 +457,12 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
                 return
             entry[0][COLUMNS["x"]] = np.concatenate([msg.position[order], msg.velocity[order]])
             entry[1] = True
+            if applied_mode and len(msg.effort) == len(msg.name) and k > 0:
+                before = pending.get(k - 1) if state["next_k"] is not None and k - 1 < state["next_k"] \
+                    else slot(k - 1)
+                if before is not None:
+                    before[0][COLUMNS["u_applied"]] = msg.effort[order]
+                    before[5] = True
             state["last_js_k"] = k if state["last_js_k"] is None else max(state["last_js_k"], k)
             state["first_k"] = k if state["first_k"] is None else min(state["first_k"], k)
         elif name == "/reference":
@@ -498,19 +521,22 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     flush_block()
     warnings.extend(w for w in bag.warnings if w not in warnings)
 
-    missing = [t for t in REQUIRED_TOPICS if t not in topic_counts]
+    missing = [t for t in required if t not in topic_counts]
     if missing:
         present = ", ".join(sorted(topic_counts)) or "none"
         raise TrialError(f"{bag.path}: missing topic(s) {', '.join(missing)} (topics with messages: "
-                         f"{present}); need {', '.join(REQUIRED_TOPICS)}")
+                         f"{present}); need {', '.join(required)}")
+    if "/controller/state" not in topic_counts:
+        warnings.append("no /controller/state: Figs. 9-10 (p̂, s, s∆) have no data")
     if counters["paired"] == 0:
         cut = f"; {bag.warnings[-1]}" if bag.truncated else ""
-        raise TrialError(f"{bag.path}: no sample has all of /joint_states, /reference and "
-                         f"/controller/state with the same stamp ({rejections.total} messages "
-                         f"rejected){cut}")
+        raise TrialError(f"{bag.path}: no sample has all of {', '.join(required)} with the same "
+                         f"stamp ({rejections.total} messages rejected){cut}")
     if counters["incomplete"]:
+        hint = "" if applied_mode else (" (a realtime run? --effort applied counts every state with the "
+                                         "effort the plant applied)")
         warnings.append(f"{counters['incomplete']} sample(s) lacked a partner on one of "
-                        f"{', '.join(REQUIRED_TOPICS)} and were skipped")
+                        f"{', '.join(required)} and were skipped{hint}")
     if counters["late"]:
         warnings.append(f"{counters['late']} message(s) arrived after their sample was closed")
     if rejections.total:
@@ -543,9 +569,9 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     ended_early = None
     if not divergence and isinstance(requested, (int, float)) and requested > 0:
         expected = int(round(requested * rate))
-        if table.samples < expected:
-            ended_early = (state["next_k"] - 1) / rate
-            warnings.append(f"the bag holds {table.samples} complete samples, the trial asked for "
+        if samples_seen < expected:
+            ended_early = state["last_js_k"] / rate
+            warnings.append(f"the bag holds {samples_seen} states, the trial asked for "
                             f"{expected} ({requested:g} s at {rate:g} Hz): the run ended early")
 
     phi, phi_source = _boundary_layer(settings.get("phi"), plots)
@@ -558,7 +584,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
         paired=counters["paired"], incomplete=counters["incomplete"], rejections=rejections,
         heel_strikes=np.array(heel), series=series, plot_stride=plots.stride,
         phi=phi, phi_source=phi_source, topic_counts=topic_counts, diagnostics=diagnostics,
-        warnings=warnings, ended_early=ended_early)
+        warnings=warnings, effort=effort, ended_early=ended_early)
 
 
 def _divergence(row, bad_x: bool, bound_u, hip_bound: float, p_hat0) -> Divergence:

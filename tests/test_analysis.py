@@ -247,6 +247,27 @@ def test_bare_mcap_reads_its_embedded_metadata(nominal_bag, nominal):
     assert_same_summary(result.summary(), nominal.summary())
 
 
+def test_applied_effort_equals_command_in_lockstep_and_fills_gaps(nominal, tmp_path):
+    """--effort applied: u_k from /joint_states of k+1; a missing controller answer is no gap."""
+    messages = [m for m in trial_messages(nominal)
+                if not (m[0] == "/controller/state" and 100_000_000 <= m[1] - 2000 < 200_000_000)]
+    bag = _write_messages(tmp_path / "gaps", messages)
+    commanded = analyse(open_bag(bag))
+    assert commanded.samples == 900 and any("--effort applied" in w for w in commanded.warnings)
+    applied = analyse(open_bag(bag), effort="applied")
+    assert applied.samples == 1000 and applied.effort == "applied"
+    want = nominal.table.to_dict()
+    for key, value in applied.table.to_dict().items():
+        np.testing.assert_allclose(value, want[key], rtol=1e-12)
+    # without /controller/state at all: the table still, Figs. 9-10 empty (said so)
+    bare = _write_messages(tmp_path / "bare", [m for m in messages if m[0] != "/controller/state"])
+    result = analyse(open_bag(bare), effort="applied")
+    # the last sample has no next state, so no applied effort: 999
+    assert result.samples == 999 and any("Figs. 9-10" in w for w in result.warnings)
+    proc = run_cli("report", bare)
+    assert proc.returncode == 1 and "missing topic(s) /controller/state" in proc.stderr
+
+
 def _with_rows(result, **changes):
     arrays = {name: getattr(result, name).copy() for name in ("x", "u")}
     for name, (row, values) in changes.items():

@@ -43,8 +43,10 @@ def lockstep_bag(tmp_path_factory):
     return bag
 
 
-def test_lockstep_bag_equals_tuner_evaluate(lockstep_bag):
-    ours = run([sys.executable, "-m", "analysis", "report", lockstep_bag, "--json"], timeout=120)
+@pytest.mark.parametrize("effort", ["command", "applied"])
+def test_lockstep_bag_equals_tuner_evaluate(lockstep_bag, effort):
+    ours = run([sys.executable, "-m", "analysis", "report", lockstep_bag, "--json", "--effort", effort],
+               timeout=120)
     assert ours.returncode == 0, ours.stderr
     got = json.loads(ours.stdout)
     tuner = run([sys.executable, "-m", "tuner", "evaluate", "--json", "--duration", "0.5",
