@@ -61,6 +61,7 @@ BRIDGE_DEFAULTS = {
     "rig_host": "127.0.0.1",
     "rig_port": 0,  # required
     "local_port": 0,  # 0: any free port
+    "mode": "realtime",  # the only mode: a rig has wall time (lockstep is refused, named)
     "rate_hz": c.DEFAULT_RATE_HZ,  # the rig's period; stamps are k / rate_hz
     "duration_s": 0.0,  # 0: run until stopped
     "wait_for_subscribers": 1,
@@ -91,6 +92,9 @@ class BridgeConfig:
             self.rig_addr = (address, _port("rig_port", values["rig_port"], allow_zero=False))
         except socket.gaierror as exc:
             raise ValueError(f"rig_host {host!r} does not resolve: {exc}") from None
+        if values["mode"] != "realtime":
+            raise ValueError(f"mode {values['mode']!r}: the hardware bridge is realtime only "
+                             "(a rig has wall time; lockstep exists only in simulation)")
         self.local_port = _port("local_port", values["local_port"], allow_zero=True)
         self.rate_hz = _positive("rate_hz", values["rate_hz"])
         self.duration_s = float(values["duration_s"])
@@ -129,6 +133,7 @@ def _positive(name: str, value) -> float:
 
 
 class HardwareBridge(Node):
+    RESEND_SAMPLE0_S = 0.2
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         declare_mapping(self, BRIDGE_DEFAULTS)
@@ -146,7 +151,10 @@ class HardwareBridge(Node):
         self._session = protocol.seq_next(int.from_bytes(np.random.default_rng().bytes(4), "little"))
         self._seq = 0
         self.k = -1  # the newest published sample
-        self._k_offset: int | None = None  # k = rig step + offset
+        self._k_offset: int | None = None  # k = rig step + offset, once the trial clock runs
+        self._sample0: protocol.StatePacket | None = None
+        self._sample0_s = 0.0
+        self._first_command_seq: int | None = None
         self._newest: protocol.StatePacket | None = None
         self._newest_k = -1
         self._newest_pub_s = 0.0
@@ -269,12 +277,12 @@ class HardwareBridge(Node):
             self._on_state(packet, now)
 
     def _on_rig_restart(self, packet: protocol.StatePacket) -> None:
-        self._event(f"rig restarted (session {packet.session:#010x})")
-        if self._newest is not None:
-            self._k_offset = self._newest_k + 1 - packet.step
+        if self._newest is not None and self._k_offset is not None:
+            self._k_offset = self._newest_k + 1 - packet.step  # the trial clock runs on
         self._answers.clear()
         if self.config.latch_on_rig_restart:
             self.safety.latch(f"rig restarted (session {packet.session:#010x}); reset to resume")
+        self._event(f"rig restarted (session {packet.session:#010x})")
 
     def _on_state(self, p: protocol.StatePacket, now: float) -> None:
         prev = self._newest
@@ -289,8 +297,8 @@ class HardwareBridge(Node):
         self._newest = p
         if not self.started or self.finished:
             return
-        if self._k_offset is None:
-            self._k_offset = -p.step  # this sample is k = 0
+        if self._k_offset is None and not self._start_handshake(p, now, prev.step if prev else None):
+            return
         k = p.step + self._k_offset
         if k <= self.k:  # cannot happen for one session; guards the contract's monotonic stamps
             return
@@ -304,6 +312,34 @@ class HardwareBridge(Node):
             answered = self._answers.get(p.cmd_seq)
             if answered is None or answered < self.k:
                 self.late_commands += 1
+        self._publish(k, p)
+        if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
+            threading.Thread(target=self._finish, args=(0,), daemon=True).start()
+
+    def _start_handshake(self, p: protocol.StatePacket, now: float, prev_step: int | None) -> bool:
+        """The trial clock starts when the controller answers sample 0.
+
+        Sample 0 is the rig's state when the bridge starts (re-sent every ``resend_s`` until
+        answered, as lockstep does for every sample); the first rig state with that answer
+        (or a later command) applied is sample 1. States in between, with the leg on its
+        stand, are not samples of the trial. True once the clock runs.
+        """
+        if self._sample0 is None:
+            self._sample0, self._sample0_s = p, now
+            self._publish(0, p)
+            return False
+        first = self._first_command_seq
+        if first is None or not p.cmd_seq or protocol.seq_delta(p.cmd_seq, first) < 0:
+            if first is None and now - self._sample0_s >= self.RESEND_SAMPLE0_S:
+                self._sample0_s = now
+                self._publish(0, self._sample0)
+            return False
+        # Sample 1, or later if the rig caught up missed periods while applying the answer.
+        jump = p.step - prev_step if prev_step is not None and p.session == self._sample0.session else 1
+        self._k_offset = max(1, jump) - p.step
+        return True
+
+    def _publish(self, k: int, p: protocol.StatePacket) -> None:
         rate = self.config.rate_hz
         self.k = k
         self._newest_k = k
@@ -312,8 +348,6 @@ class HardwareBridge(Node):
         self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
         self.pub_clock.publish(clock_msg(k, rate))
         self.rate.tick()
-        if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
-            threading.Thread(target=self._finish, args=(0,), daemon=True).start()
 
     def _guard(self, now: float) -> None:
         """Every rig period: a safe hold goes to the rig at once; a silent rig gets hellos."""
@@ -353,6 +387,8 @@ class HardwareBridge(Node):
             self.safe_commands_sent += 1
         else:
             self.commands_sent += 1
+            if self._first_command_seq is None:
+                self._first_command_seq = self._seq
             self._answers[self._seq] = self._newest_k
             if len(self._answers) > 4096:
                 for key in list(self._answers)[:2048]:
@@ -403,7 +439,8 @@ class HardwareBridge(Node):
         return {"node": NODE_NAME, "mode": "realtime", "steps": steps, "sim_time_s": sim_time,
                 "wall_time_s": wall, "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
-                "states_lost": self.link.lost, "rig_restarts": self.link.restarts,
+                "states_received": self.link.received, "states_lost": self.link.lost,
+                "rig_restarts": self.link.restarts,
                 "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
                 "rejected_packets": dict(self.rejected_packets),
                 "rejected_commands": dict(self.safety.rejected),
@@ -411,6 +448,8 @@ class HardwareBridge(Node):
                 **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}}
 
     def _publish_diagnostics(self, final: bool = False) -> None:
+        if self.finished and not final:
+            return  # the final status stays the last one (in the bag too)
         with self._lock:
             s = self.summary()
             safety = self.safety.status()
@@ -475,9 +514,11 @@ class HardwareBridge(Node):
         self._stop_io.set()
         if self._io.is_alive():
             self._io.join(timeout=1.0)
-        if not self.finished:
+        if not self.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
             with self._lock:
                 self._send((0.0, 0.0, 0.0), safe=True)
+                summary = self.summary()
+            print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
         self.sock.close()
         super().destroy_node()
 

@@ -12,9 +12,10 @@ Until the first command that is not flagged SAFE arrives, the leg is held on its
 at x0 (states are sent, flagged RIG_HELD, the plant is not integrated): a trial starts
 from x0 whenever the bridge starts, as the lockstep sim does.
 
-The emulated leg has end stops: if its state leaves the travel of the offline loop's
-divergence test (|q1| > 0.5 m) or goes non-finite, it is caught at the last good state,
-at rest, flagged FAULT_END_STOP, and stays there until the emulator is restarted.
+The emulated leg has end stops (``END_STOPS``: q1 within ±0.5 m, the offline loop's
+divergence bound; thigh and knee within a physical range): a state beyond them, or a
+non-finite one, is caught at the last good state, at rest, flagged FAULT_END_STOP, and
+stays there until the emulator is restarted. The bridge's position limits are tighter.
 
 Its own watchdog applies zero effort when no valid command arrived for ``watchdog_s``
 and resumes on the next fresh command. A late tick is caught up (the plant is stepped
@@ -44,6 +45,7 @@ from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 
+END_STOPS = ((-0.5, 0.5), (0.0, 3.1), (-0.5, 2.8))  # m, rad, rad: hip, thigh, knee travel
 MAX_DRAIN_PER_WAKE = 256  # datagrams handled per wake-up, so a flood cannot starve the tick
 LATENCY_RING = 4096  # state send times kept to measure command round trips
 
@@ -170,7 +172,8 @@ class RigEmulator:
         self._tripped = False
         self._held = True
         self._end_stop = False
-        self._travel_m = ClosedLoopSettings().hip_travel_bound_m
+        self._stops_lo = np.array([lo for lo, _ in END_STOPS])
+        self._stops_hi = np.array([hi for _, hi in END_STOPS])
         self._seq = 0
         self._step = 0  # rig tick index (time), not the plant's step count
         self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
@@ -206,7 +209,8 @@ class RigEmulator:
             self._held = False
         self._tripped = False
         slot = packet.answers_seq % LATENCY_RING
-        if packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
+        safe = packet.flags & protocol.COMMAND_SAFE  # hellos and safe holds answer nothing
+        if not safe and packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
             self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
             self._latencies.append(self._cmd_latency_ns)
 
@@ -282,7 +286,8 @@ class RigEmulator:
                 last_good = self.plant.state.copy()
                 self.plant.step(effort)
                 x = self.plant.state
-                if not (np.all(np.isfinite(x)) and abs(x[0]) <= self._travel_m):
+                if not (np.all(np.isfinite(x)) and np.all(x[:3] >= self._stops_lo)
+                        and np.all(x[:3] <= self._stops_hi)):
                     self._end_stop = True
                     self.stats.end_stops += 1
                     last_good[3:] = 0.0

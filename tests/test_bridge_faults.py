@@ -1,0 +1,408 @@
+"""Faults the hardware bridge survives, each against the real processes over loopback UDP:
+packet loss and delay, a rig restart mid-run (latched, reset by the service), the
+controller killed mid-run (the rig sees zero effort within the watchdog time), malformed
+and random packets, and a flood. Nothing crashes, nothing unsafe reaches the rig (checked
+on the emulator's own record), and the bag stays readable by an independent reader.
+
+The controller is the real controller_node where the loop's stability does not matter
+(loss and delay), and the PD posture hold (``hardware_bridge.hold``) where the test needs
+the rig driven for seconds on a loaded machine (the adaptive 1 kHz controller does not
+survive repeated late commands, see docs/hardware.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+from std_srvs.srv import Trigger
+
+from hardware_bridge import protocol as P
+from hardware_bridge.safety import SafetyConfig
+from rig_emulator.process import REPO, EmulatorProcess
+
+LIMITS = np.array(SafetyConfig().effort_limit)
+WATCHDOG_S = SafetyConfig().watchdog_s
+PAPER_GAINS_FILE = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def delay_tolerant_params(tmp_path: Path) -> Path:
+    """paper_gains.yaml with Kd = λ = 30, which survive late commands (docs/hardware.md)."""
+    doc = yaml.safe_load(PAPER_GAINS_FILE.read_text())
+    params = doc["controller_node"]["ros__parameters"]
+    params["Kd"] = [30.0, 30.0, 30.0]
+    params["lambda"] = [30.0, 30.0, 30.0]
+    out = tmp_path / "gains.yaml"
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+class Stack:
+    """recorder, reference_node, controller_node, the bridge and the emulator as processes."""
+
+    def __init__(self, tmp_path: Path, domain_id: int, duration_s: float, *, emulator_args=(),
+                 bridge_params=(), controller=True, rig_port: int | None = None) -> None:
+        self.tmp, self.domain_id, self.duration_s = tmp_path, domain_id, duration_s
+        self.bag = tmp_path / "bag"
+        self.record = tmp_path / "rig.npz"
+        self.stats = tmp_path / "rig.json"
+        self.env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs = {}
+        self.emulator_args = ["--record", str(self.record), "--stats", str(self.stats), *emulator_args]
+        self.rig = EmulatorProcess(*self.emulator_args, port=rig_port or 0)
+        self.bridge_params = list(bridge_params)
+        self.controller = controller
+        self.params_file = delay_tolerant_params(tmp_path)
+
+    def _start(self, name: str, *argv: str) -> None:
+        log = open(self.tmp / f"{name}.log", "w")  # noqa: SIM115 (closed in stop)
+        self._logs[name] = log
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], cwd=REPO, env=self.env,
+                                            stdout=log, stderr=subprocess.STDOUT)
+
+    def start(self) -> Stack:
+        self._start("recorder", "recorder", "--ros-args", "-p", f"bag:={self.bag}")
+        self._start("reference_node", "reference_node", "--ros-args", "-p", "rate_hz:=1000.0",
+                    "-p", "use_sim_time:=true")
+        if self.controller == "hold":  # a PD posture hold: survives any delay (hardware_bridge.hold)
+            self._start("controller_node", "hardware_bridge.hold")
+        elif self.controller:
+            self._start("controller_node", "controller_node", "--ros-args",
+                        "--params-file", str(self.params_file),
+                        "-p", "use_sim_time:=true", "-p", "wait_for_subscribers:=2")
+        self.rig.start()
+        # Readers of /joint_states and /grf before sample 0: the recorder and controller_node
+        # (the posture hold reads /joint_states only).
+        readers = 1 if self.controller == "hold" else 2
+        bridge = ["hardware_bridge", "--ros-args", "-p", f"rig_port:={self.rig.port}",
+                  "-p", f"duration_s:={self.duration_s}", "-p", f"wait_for_subscribers:={readers}"]
+        for p in self.bridge_params:
+            bridge += ["-p", p]
+        self._start("hardware_bridge", *bridge)
+        return self
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def wait_bridge(self, timeout_s: float) -> int:
+        try:
+            return self.procs["hardware_bridge"].wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the bridge did not finish its run:\n" + self.log("hardware_bridge")[-3000:])
+
+    def stop(self) -> None:
+        for name in ("hardware_bridge", "controller_node", "reference_node"):
+            self._interrupt(name)
+        self.rig.stop()
+        self._interrupt("recorder", 20.0)
+        for log in self._logs.values():
+            log.close()
+
+    def _interrupt(self, name: str, timeout_s: float = 10.0) -> None:
+        proc = self.procs.get(name)
+        if proc is None or proc.poll() is not None:
+            return
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+
+
+@pytest.fixture
+def stack_factory(tmp_path):
+    stacks = []
+
+    def make(*args, **kwargs) -> Stack:
+        stack = Stack(tmp_path, *args, **kwargs)
+        stacks.append(stack)
+        return stack.start()
+
+    yield make
+    for stack in stacks:
+        stack.stop()
+
+
+def read_bag(bag: Path) -> dict:
+    """Counts per topic and the bridge's last /diagnostics values, with rosbags (not our reader)."""
+    counts, bridge = {}, None
+    with Reader(bag) as reader:
+        for con in reader.connections:
+            counts[con.topic] = con.msgcount
+        diag = [c for c in reader.connections if c.topic == "/diagnostics"]
+        for con, _, raw in reader.messages(connections=diag):
+            msg = TYPESTORE.deserialize_cdr(raw, con.msgtype)
+            for status in msg.status:
+                if status.name == "hardware_bridge":
+                    bridge = {kv.key: kv.value for kv in status.values} | {"message": status.message}
+    return {"counts": counts, "bridge": bridge}
+
+
+class DiagnosticsWatch:
+    """A private-context node that reads the bridge's /diagnostics (a few Hz)."""
+
+    def __init__(self, domain_id: int) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("fault_test_watch", context=self.context)
+        self.latest: dict | None = None
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if status.name == "hardware_bridge":
+                self.latest = {kv.key: kv.value for kv in status.values} | {"message": status.message}
+
+    def wait_for(self, predicate, timeout_s: float, what: str) -> dict:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+            if self.latest is not None and predicate(self.latest):
+                return self.latest
+        pytest.fail(f"the bridge never reported {what}; last: {self.latest}")
+
+    def spin_until(self, future, timeout_s: float):
+        end = time.monotonic() + timeout_s
+        while not future.done() and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def driving(d: dict) -> bool:
+    """The controller's commands have been reaching the rig (whatever the leg did since)."""
+    return int(d.get("commands_sent", "0")) > 50
+
+
+def rig_record(stack: Stack) -> dict:
+    return dict(np.load(stack.record))
+
+
+def assert_nothing_unsafe(record: dict) -> None:
+    effort = record["effort"]
+    assert np.all(np.isfinite(effort))
+    peak = np.abs(effort).max(axis=0)
+    assert np.all(np.abs(effort) <= LIMITS), f"effort beyond the bridge's limits: {peak}"
+
+
+# --- the faults -----------------------------------------------------------------------------------
+
+def test_packet_loss_5_percent_and_delay(stack_factory):
+    stack = stack_factory(130, 2.0, emulator_args=("--loss", "0.05", "--delay-ms", "1", "--jitter-ms", "0.5",
+                                                   "--seed", "6"))
+    assert stack.wait_bridge(60) == 0, stack.log("hardware_bridge")[-3000:]
+    stack.stop()
+    stats = json.loads(stack.stats.read_text())
+    assert stats["dropped_in"] > 0 and stats["dropped_out"] > 0
+    assert_nothing_unsafe(rig_record(stack))
+    bag = read_bag(stack.bag)
+    assert bag["counts"]["/joint_states"] > 500
+    assert int(bag["bridge"]["states_lost"]) > 0  # the bridge saw (and counted) the loss
+    assert bag["bridge"]["final"] == "true"
+
+
+def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
+    port = free_udp_port()
+    stack = stack_factory(131, 30.0, rig_port=port, controller="hold")
+    watch = DiagnosticsWatch(131)
+    client = watch.node.create_client(Trigger, "/hardware_bridge/reset_fault")
+    try:
+        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        stack.rig.proc.kill()  # the rig controller crashes ...
+        stack.rig.stop()
+        watch.wait_for(lambda d: d["rig_stale"] == "true", 10.0, "the rig silent")
+        rig2 = tmp_path / "rig2.npz"
+        stack.rig = EmulatorProcess("--record", str(rig2), port=port).start()  # ... and reboots
+        latched = watch.wait_for(lambda d: d["rig_restarts"] == "1", 10.0, "the rig restart")
+        # Latched (by the restart, or by a position fault the runaway leg caused before it).
+        assert latched["latched_fault"] != "none" and latched["output"] == "position_limit"
+        time.sleep(0.5)  # latched: the rig stays on its stand
+        before_reset = time.monotonic_ns()
+        assert client.wait_for_service(timeout_sec=10.0)
+        response = watch.spin_until(client.call_async(Trigger.Request()), 10.0)
+        assert response is not None and response.success, response
+        sent_before = int(watch.latest["commands_sent"])
+        watch.wait_for(lambda d: int(d["commands_sent"]) > sent_before + 50, 20.0,
+                       "commands flowing to the restarted rig")
+        time.sleep(0.3)
+        assert stack.alive("hardware_bridge"), stack.log("hardware_bridge")[-3000:]
+    finally:
+        watch.close()
+    stack.stop()
+    rec2 = dict(np.load(rig2))
+    assert_nothing_unsafe(rec2)
+    t = rec2["rig_time_ns"]
+    # Latched: the restarted rig got zero effort (and stayed on its stand) until the reset ...
+    assert np.all(rec2["effort"][t < before_reset] == 0.0)
+    # ... and the controller's commands reached it again after the reset.
+    assert np.any(rec2["effort"][t > before_reset] != 0.0)
+    bag = read_bag(stack.bag)
+    assert bag["bridge"]["rig_restarts"] == "1" and int(bag["bridge"]["fault_resets"]) >= 1
+    assert "rig restarted" in bag["bridge"]["last_events"]
+
+
+def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
+    stack = stack_factory(132, 30.0, controller="hold")
+    watch = DiagnosticsWatch(132)
+    try:
+        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+    finally:
+        watch.close()
+    killed_at = time.monotonic_ns()
+    stack.procs["controller_node"].kill()
+    stack.procs["controller_node"].wait(10)
+    time.sleep(0.5)
+    assert stack.alive("hardware_bridge"), stack.log("hardware_bridge")[-3000:]
+    stack.stop()
+    rec = rig_record(stack)
+    assert_nothing_unsafe(rec)
+    t, effort = rec["rig_time_ns"], rec["effort"]
+    active = np.any(effort != 0.0, axis=1)
+    assert np.any(active & (t < killed_at)), "the controller never drove the rig before the kill"
+    after = t >= killed_at
+    first_zero = t[after & ~active][0]
+    late_active = active & (t > killed_at + int((WATCHDOG_S + 0.005) * 1e9))
+    print(f"zero effort at the rig {(first_zero - killed_at) / 1e6:.2f} ms after the kill")
+    assert not np.any(late_active), (
+        f"{late_active.sum()} rig periods with effort more than {WATCHDOG_S * 1e3:g} ms + 5 ms "
+        "after the kill")
+    bag = read_bag(stack.bag)
+    assert int(bag["bridge"]["watchdog_trips"]) >= 1
+
+
+def _rig_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def test_random_and_malformed_packets_to_the_bridge(stack_factory, tmp_path):
+    """The test plays the rig: valid states interleaved with seeded garbage (bounded count)."""
+    rig = _rig_socket()
+    rig_port = rig.getsockname()[1]
+    bridge_log = open(tmp_path / "bridge.log", "w")  # noqa: SIM115
+    env = dict(os.environ, ROS_DOMAIN_ID="133", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "hardware_bridge", "--ros-args",
+                             "-p", f"rig_port:={rig_port}", "-p", "wait_for_subscribers:=0"],
+                            cwd=REPO, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
+    rng = np.random.default_rng(1234)
+    commands, bridge_addr, sent_garbage, seq = [], None, 0, 0
+    valid = P.StatePacket(session=7, seq=0, step=0, rig_time_ns=0, q=(0.0, 1.2, 0.3), dq=(0.0, 0.0, 0.0),
+                          effort=(0.0, 0.0, 0.0), grf=(0.0, 0.0))
+    end = time.monotonic() + 2.0
+    try:
+        while proc.poll() is None and time.monotonic() < end:
+            if select.select([rig], [], [], 0.001)[0]:
+                data, bridge_addr = rig.recvfrom(2048)
+                commands.append(P.decode(data))  # every command the bridge sends must decode
+            if bridge_addr is None:
+                continue
+            seq += 1
+            state = P.encode_state(dataclasses.replace(valid, seq=seq, step=seq))
+            rig.sendto(state, bridge_addr)
+            if sent_garbage < 3000:
+                for _ in range(3):
+                    rig.sendto(_garbage(rng, state), bridge_addr)
+                    sent_garbage += 1
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        code = proc.wait(20)
+        bridge_log.close()
+        rig.close()
+    log = (tmp_path / "bridge.log").read_text()
+    assert code == 0, log[-3000:]
+    assert sent_garbage > 300 and commands
+    for cmd in commands:
+        assert all(math.isfinite(v) for v in cmd.effort) and np.all(np.abs(cmd.effort) <= LIMITS)
+    summary = json.loads(log.split("BRIDGE_SUMMARY ", 1)[1].splitlines()[0])
+    assert sum(summary["rejected_packets"].values()) >= 0.8 * sent_garbage  # the rest: lost in the kernel
+    assert summary["states_received"] > 100
+
+
+def _garbage(rng: np.random.Generator, valid: bytes) -> bytes:
+    """Random bytes, truncations, single bit flips, valid-CRC non-finite payloads."""
+    kind = int(rng.integers(0, 4))
+    if kind == 0:
+        return rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+    if kind == 1:
+        return valid[: int(rng.integers(0, len(valid)))]
+    if kind == 2:
+        data = bytearray(valid)
+        i = int(rng.integers(0, len(data)))
+        data[i] ^= 1 << int(rng.integers(0, 8))
+        return bytes(data)
+    head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_STATE, P.STATE_SIZE, 7, 1)
+    body = bytearray(P.STATE_BODY.pack(1, 0, *([0.0] * 11), 0, 0, 0))
+    body[16:24] = np.float64(rng.choice([np.nan, np.inf, -np.inf])).tobytes()
+    return head + bytes(body) + P.CRC.pack(zlib.crc32(head + bytes(body)))
+
+
+def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
+    stack = stack_factory(134, 3.0, controller="hold")
+    time.sleep(1.5)
+    flooder = _rig_socket()
+    valid_state = P.encode_state(P.StatePacket(9, 1, 1, 0, (0.0, 1.2, 0.3), (0, 0, 0), (0, 0, 0), (0, 0)))
+    bridge_port = _bridge_port(stack)
+    n, end = 0, time.monotonic() + 1.0
+    while n < 200_000 and time.monotonic() < end:  # bounded in count and time, loopback only
+        flooder.sendto(valid_state, ("127.0.0.1", bridge_port))  # from the wrong source
+        flooder.sendto(b"\0" * 64, ("127.0.0.1", stack.rig.port))
+        n += 1
+    flooder.close()
+    assert stack.wait_bridge(60) == 0, stack.log("hardware_bridge")[-3000:]
+    stack.stop()
+    assert n > 1000
+    assert_nothing_unsafe(rig_record(stack))
+    stats = json.loads(stack.stats.read_text())
+    assert stats["commands_rejected"].get("bad_magic", 0) > 1000
+    bag = read_bag(stack.bag)
+    assert int(bag["bridge"]["rejected_packets.wrong_source"]) > 0
+    assert bag["counts"]["/joint_states"] > 1000
+
+
+def _bridge_port(stack: Stack) -> int:
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        for line in stack.log("hardware_bridge").splitlines():
+            if "from local port" in line:
+                return int(line.split("from local port ")[1].split(",")[0])
+        time.sleep(0.1)
+    pytest.fail("the bridge never said its port")
