@@ -405,7 +405,11 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
             entry = pending.get(k)
             if entry is None:
                 if final or state["max_k"] - k > PAIRING_WINDOW:
-                    state["next_k"] = min(pending) if k < min(pending) else k + 1
+                    following = min(pending)
+                    last_state = state["last_js_k"]
+                    if last_state is not None and k <= last_state:  # no message at all for these
+                        counters["incomplete"] += min(following, last_state + 1) - k
+                    state["next_k"] = following
                     continue
                 return
             complete = (entry[1] and entry[2] and (entry[3] or "/controller/state" not in bag.topics)

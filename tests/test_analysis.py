@@ -229,6 +229,18 @@ def test_pairing_by_stamp_not_by_arrival(nominal, tmp_path):
         np.testing.assert_allclose(got[key], want[key], rtol=1e-12)
 
 
+def test_samples_missing_from_every_topic_are_counted(nominal, tmp_path):
+    lost = range(400_000_000, 450_000_000)  # 50 samples the recorder never got
+    def sample_ns(topic, log_time):  # the synthetic bag logs each reference 1 ms before its stamp
+        t = log_time + (1_000_000 if topic == "/reference" else 0)
+        return t - t % 1_000_000
+
+    messages = [m for m in trial_messages(nominal) if sample_ns(m[0], m[1]) not in lost]
+    result = analyse(open_bag(_write_messages(tmp_path / "lost", messages)))
+    assert result.samples == 950 and result.incomplete == 50
+    assert any("50 sample(s) lacked a partner" in w for w in result.warnings)
+
+
 def test_settings_inferred_without_metadata(nominal, tmp_path):
     bag = write_trial_bag(tmp_path / "bare", nominal, custom_data={})
     result = analyse(open_bag(bag))
