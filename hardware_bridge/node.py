@@ -48,7 +48,7 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import matched, steady_clock
+from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
 from .realtime import tune_process
@@ -68,7 +68,7 @@ BRIDGE_DEFAULTS = {
     "wait_timeout_s": 30.0,
     "hello_period_s": 0.01,  # SAFE zero commands while the rig is silent, so it knows its peer
     "latch_on_rig_restart": True,
-    "rt_priority": 0,
+    "fifo_priority": 0,  # > 0: every thread of the bridge SCHED_FIFO at this priority (as sim_node)
     "safety.effort_limit": list(_SAFETY.effort_limit),
     "safety.effort_mode": _SAFETY.effort_mode,
     "safety.position_lower": list(_SAFETY.position_lower),
@@ -111,10 +111,10 @@ class BridgeConfig:
             raise ValueError("latch_on_rig_restart must be true or false, "
                              f"got {values['latch_on_rig_restart']!r}")
         self.latch_on_rig_restart = values["latch_on_rig_restart"]
-        prio = values["rt_priority"]
+        prio = values["fifo_priority"]
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
-            raise ValueError(f"rt_priority must be an integer 0..99, got {prio!r}")
-        self.rt_priority = prio
+            raise ValueError(f"fifo_priority must be an integer 0..99, got {prio!r}")
+        self.fifo_priority = prio
         self.safety = SafetyConfig(**{k[len("safety."):]: (tuple(v) if isinstance(v, list) else v)
                                       for k, v in values.items() if k.startswith("safety.")})
 
@@ -139,7 +139,7 @@ class HardwareBridge(Node):
         declare_mapping(self, BRIDGE_DEFAULTS)
         self.config = cfg = BridgeConfig(read_mapping(self, BRIDGE_DEFAULTS))
         install_validation(self, BRIDGE_DEFAULTS, self._validate_set, lambda _: None)
-        for problem in tune_process(cfg.rt_priority):
+        for problem in tune_process():
             self.get_logger().warning(f"realtime tuning: {problem}")
         self.safety = SafetyLayer(cfg.safety)
         self.link = StateMonitor(cfg.safety.stale_state_s)
@@ -157,8 +157,8 @@ class HardwareBridge(Node):
         self._first_command_seq: int | None = None
         self._newest: protocol.StatePacket | None = None
         self._newest_k = -1
-        self._newest_pub_s = 0.0
-        self._answered_k = -1
+        self._sent_times: dict[int, float] = {}  # k -> when its state was published
+        self._last_command_time = -math.inf
         self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
         self.rig_faults: Counter[str] = Counter()
         self.rejected_packets: Counter[str] = Counter()
@@ -188,6 +188,9 @@ class HardwareBridge(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
                                                 c.COMMAND_QOS)
+        # The command has no stamp; /controller/state (t_s) says which sample it answered.
+        self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
+                                 c.CONTROLLER_STATE_QOS)
         self.create_service(Trigger, "~/reset_fault", self._on_reset)
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
@@ -195,6 +198,7 @@ class HardwareBridge(Node):
         self._stop_io = threading.Event()
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
         self._io.start()
+        set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, all_threads=True)
         self.get_logger().info(
             f"rig {cfg.rig_addr[0]}:{cfg.rig_addr[1]} from local port {self.sock.getsockname()[1]}, "
             f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "
@@ -343,7 +347,10 @@ class HardwareBridge(Node):
         rate = self.config.rate_hz
         self.k = k
         self._newest_k = k
-        self._newest_pub_s = time.perf_counter()
+        self._sent_times[k] = time.perf_counter()
+        if len(self._sent_times) > 4096:
+            for old in list(self._sent_times)[:2048]:
+                del self._sent_times[old]
         self.pub_grf.publish(grf_msg(k, rate, p.grf[0], p.grf[1]))
         self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
         self.pub_clock.publish(clock_msg(k, rate))
@@ -406,14 +413,22 @@ class HardwareBridge(Node):
             if values is None:
                 self.safety.reject(reason)
                 return
-            if self._answered_k < self._newest_k:
-                self._answered_k = self._newest_k
-                self.latency.add(time.perf_counter() - self._newest_pub_s)
+            self._last_command_time = time.perf_counter()
             verdict = self.safety.on_command(values, now)
             if verdict not in ("ok", "clamped"):
                 return
             out = self.safety.output(now)
             self._send(out.effort, safe=out.safe_hold)
+
+    def _on_controller_state(self, msg: Float64MultiArray) -> None:
+        """Latency of sample k: its state published -> the command that answered it arrived."""
+        if not msg.data or not math.isfinite(msg.data[0]):
+            return
+        k = int(round(msg.data[0] * self.config.rate_hz))
+        with self._lock:
+            sent = self._sent_times.pop(k, None)
+            if sent is not None and self._last_command_time >= sent:
+                self.latency.add(self._last_command_time - sent)
 
     def _on_reset(self, request, response):
         with self._lock:

@@ -11,7 +11,8 @@ PR_SET_TIMERSLACK = 29
 
 
 def tune_process(rt_priority: int = 0, timer_slack_ns: int = 1000) -> list[str]:
-    """Shrink the timer slack (default 50 µs), optionally SCHED_FIFO; returns what failed."""
+    """Shrink the timer slack (default 50 µs), optionally SCHED_FIFO for the calling thread;
+    returns what failed."""
     problems = []
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)

@@ -94,7 +94,7 @@ start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags
         [[ ${#GAIT_ARG[@]} -gt 0 ]] && gait=(--gait "${GAIT_ARG[1]#gait_csv:=}")
         # shellcheck disable=SC2086  # RIG_EMULATOR_ARGS is split into flags on purpose
         start_node rig_emulator "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
-            --stats "$LOGS/rig_emulator_stats.json" ${RIG_EMULATOR_ARGS:-}
+            --rt-priority "$RT_PRIORITY" --stats "$LOGS/rig_emulator_stats.json" ${RIG_EMULATOR_ARGS:-}
         while (( t < 600 )) && [[ -z "$line" ]]; do
             line="$(grep -m1 -o 'listening on [0-9.]*:[0-9]*' "$LOGS/rig_emulator.log" 2>/dev/null)"
             [[ -n "$line" ]] || { alive "$(pid_of rig_emulator)" || break; sleep 0.1; t=$((t + 1)); }
