@@ -457,7 +457,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
             if entry is None:
                 return
             if entry[1]:
-                rejections.add(name, "duplicate stamp")
+                rejections.add(name, "re-sent state (same stamp), ignored")
                 return
             entry[0][COLUMNS["x"]] = np.concatenate([msg.position[order], msg.velocity[order]])
             entry[1] = True
