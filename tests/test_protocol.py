@@ -110,3 +110,11 @@ def test_sequence_arithmetic_wraps():
     assert P.seq_delta(1, 0xFFFFFFFF) == 2
     assert P.seq_next(0xFFFFFFFF) == 1
     assert P.fault_names(P.FAULT_WATCHDOG | P.FAULT_OVERRUN) == ["watchdog", "overrun"]
+
+
+def test_sizes_match_the_documented_layout():
+    """ros2_ws/INTERFACES.md, "Rig UDP protocol": 16-byte header, 136-byte state, 60-byte command."""
+    assert (P.HEADER.size, P.STATE_SIZE, P.COMMAND_SIZE) == (16, 136, 60)
+    doc = (P.__file__.rsplit("/", 2)[0] + "/ros2_ws/INTERFACES.md")
+    text = open(doc).read()
+    assert "136 (state) or 60 (command)" in text and "| 132 | u32 | `crc32` | of bytes 0–131 |" in text
