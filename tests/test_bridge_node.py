@@ -1,0 +1,201 @@
+"""The bridge node's wiring, in-process (private context, own domain), the test playing the rig
+over loopback: what reaches the rig for good, bad, missing and out-of-limit commands, the
+latched position fault and its reset service, and bad parameters refused before start."""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
+
+from hardware_bridge import protocol as P
+from hardware_bridge.node import HardwareBridge
+from rig_emulator.process import REPO
+from stack_common import contract as c
+from stack_common.conversions import command_msg
+
+INSIDE = (0.0, 1.2, 0.3)
+OUTSIDE = (0.0, 2.6, 0.3)  # thigh beyond 2.4 rad
+
+
+class FakeRig:
+    """A loopback socket sending states at ~1 kHz and recording every command it gets."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.q = INSIDE
+        self.commands: list[tuple[float, P.CommandPacket]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        peer, seq, next_t = None, 0, time.monotonic()
+        while not self._stop.is_set():
+            if select.select([self.sock], [], [], 0.0005)[0]:
+                data, peer = self.sock.recvfrom(2048)
+                self.commands.append((time.monotonic(), P.decode(data)))
+            if peer is not None and time.monotonic() >= next_t:
+                seq += 1
+                last = self.commands[-1][1] if self.commands else None
+                state = P.StatePacket(5, seq, seq, time.monotonic_ns(), self.q, (0.0, 0.0, 0.0),
+                                      last.effort if last else (0.0, 0.0, 0.0), (0.0, 0.0),
+                                      cmd_seq=last.seq if last else 0)
+                self.sock.sendto(P.encode_state(state), peer)
+                next_t += 0.001
+
+    def since(self, t: float) -> list[P.CommandPacket]:
+        return [cmd for when, cmd in list(self.commands) if when >= t]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+@pytest.fixture
+def bridge():
+    rig = FakeRig()
+    context = Context()
+    rclpy.init(context=context, domain_id=140)
+    node = HardwareBridge(context=context, parameter_overrides=[
+        Parameter("rig_port", value=rig.port), Parameter("wait_for_subscribers", value=0),
+        Parameter("safety.effort_limit", value=[100.0, 10.0, 10.0])])
+    test = rclpy.create_node("bridge_test", context=context)
+    pub = test.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
+    diags: list = []
+    test.create_subscription(DiagnosticArray, c.DIAGNOSTICS, diags.append, c.DIAGNOSTICS_QOS)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(test)
+
+    def spin(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+
+    spin(0.3)
+    yield node, rig, pub, test, spin, diags
+    executor.shutdown()
+    node.destroy_node()
+    test.destroy_node()
+    rclpy.shutdown(context=context)
+    rig.close()
+
+
+def _status(diags) -> dict:
+    for msg in reversed(diags):
+        for s in msg.status:
+            if s.name == "hardware_bridge":
+                return {kv.key: kv.value for kv in s.values}
+    return {}
+
+
+def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
+    node, rig, pub, _, spin, diags = bridge
+    t0 = time.monotonic()
+    pub.publish(command_msg([50.0, -5.0, 2.0]))
+    spin(0.05)
+    real = [cmd for cmd in rig.since(t0) if not cmd.flags & P.COMMAND_SAFE]
+    assert real and real[0].effort == (50.0, -5.0, 2.0)
+    t1 = time.monotonic()
+    pub.publish(command_msg([1e6, -1e6, 3.0]))  # clamped to the limits
+    bad = Float64MultiArray(data=[math.nan, 0.0, 0.0])
+    bad.layout.dim = [MultiArrayDimension(label="hip_vertical,thigh,knee", size=3, stride=3)]
+    pub.publish(bad)
+    pub.publish(Float64MultiArray(data=[1.0, 2.0]))  # wrong length
+    spin(0.05)
+    sent = rig.since(t1)
+    assert any(cmd.effort == (100.0, -10.0, 3.0) for cmd in sent)
+    for cmd in rig.since(t0):
+        assert all(math.isfinite(v) for v in cmd.effort) and np.all(np.abs(cmd.effort) <= (100.0, 10.0, 10.0))
+    spin(0.6)
+    st = _status(diags)
+    assert st["commands_rejected.non_finite"] == "1" and st["commands_rejected.wrong_length"] == "1"
+    assert st["effort_clamped.hip_vertical"] == "1"
+
+
+def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
+    node, rig, pub, _, spin, diags = bridge
+    for _ in range(20):
+        pub.publish(command_msg([30.0, 1.0, 1.0]))
+        spin(0.002)
+    last = time.monotonic()
+    spin(0.1)
+    after = [(t, cmd) for t, cmd in list(rig.commands) if t > last]
+    zeros = [t for t, cmd in after if cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)]
+    assert zeros, "no safe hold reached the rig"
+    # Every command after the watchdog time (+ one rig period, + scheduling slack) is a safe zero.
+    for t, cmd in after:
+        if t > last + 0.010 + 0.001 + 0.004:
+            assert cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)
+    spin(0.6)
+    st = _status(diags)
+    assert int(st["watchdog_trips"]) >= 1 and st["output"] == "watchdog"
+    t2 = time.monotonic()
+    pub.publish(command_msg([7.0, 0.0, 0.0]))  # a fresh command resumes it
+    spin(0.05)
+    assert any(cmd.effort == (7.0, 0.0, 0.0) and not cmd.flags & P.COMMAND_SAFE for cmd in rig.since(t2))
+
+
+def test_position_limit_latches_and_the_reset_service(bridge):
+    node, rig, pub, test, spin, diags = bridge
+    client = test.create_client(Trigger, "/hardware_bridge/reset_fault")
+    rig.q = OUTSIDE
+    spin(0.05)
+    t0 = time.monotonic()
+    for _ in range(10):
+        pub.publish(command_msg([30.0, 1.0, 1.0]))
+        spin(0.003)
+    for cmd in rig.since(t0):
+        assert cmd.effort == (0.0, 0.0, 0.0) and cmd.flags & P.COMMAND_SAFE
+
+    def call() -> Trigger.Response:
+        future = client.call_async(Trigger.Request())
+        end = time.monotonic() + 5.0
+        while not future.done() and time.monotonic() < end:
+            spin(0.01)
+        return future.result()
+
+    assert client.wait_for_service(timeout_sec=5.0)
+    refused = call()
+    assert not refused.success and "thigh" in refused.message
+    rig.q = INSIDE
+    spin(0.05)
+    rig.q = INSIDE
+    ok = call()
+    assert ok.success and "cleared" in ok.message
+    t1 = time.monotonic()
+    pub.publish(command_msg([30.0, 1.0, 1.0]))
+    spin(0.05)
+    assert any(cmd.effort == (30.0, 1.0, 1.0) for cmd in rig.since(t1))
+    spin(0.6)
+    st = _status(diags)
+    assert st["position_faults"] == "1" and st["fault_resets"] == "1" and st["latched_fault"] == "none"
+
+
+@pytest.mark.parametrize("param", ["rig_port:=0", "mode:=lockstep", "safety.effort_limit:=[1.0,0.0,1.0]",
+                                   "safety.watchdog_mode:=coast", "rig_host:=no.such.host.invalid"])
+def test_bad_parameters_exit_2_naming_them(param):
+    args = [sys.executable, "-m", "hardware_bridge", "--ros-args", "-p", "rig_port:=5005", "-p", param]
+    r = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    name = param.split(":=")[0].split(".")[-1]
+    assert name in r.stderr or name.replace("_", " ") in r.stderr, r.stderr
+
