@@ -6,8 +6,10 @@
 1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
    reliable, Float64MultiArray of 3): the middleware's own round-trip limit here.
 2. ``lockstep``: ros2_ws/launch.sh, every node its own process, with the recorder;
-   steps per second, real-time factor, and the ratio to the ping-pong rate.
-3. ``composed``: the same, all nodes in one process (launch.sh --compose).
+   steps per second, real-time factor, and the ratio to the ping-pong rate; also with
+   ``--rt-priority`` (``lockstep_fifo``: plant and controller SCHED_FIFO).
+3. ``composed``: the same, all nodes in one process (launch.sh --compose); and
+   ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
 4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz: missed periods,
    late commands, state→command latency p50/p99/max.
 
@@ -105,12 +107,13 @@ def pingpong(domain_id: int, n: int = 5000) -> dict:
             child.wait()
 
 
-def launch(domain_id: int, duration: float, *extra: str) -> dict:
+def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None) -> dict:
     bag = Path(tempfile.mkdtemp(prefix="bench_ros_")) / "bag"
     cmd = ["bash", str(LAUNCH), "--duration", str(duration), "--domain-id", str(domain_id),
            "--bag", str(bag), *extra]
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600 + 5 * duration)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600 + 5 * duration,
+                         env={**os.environ, **(env or {})})
     wall = time.perf_counter() - t0
     if out.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
@@ -137,7 +140,7 @@ def main(argv=None) -> int:
     parser.add_argument("--realtime-s", type=float, default=60.0)
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--rt-priority", type=int, default=50,
-                        help="SCHED_FIFO priority of the realtime run (0: normal scheduling)")
+                        help="SCHED_FIFO priority of the realtime and lockstep_fifo runs")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.mode == "_pong":
@@ -146,11 +149,12 @@ def main(argv=None) -> int:
     results = {"load_average": os.getloadavg()}
     results["pingpong"] = pingpong(args.domain_id)
     results["lockstep"] = launch(args.domain_id, args.duration)
-    results["lockstep"]["ratio_to_pingpong"] = (results["lockstep"]["step_rate_hz"]
-                                                / results["pingpong"]["rate_hz"])
+    results["lockstep_fifo"] = launch(args.domain_id, args.duration, "--rt-priority", str(args.rt_priority))
+    results["lockstep_single_executor"] = launch(args.domain_id, args.duration,
+                                                 env={"PROSTHESIS_EXECUTOR": "single"})
     results["composed"] = launch(args.domain_id, args.duration, "--compose")
-    results["composed"]["ratio_to_pingpong"] = (results["composed"]["step_rate_hz"]
-                                                / results["pingpong"]["rate_hz"])
+    for key in ("lockstep", "lockstep_fifo", "lockstep_single_executor", "composed"):
+        results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
     if not args.skip_realtime:
         rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime",
                     "--rt-priority", str(args.rt_priority))
@@ -162,7 +166,11 @@ def main(argv=None) -> int:
     pp, ls, co = results["pingpong"], results["lockstep"], results["composed"]
     print(f"load average {results['load_average']}")
     print(f"ping-pong, 2 processes: {pp['rate_hz']:.0f} round trips/s")
-    for name, r in (("lockstep, separate processes + recorder", ls), ("lockstep, composed", co)):
+    for name, r in (("lockstep, separate processes + recorder", ls),
+                    ("lockstep, separate processes + recorder, SCHED_FIFO", results["lockstep_fifo"]),
+                    ("lockstep, composed", co),
+                    ("lockstep, separate processes, SingleThreadedExecutor",
+                     results["lockstep_single_executor"])):
         print(f"{name}: {r['step_rate_hz']:.0f} steps/s, real-time factor {r['real_time_factor']:.2f} "
               f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
               f"round trip p50 {r['latency_p50_us']:.0f} us")

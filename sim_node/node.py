@@ -60,7 +60,7 @@ SIM_DEFAULTS = {
     "gait_csv": "",  # "" = the bundled CSU gait (x0 = desired needs qd(0))
     "wait_for_subscribers": 1,  # matched readers of /joint_states and /grf before sample 0
     "wait_timeout_s": 30.0,
-    "fifo_priority": 0,  # realtime: > 0 runs the 1 kHz plant thread SCHED_FIFO
+    "fifo_priority": 0,  # > 0: the plant's threads run SCHED_FIFO (the rig's control loop)
     **{f"leg.{f.name}": float(f.default) for f in fields(LegParams)},
     **{f"treadmill.{f.name}": float(f.default) for f in fields(TreadmillParams)},
 }
@@ -187,6 +187,7 @@ class SimNode(Node):
         self._start_timer.cancel()
         self.started = True
         self._t_start = time.perf_counter()
+        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, all_threads=True)
         # Sample 0 waits for its answer in both modes; realtime then runs on the wall clock.
         self._publish_sample()
 

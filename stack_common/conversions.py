@@ -135,6 +135,14 @@ class JointSample:
 
 
 def joint_state_from_msg(msg: JointState, rate_hz: float) -> JointSample:
+    if tuple(msg.name) == JOINT_NAMES and len(msg.position) == len(msg.velocity) == N_JOINTS \
+            and len(msg.effort) in (0, N_JOINTS):
+        # Fast path (the contract's own order): one array, one finiteness check.
+        values = np.array(msg.position + msg.velocity + msg.effort, dtype=np.float64)
+        if np.isfinite(values).all():
+            ns = time_to_ns(msg.header.stamp)
+            return JointSample(sample_from_ns(ns, rate_hz), ns, values[0:3], values[3:6],
+                               values[6:9] if values.size == 9 else None)
     order = _joint_order(msg.name, "/joint_states")
     n = len(msg.name)
     for field in ("position", "velocity"):
@@ -200,6 +208,10 @@ def command_msg(effort) -> Float64MultiArray:
 def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
     """The effort in contract order; a labelled layout is honoured (joints by name)."""
     data = msg.data
+    if len(data) == N_JOINTS and (not msg.layout.dim or msg.layout.dim[0].label in (COMMAND_LABEL, "")):
+        values = np.array(data, dtype=np.float64)  # fast path: the contract's order
+        if np.isfinite(values).all():
+            return values
     if msg.layout.dim and msg.layout.dim[0].label:
         names = msg.layout.dim[0].label.split(",")
         order = _joint_order(names, "command layout")
@@ -234,10 +246,15 @@ class ReferenceSample:
 
 
 def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
-    order = _joint_order(msg.joint_names, "/reference")
     if len(msg.points) != 1:
         raise MessageRejected(WRONG_LENGTH, f"/reference has {len(msg.points)} points, expected 1")
     point = msg.points[0]
+    if tuple(msg.joint_names) == JOINT_NAMES and len(point.positions) == len(point.velocities) \
+            == len(point.accelerations) == N_JOINTS:
+        values = np.array(point.positions + point.velocities + point.accelerations, dtype=np.float64)
+        if np.isfinite(values).all():  # fast path: the contract's order
+            return ReferenceSample(sample_from_stamp(msg.header.stamp, rate_hz), values)
+    order = _joint_order(msg.joint_names, "/reference")
     n = len(msg.joint_names)
     parts = []
     for field in ("positions", "velocities", "accelerations"):
