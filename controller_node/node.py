@@ -131,7 +131,10 @@ class ControllerNode(Node):
 
     def _is_ready(self) -> bool:
         if not self.ready:
-            self.ready = matched({"cmd": self.pub_cmd}, {"cmd": self.wait_for_subscribers})
+            # The plant (and recorder) on the commands; the recorder on /controller/state.
+            need = self.wait_for_subscribers
+            self.ready = matched({"cmd": self.pub_cmd, "state": self.pub_state},
+                                 {"cmd": need, "state": max(need - 1, 0)})
         return self.ready
 
     def _report(self, rejected) -> None:

@@ -174,7 +174,8 @@ class SimNode(Node):
         if self.started:
             return
         need = self.config.wait_for_subscribers
-        ready = matched({"state": self.pub_state, "grf": self.pub_grf}, {"state": need, "grf": need}) \
+        ready = matched({"state": self.pub_state, "grf": self.pub_grf, "clock": self.pub_clock},
+                        {"state": need, "grf": need, "clock": max(need - 1, 0)}) \
             and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:

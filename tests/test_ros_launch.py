@@ -187,3 +187,12 @@ def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
         counts = {conn.topic: conn.msgcount for conn in reader.connections}
     assert counts[c.JOINT_STATES] > 100
     assert counts[c.COMMANDS] >= counts[c.JOINT_STATES] - 1  # lockstep: every state answered
+
+
+def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
+    plant = tmp_path / "my_plant.sh"
+    plant.write_text(f"#!/bin/sh\nexec '{sys.executable}' -m sim_node \"$@\"\n")
+    plant.chmod(0o755)
+    out = launch("--plant", plant, "--duration", "0.3", "--domain-id", 33, "--bag", tmp_path / "bag")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "steps 300 (lockstep)" in out.stdout and "(300 samples, 0 missing)" in out.stdout
