@@ -24,6 +24,7 @@ from rclpy.signals import SignalHandlerOptions
 from stack_common import contract as c
 from stack_common.node_main import make_executor
 from stack_common.parameters import declare_mapping, read_mapping
+from stack_common.ros_time import set_fifo_priority
 
 from .bag import INFINITE_NSEC, INFINITE_SEC, BagWriter, QosRecord
 
@@ -32,7 +33,8 @@ DEFAULT_TOPICS = [topic for topic, _, _ in c.TOPICS]
 TOPIC_TYPES = {topic: msg_type for topic, msg_type, _ in c.TOPICS}
 TOPIC_QOS = {topic: qos for topic, _, qos in c.TOPICS}
 RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd",
-                     "drain_quiet_s": 0.3, "drain_max_s": 10.0}
+                     "drain_quiet_s": 0.3, "drain_max_s": 10.0,
+                     "fifo_priority": 0}  # > 0: SCHED_FIFO (below the plant's and controller's)
 
 
 def message_class(msg_type: str):
@@ -84,6 +86,7 @@ class RecorderNode(Node):
         for topic in values["topics"]:
             self.create_subscription(message_class(TOPIC_TYPES[topic]), topic,
                                      self._callback_for(topic), recording_qos(topic), raw=True)
+        set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, all_threads=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
 
     def _callback_for(self, topic: str):

@@ -41,16 +41,19 @@ def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
 
-STATE_QOS = _reliable(100)  # /joint_states and /grf
+# Writers keep 1000 samples (1 s at 1 kHz): a reliable KEEP_LAST writer drops samples a
+# slow reader (the recorder, starved by a SCHED_FIFO plant and controller) has not yet
+# acknowledged once its history is full, so the history is what bounds a bag's completeness.
+STATE_QOS = _reliable(1000)  # /joint_states and /grf
 # The controller reads states and GRFs with a history of one: in lockstep at most one is
 # in flight; in realtime a controller that fell behind answers the newest sample instead
 # of working through a backlog of stale ones.
 CONTROLLER_INPUT_QOS = _reliable(1)
-COMMAND_QOS = _reliable(100)
+COMMAND_QOS = _reliable(1000)
 REFERENCE_QOS = _reliable(1000, DurabilityPolicy.TRANSIENT_LOCAL)
-CONTROLLER_STATE_QOS = _reliable(100)
+CONTROLLER_STATE_QOS = _reliable(1000)
 DIAGNOSTICS_QOS = _reliable(10)
-CLOCK_QOS = _reliable(10)
+CLOCK_QOS = _reliable(1000)
 
 # (topic, message type as "pkg/msg/Name", publisher QoS): what the stack publishes.
 TOPICS = (
