@@ -52,7 +52,7 @@ from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
 from .realtime import tune_process
-from .safety import SafetyConfig, SafetyLayer, StateMonitor
+from .safety import SafeOutput, SafetyConfig, SafetyLayer, StateMonitor
 
 NODE_NAME = "hardware_bridge"
 _SAFETY = SafetyConfig()
@@ -186,8 +186,10 @@ class HardwareBridge(Node):
         self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
         self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        # History 1: a bridge that fell behind forwards the newest command, never a backlog
+        # of old ones (which would look fresh to the watchdog).
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
-                                                c.COMMAND_QOS)
+                                                c.CONTROLLER_INPUT_QOS)
         # The command has no stamp; /controller/state (t_s) says which sample it answered.
         self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
                                  c.CONTROLLER_STATE_QOS)
@@ -361,6 +363,8 @@ class HardwareBridge(Node):
         with self._lock:
             stale = self.link.stale(now)
             out = self.safety.output(now)
+            if self.finished:  # the run is over: the rig is held at zero until the bridge exits
+                out = SafeOutput((0.0, 0.0, 0.0), "finished")
             if out.reason == "watchdog" and self.safety.watchdog_trips > self._trips_seen:
                 self._trips_seen = self.safety.watchdog_trips
                 self._event(f"watchdog: no valid command for {self.config.safety.watchdog_s * 1e3:g} ms, "
@@ -413,6 +417,8 @@ class HardwareBridge(Node):
             if values is None:
                 self.safety.reject(reason)
                 return
+            if self.finished:
+                return  # after the run nothing but zero goes to the rig
             self._last_command_time = time.perf_counter()
             verdict = self.safety.on_command(values, now)
             if verdict not in ("ok", "clamped"):

@@ -177,7 +177,7 @@ class RigEmulator:
         self._seq = 0
         self._step = 0  # rig tick index (time), not the plant's step count
         self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
-                                      "cmd_seq": [], "faults": []}
+                                      "cmd_seq": [], "cmd_rx_ns": [], "faults": []}
 
     def stop(self) -> None:
         self._stop = True
@@ -327,6 +327,7 @@ class RigEmulator:
             log["effort"].append(packet.effort)
             log["x"].append(packet.q + packet.dq)
             log["cmd_seq"].append(applied_seq)
+            log["cmd_rx_ns"].append(self._cmd_rx_ns if applied_seq and self._cmd_rx_ns else 0)
             log["faults"].append(faults)
         if self._peer is None:
             return
