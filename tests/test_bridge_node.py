@@ -115,12 +115,12 @@ def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
     real = [cmd for cmd in rig.since(t0) if not cmd.flags & P.COMMAND_SAFE]
     assert real and real[0].effort == (50.0, -5.0, 2.0)
     t1 = time.monotonic()
-    pub.publish(command_msg([1e6, -1e6, 3.0]))  # clamped to the limits
     bad = Float64MultiArray(data=[math.nan, 0.0, 0.0])
     bad.layout.dim = [MultiArrayDimension(label="hip_vertical,thigh,knee", size=3, stride=3)]
-    pub.publish(bad)
-    pub.publish(Float64MultiArray(data=[1.0, 2.0]))  # wrong length
-    spin(0.05)
+    # One at a time: the bridge reads commands with history 1 (the newest only).
+    for msg in (command_msg([1e6, -1e6, 3.0]), bad, Float64MultiArray(data=[1.0, 2.0])):
+        pub.publish(msg)  # clamped to the limits, non-finite, wrong length
+        spin(0.03)
     sent = rig.since(t1)
     assert any(cmd.effort == (100.0, -10.0, 3.0) for cmd in sent)
     for cmd in rig.since(t0):
@@ -136,15 +136,17 @@ def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
     for _ in range(20):
         pub.publish(command_msg([30.0, 1.0, 1.0]))
         spin(0.002)
-    last = time.monotonic()
     spin(0.1)
-    after = [(t, cmd) for t, cmd in list(rig.commands) if t > last]
+    commands = list(rig.commands)
+    last = max(t for t, cmd in commands if not cmd.flags & P.COMMAND_SAFE)  # the last real one
+    after = [(t, cmd) for t, cmd in commands if t > last]
     zeros = [t for t, cmd in after if cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)]
     assert zeros, "no safe hold reached the rig"
     # Every command after the watchdog time (+ one rig period, + scheduling slack) is a safe zero.
     for t, cmd in after:
         if t > last + 0.010 + 0.001 + 0.004:
             assert cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)
+    assert min(zeros) <= last + 0.010 + 0.001 + 0.004
     spin(0.6)
     st = _status(diags)
     assert int(st["watchdog_trips"]) >= 1 and st["output"] == "watchdog"
