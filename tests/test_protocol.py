@@ -3,6 +3,7 @@
 import math
 import struct
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,6 +116,5 @@ def test_sequence_arithmetic_wraps():
 def test_sizes_match_the_documented_layout():
     """ros2_ws/INTERFACES.md, "Rig UDP protocol": 16-byte header, 136-byte state, 60-byte command."""
     assert (P.HEADER.size, P.STATE_SIZE, P.COMMAND_SIZE) == (16, 136, 60)
-    doc = (P.__file__.rsplit("/", 2)[0] + "/ros2_ws/INTERFACES.md")
-    text = open(doc).read()
+    text = (Path(P.__file__).resolve().parent.parent / "ros2_ws" / "INTERFACES.md").read_text()
     assert "136 (state) or 60 (command)" in text and "| 132 | u32 | `crc32` | of bytes 0–131 |" in text
