@@ -128,6 +128,8 @@ def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None
             "latency_p99_us": float(sim["state_to_command_latency_p99_us"]),
             "latency_max_us": float(sim["state_to_command_latency_max_us"]),
             "bag_messages": sum(summary["counts"].values()), "cost": summary["Cost"],
+            "bag_joint_states": summary["counts"].get("/joint_states", 0),
+            "bag_missing_samples": summary["missing_samples"],
             "launch_wall_s": wall}
 
 
@@ -173,7 +175,8 @@ def main(argv=None) -> int:
                      results["lockstep_single_executor"])):
         print(f"{name}: {r['step_rate_hz']:.0f} steps/s, real-time factor {r['real_time_factor']:.2f} "
               f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
-              f"round trip p50 {r['latency_p50_us']:.0f} us")
+              f"round trip p50 {r['latency_p50_us']:.0f} us; bag {r['bag_joint_states']} states, "
+              f"{r['bag_missing_samples']} samples incomplete")
     if "realtime" in results:
         rt = results["realtime"]
         print(f"realtime {rt['steps']} steps: missed periods {rt['missed_periods']} "

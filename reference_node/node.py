@@ -11,6 +11,7 @@ bit-identical to the offline loop's grid.
 from __future__ import annotations
 
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
@@ -32,6 +33,11 @@ REFERENCE_DEFAULTS = {
     "rate_hz": c.DEFAULT_RATE_HZ,
     "lookahead": 500,  # samples published ahead of the plant's newest sample (< REFERENCE_QOS depth)
     "follow_topic": c.CLOCK,
+    # Matched readers of /reference before the first sample (controller, recorder), plus a
+    # settle time: a transient-local late joiner gets the history only via the reliability
+    # protocol's repair, seconds later, and may lose what the history no longer holds.
+    "wait_for_subscribers": 0,
+    "settle_s": 0.2,
 }
 
 
@@ -72,19 +78,37 @@ class ReferenceNode(Node):
             self.create_subscription(JointState, c.JOINT_STATES, lambda m: self._follow(m.header.stamp),
                                      c.STATE_QOS)
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
-        self._publish_up_to(self.config.lookahead - 1)
+        self._need = int(self.get_parameter("wait_for_subscribers").value)
+        self._settle_s = float(self.get_parameter("settle_s").value)
+        self._matched_at = None
+        self.started = False
+        self._start_timer = self.create_timer(0.005, self._try_start, clock=steady_clock())
         self.get_logger().info(f"{self.config.gait.source}, stride {self.config.gait.period_s:.4f} s, "
                                f"{self.config.lookahead} samples ahead of {self.config.follow_topic}")
 
     def _validate_set(self, values: dict):
         if values != read_mapping(self, REFERENCE_DEFAULTS):
-            raise ValueError("reference_node parameters are fixed at startup; restart the node to change them")
+            raise ValueError("reference_node parameters are fixed at startup; "
+                             "restart the node to change them")
+
+    def _try_start(self) -> None:
+        now = time.monotonic()
+        if self._matched_at is None:
+            if self.pub.get_subscription_count() < self._need:
+                return
+            self._matched_at = now
+        if now - self._matched_at < (self._settle_s if self._need else 0.0):
+            return
+        self._start_timer.cancel()
+        self.started = True
+        self._publish_up_to(max(self.newest_plant_k, 0) + self.config.lookahead - 1)
 
     def _follow(self, stamp) -> None:
         k = sample_from_stamp(stamp, self.config.rate_hz)
         if k > self.newest_plant_k:
             self.newest_plant_k = k
-            self._publish_up_to(k + self.config.lookahead)
+            if self.started:
+                self._publish_up_to(k + self.config.lookahead)
 
     def _publish_up_to(self, last_k: int) -> None:
         rate = self.config.rate_hz

@@ -145,7 +145,7 @@ PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION
             "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY")
 CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
-REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}")
+REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
 # The recorder just below the critical path when it runs SCHED_FIFO: it must keep up.
 RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "fifo_priority:=$(( RT_PRIORITY > 1 ? RT_PRIORITY - 1 : 0 ))")
 

@@ -47,6 +47,9 @@ from stack_common.parameters import declare_mapping, install_validation, read_ma
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
+# After the writers see their readers matched, the readers may not yet know the writers;
+# a sample sent in that window is repaired only by the next heartbeat, seconds later.
+SETTLE_S = 0.2
 
 SIM_DEFAULTS = {
     "mode": "lockstep",
@@ -146,6 +149,7 @@ class SimNode(Node):
         self._t_end = None
         self._wait_started = time.monotonic()
         self._rt_thread_started = False
+        self._matched_at = None
 
         self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
         self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
@@ -177,6 +181,10 @@ class SimNode(Node):
         ready = matched({"state": self.pub_state, "grf": self.pub_grf, "clock": self.pub_clock},
                         {"state": need, "grf": need, "clock": max(need - 1, 0)}) \
             and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
+        if ready and need and self._matched_at is None:
+            self._matched_at = time.monotonic()  # let the readers' side of discovery settle too
+        if ready and need and time.monotonic() - self._matched_at < SETTLE_S:
+            return
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
                 self.get_logger().error(

@@ -46,7 +46,7 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     if bag:
         nodes["recorder"] = RecorderNode(context=context, parameter_overrides=_overrides({"bag": str(bag)}))
     nodes["reference_node"] = ReferenceNode(context=context, parameter_overrides=_overrides(
-        {"rate_hz": rate, "gait_csv": gait_csv, "use_sim_time": True}))
+        {"rate_hz": rate, "gait_csv": gait_csv, "use_sim_time": True, "wait_for_subscribers": readers}))
     nodes["controller_node"] = ControllerNode(context=context, parameter_overrides=_overrides(
         {**gains, **watchdog, "use_sim_time": True, "wait_for_subscribers": readers,
          **(controller_extra or {})}))

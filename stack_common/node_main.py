@@ -51,6 +51,18 @@ def spin_until_done(executor, done: Future, stop: _StopSignals, slice_s: float =
         executor.spin_until_future_complete(done, timeout_sec=slice_s)
 
 
+def flush_publishers(node, timeout_s: float = 1.0) -> None:
+    """Before a node goes: let every reader (the recorder) acknowledge what it was sent.
+    A destroyed writer's unacknowledged samples are lost to a reader that lags."""
+    from rclpy.duration import Duration
+
+    for pub in list(node.publishers):
+        try:
+            pub.wait_for_all_acked(Duration(seconds=timeout_s))
+        except Exception:  # noqa: BLE001 - a context already shut down: nothing to flush
+            return
+
+
 def run_node(factory, args=None) -> int:
     """Build the node with ``factory()``, spin it, return its exit code.
 
@@ -75,6 +87,7 @@ def run_node(factory, args=None) -> int:
         code = int(getattr(node, "exit_code", 0)) if node is not None else 0
     finally:
         if node is not None:
+            flush_publishers(node)
             node.destroy_node()
         rclpy.try_shutdown()
     return code
