@@ -222,7 +222,9 @@ class HardwareBridge(Node):
         if self.started or self.finished:
             return
         need = self.config.wait_for_subscribers
-        ready = matched({"state": self.pub_state, "grf": self.pub_grf}, {"state": need, "grf": need}) \
+        # As sim_node: /joint_states and /grf readers (controller + recorder), /clock one fewer.
+        ready = matched({"state": self.pub_state, "grf": self.pub_grf, "clock": self.pub_clock},
+                        {"state": need, "grf": need, "clock": max(need - 1, 0)}) \
             and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:

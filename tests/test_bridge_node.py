@@ -142,11 +142,14 @@ def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
     after = [(t, cmd) for t, cmd in commands if t > last]
     zeros = [t for t, cmd in after if cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)]
     assert zeros, "no safe hold reached the rig"
-    # Every command after the watchdog time (+ one rig period, + scheduling slack) is a safe zero.
+    # Every command after the watchdog time (+ one rig period, + scheduling slack: this test
+    # shares its process and the GIL with the bridge, on a loaded machine) is a safe zero.
+    # The timing itself is measured on the rig's side in test_bridge_faults.py.
+    bound = last + 0.010 + 0.001 + 0.040
     for t, cmd in after:
-        if t > last + 0.010 + 0.001 + 0.004:
+        if t > bound:
             assert cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)
-    assert min(zeros) <= last + 0.010 + 0.001 + 0.004
+    assert min(zeros) <= bound
     spin(0.6)
     st = _status(diags)
     assert int(st["watchdog_trips"]) >= 1 and st["output"] == "watchdog"
