@@ -174,17 +174,18 @@ class PlantContract(abc.ABC):
     def start_plant(self, context: Context, duration_s: float) -> PlantHandle: ...
 
     @pytest.fixture(scope="class")
-    def run(self):
+    @classmethod
+    def run(cls):
         context = Context()
-        rclpy.init(context=context, domain_id=self.domain_id)
+        rclpy.init(context=context, domain_id=cls.domain_id)
         rec = Recording()
         ctl = ContractController(context, rec)
-        plant = self.start_plant(context, self.duration_s)
+        plant = cls().start_plant(context, cls.duration_s)
         executor = EventsExecutor(context=context)
         for node in (ctl, *plant.nodes):
             executor.add_node(node)
         graph = {}
-        deadline = time.monotonic() + 30.0 + self.duration_s * 3
+        deadline = time.monotonic() + 30.0 + cls.duration_s * 3
         try:
             while not plant.finished() and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
@@ -284,8 +285,9 @@ class PlantContract(abc.ABC):
                 assert np.all(applied == 0.0) or any(np.array_equal(applied, u) for u in sent), \
                     f"sample {k}: applied {applied}, the answer to {k - 1} was {answer}"
         if plant.realtime:
+            clip = (lambda u: u) if limit is None else (lambda u: np.clip(u, -limit, limit))
             lags = {j: sum(1 for k in ks if k - j in rec.commands and np.array_equal(
-                rec.states[k].effort, np.clip(rec.commands[k - j], -limit, limit))) for j in range(-2, 4)}
+                rec.states[k].effort, clip(rec.commands[k - j]))) for j in range(-2, 4)}
             assert matches > 0, f"{lags} {ks[:5]} {sorted(rec.commands)[:5]}" + plant.report()
         else:
             assert matches == len(ks) - 1
