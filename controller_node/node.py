@@ -39,7 +39,7 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import matched, set_fifo_priority, steady_clock
+from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 from .session import DUPLICATE, ControllerSession
 
@@ -76,6 +76,7 @@ class ControllerNode(Node):
             raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {wait!r}")
         self.wait_for_subscribers = wait
         self.ready = wait == 0
+        self._matched_at = None
         self.rejects = RejectCounter(self.get_logger().warning)
         self.latency = LatencyStats()
         self.commands = RateMeter()
@@ -133,8 +134,12 @@ class ControllerNode(Node):
         if not self.ready:
             # The plant (and recorder) on the commands; the recorder on /controller/state.
             need = self.wait_for_subscribers
-            self.ready = matched({"cmd": self.pub_cmd, "state": self.pub_state},
-                                 {"cmd": need, "state": max(need - 1, 0)})
+            if self._matched_at is None and matched({"cmd": self.pub_cmd, "state": self.pub_state},
+                                                    {"cmd": need, "state": max(need - 1, 0)}):
+                self._matched_at = time.monotonic()
+            # as the plant: let the readers' side of discovery settle before the first answer
+            self.ready = (self._matched_at is not None
+                          and time.monotonic() - self._matched_at >= DISCOVERY_SETTLE_S)
         return self.ready
 
     def _report(self, rejected) -> None:

@@ -25,7 +25,7 @@ from stack_common import contract as c
 from stack_common.conversions import reference_msg, sample_from_stamp
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import steady_clock
+from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
 REFERENCE_DEFAULTS = {
@@ -37,7 +37,7 @@ REFERENCE_DEFAULTS = {
     # settle time: a transient-local late joiner gets the history only via the reliability
     # protocol's repair, seconds later, and may lose what the history no longer holds.
     "wait_for_subscribers": 0,
-    "settle_s": 0.2,
+    "settle_s": DISCOVERY_SETTLE_S,
 }
 
 

@@ -129,6 +129,8 @@ RATE="$("${preflight[@]}")" || exit 2
 export ROS_DOMAIN_ID="$DOMAIN_ID"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export PYTHONUNBUFFERED=1
+# Reliable repair within 20 ms instead of Fast DDS's 3 s heartbeat (see the file).
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/config/fastdds.xml}"
 LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
 
 # --- the command line of each node ------------------------------------------------------------
@@ -146,8 +148,8 @@ PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION
 CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
-# The recorder just below the critical path when it runs SCHED_FIFO: it must keep up.
-RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "fifo_priority:=$(( RT_PRIORITY > 1 ? RT_PRIORITY - 1 : 0 ))")
+# The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
+RECORDER_ARGS=(--ros-args -p "bag:=$BAG")
 
 NAMES=()
 PIDS=()

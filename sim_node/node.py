@@ -44,12 +44,10 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.ros_time import matched, set_fifo_priority, steady_clock
+from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
-# After the writers see their readers matched, the readers may not yet know the writers;
-# a sample sent in that window is repaired only by the next heartbeat, seconds later.
-SETTLE_S = 0.2
+
 
 SIM_DEFAULTS = {
     "mode": "lockstep",
@@ -183,7 +181,7 @@ class SimNode(Node):
             and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
         if ready and need and self._matched_at is None:
             self._matched_at = time.monotonic()  # let the readers' side of discovery settle too
-        if ready and need and time.monotonic() - self._matched_at < SETTLE_S:
+        if ready and need and time.monotonic() - self._matched_at < DISCOVERY_SETTLE_S:
             return
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:

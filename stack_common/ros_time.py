@@ -6,6 +6,10 @@ from rclpy.clock import Clock, ClockType
 
 STEADY = ClockType.STEADY_TIME
 
+# After a writer sees its reader matched, the reader may not yet know the writer; a sample
+# sent in that window is repaired only by a later heartbeat. Nodes wait this long more.
+DISCOVERY_SETTLE_S = 0.2
+
 
 def steady_clock() -> Clock:
     """Wall-clock (monotonic) time for watchdogs and report timers: they must run
