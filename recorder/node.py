@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from stack_common import contract as c
-from stack_common.node_main import make_executor
+from stack_common.node_main import die_with_parent, make_executor
 from stack_common.parameters import declare_mapping, read_mapping
 from stack_common.ros_time import set_fifo_priority
 
@@ -124,6 +124,7 @@ def main(args=None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    die_with_parent()  # the launch script gone: SIGTERM, i.e. finalise the bag and exit
     node = None
     code = 0
     try:

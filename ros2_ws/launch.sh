@@ -129,6 +129,7 @@ RATE="$("${preflight[@]}")" || exit 2
 export ROS_DOMAIN_ID="$DOMAIN_ID"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export PYTHONUNBUFFERED=1
+export PROSTHESIS_DIE_WITH_PARENT=1  # nodes get SIGTERM if this script dies (even by SIGKILL)
 # Reliable repair within 20 ms instead of Fast DDS's 3 s heartbeat (see the file).
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/config/fastdds.xml}"
 LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
@@ -185,6 +186,10 @@ stop_all() {  # the recorder last: it drains what the others sent, then finalise
 
 INTERRUPTED=0
 trap 'INTERRUPTED=1' INT TERM
+# A closed stdout (the caller died) must not kill the script before it stops its nodes, and
+# however it ends, no node outlives it.
+trap '' PIPE
+trap 'stop_all' EXIT
 
 echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID"
 echo "launch.sh: bag $BAG, logs $LOGS"

@@ -20,7 +20,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
-from .node_main import make_executor
+from .node_main import die_with_parent, make_executor
 
 
 def _overrides(values: dict) -> list[Parameter]:
@@ -92,6 +92,7 @@ def main(argv=None) -> int:
     signals: list[int] = []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda s, _f: signals.append(s))
+    die_with_parent()
     nodes = {}
     try:
         context = rclpy.get_default_context()

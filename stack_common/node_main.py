@@ -63,14 +63,31 @@ def flush_publishers(node, timeout_s: float = 1.0) -> None:
             return
 
 
+def die_with_parent() -> None:
+    """When launched by ros2_ws/launch.sh (PROSTHESIS_DIE_WITH_PARENT=1): SIGTERM this node
+    if the script dies, even by SIGKILL, so no node outlives its launch (Linux prctl)."""
+    if os.environ.get("PROSTHESIS_DIE_WITH_PARENT") != "1" or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    except OSError:
+        return
+    if os.getppid() == 1:  # the parent is already gone
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def run_node(factory, args=None) -> int:
     """Build the node with ``factory()``, spin it, return its exit code.
 
     A node may expose ``done`` (an rclpy Future) to end the spin, and ``exit_code``.
     A configuration error raised while building the node (ValueError) exits 2.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _StopSignals()
+    die_with_parent()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
