@@ -12,17 +12,30 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	touch $(STAMP)
 
+# The paper's 4 s trial through the ROS stack (lockstep) into bags/demo, then its report.
 demo: $(STAMP)
-	$(PY) -m tuner evaluate
+	rm -rf bags/demo
+	PYTHON=$(PY) ros2_ws/launch.sh --duration 4 --bag bags/demo
+	$(PY) -m analysis report bags/demo --plots bags/demo/figures
+
+# The offline reproduction of Table II (no ROS): docs/reproduction.md.
+reproduce: $(STAMP)
+	for k in 1.0 0.7 1.3; do for r in 1000 10000; do $(PY) -m tuner evaluate --scale $$k --rate $$r; done; done
 
 test: $(STAMP)
 	$(PY) -m pytest
 
 lint: $(STAMP)
-	$(PY) -m ruff check prosthesis_core tuner
+	$(PY) -m ruff check prosthesis_core tuner analysis stack_common sim_node controller_node \
+		reference_node recorder hardware_bridge rig_emulator benchmarks tests
 
+# Speed figures (printed, never asserted); run on a quiet machine. See docs/*.md.
 bench: $(STAMP)
-	$(PY) benchmarks/run.py
+	$(PY) benchmarks/bench_core.py
+	$(PY) benchmarks/bench_pso.py
+	$(PY) benchmarks/bench_analysis.py
+	$(PY) benchmarks/bench_ros.py
+	$(PY) benchmarks/bench_bridge.py
 
 clean:
 	rm -rf $(VENV) bags/demo

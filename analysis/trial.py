@@ -331,6 +331,17 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     bound_u = np.asarray(closed_loop.effort_bound)
     hip_bound = closed_loop.hip_travel_bound_m
 
+    declared = {(e.get("topic_metadata") or {}).get("name")
+                for e in (bag.metadata.get("topics_with_message_count") or []) if isinstance(e, dict)}
+
+    def expects(topic: str) -> bool:
+        """Wait for this topic's part of a sample: the bag declares it, or it has been seen.
+
+        (The first /controller/state can come hundreds of messages after the first state,
+        behind the reference published ahead; seen-so-far alone would close sample 0 early.)
+        """
+        return topic in declared or topic in bag.topics
+
     def slot(k: int) -> list | None:
         if state["next_k"] is not None and k < state["next_k"]:
             counters["late"] += 1
@@ -412,8 +423,8 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
                     state["next_k"] = following
                     continue
                 return
-            complete = (entry[1] and entry[2] and (entry[3] or "/controller/state" not in bag.topics)
-                        and (entry[4] or "/grf" not in bag.topics) and (entry[5] or not applied_mode))
+            complete = (entry[1] and entry[2] and (entry[3] or not expects("/controller/state"))
+                        and (entry[4] or not expects("/grf")) and (entry[5] or not applied_mode))
             if not complete and not final and state["max_k"] - k <= PAIRING_WINDOW:
                 return
             emit(pending.pop(k))

@@ -17,6 +17,7 @@ No rclpy here.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +89,7 @@ class BagWriter:
     directory: Path
     compression: str = "zstd"
     topics: dict[str, Topic] = field(default_factory=dict)
+    custom_data: dict[str, str] = field(default_factory=dict)  # rosbag2's map<string, string>
 
     def __post_init__(self) -> None:
         self.directory = Path(self.directory)
@@ -157,9 +159,15 @@ class BagWriter:
                   f"{i}files:", f"{i}  - path: {self.file_name}", f"{i}    starting_time:",
                   f"{i}      nanoseconds_since_epoch: {start}", f"{i}    duration:",
                   f"{i}      nanoseconds: {duration}", f"{i}    message_count: {self.message_count}",
-                  f"{i}custom_data: ~", f"{i}ros_distro: {ROS_DISTRO}"]
+                  *self._custom_data_lines(i), f"{i}ros_distro: {ROS_DISTRO}"]
         text = "\n".join(lines)
         return ("rosbag2_bagfile_information:\n" + text) if top_level else text
+
+    def _custom_data_lines(self, indent: str) -> list[str]:
+        if not self.custom_data:
+            return [f"{indent}custom_data: ~"]
+        return [f"{indent}custom_data:"] + [f"{indent}  {json.dumps(str(k))}: {json.dumps(str(v))}"
+                                            for k, v in self.custom_data.items()]
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes) and write metadata.yaml, atomically."""

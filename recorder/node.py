@@ -32,9 +32,22 @@ RECORD_DEPTH = 10000  # the recorder's reader history: it may lag, it must not d
 DEFAULT_TOPICS = [topic for topic, _, _ in c.TOPICS]
 TOPIC_TYPES = {topic: msg_type for topic, msg_type, _ in c.TOPICS}
 TOPIC_QOS = {topic: qos for topic, _, qos in c.TOPICS}
-RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd",
+# custom_data: "key=value;key=value", the trial's settings written into metadata.yaml
+# (launch.sh passes scale, mode, plant, params, gait, so offline analysis knows the trial).
+RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd", "custom_data": "",
                      "drain_quiet_s": 0.3, "drain_max_s": 10.0,
                      "fifo_priority": 0}  # > 0: SCHED_FIFO (below the plant's and controller's)
+
+
+def parse_custom_data(text: str) -> dict[str, str]:
+    """'scale=1.0;mode=lockstep' -> {'scale': '1.0', 'mode': 'lockstep'}."""
+    pairs = {}
+    for item in filter(None, (part.strip() for part in text.split(";"))):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"custom_data entries are key=value, got {item!r}")
+        pairs[key.strip()] = value.strip()
+    return pairs
 
 
 def message_class(msg_type: str):
@@ -80,7 +93,8 @@ class RecorderNode(Node):
             raise ValueError(f"compression must be zstd, lz4 or none, got {values['compression']!r}")
         self.drain_quiet_s = float(values["drain_quiet_s"])
         self.drain_max_s = float(values["drain_max_s"])
-        self.bag = BagWriter(values["bag"], compression=values["compression"])
+        self.bag = BagWriter(values["bag"], compression=values["compression"],
+                             custom_data=parse_custom_data(values["custom_data"]))
         self.last_message_time = time.monotonic()
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
         for topic in values["topics"]:

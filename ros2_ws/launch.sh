@@ -150,7 +150,10 @@ CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wai
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
-RECORDER_ARGS=(--ros-args -p "bag:=$BAG")
+# The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis.
+TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS"
+[[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
+RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 
 NAMES=()
 PIDS=()
