@@ -11,21 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
+from stack_common.cli_args import positive_float
+
 from .bag import BagError, open_bag
-
-
-def _scale(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="more bags to overlay and tabulate beside BAG")
     rep.add_argument("--label", action="append", default=None, metavar="TEXT",
                      help="legend label per bag, in order (repeat)")
-    rep.add_argument("--scale", type=_scale, metavar="K",
+    rep.add_argument("--scale", type=positive_float, metavar="K",
                      help="the plant's scale, when the bag's metadata does not say (for the true p)")
     rep.add_argument("--scale-geometry", action="store_true", default=None,
                      help="the plant's l2, l3 were scaled too")

@@ -7,80 +7,47 @@ SIGINT and SIGTERM stop it cleanly (the ``--stats`` and ``--record`` files are w
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 
 from hardware_bridge.realtime import tune_process
+from stack_common.cli_args import non_negative_float, port, positive_float, positive_int, probability
 
 from .emulator import EmulatorConfig, RigEmulator
-
-
-def _nonneg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _nonneg(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return value
-
-
-def _probability(text: str) -> float:
-    value = _nonneg(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a probability in [0, 1)")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 0 <= value < 65536:
-        raise argparse.ArgumentTypeError(f"{text!r} must be 0..65535 (0: any free port)")
-    return value
 
 
 def _address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host:
         raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
-    return host, _port(port)
+    return host, port(port)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m rig_emulator", description=__doc__.splitlines()[0])
-    p.add_argument("--port", type=_port, required=True, help="UDP port to listen on (0: any free port)")
+    p.add_argument("--port", type=port, required=True, help="UDP port to listen on (0: any free port)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--peer", type=_address, default=None, metavar="HOST:PORT",
                    help="send states here (default: to the sender of the newest valid command)")
-    p.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="rig rate (default 1000)")
-    p.add_argument("--substeps", type=int, default=4, metavar="N",
+    p.add_argument("--rate", type=positive_float, default=1000.0, metavar="HZ",
+                   help="rig rate (default 1000)")
+    p.add_argument("--substeps", type=positive_int, default=4, metavar="N",
                    help="RK4 sub-steps per period (default 4)")
-    p.add_argument("--watchdog-ms", type=_positive, default=10.0, metavar="MS",
+    p.add_argument("--watchdog-ms", type=positive_float, default=10.0, metavar="MS",
                    help="zero effort after this long without a valid command (default 10)")
-    p.add_argument("--scale", type=_positive, default=1.0, metavar="K",
+    p.add_argument("--scale", type=positive_float, default=1.0, metavar="K",
                    help="scale the uncertain leg parameters, as in `tuner evaluate` (default 1)")
     p.add_argument("--x0", choices=("desired", "paper"), default="desired",
                    help="initial state: [qd(0), q̇d(0)] of the gait (default) or the paper's x0")
     p.add_argument("--gait", default=None, metavar="FILE.csv", help="gait for x0=desired (default: bundled)")
-    p.add_argument("--loss", type=_probability, default=0.0, metavar="P",
+    p.add_argument("--loss", type=probability, default=0.0, metavar="P",
                    help="drop each datagram, either direction, with probability P (default 0)")
-    p.add_argument("--delay-ms", type=_nonneg, default=0.0, metavar="D",
+    p.add_argument("--delay-ms", type=non_negative_float, default=0.0, metavar="D",
                    help="hold each datagram, either direction, D ms (default 0)")
-    p.add_argument("--jitter-ms", type=_nonneg, default=0.0, metavar="J",
+    p.add_argument("--jitter-ms", type=non_negative_float, default=0.0, metavar="J",
                    help="plus a uniform random 0..J ms (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the loss/delay generator (default 0)")
-    p.add_argument("--duration", type=_nonneg, default=0.0, metavar="S",
+    p.add_argument("--duration", type=non_negative_float, default=0.0, metavar="S",
                    help="stop after S s (0: run until stopped)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run SCHED_FIFO at priority N (1..99) if allowed (default 0: normal)")

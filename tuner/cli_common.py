@@ -4,33 +4,15 @@ before any work starts, and a bad one exits with status 2 and a message."""
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from prosthesis_core.closed_loop import X0_CHOICES
 from prosthesis_core.controller import PAPER_GAINS
 from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
+from stack_common.cli_args import positive_float, positive_int
 
-
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return value
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
+__all__ = ["add_trial_arguments", "positive_float", "positive_int", "resolve_gait", "resolve_gains"]
 
 
 def add_trial_arguments(parser: argparse.ArgumentParser) -> None:

@@ -27,19 +27,13 @@ import numpy as np
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gains_file import NODE_PARAMETER_DEFAULTS, ControllerParameters, dump_parameters
+from stack_common.cli_args import positive_float, whole_number
 
-from .cli_common import add_trial_arguments, positive_float, resolve_gait
+from .cli_common import add_trial_arguments, resolve_gait
 from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
 from .pso import KD_BOUNDS, LAMBDA_BOUNDS, MU_BOUNDS, Generation, PSOOptions, optimise, paper_bounds
 
 OUTPUT_SUFFIXES = (".yaml", ".yml")
-
-
-def whole_number(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
 
 
 def bounds_pair(text: str) -> tuple[float, float]:
