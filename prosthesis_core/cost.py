@@ -89,3 +89,13 @@ class TableII:
     def to_dict(self) -> dict:
         return {"RMSE": list(self.rmse), "RMSU": list(self.rmsu), "CostE": self.cost_e,
                 "CostU": self.cost_u, "Cost": self.cost}
+
+
+def table_ii_lines(summary: dict) -> list[str]:
+    """Table II as aligned text lines, from a dict with RMSE, RMSU, CostE, CostU, Cost."""
+    lines = [f"  RMSE{i} ({unit:5s}) {value:12.5g}"
+             for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS, strict=True), start=1)]
+    lines += [f"  RMSU{j} ({unit:5s}) {value:12.5g}"
+              for j, (value, unit) in enumerate(zip(summary["RMSU"], EFFORT_UNITS, strict=True), start=1)]
+    lines += [f"  {key:13s} {summary[key]:12.4f}" for key in ("CostE", "CostU", "Cost")]
+    return lines

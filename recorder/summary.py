@@ -19,7 +19,7 @@ import yaml
 from mcap.reader import make_reader
 from rclpy.serialization import deserialize_message
 
-from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS, TableII
+from prosthesis_core.cost import TableII, table_ii_lines
 from stack_common import contract as c
 from stack_common.conversions import (
     command_from_msg,
@@ -126,12 +126,7 @@ def format_summary(s: dict) -> str:
              f"controller: {ctrl.get('message', '?')}; rejected {ctrl.get('rejected_total', '?')}, "
              f"compute latency p99 {ctrl.get('state_to_command_latency_p99_us', '?')} us",
              f"Table II from the bag ({s['samples']} samples, {s['missing_samples']} missing):"]
-    for i, (v, unit) in enumerate(zip(s["RMSE"], STATE_UNITS, strict=True), start=1):
-        lines.append(f"  RMSE{i} ({unit:5s}) {v:12.5g}")
-    for j, (v, unit) in enumerate(zip(s["RMSU"], EFFORT_UNITS, strict=True), start=1):
-        lines.append(f"  RMSU{j} ({unit:5s}) {v:12.5g}")
-    for key in ("CostE", "CostU", "Cost"):
-        lines.append(f"  {key:13s} {s[key]:12.4f}")
+    lines += table_ii_lines(s)
     return "\n".join(lines)
 
 

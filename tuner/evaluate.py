@@ -6,7 +6,7 @@ import argparse
 import json
 
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS
+from prosthesis_core.cost import table_ii_lines
 from prosthesis_core.impedance import ImpedanceModel
 
 from .cli_common import add_trial_arguments, positive_float, resolve_gains, resolve_gait
@@ -46,12 +46,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def format_table(summary: dict, gait_source: str) -> str:
     lines = [f"Table II  rate {summary['rate_hz']:g} Hz, {summary['duration_s']:g} s, "
              f"scale {summary['scale']:g}, gait: {gait_source}"]
-    for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS, strict=True), start=1):
-        lines.append(f"  RMSE{i} ({unit:5s}) {value:12.5g}")
-    for j, (value, unit) in enumerate(zip(summary["RMSU"], EFFORT_UNITS, strict=True), start=1):
-        lines.append(f"  RMSU{j} ({unit:5s}) {value:12.5g}")
-    for key in ("CostE", "CostU", "Cost"):
-        lines.append(f"  {key:13s} {summary[key]:12.4f}")
+    lines += table_ii_lines(summary)
     status = f"DIVERGED at t = {summary['diverged_at']:.3f} s" if summary["diverged"] else "stable"
     lines.append(f"  {status}")
     return "\n".join(lines)
