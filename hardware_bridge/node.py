@@ -54,7 +54,7 @@ from . import protocol
 from .realtime import tune_process
 from .safety import SafeOutput, SafetyConfig, SafetyLayer, StateMonitor
 
-NODE_NAME = "hardware_bridge"
+NODE_NAME = c.BRIDGE_NODE
 _SAFETY = SafetyConfig()
 
 BRIDGE_DEFAULTS = {

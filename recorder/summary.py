@@ -105,7 +105,8 @@ def read_bag(bag_dir, rate_hz: float = c.DEFAULT_RATE_HZ) -> BagTrajectories:
 def summary(bag_dir) -> dict:
     traj = read_bag(bag_dir)
     table = traj.table()
-    sim = traj.diagnostics.get(c.SIM_NODE, {})
+    # The plant's report: the sim's, or the hardware bridge's (the same keys).
+    sim = next((traj.diagnostics[n] for n in c.PLANT_NODES if n in traj.diagnostics), {})
     ctrl = traj.diagnostics.get(c.CONTROLLER_NODE, {})
     return {"bag": str(bag_dir), "samples": int(len(traj.k)), "missing_samples": len(traj.missing),
             "counts": traj.counts, "sim": sim, "controller": ctrl, **table.to_dict()}

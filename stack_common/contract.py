@@ -32,6 +32,8 @@ SIM_NODE = "sim_node"
 CONTROLLER_NODE = "controller_node"
 REFERENCE_NODE = "reference_node"
 RECORDER_NODE = "recorder"
+BRIDGE_NODE = "hardware_bridge"  # the plant when the leg is a rig
+PLANT_NODES = (SIM_NODE, BRIDGE_NODE)
 
 COMMAND_LABEL = ",".join(JOINT_NAMES)
 
