@@ -28,12 +28,8 @@ import time
 from collections import Counter
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rclpy.task import Future
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
@@ -48,6 +44,7 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.plant_endpoints import create_plant_publishers
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
@@ -182,10 +179,7 @@ class HardwareBridge(Node):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("0.0.0.0" if cfg.rig_addr[0] != "127.0.0.1" else "127.0.0.1", cfg.local_port))
         self.sock.setblocking(False)
-        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
-        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
-        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         # History 1: a bridge that fell behind forwards the newest command, never a backlog
         # of old ones (which would look fresh to the watchdog).
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,

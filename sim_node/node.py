@@ -21,12 +21,8 @@ from collections import deque
 from dataclasses import fields
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rclpy.task import Future
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from prosthesis_core.closed_loop import ClosedLoopSettings, plant_for
@@ -44,6 +40,7 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.plant_endpoints import create_plant_publishers
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
@@ -149,10 +146,7 @@ class SimNode(Node):
         self._rt_thread_started = False
         self._matched_at = None
 
-        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
-        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
-        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
                                                 c.COMMAND_QOS)
         if cfg.mode == "realtime":
