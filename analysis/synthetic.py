@@ -16,19 +16,11 @@ import numpy as np
 from prosthesis_core.closed_loop import ClosedLoopResult
 from prosthesis_core.controller import ControllerConfig
 from prosthesis_core.model import grf_joint_torque
+from stack_common.names import COMMAND_LABEL, stamp_ns
+from stack_common.names import CONTROLLER_STATE_LABEL as STATE_LABEL
 
 from . import cdr
 from .trial import CONTRACT, JOINTS
-
-STATE_LABEL = ",".join(
-    ["t_s"] + [f"qr_{j}" for j in JOINTS] + [f"dqr_{j}" for j in JOINTS] + [f"s_{j}" for j in JOINTS]
-    + [f"s_delta_{j}" for j in JOINTS] + [f"p_hat_{i}" for i in range(1, 9)]
-    + [f"u_{j}" for j in JOINTS] + [f"te_hat_{j}" for j in JOINTS])
-COMMAND_LABEL = ",".join(JOINTS)
-
-
-def stamp_ns(k: int, rate_hz: float) -> int:
-    return int(round(k * 1e9 / rate_hz))
 
 
 def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead: int = 1):

@@ -26,11 +26,12 @@ from prosthesis_core.controller import PAPER_GAINS
 from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS, TableII, accumulate_chunk, new_accumulator
 from prosthesis_core.gait import HEEL_STRIKE_THRESHOLD_N
 from prosthesis_core.params import PAPER_X0
+from stack_common.names import JOINT_NAMES, SIM_NODE, sample_from_ns
 
 from . import cdr
 from .bag import Bag, BagError, parse_custom_value
 
-JOINTS = ("hip_vertical", "thigh", "knee")
+JOINTS = JOINT_NAMES
 STATE_NAMES = ("q1 hip", "q2 thigh", "q3 knee", "q̇1 hip", "q̇2 thigh", "q̇3 knee")
 EFFORT_NAMES = ("f hip", "τ thigh", "τ knee")
 
@@ -68,7 +69,7 @@ PLOT_POINTS = 20000  # at most this many samples kept for the figures (decimated
 RATE_LOOKAHEAD = 64  # /joint_states messages used to infer the rate when the bag does not say
 RATE_LOOKAHEAD_MESSAGES = 20000  # ... read from at most this many first messages
 
-PLANT_NODE = "sim_node"
+PLANT_NODE = SIM_NODE  # the node that owns the trial's settings
 SETTING_KEYS = ("rate_hz", "scale", "duration_s", "substeps", "scale_geometry", "x0")
 
 
@@ -431,7 +432,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
             state["next_k"] = k + 1
 
     def k_of_ns(stamp_ns: int) -> int:
-        return int(round(stamp_ns * rate / 1e9))
+        return sample_from_ns(stamp_ns, rate)
 
     def handle(topic, log_time, data) -> None:
         name = topic.name

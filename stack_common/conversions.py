@@ -32,6 +32,7 @@ from .contract import (
     JOINT_NAMES,
     N_JOINTS,
 )
+from .names import sample_from_ns, stamp_ns  # noqa: F401 (part of this module's API)
 
 # Rejection reasons (the keys of the rejected-message counters).
 NON_FINITE = "non_finite"
@@ -54,11 +55,6 @@ class MessageRejected(ValueError):
 
 # --- time ----------------------------------------------------------------------------
 
-def stamp_ns(k: int, rate_hz: float) -> int:
-    """Stamp of sample k in nanoseconds."""
-    return int(round(k * 1e9 / rate_hz))
-
-
 def stamp_for_sample(k: int, rate_hz: float) -> Time:
     ns = stamp_ns(k, rate_hz)
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
@@ -66,10 +62,6 @@ def stamp_for_sample(k: int, rate_hz: float) -> Time:
 
 def time_to_ns(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-def sample_from_ns(ns: int, rate_hz: float) -> int:
-    return int(round(ns * rate_hz / 1e9))
 
 
 def sample_from_stamp(stamp: Time, rate_hz: float) -> int:

@@ -1,0 +1,71 @@
+"""The rclpy-free part of the interface contract (ros2_ws/INTERFACES.md): joint, topic and
+node names, the /controller/state layout, and stamp <-> sample index.
+
+``stack_common.contract`` adds the QoS profiles; the offline analysis, which must run
+without ROS, imports this module directly.
+"""
+
+from __future__ import annotations
+
+from prosthesis_core.controller import MONITOR_SLICES
+from prosthesis_core.model import N_PARAMS
+
+JOINT_NAMES = ("hip_vertical", "thigh", "knee")
+JOINT_INDEX = {name: i for i, name in enumerate(JOINT_NAMES)}
+N_JOINTS = len(JOINT_NAMES)
+DEFAULT_RATE_HZ = 1000.0
+
+GRF_FRAME = "treadmill"  # x forward, y left, z up (REP 103)
+
+# Topics (absolute names: the stack runs in the root namespace).
+JOINT_STATES = "/joint_states"
+GRF = "/grf"
+COMMANDS = "/effort_controller/commands"
+REFERENCE = "/reference"
+CONTROLLER_STATE = "/controller/state"
+DIAGNOSTICS = "/diagnostics"
+CLOCK = "/clock"
+
+# Node names (the parameter files key on them).
+SIM_NODE = "sim_node"
+CONTROLLER_NODE = "controller_node"
+REFERENCE_NODE = "reference_node"
+RECORDER_NODE = "recorder"
+BRIDGE_NODE = "hardware_bridge"  # the plant when the leg is a rig
+PLANT_NODES = (SIM_NODE, BRIDGE_NODE)
+
+COMMAND_LABEL = ",".join(JOINT_NAMES)
+
+
+def _controller_state_labels() -> tuple[str, ...]:
+    labels = ["t_s"]
+    for field in ("qr", "dqr", "s", "s_delta"):
+        labels += [f"{field}_{joint}" for joint in JOINT_NAMES]
+    labels += [f"p_hat_{i}" for i in range(1, N_PARAMS + 1)]
+    labels += [f"u_{joint}" for joint in JOINT_NAMES]
+    labels += [f"te_hat_{joint}" for joint in JOINT_NAMES]
+    return tuple(labels)
+
+
+# /controller/state layout: t_s, then the core's monitor vector (qr, dqr, s, s_delta,
+# p_hat in MONITOR_SLICES order), then the published effort u and the estimate T̂e.
+CONTROLLER_STATE_FIELDS = _controller_state_labels()
+CONTROLLER_STATE_LABEL = ",".join(CONTROLLER_STATE_FIELDS)
+CONTROLLER_STATE_SIZE = len(CONTROLLER_STATE_FIELDS)
+CONTROLLER_STATE_SLICES = {
+    "t_s": slice(0, 1),
+    **{name: slice(1 + s.start, 1 + s.stop) for name, s in MONITOR_SLICES.items()},
+    "u": slice(21, 24),
+    "te_hat": slice(24, 27),
+}
+assert CONTROLLER_STATE_SIZE == 27 and MONITOR_SLICES["p_hat"].stop == 20
+
+
+def stamp_ns(k: int, rate_hz: float) -> int:
+    """Stamp of sample k in nanoseconds."""
+    return int(round(k * 1e9 / rate_hz))
+
+
+def sample_from_ns(ns: int, rate_hz: float) -> int:
+    """The sample index k a stamp in nanoseconds stands for (nearest sample)."""
+    return int(round(ns * rate_hz / 1e9))
