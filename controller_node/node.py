@@ -41,7 +41,7 @@ from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, R
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
-from .session import DUPLICATE, ControllerSession
+from .session import DUPLICATE, STARTUP_TIMEOUT_S, ControllerSession
 
 GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
 NODE_ONLY_DEFAULTS = {
@@ -50,6 +50,8 @@ NODE_ONLY_DEFAULTS = {
     "wait_for_subscribers": 1,
     "watchdog_period_s": 0.005,
     "fifo_priority": 0,  # > 0: SCHED_FIFO for the whole process (realtime runs on a rig)
+    # The first sample's wait for its GRF and reference (session.py): discovery can be slow.
+    "startup_timeout_s": STARTUP_TIMEOUT_S,
 }
 
 
@@ -75,6 +77,10 @@ class ControllerNode(Node):
         if isinstance(wait, bool) or not isinstance(wait, int) or wait < 0:
             raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {wait!r}")
         self.wait_for_subscribers = wait
+        startup = self.get_parameter("startup_timeout_s").value
+        if isinstance(startup, bool) or not isinstance(startup, (int, float)) or not startup > 0:
+            raise ValueError(f"startup_timeout_s must be a number > 0, got {startup!r}")
+        self.session.startup_timeout_s = float(startup)
         self.ready = wait == 0
         self._matched_at = None
         self.rejects = RejectCounter(self.get_logger().warning)
@@ -88,7 +94,8 @@ class ControllerNode(Node):
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS)
-        self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference, c.REFERENCE_QOS)
+        self.sub_reference = self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference,
+                                                      c.REFERENCE_QOS)
         self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS)
         clock = steady_clock()
         period = self.get_parameter("watchdog_period_s").value
@@ -132,14 +139,18 @@ class ControllerNode(Node):
 
     def _is_ready(self) -> bool:
         if not self.ready:
-            # The plant (and recorder) on the commands; the recorder on /controller/state.
+            # The plant (and recorder) on the commands; the recorder on /controller/state; a
+            # reference node up (one slow to start must not cost sample 0 its reference).
             need = self.wait_for_subscribers
-            if self._matched_at is None and matched({"cmd": self.pub_cmd, "state": self.pub_state},
-                                                    {"cmd": need, "state": max(need - 1, 0)}):
+            if self._matched_at is None and matched(
+                    {"cmd": self.pub_cmd, "state": self.pub_state, "reference": self.sub_reference},
+                    {"cmd": need, "state": max(need - 1, 0), "reference": 1}):
                 self._matched_at = time.monotonic()
             # as the plant: let the readers' side of discovery settle before the first answer
             self.ready = (self._matched_at is not None
                           and time.monotonic() - self._matched_at >= DISCOVERY_SETTLE_S)
+            if self.ready and self.session.pending is not None:
+                self.session.pending_since = time.monotonic()  # its reference wait starts now
         return self.ready
 
     def _report(self, rejected) -> None:

@@ -10,7 +10,10 @@ guarantees the effort it returns is finite and within ``effort_limit``:
   ``max_state_age_s`` is stale: both rejected;
 * a state superseded before its GRF (or reference) arrived is rejected as
   ``missing_grf`` (``missing_reference``);
-* no valid state for ``state_timeout_s`` (wall time): zero effort, and it says so.
+* no valid state for ``state_timeout_s`` (wall time): zero effort, and it says so;
+* a state waiting longer than ``reference_timeout_s`` for its GRF or reference is dropped
+  with zero effort; for sample 0 (the stack still coming up, e.g. a reader that discovered
+  its writer late) the wait is ``startup_timeout_s``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ DUPLICATE = "duplicate"
 CONTROLLER_FAULT = "controller_fault"
 
 KEEP_SAMPLES = 2000  # GRFs and references kept around the current sample
+STARTUP_TIMEOUT_S = 30.0  # the first sample's wait for its GRF and reference
 
 
 def controller_config(params: ControllerParameters, model: LegParams) -> ControllerConfig:
@@ -71,6 +75,7 @@ class ControllerSession:
         self.faulted = False
         self.adaptation_active_samples = 0
         self.clamped_samples = 0
+        self.startup_timeout_s = STARTUP_TIMEOUT_S
 
     # --- parameters ---------------------------------------------------------------------
     def update_parameters(self, params: ControllerParameters) -> None:
@@ -175,7 +180,8 @@ class ControllerSession:
         """
         rejected = []
         timeout = self.params.node["state_timeout_s"]
-        if self.pending is not None and now - self.pending_since > self.params.node["reference_timeout_s"]:
+        wait = self.params.node["reference_timeout_s"] if self.last_answered >= 0 else self.startup_timeout_s
+        if self.pending is not None and now - self.pending_since > wait:
             k = self.pending.k
             rejected.append(self._drop_pending(f"waited {now - self.pending_since:.3f} s"))
             self._answered(k, np.zeros(3), now)

@@ -28,11 +28,16 @@ from stack_common.parameters import declare_mapping, install_validation, read_ma
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
+BURST_PERIOD_S = 0.002  # catching up on the look-ahead: max_burst samples this often
 REFERENCE_DEFAULTS = {
     "gait_csv": "",  # "" = the bundled CSU gait
     "rate_hz": c.DEFAULT_RATE_HZ,
     "lookahead": 500,  # samples published ahead of the plant's newest sample (< REFERENCE_QOS depth)
     "follow_topic": c.CLOCK,
+    # At most this many samples per callback: the initial look-ahead goes out in paced
+    # bursts. 500 at once overran the readers' shared-memory queues (the lost samples then
+    # waited seconds for the reliability protocol's repair: sample 0 of the trial unanswered).
+    "max_burst": 25,
     # Matched readers of /reference before the first sample (controller, recorder), plus a
     # settle time: a transient-local late joiner gets the history only via the reliability
     # protocol's repair, seconds later, and may lose what the history no longer holds.
@@ -50,6 +55,10 @@ class ReferenceConfig:
         depth = c.REFERENCE_QOS.depth
         if isinstance(lookahead, bool) or not isinstance(lookahead, int) or not 1 <= lookahead < depth:
             raise ValueError(f"lookahead must be an integer in [1, {depth - 1}], got {lookahead!r}")
+        burst = values["max_burst"]
+        if isinstance(burst, bool) or not isinstance(burst, int) or burst < 1:
+            raise ValueError(f"max_burst must be an integer >= 1, got {burst!r}")
+        self.max_burst = burst
         if values["follow_topic"] not in FOLLOW_TOPICS:
             raise ValueError(f"follow_topic must be one of {FOLLOW_TOPICS}, got {values['follow_topic']!r}")
         try:
@@ -68,6 +77,7 @@ class ReferenceNode(Node):
         self.config = ReferenceConfig(read_mapping(self, REFERENCE_DEFAULTS))
         install_validation(self, REFERENCE_DEFAULTS, self._validate_set, lambda cfg: None)
         self.next_k = 0
+        self.target_k = -1  # publish up to this sample, max_burst at a time
         self.newest_plant_k = -1
         self.published = RateMeter()
         self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
@@ -101,18 +111,23 @@ class ReferenceNode(Node):
             return
         self._start_timer.cancel()
         self.started = True
-        self._publish_up_to(max(self.newest_plant_k, 0) + self.config.lookahead - 1)
+        self.target_k = max(self.newest_plant_k, 0) + self.config.lookahead - 1
+        self._publish_burst()
+        self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
 
     def _follow(self, stamp) -> None:
         k = sample_from_stamp(stamp, self.config.rate_hz)
         if k > self.newest_plant_k:
             self.newest_plant_k = k
+            self.target_k = max(self.target_k, k + self.config.lookahead)
             if self.started:
-                self._publish_up_to(k + self.config.lookahead)
+                self._publish_burst()
 
-    def _publish_up_to(self, last_k: int) -> None:
+    def _publish_burst(self) -> None:
+        """The next samples up to ``target_k``, at most ``max_burst`` of them."""
         rate = self.config.rate_hz
         gait = self.config.gait
+        last_k = min(self.target_k, self.next_k + self.config.max_burst - 1)
         while self.next_k <= last_k:
             k = self.next_k
             self.pub.publish(reference_msg(k, rate, gait.sample(sample_time(k, rate))))
