@@ -44,7 +44,12 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.plant_endpoints import create_plant_publishers
+from stack_common.plant_endpoints import (
+    CLOCK_EVERY_DEFAULT,
+    clock_every_from,
+    create_plant_publishers,
+    publishes_clock,
+)
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
@@ -66,6 +71,7 @@ BRIDGE_DEFAULTS = {
     "hello_period_s": 0.01,  # SAFE zero commands while the rig is silent, so it knows its peer
     "latch_on_rig_restart": True,
     "fifo_priority": 0,  # > 0: every thread of the bridge SCHED_FIFO at this priority (as sim_node)
+    "clock_every": CLOCK_EVERY_DEFAULT,  # /clock carries every n-th sample (as sim_node)
     "safety.effort_limit": list(_SAFETY.effort_limit),
     "safety.effort_mode": _SAFETY.effort_mode,
     "safety.position_lower": list(_SAFETY.position_lower),
@@ -98,6 +104,7 @@ class BridgeConfig:
         if not (math.isfinite(self.duration_s) and self.duration_s >= 0):
             raise ValueError(f"duration_s must be >= 0 (0 = until stopped), got {values['duration_s']!r}")
         self.n_samples = int(round(self.duration_s * self.rate_hz)) if self.duration_s > 0 else None
+        self.last_sample = self.n_samples - 1 if self.n_samples else None  # the last one published
         n = values["wait_for_subscribers"]
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {n!r}")
@@ -112,6 +119,7 @@ class BridgeConfig:
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
             raise ValueError(f"fifo_priority must be an integer 0..99, got {prio!r}")
         self.fifo_priority = prio
+        self.clock_every = clock_every_from(values["clock_every"])
         self.safety = SafetyConfig(**{k[len("safety."):]: (tuple(v) if isinstance(v, list) else v)
                                       for k, v in values.items() if k.startswith("safety.")})
 
@@ -351,7 +359,8 @@ class HardwareBridge(Node):
                 del self._sent_times[old]
         self.pub_grf.publish(grf_msg(k, rate, p.grf[0], p.grf[1]))
         self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
-        self.pub_clock.publish(clock_msg(k, rate))
+        if publishes_clock(k, self.config.clock_every, self.config.last_sample):
+            self.pub_clock.publish(clock_msg(k, rate))
         self.rate.tick()
 
     def _guard(self, now: float) -> None:

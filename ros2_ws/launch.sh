@@ -5,10 +5,13 @@
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
 #                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
 #                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
+#                     [--clock-every N] [--background-nice N]
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
 # nodes and still leaves a finalised bag. --compose runs all nodes in one process;
 # --rt-priority N (realtime) runs the plant loop and the controller SCHED_FIFO at N.
+# --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
+# --background-nice N: the recorder and reference node run at this niceness (default 10).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -30,9 +33,11 @@ COMPOSE=0
 RT_PRIORITY=0
 MODE_SET=0  # --plant hardware defaults to realtime
 RIG=""
+CLOCK_EVERY=10
+BACKGROUND_NICE=10
 
 usage() {
-    sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,15p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -51,6 +56,8 @@ while [[ $# -gt 0 ]]; do
         --compose) COMPOSE=1; shift ;;
         --rt-priority) need_value "$@"; RT_PRIORITY="$2"; shift 2 ;;
         --rig) need_value "$@"; RIG="$2"; shift 2 ;;
+        --clock-every) need_value "$@"; CLOCK_EVERY="$2"; shift 2 ;;
+        --background-nice) need_value "$@"; BACKGROUND_NICE="$2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
     esac
@@ -61,6 +68,8 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
 [[ "$MODE" == lockstep || "$MODE" == realtime ]] || die_usage "--mode must be lockstep or realtime, got '$MODE'"
 [[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )) || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
 [[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )) || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
+[[ "$CLOCK_EVERY" =~ ^[0-9]+$ ]] && (( CLOCK_EVERY >= 1 )) || die_usage "--clock-every must be an integer >= 1, got '$CLOCK_EVERY'"
+[[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )) || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
 PLANT_CMD=()
@@ -132,6 +141,10 @@ export PYTHONUNBUFFERED=1
 export PROSTHESIS_DIE_WITH_PARENT=1  # nodes get SIGTERM if this script dies (even by SIGKILL)
 # Reliable repair within 20 ms instead of Fast DDS's 3 s heartbeat (see the file).
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/config/fastdds.xml}"
+# Publishers send in the calling thread instead of handing each sample to a Fast DDS
+# sending thread (rmw_fastrtps's default, ASYNCHRONOUS): one thread hop less on every
+# message of the lockstep critical path, 1.5x the lockstep rate here (docs/ros_stack.md).
+export RMW_FASTRTPS_PUBLICATION_MODE="${RMW_FASTRTPS_PUBLICATION_MODE:-SYNCHRONOUS}"
 LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
 
 # --- the command line of each node ------------------------------------------------------------
@@ -145,15 +158,22 @@ WATCHDOG=()
 [[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0)
 
 PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
-            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY")
+            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY"
+            -p "clock_every:=$CLOCK_EVERY")
 CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
 # The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis.
-TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS"
+TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS;clock_every=$CLOCK_EVERY"
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
 RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
+
+# The recorder and the reference node are off the critical path (the reference runs ahead,
+# the recorder drains a 1000-deep history): niced, they yield the cores to the plant and
+# the controller whenever those wake (docs/ros_stack.md has the measurement).
+BACKGROUND=()
+(( BACKGROUND_NICE > 0 )) && BACKGROUND=(nice -n "$BACKGROUND_NICE")
 
 NAMES=()
 PIDS=()
@@ -198,10 +218,10 @@ echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAM
 echo "launch.sh: bag $BAG, logs $LOGS"
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
-        --params "$PARAMS" --bag "$BAG" ${GAIT:+--gait "$GAIT"}
+        --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"}
     PLANT_NAME=composed
 else
-    start_node recorder "$PY" -m recorder "${RECORDER_ARGS[@]}"
+    start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
     start_node reference_node "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
     start_node controller_node "$PY" -m controller_node "${CONTROLLER_ARGS[@]}"
     PLANT_NAME=plant

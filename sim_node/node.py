@@ -40,7 +40,12 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.plant_endpoints import create_plant_publishers
+from stack_common.plant_endpoints import (
+    CLOCK_EVERY_DEFAULT,
+    clock_every_from,
+    create_plant_publishers,
+    publishes_clock,
+)
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
@@ -59,6 +64,7 @@ SIM_DEFAULTS = {
     "wait_for_subscribers": 1,  # matched readers of /joint_states and /grf before sample 0
     "wait_timeout_s": 30.0,
     "fifo_priority": 0,  # > 0: the plant's threads run SCHED_FIFO (the rig's control loop)
+    "clock_every": CLOCK_EVERY_DEFAULT,  # /clock carries every n-th sample (stack_common.plant_endpoints)
     **{f"leg.{f.name}": float(f.default) for f in fields(LegParams)},
     **{f"treadmill.{f.name}": float(f.default) for f in fields(TreadmillParams)},
 }
@@ -84,12 +90,14 @@ class SimConfig:
         self.wait_for_subscribers = values["wait_for_subscribers"]
         self.wait_timeout_s = float(values["wait_timeout_s"])
         self.fifo_priority = int(values["fifo_priority"])
+        self.clock_every = clock_every_from(values["clock_every"])
         self.settings = ClosedLoopSettings(
             rate_hz=float(values["rate_hz"]), duration_s=duration if duration > 0 else 1.0,
             substeps=substeps, scale=float(values["scale"]),
             scale_geometry=bool(values["scale_geometry"]), x0=values["x0"])
         self.duration_s = duration
         self.n_samples = self.settings.n_samples if duration > 0 else None
+        self.last_sample = self.n_samples - 1 if self.n_samples else None  # the last one published
         leg = LegParams.from_mapping({k[4:]: v for k, v in values.items() if k.startswith("leg.")})
         self.treadmill = TreadmillParams.from_mapping(
             {k[10:]: v for k, v in values.items() if k.startswith("treadmill.")})
@@ -141,6 +149,7 @@ class SimNode(Node):
         self.answered_k = -1
         self._lock = threading.Lock()
         self._t_start = 0.0
+        self._trial_clock_running = False
         self._t_end = None
         self._wait_started = time.monotonic()
         self._rt_thread_started = False
@@ -202,7 +211,8 @@ class SimNode(Node):
             else:
                 self._sent_times[k] = sent
         self.pub_state.publish(joint_state_msg(k, rate, self.plant.state, self.effort))
-        self.pub_clock.publish(clock_msg(k, rate))
+        if publishes_clock(k, self.config.clock_every, self.config.last_sample):
+            self.pub_clock.publish(clock_msg(k, rate))
 
     def _advance(self, effort: np.ndarray) -> None:
         """Integrate one period with ``effort`` held: sample k → k + 1 (Eq. 1, RK4)."""
@@ -223,6 +233,11 @@ class SimNode(Node):
             self.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
             effort = np.zeros(3)
         with self._lock:
+            if self.started and not self._trial_clock_running:
+                self._trial_clock_running = True
+                # The trial's wall clock starts with the answer to sample 0, as the rig's does:
+                # a slow discovery at start-up is not part of the real-time factor.
+                self._t_start = now
             if self.config.mode == "lockstep" and self._sent_at:  # one command per state
                 _, sent = self._sent_at.popleft()
                 self.latency.add(now - sent)

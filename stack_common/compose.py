@@ -83,6 +83,7 @@ def main(argv=None) -> int:
     parser.add_argument("--params", type=Path)
     parser.add_argument("--gait", default="")
     parser.add_argument("--bag", required=True)
+    parser.add_argument("--clock-every", type=int, default=1, help="/clock every n-th sample")
     args = parser.parse_args(argv)
     try:
         controller = load_parameters(args.params) if args.params else ControllerParameters()
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
         nodes = build_stack(context, mode=args.mode, duration_s=args.duration, scale=args.scale,
                             controller=controller,
                             gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
-                            bag=args.bag)
+                            bag=args.bag, sim_extra={"clock_every": args.clock_every})
         executor = make_executor(context)
         for node in nodes.values():
             executor.add_node(node)

@@ -33,7 +33,8 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
         for con, _, raw in reader.messages(connections=diag):
             names |= {s.name for s in typestore.deserialize_cdr(raw, con.msgtype).status}
     assert counts["/joint_states"] >= 500 and counts["/grf"] == counts["/joint_states"]
-    assert counts["/clock"] >= 500 and counts["/effort_controller/commands"] > 0
+    # launch.sh's default --clock-every 10: /clock carries every 10th sample
+    assert counts["/clock"] >= counts["/joint_states"] // 10 and counts["/effort_controller/commands"] > 0
     assert {"hardware_bridge", "controller_node"} <= names
 
 

@@ -97,7 +97,8 @@ def test_rosbags_reads_and_decodes_the_bag(bag):
     with AnyReader([path]) as reader:  # types from the bag's own definitions
         by_topic = {conn.topic: conn for conn in reader.connections}
         counts = {t: conn.msgcount for t, conn in by_topic.items()}
-        assert counts[c.JOINT_STATES] == counts[c.GRF] == counts[c.CLOCK] == 1000
+        assert counts[c.JOINT_STATES] == counts[c.GRF] == 1000
+        assert counts[c.CLOCK] == 101  # launch.sh's --clock-every 10: samples 0, 10, ..., 990 and the last
         assert counts[c.CONTROLLER_STATE] == 1000 and counts[c.COMMANDS] >= 1000
         assert counts[c.REFERENCE] >= 1000 and counts[c.DIAGNOSTICS] >= 3
         states, refs, ctrl, grf = {}, {}, {}, {}
@@ -139,6 +140,8 @@ def test_rosbags_reads_and_decodes_the_bag(bag):
     (["--params", "/nonexistent.yaml"], "--params"),
     (["--gait", "/nonexistent.csv"], "--gait"),
     (["--plant", "/nonexistent/plant"], "--plant"),
+    (["--clock-every", "0"], "--clock-every"),
+    (["--background-nice", "20"], "--background-nice"),
     (["--bogus"], "unknown option"),
     (["--duration"], "needs a value"),
 ])
