@@ -4,14 +4,18 @@
                                              [--skip-realtime] [--rt-priority N] [--json]
 
 1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
-   reliable, Float64MultiArray of 3): the middleware's own round-trip limit here.
+   reliable, Float64MultiArray of 3) under launch.sh's middleware settings: the
+   middleware's own round-trip limit here (``pingpong_async``: rmw's default publication).
 2. ``lockstep``: ros2_ws/launch.sh, every node its own process, with the recorder;
-   steps per second, real-time factor, and the ratio to the ping-pong rate; also with
-   ``--rt-priority`` (``lockstep_fifo``: plant and controller SCHED_FIFO).
+   steps per second, real-time factor, and the ratio to the ping-pong rate; each of
+   launch.sh's speed settings undone in turn (``lockstep_async``,
+   ``lockstep_clock_every_1``, ``lockstep_not_niced``); also with ``--rt-priority``
+   (``lockstep_fifo``: plant and controller SCHED_FIFO).
 3. ``composed``: the same, all nodes in one process (launch.sh --compose); and
    ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
-4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz: missed periods,
-   late commands, state→command latency p50/p99/max.
+4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz with ``--rt-priority``,
+   and ``realtime_normal_priority`` without: missed periods, late commands,
+   state→command latency p50/p99/max.
 
 Targets (issue 3): lockstep ≥ 2× real time and ≥ half the ping-pong rate;
 realtime ≤ 0.1 % missed periods and p99 latency ≤ 0.5 ms.
@@ -32,6 +36,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 PY = sys.executable
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
+# The middleware settings launch.sh exports: the ping-pong runs under the same ones.
+MIDDLEWARE_ENV = {"RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                  "FASTRTPS_DEFAULT_PROFILES_FILE": str(ROOT / "ros2_ws" / "config" / "fastdds.xml")}
 
 
 def _pong(domain_id: int) -> None:
@@ -55,8 +62,19 @@ def _pong(domain_id: int) -> None:
     rclpy.try_shutdown()
 
 
-def pingpong(domain_id: int, n: int = 5000) -> dict:
-    """Round trips per second between this process and a pong process."""
+def pingpong(domain_id: int, n: int = 5000, env: dict | None = None) -> dict:
+    """Round trips per second between this process and a pong process (both under
+    launch.sh's middleware settings, updated by ``env``)."""
+    saved = dict(os.environ)
+    os.environ.update({**MIDDLEWARE_ENV, **(env or {})})
+    try:
+        return _pingpong(domain_id, n)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def _pingpong(domain_id: int, n: int) -> dict:
     import rclpy
     from rclpy.task import Future
     from std_msgs.msg import Float64MultiArray
@@ -150,25 +168,40 @@ def main(argv=None) -> int:
         return 0
     results = {"load_average": os.getloadavg()}
     results["pingpong"] = pingpong(args.domain_id)
+    results["pingpong_async"] = pingpong(args.domain_id, env={"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"})
     results["lockstep"] = launch(args.domain_id, args.duration)
+    # What each of launch.sh's speed settings buys, one at a time undone:
+    results["lockstep_async"] = launch(args.domain_id, args.duration,
+                                       env={"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"})
+    results["lockstep_clock_every_1"] = launch(args.domain_id, args.duration, "--clock-every", "1")
+    results["lockstep_not_niced"] = launch(args.domain_id, args.duration, "--background-nice", "0")
     results["lockstep_fifo"] = launch(args.domain_id, args.duration, "--rt-priority", str(args.rt_priority))
     results["lockstep_single_executor"] = launch(args.domain_id, args.duration,
                                                  env={"PROSTHESIS_EXECUTOR": "single"})
     results["composed"] = launch(args.domain_id, args.duration, "--compose")
-    for key in ("lockstep", "lockstep_fifo", "lockstep_single_executor", "composed"):
+    variants = ("lockstep", "lockstep_async", "lockstep_clock_every_1", "lockstep_not_niced",
+                "lockstep_fifo", "lockstep_single_executor", "composed")
+    for key in variants:
         results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
     if not args.skip_realtime:
         rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime",
                     "--rt-priority", str(args.rt_priority))
         rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
         results["realtime"] = rt
+        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime")
+        rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
+        results["realtime_normal_priority"] = rt
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
     pp, ls, co = results["pingpong"], results["lockstep"], results["composed"]
     print(f"load average {results['load_average']}")
-    print(f"ping-pong, 2 processes: {pp['rate_hz']:.0f} round trips/s")
+    print(f"ping-pong, 2 processes: {pp['rate_hz']:.0f} round trips/s "
+          f"(asynchronous publication: {results['pingpong_async']['rate_hz']:.0f})")
     for name, r in (("lockstep, separate processes + recorder", ls),
+                    ("  same, asynchronous publication", results["lockstep_async"]),
+                    ("  same, /clock every sample", results["lockstep_clock_every_1"]),
+                    ("  same, recorder not niced", results["lockstep_not_niced"]),
                     ("lockstep, separate processes + recorder, SCHED_FIFO", results["lockstep_fifo"]),
                     ("lockstep, composed", co),
                     ("lockstep, separate processes, SingleThreadedExecutor",
@@ -177,9 +210,11 @@ def main(argv=None) -> int:
               f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
               f"round trip p50 {r['latency_p50_us']:.0f} us; bag {r['bag_joint_states']} states, "
               f"{r['bag_missing_samples']} samples incomplete")
-    if "realtime" in results:
-        rt = results["realtime"]
-        print(f"realtime {rt['steps']} steps: missed periods {rt['missed_periods']} "
+    for key, label in (("realtime", f"SCHED_FIFO {args.rt_priority}"), ("realtime_normal_priority", "normal")):
+        if key not in results:
+            continue
+        rt = results[key]
+        print(f"realtime ({label} priority) {rt['steps']} steps: missed periods {rt['missed_periods']} "
               f"({100 * rt['missed_fraction']:.3f} %, target <= 0.1 %), late commands {rt['late_commands']}, "
               f"state->command latency p50 {rt['latency_p50_us']:.0f} us, p99 {rt['latency_p99_us']:.0f} us "
               f"(target <= 500), max {rt['latency_max_us']:.0f} us")

@@ -11,7 +11,7 @@
 # nodes and still leaves a finalised bag. --compose runs all nodes in one process;
 # --rt-priority N (realtime) runs the plant loop and the controller SCHED_FIFO at N.
 # --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
-# --background-nice N: the recorder and reference node run at this niceness (default 10).
+# --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -169,9 +169,9 @@ TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PL
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
 RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 
-# The recorder and the reference node are off the critical path (the reference runs ahead,
-# the recorder drains a 1000-deep history): niced, they yield the cores to the plant and
-# the controller whenever those wake (docs/ros_stack.md has the measurement).
+# The recorder is off the critical path (it drains a 1000-deep history): niced, it yields
+# the cores to the plant and the controller whenever those wake (docs/ros_stack.md has the
+# measurement). Only the recorder: the reference node feeds the controller's look-ahead.
 BACKGROUND=()
 (( BACKGROUND_NICE > 0 )) && BACKGROUND=(nice -n "$BACKGROUND_NICE")
 
