@@ -38,7 +38,13 @@ from stack_common.conversions import (
     reference_from_msg,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
-from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.parameters import (
+    declare_mapping,
+    install_validation,
+    integer_at_least,
+    positive_number,
+    read_mapping,
+)
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 from .session import DUPLICATE, STARTUP_TIMEOUT_S, ControllerSession
@@ -73,14 +79,10 @@ class ControllerNode(Node):
         params = validate_gains(read_mapping(self, names))
         self.session = ControllerSession(params)
         install_validation(self, names, validate_gains, self.session.update_parameters)
-        wait = self.get_parameter("wait_for_subscribers").value
-        if isinstance(wait, bool) or not isinstance(wait, int) or wait < 0:
-            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {wait!r}")
+        wait = integer_at_least("wait_for_subscribers", self.get_parameter("wait_for_subscribers").value, 0)
         self.wait_for_subscribers = wait
-        startup = self.get_parameter("startup_timeout_s").value
-        if isinstance(startup, bool) or not isinstance(startup, (int, float)) or not startup > 0:
-            raise ValueError(f"startup_timeout_s must be a number > 0, got {startup!r}")
-        self.session.startup_timeout_s = float(startup)
+        self.session.startup_timeout_s = positive_number("startup_timeout_s",
+                                                         self.get_parameter("startup_timeout_s").value)
         self.ready = wait == 0
         self._matched_at = None
         self.rejects = RejectCounter(self.get_logger().warning)

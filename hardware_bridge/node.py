@@ -43,13 +43,14 @@ from stack_common.conversions import (
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
-from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.plant_endpoints import (
-    CLOCK_EVERY_DEFAULT,
-    clock_every_from,
-    create_plant_publishers,
-    publishes_clock,
+from stack_common.parameters import (
+    declare_mapping,
+    install_validation,
+    integer_at_least,
+    positive_number,
+    read_mapping,
 )
+from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
@@ -99,18 +100,15 @@ class BridgeConfig:
             raise ValueError(f"mode {values['mode']!r}: the hardware bridge is realtime only "
                              "(a rig has wall time; lockstep exists only in simulation)")
         self.local_port = _port("local_port", values["local_port"], allow_zero=True)
-        self.rate_hz = _positive("rate_hz", values["rate_hz"])
+        self.rate_hz = positive_number("rate_hz", values["rate_hz"])
         self.duration_s = float(values["duration_s"])
         if not (math.isfinite(self.duration_s) and self.duration_s >= 0):
             raise ValueError(f"duration_s must be >= 0 (0 = until stopped), got {values['duration_s']!r}")
         self.n_samples = int(round(self.duration_s * self.rate_hz)) if self.duration_s > 0 else None
-        self.last_sample = self.n_samples - 1 if self.n_samples else None  # the last one published
-        n = values["wait_for_subscribers"]
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {n!r}")
-        self.wait_for_subscribers = n
-        self.wait_timeout_s = _positive("wait_timeout_s", values["wait_timeout_s"])
-        self.hello_period_s = _positive("hello_period_s", values["hello_period_s"])
+        self.wait_for_subscribers = integer_at_least("wait_for_subscribers",
+                                                     values["wait_for_subscribers"], 0)
+        self.wait_timeout_s = positive_number("wait_timeout_s", values["wait_timeout_s"])
+        self.hello_period_s = positive_number("hello_period_s", values["hello_period_s"])
         if not isinstance(values["latch_on_rig_restart"], bool):
             raise ValueError("latch_on_rig_restart must be true or false, "
                              f"got {values['latch_on_rig_restart']!r}")
@@ -119,7 +117,7 @@ class BridgeConfig:
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
             raise ValueError(f"fifo_priority must be an integer 0..99, got {prio!r}")
         self.fifo_priority = prio
-        self.clock_every = clock_every_from(values["clock_every"])
+        self.clock_every = integer_at_least("clock_every", values["clock_every"], 1)
         self.safety = SafetyConfig(**{k[len("safety."):]: (tuple(v) if isinstance(v, list) else v)
                                       for k, v in values.items() if k.startswith("safety.")})
 
@@ -128,13 +126,6 @@ def _port(name: str, value, *, allow_zero: bool) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not (0 if allow_zero else 1) <= value < 65536:
         raise ValueError(f"{name} must be an integer {'0' if allow_zero else '1'}..65535, got {value!r}")
     return value
-
-
-def _positive(name: str, value) -> float:
-    number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (number and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return float(value)
 
 
 class HardwareBridge(Node):
@@ -359,7 +350,7 @@ class HardwareBridge(Node):
                 del self._sent_times[old]
         self.pub_grf.publish(grf_msg(k, rate, p.grf[0], p.grf[1]))
         self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
-        if publishes_clock(k, self.config.clock_every, self.config.last_sample):
+        if publishes_clock(k, self.config.clock_every, self.config.n_samples):
             self.pub_clock.publish(clock_msg(k, rate))
         self.rate.tick()
 

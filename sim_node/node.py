@@ -39,13 +39,8 @@ from stack_common.conversions import (
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
-from stack_common.parameters import declare_mapping, install_validation, read_mapping
-from stack_common.plant_endpoints import (
-    CLOCK_EVERY_DEFAULT,
-    clock_every_from,
-    create_plant_publishers,
-    publishes_clock,
-)
+from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
+from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
@@ -84,20 +79,17 @@ class SimConfig:
         substeps = values["substeps"]
         if isinstance(substeps, bool) or not isinstance(substeps, int):
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
-        for key in ("wait_for_subscribers",):
-            if isinstance(values[key], bool) or not isinstance(values[key], int) or values[key] < 0:
-                raise ValueError(f"{key} must be an integer >= 0, got {values[key]!r}")
-        self.wait_for_subscribers = values["wait_for_subscribers"]
+        self.wait_for_subscribers = integer_at_least("wait_for_subscribers",
+                                                     values["wait_for_subscribers"], 0)
         self.wait_timeout_s = float(values["wait_timeout_s"])
         self.fifo_priority = int(values["fifo_priority"])
-        self.clock_every = clock_every_from(values["clock_every"])
+        self.clock_every = integer_at_least("clock_every", values["clock_every"], 1)
         self.settings = ClosedLoopSettings(
             rate_hz=float(values["rate_hz"]), duration_s=duration if duration > 0 else 1.0,
             substeps=substeps, scale=float(values["scale"]),
             scale_geometry=bool(values["scale_geometry"]), x0=values["x0"])
         self.duration_s = duration
         self.n_samples = self.settings.n_samples if duration > 0 else None
-        self.last_sample = self.n_samples - 1 if self.n_samples else None  # the last one published
         leg = LegParams.from_mapping({k[4:]: v for k, v in values.items() if k.startswith("leg.")})
         self.treadmill = TreadmillParams.from_mapping(
             {k[10:]: v for k, v in values.items() if k.startswith("treadmill.")})
@@ -211,7 +203,7 @@ class SimNode(Node):
             else:
                 self._sent_times[k] = sent
         self.pub_state.publish(joint_state_msg(k, rate, self.plant.state, self.effort))
-        if publishes_clock(k, self.config.clock_every, self.config.last_sample):
+        if publishes_clock(k, self.config.clock_every, self.config.n_samples):
             self.pub_clock.publish(clock_msg(k, rate))
 
     def _advance(self, effort: np.ndarray) -> None:

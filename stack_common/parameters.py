@@ -7,6 +7,7 @@ fails is refused with that reason and the node keeps its old values.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -14,6 +15,21 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 DYNAMIC = ParameterDescriptor(dynamic_typing=True)
+
+
+def positive_number(name: str, value) -> float:
+    """A parameter that must be a finite number > 0 (ValueError naming it otherwise)."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def integer_at_least(name: str, value, minimum: int) -> int:
+    """A parameter that must be an integer >= ``minimum`` (ValueError naming it otherwise)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
 
 
 def _plain(value):

@@ -20,21 +20,13 @@ from sensor_msgs.msg import JointState
 
 from . import contract as c
 
-
 CLOCK_EVERY_DEFAULT = 1
 
 
-def clock_every_from(value) -> int:
-    """The validated ``clock_every`` parameter (an integer >= 1)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"clock_every must be an integer >= 1 (publish /clock every n-th sample), "
-                         f"got {value!r}")
-    return value
-
-
-def publishes_clock(k: int, clock_every: int, last_k: int | None = None) -> bool:
-    """Whether sample k's time goes out on /clock: every n-th sample, and the run's last."""
-    return k % clock_every == 0 or k == last_k
+def publishes_clock(k: int, clock_every: int, n_samples: int | None = None) -> bool:
+    """Whether sample k's time goes out on /clock: every n-th sample, and the run's last
+    (k = n_samples − 1; ``None``: a run until stopped)."""
+    return k % clock_every == 0 or (n_samples is not None and k == n_samples - 1)
 
 
 class PlantPublishers(NamedTuple):

@@ -11,11 +11,11 @@ from prosthesis_core.gains_file import ControllerParameters
 from reference_node.node import REFERENCE_DEFAULTS, ReferenceConfig
 from sim_node.node import SIM_DEFAULTS, SimConfig
 from stack_common.conversions import GrfSample, JointSample, ReferenceSample
-from stack_common.plant_endpoints import clock_every_from, publishes_clock
+from stack_common.plant_endpoints import publishes_clock
 
 
 def test_clock_carries_every_nth_sample_and_the_last():
-    sent = [k for k in range(25) if publishes_clock(k, 10, last_k=24)]
+    sent = [k for k in range(25) if publishes_clock(k, 10, n_samples=25)]
     assert sent == [0, 10, 20, 24]
     assert [k for k in range(5) if publishes_clock(k, 1)] == [0, 1, 2, 3, 4]
 
@@ -23,14 +23,13 @@ def test_clock_carries_every_nth_sample_and_the_last():
 @pytest.mark.parametrize("bad", [0, -3, 2.5, True, "10"])
 def test_clock_every_must_be_a_positive_integer(bad):
     with pytest.raises(ValueError, match="clock_every"):
-        clock_every_from(bad)
-    with pytest.raises(ValueError, match="clock_every"):
         SimConfig({**SIM_DEFAULTS, "clock_every": bad})
 
 
-def test_sim_config_knows_its_last_published_sample():
+def test_sim_config_clocks_its_last_published_sample():
     cfg = SimConfig({**SIM_DEFAULTS, "duration_s": 0.5, "clock_every": 10})
-    assert (cfg.n_samples, cfg.last_sample, cfg.clock_every) == (500, 499, 10)
+    assert (cfg.n_samples, cfg.clock_every) == (500, 10)
+    assert publishes_clock(499, cfg.clock_every, cfg.n_samples)  # the last sample, 499
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])
