@@ -24,7 +24,7 @@ from prosthesis_core.plant import sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_msg, sample_from_stamp
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
-from stack_common.parameters import declare_mapping, install_validation, read_mapping
+from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
@@ -55,10 +55,7 @@ class ReferenceConfig:
         depth = c.REFERENCE_QOS.depth
         if isinstance(lookahead, bool) or not isinstance(lookahead, int) or not 1 <= lookahead < depth:
             raise ValueError(f"lookahead must be an integer in [1, {depth - 1}], got {lookahead!r}")
-        burst = values["max_burst"]
-        if isinstance(burst, bool) or not isinstance(burst, int) or burst < 1:
-            raise ValueError(f"max_burst must be an integer >= 1, got {burst!r}")
-        self.max_burst = burst
+        self.max_burst = integer_at_least("max_burst", values["max_burst"], 1)
         if values["follow_topic"] not in FOLLOW_TOPICS:
             raise ValueError(f"follow_topic must be one of {FOLLOW_TOPICS}, got {values['follow_topic']!r}")
         try:
@@ -112,8 +109,8 @@ class ReferenceNode(Node):
         self._start_timer.cancel()
         self.started = True
         self.target_k = max(self.newest_plant_k, 0) + self.config.lookahead - 1
+        self._catch_up = self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
         self._publish_burst()
-        self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
 
     def _follow(self, stamp) -> None:
         k = sample_from_stamp(stamp, self.config.rate_hz)
@@ -124,7 +121,8 @@ class ReferenceNode(Node):
                 self._publish_burst()
 
     def _publish_burst(self) -> None:
-        """The next samples up to ``target_k``, at most ``max_burst`` of them."""
+        """The next samples up to ``target_k``, at most ``max_burst`` of them; the catch-up
+        timer runs only while samples are left."""
         rate = self.config.rate_hz
         gait = self.config.gait
         last_k = min(self.target_k, self.next_k + self.config.max_burst - 1)
@@ -133,6 +131,10 @@ class ReferenceNode(Node):
             self.pub.publish(reference_msg(k, rate, gait.sample(sample_time(k, rate))))
             self.published.tick()
             self.next_k += 1
+        if self.next_k > self.target_k:
+            self._catch_up.cancel()
+        elif self._catch_up.is_canceled():
+            self._catch_up.reset()
 
     def _publish_diagnostics(self) -> None:
         values = {"rate_hz": f"{self.published.rate():.1f}", "published": self.published.count,
