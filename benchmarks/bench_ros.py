@@ -39,6 +39,7 @@ LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 # The middleware settings launch.sh exports: the ping-pong runs under the same ones.
 MIDDLEWARE_ENV = {"RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
                   "FASTRTPS_DEFAULT_PROFILES_FILE": str(ROOT / "ros2_ws" / "config" / "fastdds.xml")}
+ASYNCHRONOUS = {"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"}  # rmw_fastrtps's own default
 
 
 def _pong(domain_id: int) -> None:
@@ -168,11 +169,10 @@ def main(argv=None) -> int:
         return 0
     results = {"load_average": os.getloadavg()}
     results["pingpong"] = pingpong(args.domain_id)
-    results["pingpong_async"] = pingpong(args.domain_id, env={"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"})
+    results["pingpong_async"] = pingpong(args.domain_id, env=ASYNCHRONOUS)
     results["lockstep"] = launch(args.domain_id, args.duration)
     # What each of launch.sh's speed settings buys, one at a time undone:
-    results["lockstep_async"] = launch(args.domain_id, args.duration,
-                                       env={"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"})
+    results["lockstep_async"] = launch(args.domain_id, args.duration, env=ASYNCHRONOUS)
     results["lockstep_clock_every_1"] = launch(args.domain_id, args.duration, "--clock-every", "1")
     results["lockstep_not_niced"] = launch(args.domain_id, args.duration, "--background-nice", "0")
     results["lockstep_fifo"] = launch(args.domain_id, args.duration, "--rt-priority", str(args.rt_priority))
@@ -184,13 +184,10 @@ def main(argv=None) -> int:
     for key in variants:
         results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
     if not args.skip_realtime:
-        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime",
-                    "--rt-priority", str(args.rt_priority))
-        rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
-        results["realtime"] = rt
-        rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime")
-        rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
-        results["realtime_normal_priority"] = rt
+        for key, priority in (("realtime", args.rt_priority), ("realtime_normal_priority", 0)):
+            rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime", "--rt-priority", str(priority))
+            rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
+            results[key] = rt
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
@@ -210,7 +207,8 @@ def main(argv=None) -> int:
               f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
               f"round trip p50 {r['latency_p50_us']:.0f} us; bag {r['bag_joint_states']} states, "
               f"{r['bag_missing_samples']} samples incomplete")
-    for key, label in (("realtime", f"SCHED_FIFO {args.rt_priority}"), ("realtime_normal_priority", "normal")):
+    for key, label in (("realtime", f"SCHED_FIFO {args.rt_priority}"),
+                       ("realtime_normal_priority", "normal")):
         if key not in results:
             continue
         rt = results[key]

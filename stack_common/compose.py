@@ -20,6 +20,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
+from .cli_args import positive_int
 from .node_main import die_with_parent, make_executor
 
 
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     parser.add_argument("--params", type=Path)
     parser.add_argument("--gait", default="")
     parser.add_argument("--bag", required=True)
-    parser.add_argument("--clock-every", type=int, default=1, help="/clock every n-th sample")
+    parser.add_argument("--clock-every", type=positive_int, default=1, help="/clock every n-th sample")
     args = parser.parse_args(argv)
     try:
         controller = load_parameters(args.params) if args.params else ControllerParameters()
