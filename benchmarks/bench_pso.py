@@ -83,8 +83,8 @@ def main() -> None:
     py_agree = float(np.max(np.abs(np.array(py_costs) - compiled) / compiled))
 
     n_single = 24
-    sim_rate = rate(lambda: [simulate(ControllerGains.from_vector(v), settings, gait) for v in swarm[:n_single]],
-                    n_single)
+    sim_rate = rate(lambda: [simulate(ControllerGains.from_vector(v), settings, gait)
+                             for v in swarm[:n_single]], n_single)
     one_rate = rate(lambda: [simulate_batch(v[None], [1.0], settings, gait) for v in swarm[:n_single]],
                     n_single)
     batch_rate = rate(lambda: objective(swarm), len(swarm))

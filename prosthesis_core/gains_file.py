@@ -85,7 +85,8 @@ def _validated_node_values(node: dict, origin: str) -> dict:
                                  f"(N, N·m, N·m), got {limit!r}")
     out["effort_limit"] = values
     if not isinstance(node["use_sim_time"], bool):
-        raise ParameterFileError(f"{origin}: use_sim_time must be true or false, got {node['use_sim_time']!r}")
+        raise ParameterFileError(f"{origin}: use_sim_time must be true or false, "
+                                 f"got {node['use_sim_time']!r}")
     return out
 
 
