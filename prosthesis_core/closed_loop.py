@@ -29,7 +29,7 @@ from .gait import GaitReference, load_gait
 from .impedance import ImpedanceModel
 from .model import N_PARAMS, ground_reaction, parameter_vector
 from .params import PAPER_X0, LegParams, TreadmillParams
-from .plant import PlantConfig, plant_step, sample_time
+from .plant import PLANT_WORK_ROWS, PlantConfig, plant_step, sample_time
 
 X0_CHOICES = ("desired", "paper")
 
@@ -93,6 +93,7 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
     x = x0.copy()
     q, dq = x[:3], x[3:]
     x_next = np.empty(6)
+    plant_work = np.empty((PLANT_WORK_ROWS, 6))
     grf = np.empty(2)
     u = np.empty(3)
     monitor = np.empty(MONITOR_SIZE)
@@ -114,7 +115,7 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
             grf_log[k] = grf
             monitor_log[k] = monitor
         accumulate_sample(acc, x, r, u)
-        plant_step(x, u, p_true, leg, treadmill, period, substeps, x_next)
+        plant_step(x, u, p_true, leg, treadmill, period, substeps, x_next, plant_work)
         for i in range(6):
             if not np.isfinite(x_next[i]):
                 return k + 1

@@ -15,53 +15,61 @@ from numba import njit
 
 from .model import (
     N_PARAMS,
-    coriolis_matrix,
-    friction_vector,
-    gravity_vector,
-    grf_joint_torque,
+    coriolis_entries,
+    friction_entries,
+    gravity_entries,
+    grf_torque_entries,
     ground_reaction,
-    mass_matrix,
+    ground_reaction_entries,
+    joint_trig,
+    mass_entries,
     parameter_vector,
-    solve_spd3,
+    solve_spd3_entries,
 )
 from .params import GRAVITY, L2, L3, LegParams, TreadmillParams
+
+
+_K1, _K2, _K3, _K4, _XS = range(5)  # rows of a plant workspace
+PLANT_WORK_ROWS = 5
+
+
+def plant_workspace() -> np.ndarray:
+    """Scratch memory for plant_step (the RK4 stages), reusable across calls."""
+    return np.empty((PLANT_WORK_ROWS, 6))
 
 
 @njit(cache=True)
 def plant_derivative(x, u, p, leg, treadmill, xdot):
     """ẋ = f(x, u) for x = [q, q̇] (Eq. 1), into xdot (6,)."""
-    q = x[:3]
     dq = x[3:]
-    grf = np.empty(2)
-    te = np.empty(3)
-    m = np.empty((3, 3))
-    c = np.empty((3, 3))
-    g = np.empty(3)
-    r = np.empty(3)
-    ground_reaction(q, leg, treadmill, grf)
-    grf_joint_torque(q, grf[0], grf[1], leg[L2], leg[L3], te)
-    mass_matrix(q, p, m)
-    coriolis_matrix(q, dq, p, c)
-    gravity_vector(q, p, leg[GRAVITY], g)
-    friction_vector(dq, p, r)
-    rhs = np.empty(3)
-    for i in range(3):
-        rhs[i] = u[i] - te[i] - g[i] - r[i] - (c[i, 0] * dq[0] + c[i, 1] * dq[1] + c[i, 2] * dq[2])
+    c2, s2, c3, s3, c23, s23 = joint_trig(x)
+    fx, fz = ground_reaction_entries(x[0], s2, s23, leg, treadmill)
+    te0, te1, te2 = grf_torque_entries(fx, fz, leg[L2], leg[L3], c2, s2, c23, s23)
+    m00, m01, m02, m11, m12, m22 = mass_entries(p, c2, c3, c23)
+    c01, c02, c11, c12, c21 = coriolis_entries(dq, p, s2, s3, s23)
+    g0, g1, g2 = gravity_entries(p, leg[GRAVITY], c2, c23)
+    r0, r1, r2 = friction_entries(dq, p)
+    rhs0 = u[0] - te0 - g0 - r0 - (c01 * dq[1] + c02 * dq[2])
+    rhs1 = u[1] - te1 - g1 - r1 - (c11 * dq[1] + c12 * dq[2])
+    rhs2 = u[2] - te2 - g2 - r2 - c21 * dq[1]
     xdot[0] = dq[0]
     xdot[1] = dq[1]
     xdot[2] = dq[2]
-    solve_spd3(m, rhs, xdot[3:])
+    xdot[3], xdot[4], xdot[5] = solve_spd3_entries(m00, m01, m02, m11, m12, m22, rhs0, rhs1, rhs2)
 
 
 @njit(cache=True)
-def plant_step(x, u, p, leg, treadmill, period, substeps, x_next):
-    """Advance x by one control period with u held, in ``substeps`` RK4 steps."""
+def plant_step(x, u, p, leg, treadmill, period, substeps, x_next, work):
+    """Advance x by one control period with u held, in ``substeps`` RK4 steps.
+
+    ``work`` is scratch from plant_workspace(); x_next may not alias x.
+    """
     h = period / substeps
-    k1 = np.empty(6)
-    k2 = np.empty(6)
-    k3 = np.empty(6)
-    k4 = np.empty(6)
-    xs = np.empty(6)
+    k1 = work[_K1]
+    k2 = work[_K2]
+    k3 = work[_K3]
+    k4 = work[_K4]
+    xs = work[_XS]
     x_next[:] = x
     for _ in range(substeps):
         plant_derivative(x_next, u, p, leg, treadmill, k1)
@@ -129,6 +137,7 @@ class PlantSimulator:
         self._p = np.empty(N_PARAMS)
         parameter_vector(self._leg, self._p)
         self._next = np.empty(6)
+        self._work = plant_workspace()
         self.reset(self.x0)
 
     def reset(self, x0) -> None:
@@ -146,7 +155,7 @@ class PlantSimulator:
         if u.shape != (3,) or not np.all(np.isfinite(u)):
             raise ValueError(f"effort must be 3 finite numbers (N, N·m, N·m), got {effort!r}")
         plant_step(self.state, u, self._p, self._leg, self._treadmill,
-                   self.config.period_s, self.config.substeps, self._next)
+                   self.config.period_s, self.config.substeps, self._next, self._work)
         self.state, self._next = self._next, self.state
         ground_reaction(self.state[:3], self._leg, self._treadmill, self.grf)
         self.steps += 1

@@ -9,7 +9,8 @@ import pytest
 
 from prosthesis_core import model
 from prosthesis_core.params import LegParams, TreadmillParams
-from prosthesis_core.plant import PlantConfig, PlantSimulator, leg_dynamics, plant_step, sample_time
+from prosthesis_core.plant import (PlantConfig, PlantSimulator, leg_dynamics, plant_step,
+                                   plant_workspace, sample_time)
 
 RNG_SEED = 1015
 FAR_BELT = TreadmillParams(s_z=100.0)  # the sole never reaches it: no contact
@@ -232,7 +233,8 @@ def test_plant_step_kernel_leaves_its_input_alone():
     p = p_of(leg)
     x = X_SWING.copy()
     out = np.empty(6)
-    plant_step(x, np.zeros(3), p, leg.as_array(), TreadmillParams().as_array(), 1e-3, 4, out)
+    plant_step(x, np.zeros(3), p, leg.as_array(), TreadmillParams().as_array(), 1e-3, 4, out,
+               plant_workspace())
     np.testing.assert_array_equal(x, X_SWING)
     assert not np.array_equal(out, x)
 
