@@ -28,7 +28,6 @@ from .model import (
 )
 from .params import GRAVITY, L2, L3, LegParams, TreadmillParams
 
-
 _K1, _K2, _K3, _K4, _XS = range(5)  # rows of a plant workspace
 PLANT_WORK_ROWS = 5
 

@@ -9,8 +9,14 @@ import pytest
 
 from prosthesis_core import model
 from prosthesis_core.params import LegParams, TreadmillParams
-from prosthesis_core.plant import (PlantConfig, PlantSimulator, leg_dynamics, plant_step,
-                                   plant_workspace, sample_time)
+from prosthesis_core.plant import (
+    PlantConfig,
+    PlantSimulator,
+    leg_dynamics,
+    plant_step,
+    plant_workspace,
+    sample_time,
+)
 
 RNG_SEED = 1015
 FAR_BELT = TreadmillParams(s_z=100.0)  # the sole never reaches it: no contact
