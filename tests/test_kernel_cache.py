@@ -42,7 +42,7 @@ def test_digest_changes_with_any_source_file(tmp_path):
 def test_core_kernels_cache_under_the_current_digest_and_numba_setting_is_restored():
     expected = kernel_cache.cache_dir_for(kernel_cache.source_digest(), kernel_cache.cache_root())
     assert Path(plant.plant_step._cache._cache_path).is_relative_to(expected)
-    assert numba.config.CACHE_DIR != str(expected)
+    assert str(expected) != numba.config.CACHE_DIR
 
 
 def test_an_edit_to_the_model_reaches_a_cached_kernel_in_another_file(tmp_path):
