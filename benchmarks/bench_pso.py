@@ -78,9 +78,9 @@ def main() -> None:
     n_py = 3
     py_costs = []
     py_rate = rate(lambda: py_costs.extend(python_stepped_cost(ControllerGains.from_vector(v), settings, gait)
-                                           for v in swarm[:n_py]), n_py, repeats=1)
+                                           for v in swarm[:n_py]), n_py)
     compiled = objective.per_scale(swarm[:n_py])[0][:, 0]
-    py_agree = float(np.max(np.abs(np.array(py_costs) - compiled) / compiled))
+    py_agree = float(np.max(np.abs(np.array(py_costs[:n_py]) - compiled) / compiled))
 
     n_single = 24
     sim_rate = rate(lambda: [simulate(ControllerGains.from_vector(v), settings, gait)
@@ -93,7 +93,7 @@ def main() -> None:
     numba.set_num_threads(threads)
 
     print(f"rollouts of 4 s at 1 kHz, {threads} numba threads, best of 3 unless noted")
-    print(f"  python-stepped, one at a time (best of 1, {n_py} rollouts): {py_rate:8.2f} /s"
+    print(f"  python-stepped, one at a time ({n_py} rollouts):      {py_rate:8.2f} /s"
           f"   (cost agrees with the compiled loop to {py_agree:.1e} rel.)")
     print(f"  simulate, one at a time ({n_single} rollouts):            {sim_rate:8.2f} /s")
     print(f"  batch of one, one at a time ({n_single} rollouts):        {one_rate:8.2f} /s")
