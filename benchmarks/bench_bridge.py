@@ -1,7 +1,7 @@
 """Realtime through the hardware bridge and the rig emulator at 1 kHz: missed periods,
 command round trip, and tracking (Table II) against the lockstep sim's.
 
-    .venv/bin/python benchmarks/bench_bridge.py [--duration 60] [--gains paper|tolerant|both]
+    .venv/bin/python benchmarks/bench_bridge.py [--duration 60] [--gains paper,delay_tuned,tolerant]
                                                 [--rt-priority N] [--domain-id 150] [--json]
 
 Each run is ``ros2_ws/launch.sh --plant hardware`` (recorder, reference, controller, bridge,
@@ -43,12 +43,14 @@ from prosthesis_core.gait import load_gait  # noqa: E402
 
 PY = REPO / ".venv" / "bin" / "python"
 PAPER = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
-TOLERANT = {"Kd": [30.0, 30.0, 30.0], "lambda": [30.0, 30.0, 30.0]}
+DELAY_TUNED = REPO / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"  # tuner pso --command-delay 0,1,2
+TOLERANT = {"Kd": [30.0, 30.0, 30.0], "lambda": [30.0, 30.0, 30.0]}  # hand-picked, low gains
+GAIN_SETS = ("paper", "delay_tuned", "tolerant")
 
 
 def gains_file(kind: str, tmp: Path) -> Path:
-    if kind == "paper":
-        return PAPER
+    if kind in ("paper", "delay_tuned"):
+        return PAPER if kind == "paper" else DELAY_TUNED
     doc = yaml.safe_load(PAPER.read_text())
     doc["controller_node"]["ros__parameters"].update(TOLERANT)
     out = tmp / "tolerant_gains.yaml"
@@ -92,6 +94,7 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
         ControllerConfig,
         ControllerGains,
     )
+    from prosthesis_core.gains_file import load_parameters
     from prosthesis_core.params import LegParams, TreadmillParams
     from prosthesis_core.plant import PlantConfig, PlantSimulator
 
@@ -101,7 +104,8 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
     tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
     n = int(duration_s * 1000)
     rows = []
-    for name, gains in (("paper", PAPER_GAINS), ("tolerant", tolerant)):
+    delay_tuned = load_parameters(DELAY_TUNED).gains
+    for name, gains in (("paper", PAPER_GAINS), ("delay_tuned", delay_tuned), ("tolerant", tolerant)):
         for delay, p_late in ((0, 0.0), (0, 0.3), (1, 0.0), (1, 0.5), (2, 0.0), (3, 0.3)):
             rng = np.random.default_rng(seed)
             ctl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
@@ -164,10 +168,19 @@ def run(kind: str, args, tmp: Path) -> dict:
     }
 
 
+def gain_sets(text: str) -> tuple[str, ...]:
+    kinds = tuple(text.split(","))
+    unknown = [k for k in kinds if k not in GAIN_SETS]
+    if unknown or not kinds:
+        raise argparse.ArgumentTypeError(f"unknown gain set(s) {unknown}; choose from {GAIN_SETS}")
+    return kinds
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=60.0)
-    p.add_argument("--gains", choices=("paper", "tolerant", "both"), default="both")
+    p.add_argument("--gains", type=gain_sets, default=("paper", "delay_tuned"),
+                   help=f"comma-separated, of {','.join(GAIN_SETS)} (default paper,delay_tuned)")
     p.add_argument("--rt-priority", type=int, default=0)
     p.add_argument("--domain-id", type=int, default=150)
     p.add_argument("--json", action="store_true")
@@ -180,13 +193,13 @@ def main() -> int:
             print(json.dumps(rows))
         for r in rows if not args.json else ():
             left = r["limits_left_at_s"]
-            print(f"{r['gains']:9s} delay {r['delay_periods']} periods, p_late {r['p_late']:.1f}: "
+            print(f"{r['gains']:11s} delay {r['delay_periods']} periods, p_late {r['p_late']:.1f}: "
                   + ("inside the limits for 2 s" if left is None
                      else f"left the position limits at {left:.3f} s"))
         return 0
     if not args.duration > 0:
         p.error("--duration must be > 0")
-    kinds = ("paper", "tolerant") if args.gains == "both" else (args.gains,)
+    kinds = args.gains
     with tempfile.TemporaryDirectory(prefix="bench_bridge_") as tmp:
         results = {"duration_s": args.duration, "load_average": os.getloadavg(),
                    "lockstep_table_ii_paper_gains": lockstep_table(args.duration),

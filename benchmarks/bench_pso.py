@@ -79,7 +79,7 @@ def main() -> None:
     py_costs = []
     py_rate = rate(lambda: py_costs.extend(python_stepped_cost(ControllerGains.from_vector(v), settings, gait)
                                            for v in swarm[:n_py]), n_py)
-    compiled = objective.per_scale(swarm[:n_py])[0][:, 0]
+    compiled = objective.per_case(swarm[:n_py])[0][:, 0]
     py_agree = float(np.max(np.abs(np.array(py_costs[:n_py]) - compiled) / compiled))
 
     n_single = 24

@@ -7,6 +7,11 @@ leading batch dimension and run in parallel over the machine's cores. A single
 Sample k (t_k = k / rate): the plant state x_k and its GRF are measured, the
 controller computes u_k from them and the reference at t_k, the cost accumulates
 (x_k − r_k, u_k), and the plant integrates [t_k, t_k+1] with u_k held.
+
+With ``command_delay`` d > 0 (beyond the paper) the plant integrates [t_k, t_k+1]
+with u_{k−d} instead (zero effort before the first command arrives) and the cost
+takes that applied effort: a rig that applies each command from a later tick, as
+over a network link to a real-time target.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ class ClosedLoopSettings:
 
     A rollout is declared diverged when its state goes non-finite, the hip leaves
     ±``hip_travel_bound_m``, or an effort exceeds ``effort_bound`` (N, N·m, N·m):
-    ten times anything the paper's trial commands.
+    ten times anything the paper's trial commands. ``command_delay``: control periods
+    between a sample and the period its command is applied over (0: the paper's loop).
     """
 
     rate_hz: float = 1000.0
@@ -51,6 +57,7 @@ class ClosedLoopSettings:
     x0: str = "desired"
     effort_bound: tuple[float, float, float] = (1.0e4, 1.0e4, 1.0e4)
     hip_travel_bound_m: float = 0.5
+    command_delay: int = 0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "duration_s", "scale", "hip_travel_bound_m"):
@@ -63,6 +70,9 @@ class ClosedLoopSettings:
             raise ValueError(f"scale must be > 0, got {self.scale!r}")
         if self.x0 not in X0_CHOICES:
             raise ValueError(f"x0 must be one of {X0_CHOICES}, got {self.x0!r}")
+        if not (isinstance(self.command_delay, int) and not isinstance(self.command_delay, bool)
+                and self.command_delay >= 0):
+            raise ValueError(f"command_delay must be an integer >= 0, got {self.command_delay!r}")
         if self.n_samples < 1:
             raise ValueError("duration_s * rate_hz must give at least one sample")
 
@@ -79,13 +89,14 @@ class ClosedLoopSettings:
 
     def to_dict(self) -> dict:
         return {"rate_hz": self.rate_hz, "scale": self.scale, "duration_s": self.duration_s,
-                "substeps": self.substeps, "scale_geometry": self.scale_geometry, "x0": self.x0}
+                "substeps": self.substeps, "scale_geometry": self.scale_geometry, "x0": self.x0,
+                "command_delay": self.command_delay}
 
 
 @njit(cache=True)
 def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
              imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
-             reference, period, substeps, effort_bound, hip_travel_bound, record,
+             reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
              acc, x_log, u_log, grf_log, monitor_log):
     """One trial; returns the sample at which it diverged, or −1."""
     p_true = np.empty(N_PARAMS)
@@ -96,6 +107,9 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
     plant_work = np.empty((PLANT_WORK_ROWS, 6))
     grf = np.empty(2)
     u = np.empty(3)
+    # Commands in flight: slot k mod (d + 1) gets u_k, slot (k + 1) mod (d + 1) holds
+    # u_{k−d}, the one applied now (zeros until the first command arrives).
+    in_flight = np.zeros((command_delay + 1, 3))
     monitor = np.empty(MONITOR_SIZE)
     deviation = np.zeros(6)
     p_hat = p_hat0.copy()
@@ -109,13 +123,17 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
         for j in range(3):
             if not (abs(u[j]) <= effort_bound[j]):
                 return k
+        applied = u
+        if command_delay > 0:
+            in_flight[k % (command_delay + 1)] = u
+            applied = in_flight[(k + 1) % (command_delay + 1)]
         if record:
             x_log[k] = x
-            u_log[k] = u
+            u_log[k] = applied
             grf_log[k] = grf
             monitor_log[k] = monitor
-        accumulate_sample(acc, x, r, u)
-        plant_step(x, u, p_true, leg, treadmill, period, substeps, x_next, plant_work)
+        accumulate_sample(acc, x, r, applied)
+        plant_step(x, applied, p_true, leg, treadmill, period, substeps, x_next, plant_work)
         for i in range(6):
             if not np.isfinite(x_next[i]):
                 return k + 1
@@ -128,14 +146,14 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
 @njit(parallel=True, cache=True)
 def _run_batch(x0, legs, treadmill, p_hat0, kd, lam, inv_mu, phi,
                imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
-               reference, period, substeps, effort_bound, hip_travel_bound, record,
+               reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
                acc, diverged_step, x_log, u_log, grf_log, monitor_log):
     """``_rollout`` for every row of the batch, spread over the cores."""
     for b in prange(x0.shape[0]):
         diverged_step[b] = _rollout(
             x0[b], legs[b], treadmill, p_hat0[b], kd[b], lam[b], inv_mu[b], phi[b],
             imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
-            reference, period, substeps, effort_bound, hip_travel_bound, record,
+            reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
             acc[b], x_log[b], u_log[b], grf_log[b], monitor_log[b])
 
 
@@ -149,7 +167,7 @@ class ClosedLoopResult:
     t: np.ndarray  # (n,) s
     x: np.ndarray  # (n, 6) [q, q̇]
     reference: np.ndarray  # (n, 9) [qd, q̇d, q̈d]
-    u: np.ndarray  # (n, 3) effort applied over [t_k, t_k+1)
+    u: np.ndarray  # (n, 3) effort applied over [t_k, t_k+1) (u_{k−d} with a command delay d)
     grf: np.ndarray  # (n, 2) Fx, Fz at x_k
     qr: np.ndarray  # (n, 3) reference model
     dqr: np.ndarray
@@ -232,7 +250,8 @@ def simulate_batch(gain_vectors, scales, settings: ClosedLoopSettings = ClosedLo
                np.ascontiguousarray(1.0 / mu), phi,
                np.array(impedance.mass), np.array(impedance.damping), np.array(impedance.stiffness),
                ref_phi, ref_gamma, config.geometry(), reference, settings.period_s,
-               settings.substeps, np.array(settings.effort_bound, dtype=np.float64),
+               settings.substeps, settings.command_delay,
+               np.array(settings.effort_bound, dtype=np.float64),
                settings.hip_travel_bound_m, record,
                acc, diverged_step, logs["x"], logs["u"], logs["grf"], logs["monitor"])
     diverged_at = np.array([sample_time(int(k), settings.rate_hz) if k >= 0 else np.nan

@@ -118,6 +118,33 @@ def test_closed_loop_equals_the_stateful_plant_and_controller(csu_gait):
     assert np.any(result.grf[:, 1] > 0)  # a heel strike happened in the window
 
 
+@pytest.mark.parametrize("delay", [1, 2])
+def test_command_delay_applies_each_command_delay_periods_late(csu_gait, delay):
+    """By hand: a FIFO of the controller's commands, zeros until the first one is due."""
+    settings = ClosedLoopSettings(duration_s=0.05, command_delay=delay)
+    result = simulate(PAPER_GAINS, settings, csu_gait)
+    plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(1000.0, 4), csu_gait.sample(0.0)[:6])
+    ctrl = AdaptiveImpedanceController(ControllerConfig())
+    in_flight = [np.zeros(3)] * delay
+    n = len(result.u)  # the paper's gains leave within ~30 ms of late commands: up to there
+    assert n >= 15
+    for k in range(n):
+        r = csu_gait.sample(k / 1000.0)
+        np.testing.assert_allclose(plant.state, result.x[k], rtol=1e-12, atol=1e-13)
+        in_flight.append(ctrl.step(plant.state[:3], plant.state[3:], plant.grf, r[:3], r[3:6], r[6:9]))
+        applied = in_flight.pop(0)
+        np.testing.assert_allclose(applied, result.u[k], rtol=1e-10, atol=1e-9)
+        plant.step(applied)
+    np.testing.assert_array_equal(result.u[:delay], 0.0)
+    assert result.summary()["command_delay"] == delay
+
+
+def test_papers_gains_do_not_survive_a_one_period_command_delay(csu_gait):
+    late = simulate(PAPER_GAINS, ClosedLoopSettings(duration_s=SHORT, command_delay=1), csu_gait)
+    assert late.diverged and late.diverged_at < 0.1
+    assert not simulate(PAPER_GAINS, ClosedLoopSettings(duration_s=SHORT), csu_gait).diverged
+
+
 def test_recorded_arrays_are_consistent(csu_gait):
     settings = ClosedLoopSettings(duration_s=SHORT)
     result = simulate(PAPER_GAINS, settings, csu_gait)
@@ -182,7 +209,8 @@ def test_default_substeps_are_converged_in_the_loop(csu_gait):
     (dict(rate_hz=0.0), "rate_hz"), (dict(duration_s=-1.0), "duration_s"),
     (dict(duration_s=math.nan), "duration_s"), (dict(scale=0.0), "scale"),
     (dict(x0="standing"), "x0"), (dict(substeps=0), "substeps"),
-    (dict(duration_s=1e-5), "sample"),
+    (dict(duration_s=1e-5), "sample"), (dict(command_delay=-1), "command_delay"),
+    (dict(command_delay=1.5), "command_delay"), (dict(command_delay=True), "command_delay"),
 ])
 def test_settings_reject_bad_values(kwargs, word):
     with pytest.raises(ValueError, match=word):

@@ -49,6 +49,8 @@ def no_rollouts(monkeypatch):
     (["--rate", "0"], "> 0"),
     (["--boundary-layer", "0"], "> 0"),
     (["--gait", "/nonexistent/gait.csv"], "gait"),
+    (["--command-delay", "0,0"], "repeats a delay"),
+    (["--command-delay", "0,-1"], ">= 0"),
 ])
 def test_bad_options_exit_2_before_any_rollout(argv, message, tmp_path, capsys, no_rollouts):
     out = tmp_path / "gains.yaml"
@@ -127,6 +129,17 @@ def test_robust_run_covers_every_scale(tmp_path, capsys):
     assert summary["rollouts"] == 4 * 2 * 3
     worst = max(row["cost"] for row in summary["best_per_scale"])
     assert worst == pytest.approx(summary["best_cost"], rel=1e-12)
+
+
+def test_command_delays_are_each_part_of_the_objective(tmp_path, capsys):
+    out = tmp_path / "d.yaml"
+    summary, _ = run_json([*SMALL, "--command-delay", "0,1", "--out", str(out)], capsys)
+    assert summary["command_delays"] == [0, 1]
+    assert summary["rollouts"] == 4 * 2 * 2
+    rows = summary["best_per_scale"]
+    assert [(r["scale"], r["command_delay"]) for r in rows] == [(1.0, 0), (1.0, 1)]
+    assert max(r["cost"] for r in rows) == pytest.approx(summary["best_cost"], rel=1e-12)
+    assert "--command-delay 0,1" in out.read_text()  # the reproduce line
 
 
 class Terminal(io.StringIO):

@@ -1,6 +1,8 @@
 """tuner.objective: the batched Cost agrees with the single-rollout evaluate, and the
 divergence penalty is finite, above every stable cost and graded by how early."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -22,7 +24,7 @@ def particles():
 def test_batched_cost_matches_single_evaluate(particles, csu_gait):
     scales = (0.7, 1.0, 1.3)
     objective = RolloutObjective(SHORT, csu_gait, scales)
-    cost, diverged = objective.per_scale(particles)
+    cost, diverged = objective.per_case(particles)
     assert cost.shape == diverged.shape == (len(particles), 3)
     assert objective.rollouts == 3 * len(particles)
     checked = 0
@@ -44,7 +46,7 @@ def test_batched_cost_matches_single_evaluate(particles, csu_gait):
 def test_worst_and_mean_aggregate_the_per_scale_costs(particles, csu_gait):
     worst = RolloutObjective(SHORT, csu_gait, (0.7, 1.0), "worst")
     mean = RolloutObjective(SHORT, csu_gait, (0.7, 1.0), "mean")
-    per_scale, _ = worst.per_scale(particles)
+    per_scale, _ = worst.per_case(particles)
     assert np.array_equal(worst(particles), per_scale.max(axis=1))
     assert np.allclose(mean(particles), per_scale.mean(axis=1))
     assert np.all(np.isfinite(worst(particles)))
@@ -52,7 +54,7 @@ def test_worst_and_mean_aggregate_the_per_scale_costs(particles, csu_gait):
 
 def test_a_particle_that_diverges_on_any_scale_ranks_below_stable_ones(particles, csu_gait):
     objective = RolloutObjective(SHORT, csu_gait, (0.7, 1.0, 1.3))
-    costs, diverged = objective.per_scale(particles)
+    costs, diverged = objective.per_case(particles)
     robust = objective(particles)
     unstable, stable = diverged.any(axis=1), ~diverged.any(axis=1)
     assert unstable.any() and stable.any()
@@ -81,3 +83,22 @@ def test_objective_rejects_bad_configuration(csu_gait):
         RolloutObjective(SHORT, csu_gait, (0.7, -1.0))
     with pytest.raises(ValueError, match="aggregate"):
         RolloutObjective(SHORT, csu_gait, (1.0,), "median")
+
+
+def test_command_delays_add_one_column_per_delay_and_scale(particles, csu_gait):
+    both = RolloutObjective(SHORT, csu_gait, (0.7, 1.0), command_delays=(0, 1))
+    assert both.cases == [(0.7, 0), (1.0, 0), (0.7, 1), (1.0, 1)]
+    cost, diverged = both.per_case(particles)
+    for delay, columns in ((0, slice(0, 2)), (1, slice(2, 4))):
+        alone = RolloutObjective(replace(SHORT, command_delay=delay), csu_gait, (0.7, 1.0))
+        alone_cost, alone_diverged = alone.per_case(particles)
+        np.testing.assert_array_equal(cost[:, columns], alone_cost)
+        np.testing.assert_array_equal(diverged[:, columns], alone_diverged)
+    assert both.rollouts == len(particles) * 4
+    np.testing.assert_array_equal(both(particles), cost.max(axis=1))
+
+
+def test_command_delays_default_to_the_settings_delay(csu_gait):
+    assert RolloutObjective(replace(SHORT, command_delay=2), csu_gait).command_delays == (2,)
+    with pytest.raises(ValueError, match="command_delay"):
+        RolloutObjective(SHORT, csu_gait, command_delays=(-1,))

@@ -1,6 +1,7 @@
 """The committed PSO gain files at the deployed rate (1 kHz, the full 4 s trial):
 the robustly tuned gains are stable over the whole ±30% range, the paper's are not."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,21 @@ def test_nominally_tuned_gains_are_not_robust(csu_gait):
     assert not batch.diverged[SCALES == 1.0].any()
 
 
+def test_delay_tuned_gains_survive_commands_up_to_two_periods_late(csu_gait):
+    """ros2_ws/config/delay_tolerant_gains.yaml (tuner pso --command-delay 0,1,2): stable
+    at each delay over the 4 s trial; the paper's gains leave at one period."""
+    params = load_parameters(CONFIG / "delay_tolerant_gains.yaml")
+    assert params.node["rate_hz"] == 1000.0
+    for delay in (0, 1, 2):
+        settings = replace(DEPLOYED, command_delay=delay)
+        tuned = simulate_batch(params.gains.as_vector()[None], [1.0], settings, csu_gait,
+                               phi=params.gains.phi)
+        assert not tuned.diverged[0], delay
+        assert tuned.cost[0] < 3.2  # better than the paper's gains on time (3.27)
+    paper = simulate_batch(PAPER_GAINS.as_vector()[None], [1.0], replace(DEPLOYED, command_delay=1), csu_gait)
+    assert paper.diverged[0]
+
+
 @pytest.mark.parametrize("name", ["pso_nominal_gains", "pso_robust_gains"])
 def test_committed_gains_lie_in_the_papers_box(name):
     vector = load_parameters(CONFIG / f"{name}.yaml").gains.as_vector()
@@ -55,7 +71,7 @@ def test_committed_gains_lie_in_the_papers_box(name):
     assert (CONFIG / f"{name}_convergence.png").stat().st_size > 0
 
 
-@pytest.mark.parametrize("name", ["pso_nominal_gains", "pso_robust_gains"])
+@pytest.mark.parametrize("name", ["pso_nominal_gains", "pso_robust_gains", "delay_tolerant_gains"])
 def test_committed_gains_parse_as_ros_parameters(name):
     """What controller_node --params-file gets: rcl's YAML parser sees the same gains."""
     from rclpy.parameter import parameter_dict_from_yaml_file

@@ -106,6 +106,8 @@ def write(path: Path, text: str) -> Path:
     (["--x0", "standing"], ["--x0"]),
     (["--frobnicate"], ["--frobnicate"]),
     (["--duration", "1e-6"], ["sample"]),
+    (["--command-delay", "-1"], ["--command-delay", ">= 0"]),
+    (["--command-delay", "0,1"], ["--command-delay"]),
 ])
 def test_bad_flags_exit_2_with_a_message(args, words):
     proc = evaluate("--json", *args)

@@ -10,13 +10,24 @@ from prosthesis_core.closed_loop import X0_CHOICES
 from prosthesis_core.controller import PAPER_GAINS
 from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
-from stack_common.cli_args import positive_float, positive_int
+from stack_common.cli_args import non_negative_int, positive_float, positive_int
 
 __all__ = ["add_trial_arguments", "positive_float", "positive_int", "resolve_gait", "resolve_gains"]
 
 
-def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
-    """--rate, --duration, --substeps, --gait, --x0: how one trial is run."""
+def delay_list(text: str) -> tuple[int, ...]:
+    """'0,1,2': distinct command delays, each >= 0."""
+    values = tuple(non_negative_int(p.strip()) for p in text.split(","))
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"{text!r} repeats a delay")
+    return values
+
+
+def add_trial_arguments(parser: argparse.ArgumentParser, *, several_delays: bool = False) -> None:
+    """--rate, --duration, --substeps, --gait, --x0, --command-delay: how one trial is run.
+
+    With ``several_delays`` --command-delay takes a list (the tuner's objective covers each).
+    """
     parser.add_argument("--rate", type=positive_float, default=1000.0, metavar="HZ",
                         help="controller rate (default 1000)")
     parser.add_argument("--duration", type=positive_float, default=4.0, metavar="S",
@@ -27,6 +38,15 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
                         help="desired gait CSV (t,q1,q2,q3[,dq…,ddq…]); default: bundled CSU data")
     parser.add_argument("--x0", choices=X0_CHOICES, default="desired",
                         help="initial state: [qd(0), q̇d(0)] (default) or the paper's x0")
+    if several_delays:
+        parser.add_argument("--command-delay", type=delay_list, default=(0,), metavar="N[,N...]",
+                            help="apply each command N periods after its sample, as a rig behind a "
+                                 "network link does; with several, every rollout is run at each "
+                                 "and aggregated like the scales (default 0, the paper's loop)")
+    else:
+        parser.add_argument("--command-delay", type=non_negative_int, default=0, metavar="N",
+                            help="apply each command N periods after its sample, as a rig behind a "
+                                 "network link does (default 0, the paper's loop)")
 
 
 def resolve_gait(parser: argparse.ArgumentParser, path):

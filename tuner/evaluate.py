@@ -31,7 +31,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     try:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale=args.scale,
-                                      scale_geometry=args.scale_geometry, x0=args.x0)
+                                      scale_geometry=args.scale_geometry, x0=args.x0,
+                                      command_delay=args.command_delay)
     except ValueError as exc:
         parser.error(str(exc))
     result = simulate(gains, settings, gait, impedance=impedance or ImpedanceModel())
@@ -45,7 +46,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 def format_table(summary: dict, gait_source: str) -> str:
     lines = [f"Table II  rate {summary['rate_hz']:g} Hz, {summary['duration_s']:g} s, "
-             f"scale {summary['scale']:g}, gait: {gait_source}"]
+             f"scale {summary['scale']:g}, gait: {gait_source}"
+             + (f", commands applied {summary['command_delay']} period(s) late"
+                if summary["command_delay"] else "")]
     lines += table_ii_lines(summary)
     status = f"DIVERGED at t = {summary['diverged_at']:.3f} s" if summary["diverged"] else "stable"
     lines.append(f"  {status}")

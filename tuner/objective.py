@@ -23,11 +23,17 @@ every plant scale and the costs are combined with ``aggregate``:
   any scale below every particle stable on all of them, which a mean does not
   (a mean lets an excellent nominal cost hide a poor extreme).
 - ``mean``: the average over the scales, for expected performance.
+
+Command delays (``command_delays``, beyond the paper): each particle is also run
+with its commands applied 0, 1, … periods late (``ClosedLoopSettings.command_delay``),
+every delay on every scale, aggregated the same way. A rig behind a network link
+applies some commands a period late; the paper's gains leave the limits within
+~30 ms of that, gains tuned over delays 0, 1, 2 do not.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
@@ -62,6 +68,7 @@ class RolloutObjective:
     aggregate: str = "worst"
     phi: tuple[float, float, float] = (0.5, 0.5, 0.5)
     impedance: ImpedanceModel = field(default_factory=ImpedanceModel)
+    command_delays: tuple[int, ...] = ()  # empty: the settings' command_delay alone
     rollouts: int = 0
     diverged_rollouts: int = 0
 
@@ -73,24 +80,35 @@ class RolloutObjective:
             raise ValueError(f"aggregate must be one of {AGGREGATES}, got {self.aggregate!r}")
         if self.gait is None:
             self.gait = load_gait()
+        self.command_delays = tuple(self.command_delays) or (self.settings.command_delay,)
+        for d in self.command_delays:  # ClosedLoopSettings checks each delay
+            replace(self.settings, command_delay=d)
 
-    def per_scale(self, positions) -> tuple[np.ndarray, np.ndarray]:
-        """Penalised costs and divergence flags, both (n, n_scales)."""
+    @property
+    def cases(self) -> list[tuple[float, int]]:
+        """(plant scale, command delay) of each column of ``per_case``."""
+        return [(s, d) for d in self.command_delays for s in self.scales]
+
+    def per_case(self, positions) -> tuple[np.ndarray, np.ndarray]:
+        """Penalised costs and divergence flags, both (n, len(cases))."""
         positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
         n, n_scales = positions.shape[0], len(self.scales)
         # Particle-major: row i * n_scales + j is particle i on scale j.
         gains = np.repeat(positions, n_scales, axis=0)
         scales = np.tile(np.array(self.scales), n)
-        # Rollouts that diverge stop early; hand them out one at a time so
-        # no core idles while the other finishes a long list.
-        with numba.parallel_chunksize(1):
-            batch = simulate_batch(gains, scales, self.settings, self.gait, phi=self.phi,
-                                   impedance=self.impedance)
-        self.rollouts += gains.shape[0]
-        self.diverged_rollouts += int(np.count_nonzero(batch.diverged))
-        return (penalised_cost(batch).reshape(n, n_scales),
-                batch.diverged.reshape(n, n_scales))
+        costs, diverged = [], []
+        for delay in self.command_delays:
+            # Rollouts that diverge stop early; hand them out one at a time so
+            # no core idles while the other finishes a long list.
+            with numba.parallel_chunksize(1):
+                batch = simulate_batch(gains, scales, replace(self.settings, command_delay=delay),
+                                       self.gait, phi=self.phi, impedance=self.impedance)
+            self.rollouts += gains.shape[0]
+            self.diverged_rollouts += int(np.count_nonzero(batch.diverged))
+            costs.append(penalised_cost(batch).reshape(n, n_scales))
+            diverged.append(batch.diverged.reshape(n, n_scales))
+        return np.hstack(costs), np.hstack(diverged)
 
     def __call__(self, positions) -> np.ndarray:
-        cost, _ = self.per_scale(positions)
+        cost, _ = self.per_case(positions)
         return cost.max(axis=1) if self.aggregate == "worst" else cost.mean(axis=1)

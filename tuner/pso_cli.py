@@ -91,7 +91,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--workers", type=whole_number, default=None, metavar="N",
                         help=f"numba threads for the rollouts, 1..{numba.config.NUMBA_NUM_THREADS} "
                              "(default: all)")
-    add_trial_arguments(parser)
+    add_trial_arguments(parser, several_delays=True)
     parser.set_defaults(run=run)
 
 
@@ -202,6 +202,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
                                  ("--substeps", args.substeps, 4)):
         if value != default:
             parts += [flag, f"{value:g}"]
+    if args.command_delay != (0,):
+        parts += ["--command-delay", ",".join(str(d) for d in args.command_delay)]
     if args.x0 != "desired":
         parts += ["--x0", args.x0]
     if args.scale_geometry:
@@ -218,11 +220,12 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     try:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale_geometry=args.scale_geometry,
-                                      x0=args.x0)
+                                      x0=args.x0, command_delay=args.command_delay[0])
         phi = (args.boundary_layer,) * 3
         ControllerGains.from_vector(np.array(options.lower), phi=phi)  # validates phi
         scales = tuple(args.robust_scales) if args.robust else (1.0,)
-        objective = RolloutObjective(settings, gait, scales, args.aggregate, phi)
+        objective = RolloutObjective(settings, gait, scales, args.aggregate, phi,
+                                     command_delays=args.command_delay)
     except ValueError as exc:
         parser.error(str(exc))
     workers = set_workers(parser, args.workers)
@@ -239,23 +242,26 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     wall_s = time.perf_counter() - start
 
     gains = ControllerGains.from_vector(result.best_position, phi=phi)
-    check = RolloutObjective(settings, gait, scales, args.aggregate, phi)
-    best_costs, best_diverged = (a[0] for a in check.per_scale(result.best_position))
-    per_scale = [{"scale": s, "cost": float(c), "diverged": bool(d)}
-                 for s, c, d in zip(scales, best_costs, best_diverged, strict=True)]
+    check = RolloutObjective(settings, gait, scales, args.aggregate, phi, command_delays=args.command_delay)
+    best_costs, best_diverged = (a[0] for a in check.per_case(result.best_position))
+    per_case = [{"scale": s, "command_delay": delay, "cost": float(c), "diverged": bool(d)}
+                for (s, delay), c, d in zip(check.cases, best_costs, best_diverged, strict=True)]
     history_path, plot_path = sidecar_paths(args.out)
     command = reproduce_command(args)
     mode = f"robust ({args.aggregate} of scales {','.join(f'{s:g}' for s in scales)})" \
         if args.robust else "nominal plant"
+    delays = ",".join(str(d) for d in args.command_delay)
     comment = (f"Tuned by the paper's PSO (tuner pso), {mode}, seed {args.seed}\n"
                f"{options.population} particles x {options.iterations} generations, "
-               f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}\n"
+               f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}"
+               + (f", commands applied {delays} period(s) late" if args.command_delay != (0,) else "")
+               + "\n"
                f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f}), "
                f"{objective.rollouts} rollouts\nreproduce: {command}")
     node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": settings.rate_hz}  # the rate it was tuned for
     try:
         dump_parameters(ControllerParameters(gains=gains, node=node), args.out, comment=comment)
-        write_history(history_path, result.history, len(scales))
+        write_history(history_path, result.history, len(check.cases))
         write_plot(plot_path, result.history,
                    f"PSO, {mode}: {result.initial_best_cost:.3f} -> {result.best_cost:.3f}")
     except OSError as exc:
@@ -270,11 +276,12 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         "rollouts": objective.rollouts,
         "wall_s": wall_s,
         "diverged_rollouts": objective.diverged_rollouts,
-        "best_per_scale": per_scale,
+        "best_per_scale": per_case,
         "seed": args.seed,
         "robust": args.robust,
         "scales": list(scales),
         "aggregate": args.aggregate,
+        "command_delays": list(args.command_delay),
         "workers": workers,
         "pso": options.to_dict(),
         **{k: v for k, v in settings.to_dict().items() if k != "scale"},
@@ -299,6 +306,7 @@ def format_summary(summary: dict) -> str:
              "  mu     " + " ".join(f"{v:9.5f}" for v in gains["mu"])]
     for row in summary["best_per_scale"]:
         status = "DIVERGED" if row["diverged"] else "stable"
-        lines.append(f"  scale {row['scale']:g}: cost {row['cost']:.4f} {status}")
+        delay = f", commands {row['command_delay']} period(s) late" if row["command_delay"] else ""
+        lines.append(f"  scale {row['scale']:g}{delay}: cost {row['cost']:.4f} {status}")
     lines.append(f"  wrote {summary['out']}, {summary['history_csv']}, {summary['plot_png']}")
     return "\n".join(lines)
