@@ -12,6 +12,7 @@ import sys
 
 from hardware_bridge.realtime import tune_process
 from stack_common.cli_args import non_negative_float, port, positive_float, positive_int, probability
+from stack_common.gc_policy import freeze_startup_heap
 
 from .emulator import EmulatorConfig, RigEmulator
 
@@ -80,6 +81,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: rig.stop())
     signal.signal(signal.SIGINT, lambda *_: rig.stop())
     print(f"rig_emulator: listening on {args.host}:{rig.port}, session {rig.session:#010x}", flush=True)
+    freeze_startup_heap()
     stats = rig.run()
     print(f"rig_emulator: stopped after {stats.steps} steps, {stats.missed_periods} missed periods, "
           f"{stats.watchdog_trips} watchdog trips", flush=True)

@@ -21,6 +21,7 @@ from rclpy.signals import SignalHandlerOptions
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
 from .cli_args import positive_int
+from .gc_policy import freeze_startup_heap
 from .node_main import die_with_parent, make_executor
 
 
@@ -105,6 +106,7 @@ def main(argv=None) -> int:
         executor = make_executor(context)
         for node in nodes.values():
             executor.add_node(node)
+        freeze_startup_heap()
         code = spin_stack(executor, nodes, stop=lambda: bool(signals))
         print("SIM_SUMMARY " + json.dumps(nodes["sim_node"].summary()), flush=True)
         return code

@@ -20,6 +20,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from .gc_policy import freeze_startup_heap
+
 
 def make_executor(context=None):
     if os.environ.get("PROSTHESIS_EXECUTOR", "events") == "single":
@@ -98,6 +100,7 @@ def run_node(factory, args=None) -> int:
             return 2
         executor = make_executor()
         executor.add_node(node)
+        freeze_startup_heap()
         spin_until_done(executor, getattr(node, "done", None) or Future(), stop)
         code = int(getattr(node, "exit_code", 0))
     except (KeyboardInterrupt, ExternalShutdownException):
