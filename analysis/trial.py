@@ -70,7 +70,7 @@ RATE_LOOKAHEAD = 64  # /joint_states messages used to infer the rate when the ba
 RATE_LOOKAHEAD_MESSAGES = 20000  # ... read from at most this many first messages
 
 PLANT_NODE = SIM_NODE  # the node that owns the trial's settings
-SETTING_KEYS = ("rate_hz", "scale", "duration_s", "substeps", "scale_geometry", "x0")
+SETTING_KEYS = ("rate_hz", "scale", "duration_s", "substeps", "scale_geometry", "x0", "command_delay")
 
 
 class TrialError(BagError):
@@ -580,6 +580,7 @@ def analyse(bag: Bag, *, scale: float | None = None, scale_geometry: bool | None
     settings.infer("scale", None)
     settings.infer("scale_geometry", None)
     settings.infer("x0", _infer_x0(first_x[0]) if first_x else None)
+    settings.infer("command_delay", None)  # a realtime plant's delay varies: unknown unless stated
     requested = settings.get("duration_s")
     table = TableII.from_accumulator(acc)
     ended_early = None
@@ -636,7 +637,7 @@ def _coerce(key: str, value):
     try:
         if key in ("rate_hz", "scale", "duration_s"):
             return float(value)
-        if key == "substeps":
+        if key in ("substeps", "command_delay"):
             return int(value)
         if key == "scale_geometry":
             return value if isinstance(value, bool) else {"true": True, "false": False}[str(value).lower()]

@@ -167,6 +167,8 @@ REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}"
 # The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis.
 TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS;clock_every=$CLOCK_EVERY"
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
+# The lockstep sim applies each command over its own sample's period, by construction.
+[[ "$PLANT" == sim && "$MODE" == lockstep ]] && TRIAL_DATA+=";command_delay=0"
 RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 
 # The recorder is off the critical path (it drains a 1000-deep history): niced, it yields
