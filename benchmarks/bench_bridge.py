@@ -37,6 +37,7 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
 from hardware_bridge import protocol  # noqa: E402
 from prosthesis_core.cost import TableII, accumulate_sample, new_accumulator  # noqa: E402
 from prosthesis_core.gait import load_gait  # noqa: E402
@@ -80,7 +81,13 @@ def rig_table(record: dict, rate_hz: float) -> dict:
         accumulate_sample(acc, record["x"][row], gait.sample(k[row] / rate_hz), record["effort"][row + 1])
         n += 1
     table = TableII.from_accumulator(acc).to_dict()
-    return {"samples": n, "end_stop_at_s": None if stop_k is None else stop_k / rate_hz, **table}
+    # The rig's own stalls longer than its 10 ms watchdog, before the stop: ticks it missed in a row.
+    gaps = np.flatnonzero(np.diff(k[start:]) > 10) + start
+    if stop_k is not None:
+        gaps = gaps[k[gaps] < stop_k]
+    stalls = [{"at_s": float(k[g] / rate_hz), "periods": int(k[g + 1] - k[g])} for g in gaps]
+    return {"samples": n, "end_stop_at_s": None if stop_k is None else stop_k / rate_hz,
+            "rig_stalls_over_10ms": stalls, **table}
 
 
 def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
@@ -203,6 +210,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench_bridge_") as tmp:
         results = {"duration_s": args.duration, "load_average": os.getloadavg(),
                    "lockstep_table_ii_paper_gains": lockstep_table(args.duration),
+                   "timer_floor": measure_in_subprocess(args.duration, args.rt_priority),
                    "runs": [run(kind, args, Path(tmp)) for kind in kinds]}
     if args.json:
         print(json.dumps(results))
@@ -211,6 +219,7 @@ def main() -> int:
     print(f"bridge + emulator, realtime 1 kHz, {args.duration:g} s, load average {results['load_average']}")
     print(f"lockstep (tuner evaluate, paper gains): Cost {lock['Cost']:.4f}  RMSE1 {lock['RMSE'][0]:.3g} m  "
           f"RMSE2 {lock['RMSE'][1]:.3g} rad  RMSE3 {lock['RMSE'][2]:.3g} rad")
+    print(describe(results["timer_floor"]) + "  (just before the runs)")
     for r in results["runs"]:
         rig, br, t = r["rig"], r["bridge"], r["table_ii_rig"]
         rt = rig["round_trip_us"]
@@ -227,6 +236,9 @@ def main() -> int:
                   + (f" (end stop at {stop:.3f} s)" if stop is not None else "")
                   + f": Cost {t['Cost']:.4f}  RMSE1 {t['RMSE'][0]:.3g} m  RMSE2 {t['RMSE'][1]:.3g} rad  "
                   f"RMSE3 {t['RMSE'][2]:.3g} rad  RMSU {np.round(t['RMSU'], 1).tolist()}")
+            stalls = t["rig_stalls_over_10ms"]
+            first = f", first at {stalls[0]['at_s']:.3f} s ({stalls[0]['periods']} periods)" if stalls else ""
+            print(f"  rig stalls > 10 ms before the stop: {len(stalls)}{first}")
     return 0
 
 

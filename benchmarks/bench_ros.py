@@ -15,7 +15,8 @@
    ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
 4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz with ``--rt-priority``,
    and ``realtime_normal_priority`` without: missed periods, late commands,
-   state→command latency p50/p99/max.
+   state→command latency p50/p99/max; each right after the machine's own floor at the
+   same priority (``*_timer_floor``: benchmarks/timer_floor.py, a bare 1 kHz loop).
 
 Targets (issue 3): lockstep ≥ 2× real time and ≥ half the ping-pong rate;
 realtime ≤ 0.1 % missed periods and p99 latency ≤ 0.5 ms.
@@ -34,6 +35,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
+
 PY = sys.executable
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 # The middleware settings launch.sh exports: the ping-pong runs under the same ones.
@@ -185,6 +188,8 @@ def main(argv=None) -> int:
         results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
     if not args.skip_realtime:
         for key, priority in (("realtime", args.rt_priority), ("realtime_normal_priority", 0)):
+            # The machine's own floor at the same priority, just before: what a bare loop misses.
+            results[key + "_timer_floor"] = measure_in_subprocess(args.realtime_s, priority)
             rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime", "--rt-priority", str(priority))
             rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
             results[key] = rt
@@ -212,6 +217,7 @@ def main(argv=None) -> int:
         if key not in results:
             continue
         rt = results[key]
+        print("  " + describe(results[key + "_timer_floor"]))
         print(f"realtime ({label} priority) {rt['steps']} steps: missed periods {rt['missed_periods']} "
               f"({100 * rt['missed_fraction']:.3f} %, target <= 0.1 %), late commands {rt['late_commands']}, "
               f"state->command latency p50 {rt['latency_p50_us']:.0f} us, p99 {rt['latency_p99_us']:.0f} us "

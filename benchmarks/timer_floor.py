@@ -1,0 +1,83 @@
+"""The machine's own floor for a 1 kHz loop: a bare timer loop and nothing else.
+
+    .venv/bin/python benchmarks/timer_floor.py [--duration 60] [--rt-priority 50] [--json]
+
+The loop is the sim node's realtime loop without the node: sleep to the next 1 ms
+deadline, count a missed period when a tick starts more than one period late, catch
+up without skipping ticks. What this misses, any 1 kHz process on the machine misses;
+bench_ros and bench_bridge run it beside their realtime runs, at the same priority.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RATE_HZ = 1000.0
+
+
+def measure(duration_s: float, rt_priority: int = 0) -> dict:
+    """Run the bare loop in this process (SCHED_FIFO at ``rt_priority`` if > 0)."""
+    if rt_priority > 0:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+    period = 1.0 / RATE_HZ
+    n = int(round(duration_s * RATE_HZ))
+    lateness = np.empty(n)
+    deadline = time.perf_counter()
+    for k in range(n):
+        now = time.perf_counter()
+        if deadline > now:
+            time.sleep(deadline - now)
+            now = time.perf_counter()
+        lateness[k] = now - deadline
+        deadline += period
+    missed = int(np.count_nonzero(lateness > period))
+    stalls = int(np.count_nonzero((lateness[1:] > 0.010) & (lateness[:-1] <= 0.010)))
+    return {"ticks": n, "rt_priority": rt_priority, "missed_periods": missed,
+            "missed_fraction": missed / n, "stalls_over_10ms": stalls,
+            "lateness_us": {"p50": float(np.percentile(lateness, 50) * 1e6),
+                            "p99": float(np.percentile(lateness, 99) * 1e6),
+                            "max": float(lateness.max() * 1e6)}}
+
+
+def measure_in_subprocess(duration_s: float, rt_priority: int = 0) -> dict:
+    """The same in a fresh process, so the priority applies to the loop alone."""
+    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--duration", str(duration_s),
+                          "--rt-priority", str(rt_priority), "--json"],
+                         capture_output=True, text=True, check=True, timeout=duration_s * 2 + 60)
+    return json.loads(out.stdout)
+
+
+def describe(floor: dict) -> str:
+    lat = floor["lateness_us"]
+    priority = f"SCHED_FIFO {floor['rt_priority']}" if floor["rt_priority"] else "normal"
+    return (f"bare 1 kHz timer loop ({priority} priority), {floor['ticks']} ticks: "
+            f"missed {floor['missed_periods']} "
+            f"({100 * floor['missed_fraction']:.3f} %), stalls > 10 ms {floor['stalls_over_10ms']}, "
+            f"lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max'] / 1e3:.1f} ms")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--rt-priority", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    if not args.duration > 0:
+        parser.error("--duration must be > 0")
+    if not 0 <= args.rt_priority <= 99:
+        parser.error("--rt-priority must be 0..99")
+    floor = measure(args.duration, args.rt_priority)
+    print(json.dumps(floor) if args.json else describe(floor))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
