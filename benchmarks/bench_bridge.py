@@ -92,8 +92,10 @@ def rig_table(record: dict, rate_hz: float) -> dict:
 
 def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
     """Offline (no ROS): the core's closed loop with commands applied ``delay`` periods late,
-    and with probability ``p_late`` the previous command held one period longer. Reports how
-    long the leg stays inside the bridge's default position limits."""
+    and with probability ``p_late`` the previous command held one period longer; or on time
+    with a ``gap_ms`` stall at 1 s (zero effort, no controller samples: what a rig stall and
+    its watchdog do). Efforts clamped as the bridge clamps them. Reports how long the leg
+    stays inside the bridge's position limits."""
     from hardware_bridge.safety import SafetyConfig
     from prosthesis_core.controller import (
         PAPER_GAINS,
@@ -107,13 +109,16 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
 
     limits = SafetyConfig()
     lo, hi = np.array(limits.position_lower), np.array(limits.position_upper)
+    clamp = np.array(limits.effort_limit)  # the bridge clamps every command to these
     gait = load_gait()
     tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
     n = int(duration_s * 1000)
     rows = []
     delay_tuned = load_parameters(DELAY_TUNED).gains
     for name, gains in (("paper", PAPER_GAINS), ("delay_tuned", delay_tuned), ("tolerant", tolerant)):
-        for delay, p_late in ((0, 0.0), (0, 0.3), (1, 0.0), (1, 0.5), (2, 0.0), (3, 0.3)):
+        for delay, p_late, gap_ms in ((0, 0.0, 0), (0, 0.3, 0), (1, 0.0, 0), (1, 0.5, 0), (2, 0.0, 0),
+                                      (3, 0.3, 0), (0, 0.0, 10), (0, 0.0, 20)):
+            gap = range(1000, 1000 + gap_ms)
             rng = np.random.default_rng(seed)
             ctl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
             plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), gait.sample(0.0)[:6])
@@ -121,8 +126,12 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
             applied = np.zeros(3)
             k_out = None
             for k in range(n):
+                if k in gap:
+                    plant.step(np.zeros(3))
+                    continue
                 r = gait.sample(k / 1000.0)
-                history.append(ctl.step(plant.state[:3], plant.state[3:], plant.grf, r[:3], r[3:6], r[6:9]))
+                u = ctl.step(plant.state[:3], plant.state[3:], plant.grf, r[:3], r[3:6], r[6:9])
+                history.append(np.clip(u, -clamp, clamp))
                 history.pop(0)
                 if rng.random() >= p_late:
                     applied = history[0]
@@ -131,7 +140,7 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
                 if not (np.all(np.isfinite(q)) and np.all(q >= lo) and np.all(q <= hi)):
                     k_out = k + 1
                     break
-            rows.append({"gains": name, "delay_periods": delay, "p_late": p_late,
+            rows.append({"gains": name, "delay_periods": delay, "p_late": p_late, "gap_ms": gap_ms,
                          "limits_left_at_s": None if k_out is None else k_out / 1000.0})
     return rows
 
@@ -200,7 +209,9 @@ def main() -> int:
             print(json.dumps(rows))
         for r in rows if not args.json else ():
             left = r["limits_left_at_s"]
-            print(f"{r['gains']:11s} delay {r['delay_periods']} periods, p_late {r['p_late']:.1f}: "
+            case = (f"{r['gap_ms']} ms stall at 1 s" if r["gap_ms"]
+                    else f"delay {r['delay_periods']} periods, p_late {r['p_late']:.1f}")
+            print(f"{r['gains']:11s} {case}: "
                   + ("inside the limits for 2 s" if left is None
                      else f"left the position limits at {left:.3f} s"))
         return 0

@@ -46,17 +46,17 @@ def test_nominally_tuned_gains_are_not_robust(csu_gait):
     assert not batch.diverged[SCALES == 1.0].any()
 
 
-def test_delay_tuned_gains_survive_commands_up_to_two_periods_late(csu_gait):
-    """ros2_ws/config/delay_tolerant_gains.yaml (tuner pso --command-delay 0,1,2): stable
+def test_delay_tuned_gains_survive_commands_up_to_three_periods_late(csu_gait):
+    """ros2_ws/config/delay_tolerant_gains.yaml (tuner pso --command-delay 0,1,2,3): stable
     at each delay over the 4 s trial; the paper's gains leave at one period."""
     params = load_parameters(CONFIG / "delay_tolerant_gains.yaml")
     assert params.node["rate_hz"] == 1000.0
-    for delay in (0, 1, 2):
+    for delay in (0, 1, 2, 3):
         settings = replace(DEPLOYED, command_delay=delay)
         tuned = simulate_batch(params.gains.as_vector()[None], [1.0], settings, csu_gait,
                                phi=params.gains.phi)
         assert not tuned.diverged[0], delay
-        assert tuned.cost[0] < 3.2  # better than the paper's gains on time (3.27)
+        assert tuned.cost[0] < 3.25  # below the paper's gains on time (3.27)
     paper = simulate_batch(PAPER_GAINS.as_vector()[None], [1.0], replace(DEPLOYED, command_delay=1), csu_gait)
     assert paper.diverged[0]
 

@@ -1,13 +1,13 @@
 # Tuned by the paper's PSO (tuner pso), nominal plant, seed 0
-# 72 particles x 20 generations, 1000 Hz, 4 s, gait: CSU treadmill data (gtk_leg2d_rawdata.txt), 2 strides, commands applied 0,1,2 period(s) late
-# best cost 3.061578 (first generation 3.212963), 4320 rollouts
-# reproduce: python -m tuner pso --population 72 --iterations 20 --seed 0 --rate 1000 --duration 4 --kd-bounds 10,150 --lambda-bounds 10,150 --command-delay 0,1,2 --out ros2_ws/config/delay_tolerant_gains.yaml
+# 72 particles x 20 generations, 1000 Hz, 4 s, gait: CSU treadmill data (gtk_leg2d_rawdata.txt), 2 strides, commands applied 0,1,2,3 period(s) late
+# best cost 3.196066 (first generation 3.230797), 5760 rollouts
+# reproduce: python -m tuner pso --population 72 --iterations 20 --seed 0 --rate 1000 --duration 4 --kd-bounds 10,150 --lambda-bounds 10,150 --command-delay 0,1,2,3 --out ros2_ws/config/delay_tolerant_gains.yaml
 controller_node:
   ros__parameters:
-    Kd: [71.2474509793597, 106.17805523485559, 34.048531602478896]
-    lambda: [10.0, 61.02084886919993, 118.82611728894524]
-    mu: [0.00719581646624459, 0.008045972360620872, 0.006094094311238976, 0.0024390319266723868,
-      0.007170681509731884, 0.003493165661099405, 0.00438556970714395, 0.0038993999093442254]
+    Kd: [109.03798115147217, 101.04143975575288, 10.279128665226738]
+    lambda: [55.0455124097363, 128.18045098237062, 28.331240419052918]
+    mu: [0.006343296567346818, 0.0070996057092166266, 0.004840909254921145, 0.00447821357414993,
+      0.005004634580505526, 0.008943388733606656, 0.005921990729083133, 0.0061728596840225905]
     phi: [0.5, 0.5, 0.5]
     impedance_mass: [10.0, 10.0, 10.0]
     impedance_damping: [10000.0, 1000.0, 1000.0]
