@@ -59,8 +59,9 @@ def gains_file(kind: str, tmp: Path) -> Path:
     return out
 
 
-def rig_table(record: dict, rate_hz: float) -> dict:
-    """Table II of the rig's own record, from sample 0 (the last held state) on."""
+def rig_table(record: dict, rate_hz: float, n_samples: int | None = None) -> dict:
+    """Table II of the rig's own record, from sample 0 (the last held state) to the end of
+    the trial (``n_samples``; after it the bridge has stopped and the leg falls on its own)."""
     faults, steps = record["faults"], record["step"]
     running = np.flatnonzero((faults & protocol.RIG_HELD) == 0)
     if running.size == 0:
@@ -73,6 +74,8 @@ def rig_table(record: dict, rate_hz: float) -> dict:
     stop_k = None
     n = 0
     for row in range(start, len(steps) - 1):
+        if n_samples is not None and k[row] >= n_samples:
+            break
         if k[row + 1] != k[row] + 1:
             continue  # a missed period: this sample's effort span is not one period
         if faults[row + 1] & protocol.FAULT_END_STOP:
@@ -83,8 +86,8 @@ def rig_table(record: dict, rate_hz: float) -> dict:
     table = TableII.from_accumulator(acc).to_dict()
     # The rig's own stalls longer than its 10 ms watchdog, before the stop: ticks it missed in a row.
     gaps = np.flatnonzero(np.diff(k[start:]) > 10) + start
-    if stop_k is not None:
-        gaps = gaps[k[gaps] < stop_k]
+    if stop_k is not None or n_samples is not None:
+        gaps = gaps[k[gaps] < min(x for x in (stop_k, n_samples) if x is not None)]
     stalls = [{"at_s": float(k[g] / rate_hz), "periods": int(k[g + 1] - k[g])} for g in gaps]
     return {"samples": n, "end_stop_at_s": None if stop_k is None else stop_k / rate_hz,
             "rig_stalls_over_10ms": stalls, **table}
@@ -167,7 +170,8 @@ def run(kind: str, args, tmp: Path) -> dict:
         line = [x for x in bridge_log.read_text().splitlines() if x.startswith("BRIDGE_SUMMARY ")]
         bridge = json.loads(line[-1].split(" ", 1)[1]) if line else {}
     rig = json.loads(stats.read_text()) if stats.exists() else {}
-    table = rig_table(dict(np.load(record)), 1000.0) if record.exists() else {"samples": 0}
+    n_samples = int(round(args.duration * 1000.0))
+    table = rig_table(dict(np.load(record)), 1000.0, n_samples) if record.exists() else {"samples": 0}
     ticks = max(rig.get("ticks", 0) + rig.get("missed_periods", 0), 1)
     lat = rig.get("latency_ns", {})
     return {
