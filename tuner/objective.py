@@ -28,7 +28,7 @@ Command delays (``command_delays``, beyond the paper): each particle is also run
 with its commands applied 0, 1, … periods late (``ClosedLoopSettings.command_delay``),
 every delay on every scale, aggregated the same way. A rig behind a network link
 applies some commands a period late; the paper's gains leave the limits within
-~30 ms of that, gains tuned over delays 0, 1, 2 do not.
+~30 ms of that, gains tuned over delays 0–3 do not.
 """
 
 from __future__ import annotations
