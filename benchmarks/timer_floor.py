@@ -24,9 +24,15 @@ RATE_HZ = 1000.0
 
 
 def measure(duration_s: float, rt_priority: int = 0) -> dict:
-    """Run the bare loop in this process (SCHED_FIFO at ``rt_priority`` if > 0)."""
+    """Run the bare loop in this process (SCHED_FIFO at ``rt_priority`` if > 0 and allowed;
+    if not, at normal priority, and ``rt_priority`` in the result says 0)."""
     if rt_priority > 0:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except OSError as exc:
+            print(f"timer_floor: SCHED_FIFO {rt_priority} refused ({exc}); normal priority",
+                  file=sys.stderr)
+            rt_priority = 0
     period = 1.0 / RATE_HZ
     n = int(round(duration_s * RATE_HZ))
     lateness = np.empty(n)
