@@ -122,9 +122,15 @@ def friction_entries(dq, p):
 
 
 @njit(cache=True, inline="always")
+def foot_depth_entries(q1, s2, s23, l2, l3):
+    """Lz of Eq. 2: vertical position of the sole, z down from the hip origin."""
+    return q1 + l2 * s2 + l3 * s23
+
+
+@njit(cache=True, inline="always")
 def ground_reaction_entries(q1, s2, s23, leg, treadmill):
     """(Fx, Fz) of Eqs. 2–4: belt spring below the standoff, zero above."""
-    depth = q1 + leg[L2] * s2 + leg[L3] * s23 - treadmill[STANDOFF]
+    depth = foot_depth_entries(q1, s2, s23, leg[L2], leg[L3]) - treadmill[STANDOFF]
     fz = treadmill[BELT_STIFFNESS] * depth if depth > 0.0 else 0.0
     return treadmill[FRICTION_RATIO] * fz, fz
 
@@ -199,8 +205,8 @@ def potential_energy(q, p, gravity):
 
 @njit(cache=True)
 def foot_depth(q, l2, l3):
-    """Lz of Eq. 2: vertical position of the sole, z down from the hip origin."""
-    return q[0] + l2 * math.sin(q[1]) + l3 * math.sin(q[1] + q[2])
+    """Lz of Eq. 2 at q."""
+    return foot_depth_entries(q[0], math.sin(q[1]), math.sin(q[1] + q[2]), l2, l3)
 
 
 @njit(cache=True)
