@@ -86,8 +86,9 @@ def rig_table(record: dict, rate_hz: float, n_samples: int | None = None) -> dic
     table = TableII.from_accumulator(acc).to_dict()
     # The rig's own stalls longer than its 10 ms watchdog, before the stop: ticks it missed in a row.
     gaps = np.flatnonzero(np.diff(k[start:]) > 10) + start
-    if stop_k is not None or n_samples is not None:
-        gaps = gaps[k[gaps] < min(x for x in (stop_k, n_samples) if x is not None)]
+    end_k = stop_k if stop_k is not None else n_samples  # the loop above stops at the first
+    if end_k is not None:
+        gaps = gaps[k[gaps] < end_k]
     stalls = [{"at_s": float(k[g] / rate_hz), "periods": int(k[g + 1] - k[g])} for g in gaps]
     return {"samples": n, "end_stop_at_s": None if stop_k is None else stop_k / rate_hz,
             "rig_stalls_over_10ms": stalls, **table}

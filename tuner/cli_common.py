@@ -38,15 +38,14 @@ def add_trial_arguments(parser: argparse.ArgumentParser, *, several_delays: bool
                         help="desired gait CSV (t,q1,q2,q3[,dq…,ddq…]); default: bundled CSU data")
     parser.add_argument("--x0", choices=X0_CHOICES, default="desired",
                         help="initial state: [qd(0), q̇d(0)] (default) or the paper's x0")
+    delay_help = "apply each command N periods after its sample, as a rig behind a network link does"
     if several_delays:
         parser.add_argument("--command-delay", type=delay_list, default=(0,), metavar="N[,N...]",
-                            help="apply each command N periods after its sample, as a rig behind a "
-                                 "network link does; with several, every rollout is run at each "
-                                 "and aggregated like the scales (default 0, the paper's loop)")
+                            help=delay_help + "; with several, every rollout is run at each and "
+                                 "aggregated like the scales (default 0, the paper's loop)")
     else:
         parser.add_argument("--command-delay", type=non_negative_int, default=0, metavar="N",
-                            help="apply each command N periods after its sample, as a rig behind a "
-                                 "network link does (default 0, the paper's loop)")
+                            help=delay_help + " (default 0, the paper's loop)")
 
 
 def resolve_gait(parser: argparse.ArgumentParser, path):
