@@ -31,11 +31,11 @@ from prosthesis_core.plant import sample_time
 from stack_common import contract as c
 from stack_common.conversions import (
     MessageRejected,
-    command_msg,
-    controller_state_msg,
-    grf_from_msg,
-    joint_state_from_msg,
-    reference_from_msg,
+    command_cdr,
+    controller_state_cdr,
+    grf_from_cdr,
+    joint_state_from_cdr,
+    reference_from_cdr,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import (
@@ -95,10 +95,13 @@ class ControllerNode(Node):
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
-        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS)
+        # Serialized in and out (stack_common.cdr): rclpy's message conversion was a fifth of
+        # this node's time on the lockstep critical path.
+        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
         self.sub_reference = self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference,
-                                                      c.REFERENCE_QOS)
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS)
+                                                      c.REFERENCE_QOS, raw=True)
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
+                                 raw=True)
         clock = steady_clock()
         period = self.get_parameter("watchdog_period_s").value
         self.create_timer(float(period), self._on_watchdog, clock=clock)
@@ -110,10 +113,10 @@ class ControllerNode(Node):
                                f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")
 
     # --- inputs ------------------------------------------------------------------------
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, data: bytes) -> None:
         t0 = time.perf_counter()
         try:
-            sample = joint_state_from_msg(msg, self.session.rate_hz)
+            sample = joint_state_from_cdr(data, self.session.rate_hz)
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
             return
@@ -121,19 +124,19 @@ class ControllerNode(Node):
         self._report(rejected)
         self._answer(answer, t0)
 
-    def _on_grf(self, msg: WrenchStamped) -> None:
+    def _on_grf(self, data: bytes) -> None:
         t0 = time.perf_counter()
         try:
-            self.session.on_grf(grf_from_msg(msg, self.session.rate_hz))
+            self.session.on_grf(grf_from_cdr(data, self.session.rate_hz))
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
             return
         self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
 
-    def _on_reference(self, msg: JointTrajectory) -> None:
+    def _on_reference(self, data: bytes) -> None:
         t0 = time.perf_counter()
         try:
-            self.session.on_reference(reference_from_msg(msg, self.session.rate_hz))
+            self.session.on_reference(reference_from_cdr(data, self.session.rate_hz))
         except MessageRejected as exc:
             self.rejects.reject("reference_" + exc.reason, exc.detail)
             return
@@ -166,12 +169,12 @@ class ControllerNode(Node):
     def _answer(self, answer, t0: float) -> None:
         if answer is None:  # waiting for GRF / reference, or for the plant's reader to match
             return
-        self.pub_cmd.publish(command_msg(answer.effort))
+        self.pub_cmd.publish(command_cdr(answer.effort))
         self.latency.add(time.perf_counter() - t0)
         self.commands.tick()
         if answer.stepped:
             self.watchdog_message = None
-            self.pub_state.publish(controller_state_msg(sample_time(answer.k, self.session.rate_hz),
+            self.pub_state.publish(controller_state_cdr(sample_time(answer.k, self.session.rate_hz),
                                                         answer.monitor, answer.effort, answer.te_hat))
 
     def _on_watchdog(self) -> None:
@@ -185,7 +188,7 @@ class ControllerNode(Node):
             self.watchdog_message = message
             self.get_logger().warning(message, throttle_duration_sec=1.0)
         if answer is not None:
-            self.pub_cmd.publish(command_msg(answer.effort))
+            self.pub_cmd.publish(command_cdr(answer.effort))
 
     def _publish_diagnostics(self) -> None:
         s = self.session

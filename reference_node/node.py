@@ -22,7 +22,8 @@ from trajectory_msgs.msg import JointTrajectory
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.plant import sample_time
 from stack_common import contract as c
-from stack_common.conversions import reference_msg, sample_from_stamp
+from stack_common.cdr import CdrError, read_clock, read_joint_state
+from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
@@ -79,11 +80,14 @@ class ReferenceNode(Node):
         self.published = RateMeter()
         self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
+        # Serialized in and out (stack_common.cdr), off rclpy's message conversion.
         if self.config.follow_topic == c.CLOCK:
-            self.create_subscription(Clock, c.CLOCK, lambda m: self._follow(m.clock), c.CLOCK_QOS)
+            self.create_subscription(Clock, c.CLOCK, lambda data: self._follow(data, read_clock),
+                                     c.CLOCK_QOS, raw=True)
         else:
-            self.create_subscription(JointState, c.JOINT_STATES, lambda m: self._follow(m.header.stamp),
-                                     c.STATE_QOS)
+            self.create_subscription(JointState, c.JOINT_STATES,
+                                     lambda data: self._follow(data, lambda d: read_joint_state(d).stamp_ns),
+                                     c.STATE_QOS, raw=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
         self._need = int(self.get_parameter("wait_for_subscribers").value)
         self._settle_s = float(self.get_parameter("settle_s").value)
@@ -112,8 +116,12 @@ class ReferenceNode(Node):
         self._catch_up = self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
         self._publish_burst()
 
-    def _follow(self, stamp) -> None:
-        k = sample_from_stamp(stamp, self.config.rate_hz)
+    def _follow(self, data: bytes, read_stamp_ns) -> None:
+        try:
+            k = sample_from_ns(read_stamp_ns(data), self.config.rate_hz)
+        except CdrError as exc:
+            self.get_logger().warning(f"{self.config.follow_topic}: {exc}", throttle_duration_sec=1.0)
+            return
         if k > self.newest_plant_k:
             self.newest_plant_k = k
             self.target_k = max(self.target_k, k + self.config.lookahead)
@@ -128,7 +136,7 @@ class ReferenceNode(Node):
         last_k = min(self.target_k, self.next_k + self.config.max_burst - 1)
         while self.next_k <= last_k:
             k = self.next_k
-            self.pub.publish(reference_msg(k, rate, gait.sample(sample_time(k, rate))))
+            self.pub.publish(reference_cdr(k, rate, gait.sample(sample_time(k, rate))))
             self.published.tick()
             self.next_k += 1
         if self.next_k > self.target_k:

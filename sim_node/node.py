@@ -30,12 +30,13 @@ from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 from stack_common import contract as c
+from stack_common.cdr import CdrError, read_float64_multi_array
 from stack_common.conversions import (
     MessageRejected,
-    clock_msg,
-    command_from_msg,
-    grf_msg,
-    joint_state_msg,
+    clock_cdr,
+    command_from_cdr,
+    grf_cdr,
+    joint_state_cdr,
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
@@ -148,12 +149,13 @@ class SimNode(Node):
         self._matched_at = None
 
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
+        # Serialized in and out (stack_common.cdr), off rclpy's message conversion.
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
-                                                c.COMMAND_QOS)
+                                                c.COMMAND_QOS, raw=True)
         if cfg.mode == "realtime":
             # The command has no stamp; /controller/state (t_s) says which sample it answered.
             self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
-                                     c.CONTROLLER_STATE_QOS)
+                                     c.CONTROLLER_STATE_QOS, raw=True)
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
@@ -195,16 +197,16 @@ class SimNode(Node):
 
     def _publish_sample(self) -> None:
         k, rate = self.k, self.config.rate_hz
-        self.pub_grf.publish(grf_msg(k, rate, self.plant.grf[0], self.plant.grf[1]))
+        self.pub_grf.publish(grf_cdr(k, rate, self.plant.grf[0], self.plant.grf[1]))
         with self._lock:
             sent = time.perf_counter()
             if self.config.mode == "lockstep":
                 self._sent_at.append((k, sent))
             else:
                 self._sent_times[k] = sent
-        self.pub_state.publish(joint_state_msg(k, rate, self.plant.state, self.effort))
+        self.pub_state.publish(joint_state_cdr(k, rate, self.plant.state, self.effort))
         if publishes_clock(k, self.config.clock_every, self.config.n_samples):
-            self.pub_clock.publish(clock_msg(k, rate))
+            self.pub_clock.publish(clock_cdr(k, rate))
 
     def _advance(self, effort: np.ndarray) -> None:
         """Integrate one period with ``effort`` held: sample k → k + 1 (Eq. 1, RK4)."""
@@ -217,10 +219,10 @@ class SimNode(Node):
         return self.config.n_samples is not None and self.k >= self.config.n_samples
 
     # --- commands -------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command(self, data: bytes) -> None:
         now = time.perf_counter()
         try:
-            effort = command_from_msg(msg)
+            effort = command_from_cdr(data)
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
             effort = np.zeros(3)
@@ -250,11 +252,15 @@ class SimNode(Node):
             self._publish_sample()
 
     # --- realtime -------------------------------------------------------------------------
-    def _on_controller_state(self, msg: Float64MultiArray) -> None:
+    def _on_controller_state(self, data: bytes) -> None:
         """Latency of sample k: its state published → the command that answered it arrived."""
-        if not msg.data:
+        try:
+            values = read_float64_multi_array(data).data
+        except CdrError:
+            return  # a latency figure only: nothing on the control path reads it
+        if not values:
             return
-        k = int(round(msg.data[0] * self.config.rate_hz))
+        k = int(round(values[0] * self.config.rate_hz))
         with self._lock:
             sent = self._sent_times.pop(k, None)
             for old in [key for key in self._sent_times if key < k]:

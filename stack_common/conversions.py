@@ -7,7 +7,10 @@ validates what it reads and raises :class:`MessageRejected` with a short machine
 returns a non-finite number.
 
 Writers build messages; readers return numpy arrays in the contract's joint order
-(hip_vertical, thigh, knee), whatever order the sender used.
+(hip_vertical, thigh, knee), whatever order the sender used. Each topic has two
+entry points over one validation: ``*_from_msg`` for an rclpy message and
+``*_from_cdr`` for the serialized bytes a raw subscription takes (the nodes' hot
+path, :mod:`stack_common.cdr`); ``*_cdr`` writers give the bytes to publish.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from . import cdr
 from .contract import (
     COMMAND_LABEL,
     CONTROLLER_STATE_LABEL,
@@ -42,6 +46,7 @@ MISSING_JOINT = "missing_joint"
 DUPLICATE_JOINT = "duplicate_joint"
 BAD_FRAME = "bad_frame"
 BAD_LAYOUT = "bad_layout"
+MALFORMED = "malformed"  # bytes that are not a message of the topic's type
 
 
 class MessageRejected(ValueError):
@@ -73,7 +78,19 @@ def clock_msg(k: int, rate_hz: float) -> Clock:
     return Clock(clock=stamp_for_sample(k, rate_hz))
 
 
+def clock_cdr(k: int, rate_hz: float) -> bytes:
+    return cdr.write_clock(stamp_ns(k, rate_hz))
+
+
 # --- helpers ---------------------------------------------------------------------------
+
+def _decoded(read, data: bytes, topic: str):
+    """``read(data)`` from stack_common.cdr, a malformed message as MessageRejected."""
+    try:
+        return read(data)
+    except cdr.CdrError as exc:
+        raise MessageRejected(MALFORMED, f"{topic}: {exc}") from None
+
 
 def _finite_array(values, what: str) -> np.ndarray:
     arr = np.array(values, dtype=np.float64)
@@ -98,6 +115,13 @@ def _joint_order(names, what: str) -> list[int]:
 
 
 # --- /joint_states ---------------------------------------------------------------------
+
+def joint_state_cdr(k: int, rate_hz: float, state, effort) -> bytes:
+    """As :func:`joint_state_msg`, serialized."""
+    state = np.asarray(state, dtype=np.float64)
+    return cdr.write_joint_state(stamp_ns(k, rate_hz), JOINT_NAMES, state[:3].tolist(),
+                                 state[3:6].tolist(), np.asarray(effort, dtype=np.float64).tolist())
+
 
 def joint_state_msg(k: int, rate_hz: float, state, effort) -> JointState:
     """Sample k: state = [q(3), q̇(3)], effort = the effort applied over the last period."""
@@ -127,31 +151,47 @@ class JointSample:
 
 
 def joint_state_from_msg(msg: JointState, rate_hz: float) -> JointSample:
-    if tuple(msg.name) == JOINT_NAMES and len(msg.position) == len(msg.velocity) == N_JOINTS \
-            and len(msg.effort) in (0, N_JOINTS):
+    return joint_sample(time_to_ns(msg.header.stamp), msg.name, msg.position, msg.velocity,
+                        msg.effort, rate_hz)
+
+
+def joint_state_from_cdr(data: bytes, rate_hz: float) -> JointSample:
+    m = _decoded(cdr.read_joint_state, data, "/joint_states")
+    return joint_sample(m.stamp_ns, m.name, m.position, m.velocity, m.effort, rate_hz)
+
+
+def joint_sample(ns: int, names, position, velocity, effort, rate_hz: float) -> JointSample:
+    """A /joint_states sample from its fields, validated (the contract's section on what a
+    receiver rejects)."""
+    if tuple(names) == JOINT_NAMES and len(position) == len(velocity) == N_JOINTS \
+            and len(effort) in (0, N_JOINTS):
         # Fast path (the contract's own order): one array, one finiteness check.
-        values = np.array(msg.position + msg.velocity + msg.effort, dtype=np.float64)
+        values = np.array((*position, *velocity, *effort), dtype=np.float64)
         if np.isfinite(values).all():
-            ns = time_to_ns(msg.header.stamp)
             return JointSample(sample_from_ns(ns, rate_hz), ns, values[0:3], values[3:6],
                                values[6:9] if values.size == 9 else None)
-    order = _joint_order(msg.name, "/joint_states")
-    n = len(msg.name)
-    for field in ("position", "velocity"):
-        if len(getattr(msg, field)) != n:
+    order = _joint_order(names, "/joint_states")
+    n = len(names)
+    for field, values in (("position", position), ("velocity", velocity)):
+        if len(values) != n:
             raise MessageRejected(WRONG_LENGTH, f"/joint_states {field} has "
-                                  f"{len(getattr(msg, field))} entries for {n} names")
-    if len(msg.effort) not in (0, n):
-        raise MessageRejected(WRONG_LENGTH, f"/joint_states effort has {len(msg.effort)} "
+                                  f"{len(values)} entries for {n} names")
+    if len(effort) not in (0, n):
+        raise MessageRejected(WRONG_LENGTH, f"/joint_states effort has {len(effort)} "
                               f"entries for {n} names (must be {n} or empty)")
-    q = _finite_array(msg.position, "/joint_states position")[order]
-    dq = _finite_array(msg.velocity, "/joint_states velocity")[order]
-    effort = _finite_array(msg.effort, "/joint_states effort")[order] if len(msg.effort) else None
-    ns = time_to_ns(msg.header.stamp)
+    q = _finite_array(position, "/joint_states position")[order]
+    dq = _finite_array(velocity, "/joint_states velocity")[order]
+    effort = _finite_array(effort, "/joint_states effort")[order] if len(effort) else None
     return JointSample(sample_from_ns(ns, rate_hz), ns, q, dq, effort)
 
 
 # --- /grf ------------------------------------------------------------------------------
+
+def grf_cdr(k: int, rate_hz: float, fx: float, fz: float) -> bytes:
+    """As :func:`grf_msg`, serialized."""
+    return cdr.write_wrench_stamped(stamp_ns(k, rate_hz), GRF_FRAME, (-float(fx), 0.0, float(fz)),
+                                    (0.0, 0.0, 0.0))
+
 
 def grf_msg(k: int, rate_hz: float, fx: float, fz: float) -> WrenchStamped:
     """The belt's force on the foot in the treadmill frame: force.x = −Fx, force.z = +Fz."""
@@ -172,14 +212,23 @@ class GrfSample:
 
 
 def grf_from_msg(msg: WrenchStamped, rate_hz: float) -> GrfSample:
-    if msg.header.frame_id != GRF_FRAME:
-        raise MessageRejected(BAD_FRAME, f"/grf frame_id {msg.header.frame_id!r}, expected {GRF_FRAME!r}")
-    f = msg.wrench.force
-    values = (f.x, f.y, f.z, msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z)
+    f, t = msg.wrench.force, msg.wrench.torque
+    return grf_sample(time_to_ns(msg.header.stamp), msg.header.frame_id, (f.x, f.y, f.z),
+                      (t.x, t.y, t.z), rate_hz)
+
+
+def grf_from_cdr(data: bytes, rate_hz: float) -> GrfSample:
+    m = _decoded(cdr.read_wrench_stamped, data, "/grf")
+    return grf_sample(m.stamp_ns, m.frame_id, m.force, m.torque, rate_hz)
+
+
+def grf_sample(ns: int, frame_id: str, force, torque, rate_hz: float) -> GrfSample:
+    if frame_id != GRF_FRAME:
+        raise MessageRejected(BAD_FRAME, f"/grf frame_id {frame_id!r}, expected {GRF_FRAME!r}")
+    values = (*force, *torque)
     if not all(math.isfinite(v) for v in values):
         raise MessageRejected(NON_FINITE, f"/grf has a non-finite component {list(values)}")
-    ns = time_to_ns(msg.header.stamp)
-    return GrfSample(sample_from_ns(ns, rate_hz), ns, -f.x, f.z)
+    return GrfSample(sample_from_ns(ns, rate_hz), ns, -force[0], force[2])
 
 
 # --- /effort_controller/commands -----------------------------------------------------------
@@ -197,15 +246,33 @@ def command_msg(effort) -> Float64MultiArray:
     return msg
 
 
+_COMMAND_LAYOUT = cdr.layout_bytes(COMMAND_LABEL, N_JOINTS)
+_CONTROLLER_STATE_LAYOUT = cdr.layout_bytes(CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE)
+
+
+def command_cdr(effort) -> bytes:
+    """As :func:`command_msg`, serialized."""
+    return cdr.write_float64_multi_array(_COMMAND_LAYOUT, np.asarray(effort, dtype=np.float64).tolist())
+
+
 def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
     """The effort in contract order; a labelled layout is honoured (joints by name)."""
-    data = msg.data
-    if len(data) == N_JOINTS and (not msg.layout.dim or msg.layout.dim[0].label in (COMMAND_LABEL, "")):
+    return command_effort(msg.layout.dim[0].label if msg.layout.dim else "", msg.data)
+
+
+def command_from_cdr(data: bytes) -> np.ndarray:
+    m = _decoded(cdr.read_float64_multi_array, data, "command")
+    return command_effort(m.dim[0].label if m.dim else "", m.data)
+
+
+def command_effort(label: str, data) -> np.ndarray:
+    """``label``: the first layout dimension's ("" when unlabelled or no dimension)."""
+    if len(data) == N_JOINTS and label in (COMMAND_LABEL, ""):
         values = np.array(data, dtype=np.float64)  # fast path: the contract's order
         if np.isfinite(values).all():
             return values
-    if msg.layout.dim and msg.layout.dim[0].label:
-        names = msg.layout.dim[0].label.split(",")
+    if label:
+        names = label.split(",")
         order = _joint_order(names, "command layout")
         if len(data) != len(names):
             raise MessageRejected(WRONG_LENGTH, f"command has {len(data)} values for {len(names)} labels")
@@ -216,6 +283,12 @@ def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
 
 
 # --- /reference ---------------------------------------------------------------------------
+
+def reference_cdr(k: int, rate_hz: float, reference) -> bytes:
+    """As :func:`reference_msg`, serialized."""
+    ref = np.asarray(reference, dtype=np.float64).tolist()
+    return cdr.write_joint_trajectory_point(stamp_ns(k, rate_hz), JOINT_NAMES, ref[0:3], ref[3:6], ref[6:9])
+
 
 def reference_msg(k: int, rate_hz: float, reference) -> JointTrajectory:
     """One point: positions qd, velocities q̇d, accelerations q̈d (reference = (9,))."""
@@ -238,16 +311,27 @@ class ReferenceSample:
 
 
 def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
-    if len(msg.points) != 1:
-        raise MessageRejected(WRONG_LENGTH, f"/reference has {len(msg.points)} points, expected 1")
-    point = msg.points[0]
-    if tuple(msg.joint_names) == JOINT_NAMES and len(point.positions) == len(point.velocities) \
+    return reference_sample(time_to_ns(msg.header.stamp), msg.joint_names, msg.points, rate_hz)
+
+
+def reference_from_cdr(data: bytes, rate_hz: float) -> ReferenceSample:
+    m = _decoded(cdr.read_joint_trajectory, data, "/reference")
+    return reference_sample(m.stamp_ns, m.joint_names, m.points, rate_hz)
+
+
+def reference_sample(ns: int, joint_names, points, rate_hz: float) -> ReferenceSample:
+    """``points``: JointTrajectoryPoint messages or stack_common.cdr fields (same names)."""
+    if len(points) != 1:
+        raise MessageRejected(WRONG_LENGTH, f"/reference has {len(points)} points, expected 1")
+    point = points[0]
+    k = sample_from_ns(ns, rate_hz)
+    if tuple(joint_names) == JOINT_NAMES and len(point.positions) == len(point.velocities) \
             == len(point.accelerations) == N_JOINTS:
-        values = np.array(point.positions + point.velocities + point.accelerations, dtype=np.float64)
+        values = np.array((*point.positions, *point.velocities, *point.accelerations), dtype=np.float64)
         if np.isfinite(values).all():  # fast path: the contract's order
-            return ReferenceSample(sample_from_stamp(msg.header.stamp, rate_hz), values)
-    order = _joint_order(msg.joint_names, "/reference")
-    n = len(msg.joint_names)
+            return ReferenceSample(k, values)
+    order = _joint_order(joint_names, "/reference")
+    n = len(joint_names)
     parts = []
     for field in ("positions", "velocities", "accelerations"):
         values = getattr(point, field)
@@ -255,22 +339,32 @@ def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
             raise MessageRejected(WRONG_LENGTH,
                                   f"/reference {field} has {len(values)} entries for {n} joints")
         parts.append(_finite_array(values, f"/reference {field}")[order])
-    return ReferenceSample(sample_from_stamp(msg.header.stamp, rate_hz), np.concatenate(parts))
+    return ReferenceSample(k, np.concatenate(parts))
 
 
 # --- /controller/state -------------------------------------------------------------------
 
-def controller_state_msg(t_s: float, monitor, effort, te_hat) -> Float64MultiArray:
-    """t_k, the core's monitor vector (qr, q̇r, s, s∆, p̂), effort u and T̂e."""
-    msg = Float64MultiArray()
-    _layout(msg, CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE)
+def _controller_state_values(t_s: float, monitor, effort, te_hat) -> list[float]:
     data = np.empty(CONTROLLER_STATE_SIZE)
     data[0] = t_s
     data[1:21] = monitor
     data[21:24] = effort
     data[24:27] = te_hat
-    msg.data = data.tolist()
+    return data.tolist()
+
+
+def controller_state_msg(t_s: float, monitor, effort, te_hat) -> Float64MultiArray:
+    """t_k, the core's monitor vector (qr, q̇r, s, s∆, p̂), effort u and T̂e."""
+    msg = Float64MultiArray()
+    _layout(msg, CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE)
+    msg.data = _controller_state_values(t_s, monitor, effort, te_hat)
     return msg
+
+
+def controller_state_cdr(t_s: float, monitor, effort, te_hat) -> bytes:
+    """As :func:`controller_state_msg`, serialized."""
+    return cdr.write_float64_multi_array(_CONTROLLER_STATE_LAYOUT,
+                                         _controller_state_values(t_s, monitor, effort, te_hat))
 
 
 def controller_state_from_msg(msg: Float64MultiArray) -> np.ndarray:

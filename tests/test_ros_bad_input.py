@@ -16,6 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
@@ -119,6 +120,18 @@ def test_malformed_states_are_rejected_and_counted(rig, changes, reason):
     settle(executor)
     assert controller.session.controller.steps == steps  # a rejected state is never stepped
     assert controller.session.last_answered == 0
+
+
+def test_bytes_that_are_no_joint_state_are_rejected_as_malformed(rig):
+    controller, plant, executor = rig
+    steps = controller.session.controller.steps
+    good = serialize_message(plant.bad_state(1))
+    for data in (good[:30], b"\x00\x07" + good[2:]):  # truncated; an unknown encapsulation
+        before = rejected(controller, "malformed")
+        plant.pub_state.publish(data)
+        assert spin_until(executor, lambda: rejected(controller, "malformed") == before + 1)
+    settle(executor)
+    assert controller.session.controller.steps == steps
 
 
 def test_joints_matched_by_name_not_position(rig):
@@ -249,12 +262,16 @@ def test_sim_rejects_a_bad_command_and_applies_zero_effort():
             assert spin_until(executor, lambda: len(ctl.states) == 2)
             ctl.pub.publish(Float64MultiArray(data=[1.0, 2.0]))
             assert spin_until(executor, lambda: len(ctl.states) == 3)
-            ctl.pub.publish(Float64MultiArray(data=[5.0, 6.0, 7.0]))
+            ctl.pub.publish(serialize_message(Float64MultiArray(data=[1.0, 2.0, 3.0]))[:-9])
             assert spin_until(executor, lambda: len(ctl.states) == 4)
+            ctl.pub.publish(Float64MultiArray(data=[5.0, 6.0, 7.0]))
+            assert spin_until(executor, lambda: len(ctl.states) == 5)
             assert sim.rejects.counts["non_finite"] == 1 and sim.rejects.counts["wrong_length"] == 1
+            assert sim.rejects.counts["malformed"] == 1
             assert list(ctl.states[1].effort) == [0.0, 0.0, 0.0]  # zero effort applied instead
             assert list(ctl.states[2].effort) == [0.0, 0.0, 0.0]
-            assert list(ctl.states[3].effort) == [5.0, 6.0, 7.0]
+            assert list(ctl.states[3].effort) == [0.0, 0.0, 0.0]
+            assert list(ctl.states[4].effort) == [5.0, 6.0, 7.0]
             result = sim.set_parameters([Parameter("scale", value=1.3)])[0]
             assert not result.successful and "fixed at startup" in result.reason
             assert sim.get_parameter("scale").value == 1.0

@@ -1,0 +1,293 @@
+"""CDR (OMG XCDR1, as rmw_fastrtps writes it) for the contract's hot-path messages.
+
+Parsing a message with rclpy costs a C-to-Python conversion and a Python object per
+field; on the lockstep critical path (state and GRF out, command back, at 1 kHz) that
+was a fifth of the controller's time (py-spy, docs/ros_stack.md). The nodes therefore
+take and publish these topics as serialized bytes and use this module, which reads and
+writes exactly the wire format, for any content a sender may put in the message
+(names in any order, any lengths, a stamped frame, several trajectory points).
+
+Layout rules (checked against ``rclpy.serialization`` in tests/test_cdr.py): a 4-byte
+encapsulation header (``00 01`` little endian, ``00 00`` big endian, two option bytes),
+then the fields in order, each aligned to its own size counted from the end of the
+header; a string is a uint32 length including the NUL, the bytes and the NUL; a
+sequence is a uint32 count and the elements (no alignment when it is empty). Padding is
+written as zeros; trailing bytes after the last field are ignored when reading.
+
+No rclpy here: the codec is plain Python and is tested against rclpy's own serializer.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import NamedTuple
+
+LITTLE_ENDIAN_HEADER = b"\x00\x01\x00\x00"
+_ENCAPSULATION = {b"\x00\x01": "<", b"\x00\x00": ">"}  # CDR_LE, CDR_BE
+
+
+class CdrError(ValueError):
+    """Bytes that are not a well-formed CDR message of the expected type."""
+
+
+# --- reading ---------------------------------------------------------------------------
+
+class CdrReader:
+    """Reads fields in order from one serialized message."""
+
+    def __init__(self, data: bytes) -> None:
+        order = _ENCAPSULATION.get(bytes(data[:2]))
+        if order is None or len(data) < 4:
+            raise CdrError(f"unsupported CDR encapsulation {bytes(data[:4]).hex(' ')!r} "
+                           "(expected plain CDR, little or big endian)")
+        self._data = data
+        self._pos = 4
+        self._order = order
+        self._uint32 = struct.Struct(order + "I")
+        self._stamp = struct.Struct(order + "iI")
+        self._float64 = struct.Struct(order + "d")
+
+    def _align(self, size: int) -> None:
+        self._pos += -(self._pos - 4) % size
+
+    def require(self, n_bytes: int, what: str) -> None:
+        if self._pos + n_bytes > len(self._data):
+            raise CdrError(f"message ends inside {what} (needs {n_bytes} bytes at offset "
+                           f"{self._pos}, has {len(self._data) - self._pos})")
+
+    def uint32(self, what: str = "a count") -> int:
+        self._align(4)
+        self.require(4, what)
+        (value,) = self._uint32.unpack_from(self._data, self._pos)
+        self._pos += 4
+        return value
+
+    def stamp_ns(self) -> int:
+        """builtin_interfaces/Time (int32 sec, uint32 nanosec) as integer nanoseconds."""
+        self._align(4)
+        self.require(8, "a time stamp")
+        sec, nanosec = self._stamp.unpack_from(self._data, self._pos)
+        self._pos += 8
+        return sec * 1_000_000_000 + nanosec
+
+    def string(self, what: str = "a string") -> str:
+        length = self.uint32(what)
+        if length == 0:  # some writers send an empty string without its NUL
+            return ""
+        self.require(length, what)
+        raw = bytes(self._data[self._pos:self._pos + length - 1])
+        self._pos += length
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CdrError(f"{what} is not UTF-8: {exc}") from None
+
+    def strings(self, what: str = "a string sequence") -> tuple[str, ...]:
+        count = self.uint32(what)
+        self.require(4 * count, what)  # every string takes at least its length field
+        return tuple(self.string(what) for _ in range(count))
+
+    def float64(self, what: str = "a float64") -> float:
+        self._align(8)
+        self.require(8, what)
+        (value,) = self._float64.unpack_from(self._data, self._pos)
+        self._pos += 8
+        return value
+
+    def float64s(self, count: int, what: str = "float64 values") -> tuple[float, ...]:
+        if count == 0:
+            return ()
+        self._align(8)
+        self.require(8 * count, what)
+        values = struct.unpack_from(f"{self._order}{count}d", self._data, self._pos)
+        self._pos += 8 * count
+        return values
+
+    def float64_sequence(self, what: str = "a float64 sequence") -> tuple[float, ...]:
+        return self.float64s(self.uint32(what), what)
+
+
+# --- writing ---------------------------------------------------------------------------
+
+class CdrWriter:
+    """Appends fields in order; ``bytes()`` is the serialized message (little endian)."""
+
+    _UINT32 = struct.Struct("<I")
+    _STAMP = struct.Struct("<iI")
+
+    def __init__(self) -> None:
+        self._buf = bytearray(LITTLE_ENDIAN_HEADER)
+
+    def _align(self, size: int) -> None:
+        self._buf += bytes(-(len(self._buf) - 4) % size)
+
+    def uint32(self, value: int) -> CdrWriter:
+        self._align(4)
+        self._buf += self._UINT32.pack(value)
+        return self
+
+    def stamp_ns(self, ns: int) -> CdrWriter:
+        self._align(4)
+        self._buf += self._STAMP.pack(ns // 1_000_000_000, ns % 1_000_000_000)
+        return self
+
+    def string(self, value: str) -> CdrWriter:
+        encoded = value.encode("utf-8")
+        self.uint32(len(encoded) + 1)
+        self._buf += encoded + b"\x00"
+        return self
+
+    def strings(self, values) -> CdrWriter:
+        self.uint32(len(values))
+        for value in values:
+            self.string(value)
+        return self
+
+    def float64s(self, values) -> CdrWriter:
+        if len(values):
+            self._align(8)
+            self._buf += struct.pack(f"<{len(values)}d", *values)
+        return self
+
+    def float64_sequence(self, values) -> CdrWriter:
+        self.uint32(len(values))
+        return self.float64s(values)
+
+    def raw(self, data: bytes) -> CdrWriter:
+        """Bytes already in the wire format (a constant part written once)."""
+        self._buf += data
+        return self
+
+    def bytes(self) -> bytes:
+        return bytes(self._buf)
+
+
+# --- the contract's messages -------------------------------------------------------------
+
+class JointStateFields(NamedTuple):
+    """sensor_msgs/JointState."""
+
+    stamp_ns: int
+    frame_id: str
+    name: tuple[str, ...]
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+    effort: tuple[float, ...]
+
+
+def read_joint_state(data: bytes) -> JointStateFields:
+    r = CdrReader(data)
+    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    return JointStateFields(stamp, frame, r.strings("name"), r.float64_sequence("position"),
+                            r.float64_sequence("velocity"), r.float64_sequence("effort"))
+
+
+def write_joint_state(stamp_ns: int, names, position, velocity, effort, frame_id: str = "") -> bytes:
+    return (CdrWriter().stamp_ns(stamp_ns).string(frame_id).strings(names)
+            .float64_sequence(position).float64_sequence(velocity).float64_sequence(effort).bytes())
+
+
+class WrenchStampedFields(NamedTuple):
+    """geometry_msgs/WrenchStamped."""
+
+    stamp_ns: int
+    frame_id: str
+    force: tuple[float, float, float]
+    torque: tuple[float, float, float]
+
+
+def read_wrench_stamped(data: bytes) -> WrenchStampedFields:
+    r = CdrReader(data)
+    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    values = r.float64s(6, "wrench")
+    return WrenchStampedFields(stamp, frame, values[0:3], values[3:6])
+
+
+def write_wrench_stamped(stamp_ns: int, frame_id: str, force, torque) -> bytes:
+    return CdrWriter().stamp_ns(stamp_ns).string(frame_id).float64s((*force, *torque)).bytes()
+
+
+class Dimension(NamedTuple):
+    """std_msgs/MultiArrayDimension."""
+
+    label: str
+    size: int
+    stride: int
+
+
+class Float64MultiArrayFields(NamedTuple):
+    """std_msgs/Float64MultiArray."""
+
+    dim: tuple[Dimension, ...]
+    data_offset: int
+    data: tuple[float, ...]
+
+
+def read_float64_multi_array(data: bytes) -> Float64MultiArrayFields:
+    r = CdrReader(data)
+    n_dims = r.uint32("layout.dim")
+    dims = tuple(Dimension(r.string("layout.dim label"), r.uint32("layout.dim size"),
+                           r.uint32("layout.dim stride")) for _ in range(n_dims))
+    offset = r.uint32("layout.data_offset")
+    return Float64MultiArrayFields(dims, offset, r.float64_sequence("data"))
+
+
+def layout_bytes(label: str, size: int) -> bytes:
+    """The wire form of a one-dimension layout {label, size, stride = size}, offset 0,
+    without the encapsulation header: a message's constant part, written once."""
+    layout = CdrWriter().uint32(1).string(label).uint32(size).uint32(size).uint32(0).bytes()
+    return layout[len(LITTLE_ENDIAN_HEADER):]
+
+
+def write_float64_multi_array(layout: bytes, data) -> bytes:
+    """``layout`` from :func:`layout_bytes`; it ends 4-aligned, as the header does."""
+    return CdrWriter().raw(layout).float64_sequence(data).bytes()
+
+
+class TrajectoryPointFields(NamedTuple):
+    """trajectory_msgs/JointTrajectoryPoint."""
+
+    positions: tuple[float, ...]
+    velocities: tuple[float, ...]
+    accelerations: tuple[float, ...]
+    effort: tuple[float, ...]
+    time_from_start_ns: int
+
+
+class JointTrajectoryFields(NamedTuple):
+    """trajectory_msgs/JointTrajectory."""
+
+    stamp_ns: int
+    frame_id: str
+    joint_names: tuple[str, ...]
+    points: tuple[TrajectoryPointFields, ...]
+
+
+def read_joint_trajectory(data: bytes) -> JointTrajectoryFields:
+    r = CdrReader(data)
+    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    names = r.strings("joint_names")
+    n_points = r.uint32("points")
+    r.require(16 * n_points, "points")  # each point holds at least four counts
+    points = tuple(TrajectoryPointFields(
+        r.float64_sequence("positions"), r.float64_sequence("velocities"),
+        r.float64_sequence("accelerations"), r.float64_sequence("effort"),
+        r.stamp_ns()) for _ in range(n_points))
+    return JointTrajectoryFields(stamp, frame, names, points)
+
+
+def write_joint_trajectory_point(stamp_ns: int, joint_names, positions, velocities,
+                                 accelerations) -> bytes:
+    """One point, no effort, time_from_start 0 (the contract's /reference)."""
+    return (CdrWriter().stamp_ns(stamp_ns).string("").strings(joint_names).uint32(1)
+            .float64_sequence(positions).float64_sequence(velocities)
+            .float64_sequence(accelerations).float64_sequence(()).stamp_ns(0).bytes())
+
+
+def read_clock(data: bytes) -> int:
+    """rosgraph_msgs/Clock: the time in nanoseconds."""
+    return CdrReader(data).stamp_ns()
+
+
+def write_clock(stamp_ns: int) -> bytes:
+    return CdrWriter().stamp_ns(stamp_ns).bytes()

@@ -1,0 +1,191 @@
+"""stack_common.cdr against rclpy's own serializer, both ways, for any content a sender
+may put in the contract's messages; and every truncated or garbled message is a CdrError,
+never a wrong value. The conversions' ``*_from_cdr`` readers agree with ``*_from_msg``."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import WrenchStamped
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from stack_common import cdr
+from stack_common import conversions as conv
+
+texts = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)  # ROS strings are C strings
+names = st.lists(texts, max_size=5)
+floats = st.floats(allow_nan=True, allow_infinity=True)
+float_lists = st.lists(floats, max_size=6)
+stamps = st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(0, 999_999_999))
+
+
+def same_floats(a, b) -> bool:
+    return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
+
+
+def joint_state(stamp, frame, name, position, velocity, effort) -> JointState:
+    msg = JointState(name=name, position=position, velocity=velocity, effort=effort)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    msg.header.frame_id = frame
+    return msg
+
+
+@settings(max_examples=200, deadline=None)
+@given(stamps, texts, names, float_lists, float_lists, float_lists)
+def test_joint_state_reads_what_rclpy_writes_and_back(stamp, frame, name, position, velocity, effort):
+    msg = joint_state(stamp, frame, name, position, velocity, effort)
+    fields = cdr.read_joint_state(serialize_message(msg))
+    assert fields.stamp_ns == stamp[0] * 1_000_000_000 + stamp[1]
+    assert (fields.frame_id, list(fields.name)) == (frame, name)
+    for mine, theirs in ((fields.position, position), (fields.velocity, velocity), (fields.effort, effort)):
+        assert same_floats(mine, theirs)
+    back = deserialize_message(cdr.write_joint_state(fields.stamp_ns, name, position, velocity, effort,
+                                                     frame), JointState)
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == stamp
+    assert back.header.frame_id == frame and list(back.name) == name
+    assert same_floats(back.position, position) and same_floats(back.effort, effort)
+
+
+@settings(max_examples=100, deadline=None)
+@given(stamps, texts, st.lists(floats, min_size=6, max_size=6))
+def test_wrench_stamped_both_ways(stamp, frame, values):
+    msg = WrenchStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    msg.header.frame_id = frame
+    f, t = msg.wrench.force, msg.wrench.torque
+    f.x, f.y, f.z, t.x, t.y, t.z = values
+    fields = cdr.read_wrench_stamped(serialize_message(msg))
+    assert fields.frame_id == frame and same_floats((*fields.force, *fields.torque), values)
+    back = deserialize_message(cdr.write_wrench_stamped(fields.stamp_ns, frame, values[:3], values[3:]),
+                               WrenchStamped)
+    bf, bt = back.wrench.force, back.wrench.torque
+    assert back.header == msg.header and same_floats((bf.x, bf.y, bf.z, bt.x, bt.y, bt.z), values)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(texts, st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)),
+                max_size=3), st.integers(0, 2**32 - 1), float_lists)
+def test_float64_multi_array_reads_what_rclpy_writes(dims, offset, data):
+    msg = Float64MultiArray(data=data)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims]
+    msg.layout.data_offset = offset
+    fields = cdr.read_float64_multi_array(serialize_message(msg))
+    assert [tuple(d) for d in fields.dim] == dims and fields.data_offset == offset
+    assert same_floats(fields.data, data)
+
+
+@settings(max_examples=100, deadline=None)
+@given(texts, st.lists(st.floats(allow_nan=False), max_size=30))
+def test_float64_multi_array_writes_what_rclpy_reads(label, data):
+    back = deserialize_message(cdr.write_float64_multi_array(cdr.layout_bytes(label, len(data)), data),
+                               Float64MultiArray)
+    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [(label, len(data), len(data))]
+    assert back.layout.data_offset == 0 and list(back.data) == data
+
+
+@settings(max_examples=100, deadline=None)
+@given(stamps, names, st.lists(st.tuples(float_lists, float_lists, float_lists, float_lists, stamps),
+                               max_size=3))
+def test_joint_trajectory_reads_what_rclpy_writes(stamp, joint_names, points):
+    msg = JointTrajectory(joint_names=joint_names)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    for positions, velocities, accelerations, effort, t in points:
+        point = JointTrajectoryPoint(positions=positions, velocities=velocities,
+                                     accelerations=accelerations, effort=effort)
+        point.time_from_start.sec, point.time_from_start.nanosec = t
+        msg.points.append(point)
+    fields = cdr.read_joint_trajectory(serialize_message(msg))
+    assert list(fields.joint_names) == joint_names and len(fields.points) == len(points)
+    for mine, (positions, velocities, accelerations, effort, t) in zip(fields.points, points):
+        assert same_floats(mine.positions, positions) and same_floats(mine.effort, effort)
+        assert same_floats(mine.accelerations, accelerations)
+        assert mine.time_from_start_ns == t[0] * 1_000_000_000 + t[1]
+
+
+def test_one_point_trajectory_and_clock_write_what_rclpy_reads():
+    data = cdr.write_joint_trajectory_point(1_500_000_000, ["a", "b"], [1.0, 2.0], [3.0, 4.0], [5.0, 6.0])
+    msg = deserialize_message(data, JointTrajectory)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1, 500_000_000)
+    assert list(msg.joint_names) == ["a", "b"] and len(msg.points) == 1
+    assert list(msg.points[0].accelerations) == [5.0, 6.0] and list(msg.points[0].effort) == []
+    clock = deserialize_message(cdr.write_clock(3_000_000_007), Clock)
+    assert (clock.clock.sec, clock.clock.nanosec) == (3, 7)
+    assert cdr.read_clock(serialize_message(clock)) == 3_000_000_007
+
+
+def test_big_endian_messages_are_read():
+    frame = b"treadmill\x00"
+    body = struct.pack(">iII", 2, 5, len(frame)) + frame + bytes(-len(frame) % 4)
+    body += bytes(-len(body) % 8) + struct.pack(">6d", -1.0, 0.0, 2.0, 0.0, 0.0, 0.0)
+    fields = cdr.read_wrench_stamped(b"\x00\x00\x00\x00" + body)
+    assert fields.stamp_ns == 2_000_000_005 and fields.frame_id == "treadmill"
+    assert fields.force == (-1.0, 0.0, 2.0)
+
+
+def test_every_truncation_and_bad_header_is_a_cdr_error():
+    data = cdr.write_joint_state(7, ("hip_vertical", "thigh", "knee"), [1.0, 2.0, 3.0], [4.0, 5.0, 6.0],
+                                 [7.0, 8.0, 9.0])
+    for end in range(len(data)):
+        with pytest.raises(cdr.CdrError):
+            cdr.read_joint_state(data[:end])
+    for header in (b"\x00\x07\x00\x00", b"\x01\x01\x00\x00"):
+        with pytest.raises(cdr.CdrError, match="encapsulation"):
+            cdr.read_joint_state(header + data[4:])
+    huge_count = bytearray(data)
+    huge_count[20:24] = struct.pack("<I", 2**32 - 1)  # the name count
+    with pytest.raises(cdr.CdrError, match="ends inside"):
+        cdr.read_joint_state(bytes(huge_count))
+    with pytest.raises(cdr.CdrError, match="UTF-8"):
+        cdr.read_joint_state(data[:28] + b"\xff" + data[29:])
+
+
+# --- the conversions' two entry points agree ---------------------------------------------------
+
+def test_cdr_writers_equal_the_message_writers():
+    state, effort = np.arange(6) / 7.0, np.array([1.0, -2.0, 3.0])
+    pairs = [(conv.joint_state_cdr(12, 1000.0, state, effort), conv.joint_state_msg(12, 1000.0, state, effort)),
+             (conv.grf_cdr(12, 1000.0, 10.0, 50.0), conv.grf_msg(12, 1000.0, 10.0, 50.0)),
+             (conv.command_cdr(effort), conv.command_msg(effort)),
+             (conv.reference_cdr(12, 1000.0, np.arange(9.0)), conv.reference_msg(12, 1000.0, np.arange(9.0))),
+             (conv.clock_cdr(12, 1000.0), conv.clock_msg(12, 1000.0)),
+             (conv.controller_state_cdr(0.012, np.arange(20.0), effort, -effort),
+              conv.controller_state_msg(0.012, np.arange(20.0), effort, -effort))]
+    for data, msg in pairs:
+        assert deserialize_message(data, type(msg)) == msg
+
+
+@pytest.mark.parametrize("changes", [
+    {}, {"name": ["knee", "hip_vertical", "thigh"]}, {"position": [0.0, math.nan, 0.1]},
+    {"velocity": [0.0, 1.0]}, {"effort": []}, {"name": ["hip_vertical", "thigh", "ankle"]},
+    {"name": ["thigh", "thigh", "knee"]},
+])
+def test_joint_state_from_cdr_equals_from_msg(changes):
+    msg = conv.joint_state_msg(5, 1000.0, np.arange(6.0), np.ones(3))
+    for name, value in changes.items():
+        setattr(msg, name, value)
+    outcomes = []
+    for read in (lambda: conv.joint_state_from_msg(msg, 1000.0),
+                 lambda: conv.joint_state_from_cdr(serialize_message(msg), 1000.0)):
+        try:
+            s = read()
+            outcomes.append((s.k, s.q.tolist(), s.dq.tolist(), None if s.effort is None else s.effort.tolist()))
+        except conv.MessageRejected as exc:
+            outcomes.append(exc.reason)
+    assert outcomes[0] == outcomes[1]
+
+
+def test_malformed_bytes_are_rejected_with_their_own_reason():
+    for read in (lambda d: conv.joint_state_from_cdr(d, 1000.0), lambda d: conv.grf_from_cdr(d, 1000.0),
+                 conv.command_from_cdr, lambda d: conv.reference_from_cdr(d, 1000.0)):
+        with pytest.raises(conv.MessageRejected) as exc:
+            read(b"\x00\x01\x00\x00\x05")
+        assert exc.value.reason == conv.MALFORMED
