@@ -166,8 +166,11 @@ class ControllerSession:
         self.last_valid_time = now
         self.last_watchdog_time = None
         for store in (self.grf, self.references):
-            for old in [key for key in store if key <= k]:
-                del store[old]
+            # Samples arrive in order, so the answered ones are at the front: drop them
+            # there (a scan of the whole look-ahead each step cost ~15 us). One that came
+            # out of order may stay behind; it is never looked up and the cap removes it.
+            while store and (oldest := next(iter(store))) <= k:
+                del store[oldest]
             if len(store) > KEEP_SAMPLES:
                 for old in sorted(store)[:len(store) - KEEP_SAMPLES]:
                     del store[old]

@@ -1,10 +1,14 @@
 """recorder: every topic of the stack into a rosbag2-compatible MCAP bag.
 
 Subscriptions are raw (serialized CDR bytes straight into the bag, nothing decoded
-in the hot path). Each channel carries the QoS its publishers offer, as
-``ros2 bag record`` stores it. SIGINT or SIGTERM: stop taking new work, drain what
-the middleware already holds (until quiet), then finalise the MCAP summary and
-metadata.yaml; a second signal finalises at once.
+in the hot path) and are drained in batches: they live on a helper node that no
+executor spins, so a message costs the middleware's delivery into the reader's
+history and nothing in Python until a timer (``drain_period_s``) takes everything
+waiting. A callback per message woke this process ~10 000 times a second at the
+lockstep rate, on the two cores the plant and controller need. Each channel carries
+the QoS its publishers offer, as ``ros2 bag record`` stores it. SIGINT or SIGTERM:
+stop taking new work, drain what the middleware already holds (until quiet), then
+finalise the MCAP summary and metadata.yaml; a second signal finalises at once.
 
 ``python -m recorder --ros-args -p bag:=bags/demo``
 """
@@ -24,7 +28,7 @@ from rclpy.signals import SignalHandlerOptions
 from stack_common import contract as c
 from stack_common.node_main import die_with_parent, make_executor
 from stack_common.parameters import declare_mapping, read_mapping
-from stack_common.ros_time import set_fifo_priority
+from stack_common.ros_time import set_fifo_priority, steady_clock
 
 from .bag import INFINITE_NSEC, INFINITE_SEC, BagWriter, QosRecord
 
@@ -36,6 +40,8 @@ TOPIC_QOS = {topic: qos for topic, _, qos in c.TOPICS}
 # (launch.sh passes scale, mode, plant, params, gait, so offline analysis knows the trial).
 RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd", "custom_data": "",
                      "drain_quiet_s": 0.3, "drain_max_s": 10.0,
+                     # taken every this often; << RECORD_DEPTH / rate (10 s at 1 kHz)
+                     "drain_period_s": 0.005,
                      "fifo_priority": 0}  # > 0: SCHED_FIFO (below the plant's and controller's)
 
 
@@ -97,36 +103,64 @@ class RecorderNode(Node):
                              custom_data=parse_custom_data(values["custom_data"]))
         self.last_message_time = time.monotonic()
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
-        for topic in values["topics"]:
-            self.create_subscription(message_class(TOPIC_TYPES[topic]), topic,
-                                     self._callback_for(topic), recording_qos(topic), raw=True)
+        # The subscriptions' node is never added to an executor: nothing runs per message.
+        self._intake = Node(f"{c.RECORDER_NODE}_intake", context=self.context)
+        self._sources = [_Source(topic, self._intake.create_subscription(
+            message_class(TOPIC_TYPES[topic]), topic, _never_called, recording_qos(topic), raw=True))
+            for topic in values["topics"]]
+        self.create_timer(float(values["drain_period_s"]), self.drain, clock=steady_clock())
         set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, all_threads=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
 
-    def _callback_for(self, topic: str):
-        msg_type = TOPIC_TYPES[topic]
-        state = {"topic": None}
-        counts_for_drain = topic != c.DIAGNOSTICS  # periodic reports never go quiet
+    def drain(self) -> int:
+        """Write every message waiting in the readers' histories; returns how many."""
+        written = 0
+        for source in self._sources:
+            while (taken := source.take()) is not None:
+                data, info = taken
+                if source.bag_topic is None:
+                    offered = [qos_record(i.qos_profile)
+                               for i in self.get_publishers_info_by_topic(source.topic)]
+                    source.bag_topic = self.bag.add_topic(source.topic, TOPIC_TYPES[source.topic], offered)
+                # Wall time of the middleware's reception (as ros2 bag record: publish_time
+                # = log_time); with use_sim_time, the ROS clock at the drain.
+                received = (self.get_clock().now().nanoseconds if self._use_sim_time
+                            else info["received_timestamp"])
+                self.bag.write(source.bag_topic, data, received, received)
+                written += 1
+                if source.topic != c.DIAGNOSTICS:  # periodic reports never go quiet
+                    self.last_message_time = time.monotonic()
+        return written
 
-        # One-argument callback: the EventsExecutor does not deliver MessageInfo, so the
-        # receive time is taken here (publish_time = log_time, as the ROS clock sees it).
-        def on_message(data: bytes) -> None:
-            bag_topic = state["topic"]
-            if bag_topic is None:
-                offered = [qos_record(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
-                bag_topic = state["topic"] = self.bag.add_topic(topic, msg_type, offered)
-            received = self.get_clock().now().nanoseconds if self._use_sim_time else time.time_ns()
-            self.bag.write(bag_topic, data, received, received)
-            if counts_for_drain:
-                self.last_message_time = time.monotonic()
-
-        return on_message
+    def destroy_node(self) -> None:
+        self._intake.destroy_node()
+        super().destroy_node()
 
     def close(self) -> None:
+        self.drain()
         self.bag.close()
         counts = {t.name: t.count for t in self.bag.topics.values()}
         self.get_logger().info(f"bag finalised: {self.bag.directory} "
                                f"({self.bag.message_count} messages: {counts})")
+
+
+def _never_called(_data) -> None:  # the intake node is never spun
+    raise AssertionError("recorder subscriptions are drained, not called back")
+
+
+class _Source:
+    """One recorded topic: its subscription and, once the first message came, its bag channel."""
+
+    def __init__(self, topic: str, subscription) -> None:
+        self.topic = topic
+        self.subscription = subscription
+        self.bag_topic = None
+
+    def take(self):
+        """(serialized bytes, message info) of the oldest waiting message, or None; the
+        same call an rclpy executor makes for a ready subscription."""
+        with self.subscription.handle:
+            return self.subscription.handle.take_message(self.subscription.msg_type, True)
 
 
 def main(args=None) -> int:

@@ -21,7 +21,8 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from stack_common import cdr
 from stack_common import conversions as conv
 
-texts = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)  # ROS strings are C strings
+# ROS strings are C strings of UTF-8: no NUL, no lone surrogates
+texts = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)
 names = st.lists(texts, max_size=5)
 floats = st.floats(allow_nan=True, allow_infinity=True)
 float_lists = st.lists(floats, max_size=6)
@@ -29,7 +30,8 @@ stamps = st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(0, 999_999_999))
 
 
 def same_floats(a, b) -> bool:
-    return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
+    return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y))
+                                    for x, y in zip(a, b, strict=True))
 
 
 def joint_state(stamp, frame, name, position, velocity, effort) -> JointState:
@@ -76,7 +78,8 @@ def test_wrench_stamped_both_ways(stamp, frame, values):
                 max_size=3), st.integers(0, 2**32 - 1), float_lists)
 def test_float64_multi_array_reads_what_rclpy_writes(dims, offset, data):
     msg = Float64MultiArray(data=data)
-    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims]
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
+                      for label, size, stride in dims]
     msg.layout.data_offset = offset
     fields = cdr.read_float64_multi_array(serialize_message(msg))
     assert [tuple(d) for d in fields.dim] == dims and fields.data_offset == offset
@@ -105,9 +108,9 @@ def test_joint_trajectory_reads_what_rclpy_writes(stamp, joint_names, points):
         msg.points.append(point)
     fields = cdr.read_joint_trajectory(serialize_message(msg))
     assert list(fields.joint_names) == joint_names and len(fields.points) == len(points)
-    for mine, (positions, velocities, accelerations, effort, t) in zip(fields.points, points):
-        assert same_floats(mine.positions, positions) and same_floats(mine.effort, effort)
-        assert same_floats(mine.accelerations, accelerations)
+    for mine, (positions, velocities, accelerations, effort, t) in zip(fields.points, points, strict=True):
+        assert same_floats(mine.positions, positions) and same_floats(mine.velocities, velocities)
+        assert same_floats(mine.accelerations, accelerations) and same_floats(mine.effort, effort)
         assert mine.time_from_start_ns == t[0] * 1_000_000_000 + t[1]
 
 
@@ -152,7 +155,8 @@ def test_every_truncation_and_bad_header_is_a_cdr_error():
 
 def test_cdr_writers_equal_the_message_writers():
     state, effort = np.arange(6) / 7.0, np.array([1.0, -2.0, 3.0])
-    pairs = [(conv.joint_state_cdr(12, 1000.0, state, effort), conv.joint_state_msg(12, 1000.0, state, effort)),
+    pairs = [(conv.joint_state_cdr(12, 1000.0, state, effort),
+              conv.joint_state_msg(12, 1000.0, state, effort)),
              (conv.grf_cdr(12, 1000.0, 10.0, 50.0), conv.grf_msg(12, 1000.0, 10.0, 50.0)),
              (conv.command_cdr(effort), conv.command_msg(effort)),
              (conv.reference_cdr(12, 1000.0, np.arange(9.0)), conv.reference_msg(12, 1000.0, np.arange(9.0))),
@@ -177,7 +181,8 @@ def test_joint_state_from_cdr_equals_from_msg(changes):
                  lambda: conv.joint_state_from_cdr(serialize_message(msg), 1000.0)):
         try:
             s = read()
-            outcomes.append((s.k, s.q.tolist(), s.dq.tolist(), None if s.effort is None else s.effort.tolist()))
+            effort = None if s.effort is None else s.effort.tolist()
+            outcomes.append((s.k, s.q.tolist(), s.dq.tolist(), effort))
         except conv.MessageRejected as exc:
             outcomes.append(exc.reason)
     assert outcomes[0] == outcomes[1]

@@ -126,10 +126,10 @@ def test_bytes_that_are_no_joint_state_are_rejected_as_malformed(rig):
     controller, plant, executor = rig
     steps = controller.session.controller.steps
     good = serialize_message(plant.bad_state(1))
-    for data in (good[:30], b"\x00\x07" + good[2:]):  # truncated; an unknown encapsulation
-        before = rejected(controller, "malformed")
+    truncated, unknown_encapsulation = good[:30], b"\x00\x07" + good[2:]
+    for n, data in enumerate((truncated, unknown_encapsulation), start=1):
         plant.pub_state.publish(data)
-        assert spin_until(executor, lambda: rejected(controller, "malformed") == before + 1)
+        assert spin_until(executor, lambda n=n: rejected(controller, "malformed") == n)
     settle(executor)
     assert controller.session.controller.steps == steps
 

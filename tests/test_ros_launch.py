@@ -30,6 +30,7 @@ from stack_common import contract as c
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 ENV = {**os.environ, "PYTHON": sys.executable}
+WALL_WINDOW_NS: list[int] = []  # the bag fixture's launch: wall clock before and after
 
 
 def launch(*args, timeout=180):
@@ -40,8 +41,10 @@ def launch(*args, timeout=180):
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
     path = tmp_path_factory.mktemp("launch") / "trial"
+    started_ns = time.time_ns()
     out = launch("--duration", "1", "--domain-id", 30, "--bag", path)
     assert out.returncode == 0, out.stdout + out.stderr
+    WALL_WINDOW_NS.extend((started_ns, time.time_ns()))
     return path, out.stdout
 
 
@@ -88,6 +91,19 @@ def test_mcap_follows_the_ros2_profile(bag):
         text = js_schema.data.decode()
         assert "=" * 80 + "\nMSG: std_msgs/Header\n" in text and "MSG: builtin_interfaces/Time" in text
         assert any(m.name == "rosbag2" for m in reader.iter_metadata())
+
+
+def test_log_times_are_reception_times_in_order_per_topic(bag):
+    """The recorder drains in batches; each message keeps the middleware's reception time."""
+    path, _ = bag
+    first, last = WALL_WINDOW_NS
+    newest: dict[str, int] = {}
+    with open(path / "trial_0.mcap", "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            assert first <= message.log_time <= last, channel.topic
+            assert message.log_time >= newest.get(channel.topic, 0), channel.topic
+            newest[channel.topic] = message.log_time
+    assert len(newest) == len(c.TOPICS)
 
 
 def test_rosbags_reads_and_decodes_the_bag(bag):
