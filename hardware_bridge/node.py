@@ -536,6 +536,12 @@ class HardwareBridge(Node):
                 self._send((0.0, 0.0, 0.0), safe=True)
                 summary = self.summary()
             print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
+            # The last word in the bag is the state at the stop, not a periodic report up
+            # to 0.5 s older (a watchdog trip just before the stop was missing from it).
+            from rclpy.duration import Duration
+
+            self._publish_diagnostics(final=True)
+            self.pub_diag.wait_for_all_acked(Duration(seconds=1.0))
         self.sock.close()
         super().destroy_node()
 

@@ -109,6 +109,7 @@ def summary(bag_dir) -> dict:
     sim = next((traj.diagnostics[n] for n in c.PLANT_NODES if n in traj.diagnostics), {})
     ctrl = traj.diagnostics.get(c.CONTROLLER_NODE, {})
     return {"bag": str(bag_dir), "samples": int(len(traj.k)), "missing_samples": len(traj.missing),
+            "first_missing_sample": traj.missing[0] if traj.missing else None,
             "counts": traj.counts, "sim": sim, "controller": ctrl, **table.to_dict()}
 
 
@@ -131,6 +132,18 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+INCOMPLETE_LOCKSTEP_BAG = 3  # exit status: launch.sh fails the run
+
+
+def completeness_problem(s: dict) -> str | None:
+    """Why the bag breaks the contract's promise, or None. In lockstep nothing is dropped
+    by construction, so a missing sample is data lost between the nodes and the bag."""
+    if not s["missing_samples"]:
+        return None
+    return (f"{s['missing_samples']} sample(s) up to the last state lack a state, reference or "
+            f"controller state (the first: sample {s['first_missing_sample']})")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m recorder.summary", description=__doc__)
     parser.add_argument("bag", type=Path)
@@ -140,6 +153,12 @@ def main(argv=None) -> int:
         parser.error(f"{args.bag}: no metadata.yaml (not a finalised bag)")
     s = summary(args.bag)
     print(json.dumps(s) if args.json else format_summary(s))
+    problem = completeness_problem(s)
+    if problem is not None:
+        lockstep = s["sim"].get("mode") == "lockstep"
+        print(f"{'error' if lockstep else 'warning'}: {args.bag}: {problem}", file=sys.stderr)
+        if lockstep:
+            return INCOMPLETE_LOCKSTEP_BAG
     return 0
 
 

@@ -259,7 +259,13 @@ trap - INT TERM
 rig_report
 
 if [[ -f "$BAG/metadata.yaml" ]]; then
-    "$PY" -m recorder.summary "$BAG" || { echo "launch.sh: the bag could not be read back" >&2; STATUS=1; }
+    "$PY" -m recorder.summary "$BAG"; SUMMARY_STATUS=$?
+    if (( SUMMARY_STATUS == 3 )); then
+        echo "launch.sh: error: the lockstep bag is incomplete (above): it does not equal the offline run" >&2
+        STATUS=1
+    elif (( SUMMARY_STATUS != 0 )); then
+        echo "launch.sh: the bag could not be read back" >&2; STATUS=1
+    fi
 else
     echo "launch.sh: error: no finalised bag at $BAG (recorder log: $LOGS/recorder.log)" >&2
     [[ -f "$LOGS/recorder.log" ]] && tail -n 25 "$LOGS/recorder.log" >&2

@@ -1,0 +1,56 @@
+"""recorder.summary on hand-made bags: a lockstep bag that lost a sample fails the run
+(exit 3, which launch.sh turns into a failed launch); the same gap in a realtime bag is a
+warning. A complete bag passes."""
+
+from __future__ import annotations
+
+import numpy as np
+from rclpy.serialization import serialize_message
+
+from recorder import summary
+from recorder.bag import BagWriter
+from stack_common import contract as c
+from stack_common.conversions import (
+    controller_state_cdr,
+    joint_state_cdr,
+    reference_cdr,
+    stamp_for_sample,
+)
+from stack_common.diagnostics import OK, diagnostic_array
+
+RATE = 1000.0
+
+
+def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = None) -> None:
+    bag = BagWriter(path)
+    topics = {name: bag.add_topic(name, msg_type, []) for name, msg_type, _ in c.TOPICS}
+    for k in range(n):
+        t = k * 1_000_000
+        bag.write(topics[c.REFERENCE], reference_cdr(k, RATE, np.zeros(9)), t, t)
+        bag.write(topics[c.JOINT_STATES], joint_state_cdr(k, RATE, np.zeros(6), np.zeros(3)), t, t)
+        if k != lose_controller_state_of:
+            bag.write(topics[c.CONTROLLER_STATE],
+                      controller_state_cdr(k / RATE, np.zeros(20), np.zeros(3), np.zeros(3)), t, t)
+    report = diagnostic_array(stamp_for_sample(n, RATE), c.SIM_NODE, OK, "finished",
+                              {"mode": mode, "steps": n})
+    bag.write(topics[c.DIAGNOSTICS], serialize_message(report), n * 1_000_000, n * 1_000_000)
+    bag.close()
+
+
+def test_a_complete_lockstep_bag_passes(tmp_path, capsys):
+    write_bag(tmp_path / "bag", "lockstep", 20)
+    assert summary.main([str(tmp_path / "bag")]) == 0
+    assert "(20 samples, 0 missing)" in capsys.readouterr().out
+
+
+def test_a_lockstep_bag_that_lost_a_sample_fails_naming_it(tmp_path, capsys):
+    write_bag(tmp_path / "bag", "lockstep", 20, lose_controller_state_of=7)
+    assert summary.main([str(tmp_path / "bag")]) == summary.INCOMPLETE_LOCKSTEP_BAG
+    err = capsys.readouterr().err
+    assert "error:" in err and "1 sample(s)" in err and "sample 7" in err
+
+
+def test_the_same_gap_in_a_realtime_bag_is_a_warning(tmp_path, capsys):
+    write_bag(tmp_path / "bag", "realtime", 20, lose_controller_state_of=7)
+    assert summary.main([str(tmp_path / "bag")]) == 0
+    assert "warning:" in capsys.readouterr().err
