@@ -45,7 +45,7 @@ class BagTrajectories:
     counts: dict
     commands: np.ndarray  # (m, 3) in arrival order
     diagnostics: dict  # node name -> last values (dict)
-    missing: list  # sample indices below the last one lacking a topic
+    missing: list  # samples up to the last answered one lacking a state, reference or controller state
 
     def table(self) -> TableII:
         return TableII.from_arrays(self.x, self.reference, self.u)
@@ -89,7 +89,9 @@ def read_bag(bag_dir, rate_hz: float = c.DEFAULT_RATE_HZ) -> BagTrajectories:
                                           "message": status.message,
                                           **{kv.key: kv.value for kv in status.values}}
     ks = sorted(k for k in states if k in refs and k in cstates)
-    last = max(states) if states else -1
+    # Up to the last sample the controller answered: a state after it was never answered
+    # (the run was stopped), not lost.
+    last = max(cstates) if cstates else -1
     missing = [k for k in range(last + 1) if k not in states or k not in refs or k not in cstates]
     u_slice = c.CONTROLLER_STATE_SLICES["u"]
     return BagTrajectories(
@@ -140,7 +142,7 @@ def completeness_problem(s: dict) -> str | None:
     by construction, so a missing sample is data lost between the nodes and the bag."""
     if not s["missing_samples"]:
         return None
-    return (f"{s['missing_samples']} sample(s) up to the last state lack a state, reference or "
+    return (f"{s['missing_samples']} sample(s) up to the last answered one lack a state, reference or "
             f"controller state (the first: sample {s['first_missing_sample']})")
 
 

@@ -21,14 +21,15 @@ from stack_common.diagnostics import OK, diagnostic_array
 RATE = 1000.0
 
 
-def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = None) -> None:
+def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = None,
+              unanswered_last: bool = False) -> None:
     bag = BagWriter(path)
     topics = {name: bag.add_topic(name, msg_type, []) for name, msg_type, _ in c.TOPICS}
     for k in range(n):
         t = k * 1_000_000
         bag.write(topics[c.REFERENCE], reference_cdr(k, RATE, np.zeros(9)), t, t)
         bag.write(topics[c.JOINT_STATES], joint_state_cdr(k, RATE, np.zeros(6), np.zeros(3)), t, t)
-        if k != lose_controller_state_of:
+        if k != lose_controller_state_of and not (unanswered_last and k == n - 1):
             bag.write(topics[c.CONTROLLER_STATE],
                       controller_state_cdr(k / RATE, np.zeros(20), np.zeros(3), np.zeros(3)), t, t)
     report = diagnostic_array(stamp_for_sample(n, RATE), c.SIM_NODE, OK, "finished",
@@ -41,6 +42,12 @@ def test_a_complete_lockstep_bag_passes(tmp_path, capsys):
     write_bag(tmp_path / "bag", "lockstep", 20)
     assert summary.main([str(tmp_path / "bag")]) == 0
     assert "(20 samples, 0 missing)" in capsys.readouterr().out
+
+
+def test_a_last_state_unanswered_at_the_stop_is_not_missing(tmp_path, capsys):
+    write_bag(tmp_path / "bag", "lockstep", 20, unanswered_last=True)  # Ctrl-C between the two
+    assert summary.main([str(tmp_path / "bag")]) == 0
+    assert "(19 samples, 0 missing)" in capsys.readouterr().out
 
 
 def test_a_lockstep_bag_that_lost_a_sample_fails_naming_it(tmp_path, capsys):
