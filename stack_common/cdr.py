@@ -117,9 +117,14 @@ class CdrWriter:
 
     def __init__(self) -> None:
         self._buf = bytearray(LITTLE_ENDIAN_HEADER)
+        self.float64_blocks: list[tuple[int, int]] = []  # (offset, count) of each float64s()
+        self.padding: list[tuple[int, int]] = []  # [begin, end) of each alignment gap
 
     def _align(self, size: int) -> None:
-        self._buf += bytes(-(len(self._buf) - 4) % size)
+        n = -(len(self._buf) - 4) % size
+        if n:
+            self.padding.append((len(self._buf), len(self._buf) + n))
+            self._buf += bytes(n)
 
     def uint32(self, value: int) -> CdrWriter:
         self._align(4)
@@ -146,6 +151,7 @@ class CdrWriter:
     def float64s(self, values) -> CdrWriter:
         if len(values):
             self._align(8)
+            self.float64_blocks.append((len(self._buf), len(values)))
             self._buf += struct.pack(f"<{len(values)}d", *values)
         return self
 
@@ -160,6 +166,63 @@ class CdrWriter:
 
     def bytes(self) -> bytes:
         return bytes(self._buf)
+
+
+# --- messages whose layout is known in advance --------------------------------------------
+
+class FixedLayout:
+    """The wire form of one message shape in which only the header stamp (if any) and the
+    float64 values change from message to message: the contract's own messages, with the
+    joint names, frame and lengths it fixes. Reading checks every other byte but the
+    padding (which other writers leave uninitialised) against the template and unpacks
+    the values at their known offsets, instead of a parse per field; a message of any
+    other shape returns None and goes through the general reader. Writing fills a copy
+    of the template.
+
+    ``template``: a writer that wrote one such message (any values); ``stamped``: the
+    message starts with a std_msgs/Header (the stamp at offset 4).
+    """
+
+    _STAMP = struct.Struct("<iI")
+
+    def __init__(self, template: CdrWriter, stamped: bool) -> None:
+        self._template = template.bytes()
+        self._stamped = stamped
+        self._blocks = [(offset, struct.Struct(f"<{count}d")) for offset, count in template.float64_blocks]
+        self.n_values = sum(count for _, count in template.float64_blocks)
+        variable = sorted([(offset, offset + 8 * count) for offset, count in template.float64_blocks]
+                          + template.padding + ([(4, 12)] if stamped else []))
+        start = 4  # after the encapsulation header (checked on its own)
+        self._constant = []
+        for begin, end in [*variable, (len(self._template), len(self._template))]:
+            if begin > start:
+                self._constant.append((start, begin, self._template[start:begin]))
+            start = max(start, end)
+
+    def read(self, data: bytes):
+        """(stamp_ns or None, values) if ``data`` has exactly this shape, else None."""
+        if len(data) < len(self._template) or data[:4] != self._template[:4]:
+            return None
+        for begin, end, expected in self._constant:
+            if data[begin:end] != expected:
+                return None
+        values = [v for offset, block in self._blocks for v in block.unpack_from(data, offset)]
+        if not self._stamped:
+            return None, values
+        sec, nanosec = self._STAMP.unpack_from(data, 4)
+        return sec * 1_000_000_000 + nanosec, values
+
+    def write(self, stamp_ns: int | None, values) -> bytes:
+        """The message with this stamp (ignored if unstamped) and ``n_values`` floats."""
+        buf = bytearray(self._template)
+        if self._stamped:
+            self._STAMP.pack_into(buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+        i = 0
+        for offset, block in self._blocks:
+            n = block.size // 8
+            block.pack_into(buf, offset, *values[i:i + n])
+            i += n
+        return bytes(buf)
 
 
 # --- the contract's messages -------------------------------------------------------------
@@ -182,9 +245,13 @@ def read_joint_state(data: bytes) -> JointStateFields:
                             r.float64_sequence("velocity"), r.float64_sequence("effort"))
 
 
-def write_joint_state(stamp_ns: int, names, position, velocity, effort, frame_id: str = "") -> bytes:
+def joint_state_writer(stamp_ns: int, names, position, velocity, effort, frame_id: str = "") -> CdrWriter:
     return (CdrWriter().stamp_ns(stamp_ns).string(frame_id).strings(names)
-            .float64_sequence(position).float64_sequence(velocity).float64_sequence(effort).bytes())
+            .float64_sequence(position).float64_sequence(velocity).float64_sequence(effort))
+
+
+def write_joint_state(stamp_ns: int, names, position, velocity, effort, frame_id: str = "") -> bytes:
+    return joint_state_writer(stamp_ns, names, position, velocity, effort, frame_id).bytes()
 
 
 class WrenchStampedFields(NamedTuple):
@@ -203,8 +270,12 @@ def read_wrench_stamped(data: bytes) -> WrenchStampedFields:
     return WrenchStampedFields(stamp, frame, values[0:3], values[3:6])
 
 
+def wrench_stamped_writer(stamp_ns: int, frame_id: str, force, torque) -> CdrWriter:
+    return CdrWriter().stamp_ns(stamp_ns).string(frame_id).float64s((*force, *torque))
+
+
 def write_wrench_stamped(stamp_ns: int, frame_id: str, force, torque) -> bytes:
-    return CdrWriter().stamp_ns(stamp_ns).string(frame_id).float64s((*force, *torque)).bytes()
+    return wrench_stamped_writer(stamp_ns, frame_id, force, torque).bytes()
 
 
 class Dimension(NamedTuple):
@@ -239,9 +310,13 @@ def layout_bytes(label: str, size: int) -> bytes:
     return layout[len(LITTLE_ENDIAN_HEADER):]
 
 
-def write_float64_multi_array(layout: bytes, data) -> bytes:
+def float64_multi_array_writer(layout: bytes, data) -> CdrWriter:
     """``layout`` from :func:`layout_bytes`; it ends 4-aligned, as the header does."""
-    return CdrWriter().raw(layout).float64_sequence(data).bytes()
+    return CdrWriter().raw(layout).float64_sequence(data)
+
+
+def write_float64_multi_array(layout: bytes, data) -> bytes:
+    return float64_multi_array_writer(layout, data).bytes()
 
 
 class TrajectoryPointFields(NamedTuple):
@@ -276,12 +351,18 @@ def read_joint_trajectory(data: bytes) -> JointTrajectoryFields:
     return JointTrajectoryFields(stamp, frame, names, points)
 
 
-def write_joint_trajectory_point(stamp_ns: int, joint_names, positions, velocities,
-                                 accelerations) -> bytes:
+def joint_trajectory_point_writer(stamp_ns: int, joint_names, positions, velocities,
+                                  accelerations) -> CdrWriter:
     """One point, no effort, time_from_start 0 (the contract's /reference)."""
     return (CdrWriter().stamp_ns(stamp_ns).string("").strings(joint_names).uint32(1)
             .float64_sequence(positions).float64_sequence(velocities)
-            .float64_sequence(accelerations).float64_sequence(()).stamp_ns(0).bytes())
+            .float64_sequence(accelerations).float64_sequence(()).stamp_ns(0))
+
+
+def write_joint_trajectory_point(stamp_ns: int, joint_names, positions, velocities,
+                                 accelerations) -> bytes:
+    return joint_trajectory_point_writer(stamp_ns, joint_names, positions, velocities,
+                                         accelerations).bytes()
 
 
 def read_clock(data: bytes) -> int:

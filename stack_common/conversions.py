@@ -84,6 +84,15 @@ def clock_cdr(k: int, rate_hz: float) -> bytes:
 
 # --- helpers ---------------------------------------------------------------------------
 
+_ZEROS3 = (0.0, 0.0, 0.0)
+# The contract's own message shapes (names, frame, lengths fixed): read and written
+# by template, the general CDR reader for anything else (stack_common.cdr.FixedLayout).
+_JOINT_STATE_LAYOUT = cdr.FixedLayout(
+    cdr.joint_state_writer(0, JOINT_NAMES, _ZEROS3, _ZEROS3, _ZEROS3), stamped=True)
+_GRF_LAYOUT = cdr.FixedLayout(cdr.wrench_stamped_writer(0, GRF_FRAME, _ZEROS3, _ZEROS3), stamped=True)
+_REFERENCE_LAYOUT = cdr.FixedLayout(
+    cdr.joint_trajectory_point_writer(0, JOINT_NAMES, _ZEROS3, _ZEROS3, _ZEROS3), stamped=True)
+
 def _decoded(read, data: bytes, topic: str):
     """``read(data)`` from stack_common.cdr, a malformed message as MessageRejected."""
     try:
@@ -118,9 +127,8 @@ def _joint_order(names, what: str) -> list[int]:
 
 def joint_state_cdr(k: int, rate_hz: float, state, effort) -> bytes:
     """As :func:`joint_state_msg`, serialized."""
-    state = np.asarray(state, dtype=np.float64)
-    return cdr.write_joint_state(stamp_ns(k, rate_hz), JOINT_NAMES, state[:3].tolist(),
-                                 state[3:6].tolist(), np.asarray(effort, dtype=np.float64).tolist())
+    return _JOINT_STATE_LAYOUT.write(stamp_ns(k, rate_hz), (*np.asarray(state[:6], dtype=np.float64).tolist(),
+                                                            *np.asarray(effort, dtype=np.float64).tolist()))
 
 
 def joint_state_msg(k: int, rate_hz: float, state, effort) -> JointState:
@@ -156,6 +164,10 @@ def joint_state_from_msg(msg: JointState, rate_hz: float) -> JointSample:
 
 
 def joint_state_from_cdr(data: bytes, rate_hz: float) -> JointSample:
+    fixed = _JOINT_STATE_LAYOUT.read(data)
+    if fixed is not None:  # the contract's own shape
+        ns, values = fixed
+        return joint_sample(ns, JOINT_NAMES, values[0:3], values[3:6], values[6:9], rate_hz)
     m = _decoded(cdr.read_joint_state, data, "/joint_states")
     return joint_sample(m.stamp_ns, m.name, m.position, m.velocity, m.effort, rate_hz)
 
@@ -189,8 +201,7 @@ def joint_sample(ns: int, names, position, velocity, effort, rate_hz: float) -> 
 
 def grf_cdr(k: int, rate_hz: float, fx: float, fz: float) -> bytes:
     """As :func:`grf_msg`, serialized."""
-    return cdr.write_wrench_stamped(stamp_ns(k, rate_hz), GRF_FRAME, (-float(fx), 0.0, float(fz)),
-                                    (0.0, 0.0, 0.0))
+    return _GRF_LAYOUT.write(stamp_ns(k, rate_hz), (-float(fx), 0.0, float(fz), 0.0, 0.0, 0.0))
 
 
 def grf_msg(k: int, rate_hz: float, fx: float, fz: float) -> WrenchStamped:
@@ -218,6 +229,10 @@ def grf_from_msg(msg: WrenchStamped, rate_hz: float) -> GrfSample:
 
 
 def grf_from_cdr(data: bytes, rate_hz: float) -> GrfSample:
+    fixed = _GRF_LAYOUT.read(data)
+    if fixed is not None:  # the contract's own shape
+        ns, values = fixed
+        return grf_sample(ns, GRF_FRAME, values[0:3], values[3:6], rate_hz)
     m = _decoded(cdr.read_wrench_stamped, data, "/grf")
     return grf_sample(m.stamp_ns, m.frame_id, m.force, m.torque, rate_hz)
 
@@ -246,13 +261,16 @@ def command_msg(effort) -> Float64MultiArray:
     return msg
 
 
-_COMMAND_LAYOUT = cdr.layout_bytes(COMMAND_LABEL, N_JOINTS)
-_CONTROLLER_STATE_LAYOUT = cdr.layout_bytes(CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE)
+_COMMAND_LAYOUT = cdr.FixedLayout(cdr.float64_multi_array_writer(
+    cdr.layout_bytes(COMMAND_LABEL, N_JOINTS), _ZEROS3), stamped=False)
+_CONTROLLER_STATE_LAYOUT = cdr.FixedLayout(cdr.float64_multi_array_writer(
+    cdr.layout_bytes(CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE), (0.0,) * CONTROLLER_STATE_SIZE),
+    stamped=False)
 
 
 def command_cdr(effort) -> bytes:
     """As :func:`command_msg`, serialized."""
-    return cdr.write_float64_multi_array(_COMMAND_LAYOUT, np.asarray(effort, dtype=np.float64).tolist())
+    return _COMMAND_LAYOUT.write(None, np.asarray(effort, dtype=np.float64).tolist())
 
 
 def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
@@ -261,6 +279,9 @@ def command_from_msg(msg: Float64MultiArray) -> np.ndarray:
 
 
 def command_from_cdr(data: bytes) -> np.ndarray:
+    fixed = _COMMAND_LAYOUT.read(data)
+    if fixed is not None:  # the contract's own shape
+        return command_effort(COMMAND_LABEL, fixed[1])
     m = _decoded(cdr.read_float64_multi_array, data, "command")
     return command_effort(m.dim[0].label if m.dim else "", m.data)
 
@@ -286,8 +307,7 @@ def command_effort(label: str, data) -> np.ndarray:
 
 def reference_cdr(k: int, rate_hz: float, reference) -> bytes:
     """As :func:`reference_msg`, serialized."""
-    ref = np.asarray(reference, dtype=np.float64).tolist()
-    return cdr.write_joint_trajectory_point(stamp_ns(k, rate_hz), JOINT_NAMES, ref[0:3], ref[3:6], ref[6:9])
+    return _REFERENCE_LAYOUT.write(stamp_ns(k, rate_hz), np.asarray(reference, dtype=np.float64).tolist())
 
 
 def reference_msg(k: int, rate_hz: float, reference) -> JointTrajectory:
@@ -315,6 +335,12 @@ def reference_from_msg(msg: JointTrajectory, rate_hz: float) -> ReferenceSample:
 
 
 def reference_from_cdr(data: bytes, rate_hz: float) -> ReferenceSample:
+    fixed = _REFERENCE_LAYOUT.read(data)
+    if fixed is not None:  # the contract's own shape
+        ns, values = fixed
+        values = np.array(values, dtype=np.float64)
+        if np.isfinite(values).all():
+            return ReferenceSample(sample_from_ns(ns, rate_hz), values)
     m = _decoded(cdr.read_joint_trajectory, data, "/reference")
     return reference_sample(m.stamp_ns, m.joint_names, m.points, rate_hz)
 
@@ -363,8 +389,7 @@ def controller_state_msg(t_s: float, monitor, effort, te_hat) -> Float64MultiArr
 
 def controller_state_cdr(t_s: float, monitor, effort, te_hat) -> bytes:
     """As :func:`controller_state_msg`, serialized."""
-    return cdr.write_float64_multi_array(_CONTROLLER_STATE_LAYOUT,
-                                         _controller_state_values(t_s, monitor, effort, te_hat))
+    return _CONTROLLER_STATE_LAYOUT.write(None, _controller_state_values(t_s, monitor, effort, te_hat))
 
 
 def controller_state_from_msg(msg: Float64MultiArray) -> np.ndarray:

@@ -194,3 +194,57 @@ def test_malformed_bytes_are_rejected_with_their_own_reason():
         with pytest.raises(conv.MessageRejected) as exc:
             read(b"\x00\x01\x00\x00\x05")
         assert exc.value.reason == conv.MALFORMED
+
+
+# --- the contract's fixed shapes: template path == general path --------------------------------
+
+LAYOUTS = {  # name: (layout, rclpy message writer, general cdr reader -> (stamp or None, values))
+    "joint_state": (conv._JOINT_STATE_LAYOUT,
+                    lambda v: conv.joint_state_msg(7, 1000.0, v[:6], v[6:9]),
+                    lambda d: (lambda m: (m.stamp_ns, [*m.position, *m.velocity, *m.effort]))(
+                        cdr.read_joint_state(d))),
+    "grf": (conv._GRF_LAYOUT, lambda v: _wrench(v), lambda d: (lambda m: (m.stamp_ns, [*m.force, *m.torque]))(
+        cdr.read_wrench_stamped(d))),
+    "reference": (conv._REFERENCE_LAYOUT, lambda v: conv.reference_msg(7, 1000.0, v[:9]),
+                  lambda d: (lambda m: (m.stamp_ns, [*m.points[0].positions, *m.points[0].velocities,
+                                                     *m.points[0].accelerations]))(cdr.read_joint_trajectory(d))),
+    "command": (conv._COMMAND_LAYOUT, lambda v: conv.command_msg(v[:3]),
+                lambda d: (None, list(cdr.read_float64_multi_array(d).data))),
+}
+
+
+def _wrench(v):
+    msg = conv.grf_msg(7, 1000.0, 0.0, 0.0)
+    f, t = msg.wrench.force, msg.wrench.torque
+    f.x, f.y, f.z, t.x, t.y, t.z = v[:6]
+    return msg
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+@settings(max_examples=50, deadline=None)
+@given(values=st.lists(st.floats(allow_nan=False), min_size=9, max_size=9))
+def test_fixed_layouts_read_rclpy_bytes_and_write_what_rclpy_reads(name, values):
+    layout, make_msg, read_general = LAYOUTS[name]
+    msg = make_msg(np.array(values))
+    data = serialize_message(msg)  # rclpy leaves its padding bytes uninitialised
+    assert layout.read(data) == read_general(data)
+    stamp, fields = read_general(data)
+    written = layout.write(stamp, fields)
+    assert deserialize_message(written, type(msg)) == msg
+    assert read_general(written) == (stamp, fields)
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+def test_any_changed_byte_outside_stamp_values_and_padding_leaves_the_template_path(name):
+    layout, make_msg, read_general = LAYOUTS[name]
+    data = layout.write(7_000_000, [1.0] * layout.n_values)
+    variable = set(range(4, 12)) if name != "command" else set()
+    for offset, count in ((o, b.size // 8) for o, b in layout._blocks):
+        variable |= set(range(offset, offset + 8 * count))
+    for begin, end, _ in layout._constant:
+        assert not variable & set(range(begin, end))
+    for i in (i for begin, end, _ in layout._constant for i in range(begin, end)):
+        changed = bytearray(data)
+        changed[i] ^= 0x01
+        assert layout.read(bytes(changed)) is None, i
+    assert layout.read(data[:-1]) is None  # shorter than the shape
