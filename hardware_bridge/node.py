@@ -36,10 +36,11 @@ from std_srvs.srv import Trigger
 from stack_common import contract as c
 from stack_common.conversions import (
     MessageRejected,
-    clock_msg,
-    command_from_msg,
-    grf_msg,
-    joint_state_msg,
+    clock_cdr,
+    command_from_cdr,
+    controller_state_time_from_cdr,
+    grf_cdr,
+    joint_state_cdr,
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
@@ -181,11 +182,12 @@ class HardwareBridge(Node):
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         # History 1: a bridge that fell behind forwards the newest command, never a backlog
         # of old ones (which would look fresh to the watchdog).
+        # Serialized in and out (stack_common.cdr), as the sim.
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
-                                                c.CONTROLLER_INPUT_QOS)
+                                                c.CONTROLLER_INPUT_QOS, raw=True)
         # The command has no stamp; /controller/state (t_s) says which sample it answered.
         self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
-                                 c.CONTROLLER_STATE_QOS)
+                                 c.CONTROLLER_STATE_QOS, raw=True)
         self.create_service(Trigger, "~/reset_fault", self._on_reset)
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
@@ -348,10 +350,10 @@ class HardwareBridge(Node):
         if len(self._sent_times) > 4096:
             for old in list(self._sent_times)[:2048]:
                 del self._sent_times[old]
-        self.pub_grf.publish(grf_msg(k, rate, p.grf[0], p.grf[1]))
-        self.pub_state.publish(joint_state_msg(k, rate, p.q + p.dq, p.effort))
+        self.pub_grf.publish(grf_cdr(k, rate, p.grf[0], p.grf[1]))
+        self.pub_state.publish(joint_state_cdr(k, rate, p.q + p.dq, p.effort))
         if publishes_clock(k, self.config.clock_every, self.config.n_samples):
-            self.pub_clock.publish(clock_msg(k, rate))
+            self.pub_clock.publish(clock_cdr(k, rate))
         self.rate.tick()
 
     def _guard(self, now: float) -> None:
@@ -402,10 +404,10 @@ class HardwareBridge(Node):
                     del self._answers[key]
 
     # --- executor thread ---------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command(self, data: bytes) -> None:
         now = time.monotonic()
         try:
-            values = command_from_msg(msg)
+            values = command_from_cdr(data)
         except MessageRejected as exc:
             values = None
             reason = exc.reason
@@ -422,11 +424,12 @@ class HardwareBridge(Node):
             out = self.safety.output(now)
             self._send(out.effort, safe=out.safe_hold)
 
-    def _on_controller_state(self, msg: Float64MultiArray) -> None:
+    def _on_controller_state(self, data: bytes) -> None:
         """Latency of sample k: its state published -> the command that answered it arrived."""
-        if not msg.data or not math.isfinite(msg.data[0]):
+        t_s = controller_state_time_from_cdr(data)
+        if t_s is None:
             return
-        k = int(round(msg.data[0] * self.config.rate_hz))
+        k = int(round(t_s * self.config.rate_hz))
         with self._lock:
             sent = self._sent_times.pop(k, None)
             if sent is not None and self._last_command_time >= sent:

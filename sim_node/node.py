@@ -30,11 +30,11 @@ from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 from stack_common import contract as c
-from stack_common.cdr import CdrError, read_float64_multi_array
 from stack_common.conversions import (
     MessageRejected,
     clock_cdr,
     command_from_cdr,
+    controller_state_time_from_cdr,
     grf_cdr,
     joint_state_cdr,
     stamp_for_sample,
@@ -254,13 +254,10 @@ class SimNode(Node):
     # --- realtime -------------------------------------------------------------------------
     def _on_controller_state(self, data: bytes) -> None:
         """Latency of sample k: its state published → the command that answered it arrived."""
-        try:
-            values = read_float64_multi_array(data).data
-        except CdrError:
-            return  # a latency figure only: nothing on the control path reads it
-        if not values:
+        t_s = controller_state_time_from_cdr(data)
+        if t_s is None:
             return
-        k = int(round(values[0] * self.config.rate_hz))
+        k = int(round(t_s * self.config.rate_hz))
         with self._lock:
             sent = self._sent_times.pop(k, None)
             for old in [key for key in self._sent_times if key < k]:

@@ -392,6 +392,20 @@ def controller_state_cdr(t_s: float, monitor, effort, te_hat) -> bytes:
     return _CONTROLLER_STATE_LAYOUT.write(None, _controller_state_values(t_s, monitor, effort, te_hat))
 
 
+def controller_state_time_from_cdr(data: bytes) -> float | None:
+    """t_s (the sample time a /controller/state message is for), or None if unreadable:
+    the plants' latency figure, nothing on the control path."""
+    fixed = _CONTROLLER_STATE_LAYOUT.read(data)
+    if fixed is not None:
+        values = fixed[1]
+    else:
+        try:
+            values = cdr.read_float64_multi_array(data).data
+        except cdr.CdrError:
+            return None
+    return values[0] if values and math.isfinite(values[0]) else None
+
+
 def controller_state_from_msg(msg: Float64MultiArray) -> np.ndarray:
     if not msg.layout.dim or msg.layout.dim[0].label != CONTROLLER_STATE_LABEL:
         raise MessageRejected(BAD_LAYOUT, "/controller/state layout label does not match the contract")
