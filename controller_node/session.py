@@ -18,6 +18,8 @@ guarantees the effort it returns is finite and within ``effort_limit``:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig
@@ -62,6 +64,7 @@ class ControllerSession:
         self.params = params
         self.controller = AdaptiveImpedanceController(controller_config(params, model))
         self._limit = np.array(params.node["effort_limit"])
+        self._limit_values = tuple(self._limit.tolist())
         self._geometry = self.controller.config.geometry()
         self.last_answered = -1
         self.last_effort = np.zeros(3)
@@ -87,6 +90,7 @@ class ControllerSession:
         self.controller.steps = old.steps
         self.params = params
         self._limit = np.array(params.node["effort_limit"])
+        self._limit_values = tuple(self._limit.tolist())
 
     @property
     def rate_hz(self) -> float:
@@ -148,14 +152,15 @@ class ControllerSession:
         monitor = self.controller.monitor.copy()
         te_hat = np.empty(3)
         grf_joint_torque(sample.q, grf[0], grf[1], self._geometry[0], self._geometry[1], te_hat)
-        if not np.all(np.isfinite(u)) or self.faulted:
+        # Three floats: plain Python comparisons (numpy's reductions cost ~2 us each here).
+        if self.faulted or not all(map(math.isfinite, u)):
             self.faulted = True
             u = np.zeros(3)
-        clamped = bool(np.any(np.abs(u) > self._limit))
+        clamped = any(abs(x) > limit for x, limit in zip(u.tolist(), self._limit_values, strict=True))
         if clamped:
             self.clamped_samples += 1
             u = np.clip(u, -self._limit, self._limit)
-        if np.any(monitor[9:12] != 0.0):
+        if monitor[9] != 0.0 or monitor[10] != 0.0 or monitor[11] != 0.0:  # s∆ ≠ 0: adapting
             self.adaptation_active_samples += 1
         self._answered(sample.k, u, now)
         return Answer(sample.k, u, monitor, te_hat, stepped=True, clamped=clamped)

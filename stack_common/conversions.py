@@ -101,6 +101,11 @@ def _decoded(read, data: bytes, topic: str):
         raise MessageRejected(MALFORMED, f"{topic}: {exc}") from None
 
 
+def _all_finite(values) -> bool:
+    """For a handful of floats: ~10x faster than numpy's isfinite().all() on a new array."""
+    return all(map(math.isfinite, values))
+
+
 def _finite_array(values, what: str) -> np.ndarray:
     arr = np.array(values, dtype=np.float64)
     if not np.all(np.isfinite(arr)):
@@ -177,9 +182,10 @@ def joint_sample(ns: int, names, position, velocity, effort, rate_hz: float) -> 
     receiver rejects)."""
     if tuple(names) == JOINT_NAMES and len(position) == len(velocity) == N_JOINTS \
             and len(effort) in (0, N_JOINTS):
-        # Fast path (the contract's own order): one array, one finiteness check.
-        values = np.array((*position, *velocity, *effort), dtype=np.float64)
-        if np.isfinite(values).all():
+        # Fast path (the contract's own order): one finiteness check, one array.
+        values = (*position, *velocity, *effort)
+        if _all_finite(values):
+            values = np.array(values, dtype=np.float64)
             return JointSample(sample_from_ns(ns, rate_hz), ns, values[0:3], values[3:6],
                                values[6:9] if values.size == 9 else None)
     order = _joint_order(names, "/joint_states")
@@ -288,10 +294,8 @@ def command_from_cdr(data: bytes) -> np.ndarray:
 
 def command_effort(label: str, data) -> np.ndarray:
     """``label``: the first layout dimension's ("" when unlabelled or no dimension)."""
-    if len(data) == N_JOINTS and label in (COMMAND_LABEL, ""):
-        values = np.array(data, dtype=np.float64)  # fast path: the contract's order
-        if np.isfinite(values).all():
-            return values
+    if len(data) == N_JOINTS and label in (COMMAND_LABEL, "") and _all_finite(data):
+        return np.array(data, dtype=np.float64)  # fast path: the contract's order
     if label:
         names = label.split(",")
         order = _joint_order(names, "command layout")
@@ -338,9 +342,8 @@ def reference_from_cdr(data: bytes, rate_hz: float) -> ReferenceSample:
     fixed = _REFERENCE_LAYOUT.read(data)
     if fixed is not None:  # the contract's own shape
         ns, values = fixed
-        values = np.array(values, dtype=np.float64)
-        if np.isfinite(values).all():
-            return ReferenceSample(sample_from_ns(ns, rate_hz), values)
+        if _all_finite(values):
+            return ReferenceSample(sample_from_ns(ns, rate_hz), np.array(values, dtype=np.float64))
     m = _decoded(cdr.read_joint_trajectory, data, "/reference")
     return reference_sample(m.stamp_ns, m.joint_names, m.points, rate_hz)
 
@@ -353,9 +356,9 @@ def reference_sample(ns: int, joint_names, points, rate_hz: float) -> ReferenceS
     k = sample_from_ns(ns, rate_hz)
     if tuple(joint_names) == JOINT_NAMES and len(point.positions) == len(point.velocities) \
             == len(point.accelerations) == N_JOINTS:
-        values = np.array((*point.positions, *point.velocities, *point.accelerations), dtype=np.float64)
-        if np.isfinite(values).all():  # fast path: the contract's order
-            return ReferenceSample(k, values)
+        values = (*point.positions, *point.velocities, *point.accelerations)
+        if _all_finite(values):  # fast path: the contract's order
+            return ReferenceSample(k, np.array(values, dtype=np.float64))
     order = _joint_order(joint_names, "/reference")
     n = len(joint_names)
     parts = []
@@ -371,12 +374,11 @@ def reference_sample(ns: int, joint_names, points, rate_hz: float) -> ReferenceS
 # --- /controller/state -------------------------------------------------------------------
 
 def _controller_state_values(t_s: float, monitor, effort, te_hat) -> list[float]:
-    data = np.empty(CONTROLLER_STATE_SIZE)
-    data[0] = t_s
-    data[1:21] = monitor
-    data[21:24] = effort
-    data[24:27] = te_hat
-    return data.tolist()
+    values = [float(t_s), *np.asarray(monitor, dtype=np.float64).tolist(),
+              *np.asarray(effort, dtype=np.float64).tolist(), *np.asarray(te_hat, dtype=np.float64).tolist()]
+    if len(values) != CONTROLLER_STATE_SIZE:
+        raise ValueError(f"controller state has {len(values)} values, expected {CONTROLLER_STATE_SIZE}")
+    return values
 
 
 def controller_state_msg(t_s: float, monitor, effort, te_hat) -> Float64MultiArray:
