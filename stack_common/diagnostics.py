@@ -47,27 +47,63 @@ class RejectCounter:
 class LatencyStats:
     """Latencies (s) of a whole run; percentiles in µs for the reports.
 
-    Thread-safe: a realtime loop adds while the report timer reads.
+    A histogram, so adding is O(1) and a report costs the same however long the run:
+    bins of 1 µs up to 5 ms, 10 µs up to 50 ms, 1 ms up to 10 s (one overflow bin above);
+    a percentile is its bin's midpoint, the maximum is exact. (Percentiles over every
+    sample of the run took 1-3 ms per 2 Hz report after a minute: a stall of the 1 kHz
+    loop twice a second.) Thread-safe: a realtime loop adds while the report timer reads.
     """
 
+    # (upper edge µs, bin width µs) of each range; the first bin of a range starts at
+    # the previous range's upper edge.
+    _RANGES = ((5_000, 1), (50_000, 10), (10_000_000, 1_000))
+
     def __init__(self) -> None:
-        self._samples = array("d")
+        lower, edges = 0, []
+        for upper, width in self._RANGES:
+            edges.append(np.arange(lower, upper, width, dtype=np.float64))
+            lower = upper
+        self._lower_us = np.concatenate([*edges, [float(lower)]])  # the last bin: overflow
+        self._width_us = np.diff(np.append(self._lower_us, lower + self._RANGES[-1][1]))
+        self._counts = array("q", bytes(8 * self._lower_us.size))
+        self._n = 0
+        self._max_us = float("-inf")
         self._lock = threading.Lock()
 
+    def _bin(self, us: float) -> int:
+        lower, first = 0, 0
+        for upper, width in self._RANGES:
+            if us < upper:
+                return first + int((us - lower) // width) if us > lower else first
+            first += (upper - lower) // width
+            lower = upper
+        return first  # overflow
+
     def add(self, seconds: float) -> None:
+        us = seconds * 1e6
+        i = self._bin(us)
         with self._lock:
-            self._samples.append(seconds)
+            self._counts[i] += 1
+            self._n += 1
+            if us > self._max_us:
+                self._max_us = us
 
     def __len__(self) -> int:
-        return len(self._samples)
+        return self._n
 
     def percentiles_us(self) -> dict[str, float]:
         with self._lock:
-            arr = np.array(self._samples, dtype=np.float64) * 1e6
-        if arr.size == 0:
+            counts = np.frombuffer(self._counts, dtype=np.int64).copy()
+            n, max_us = self._n, self._max_us
+        if n == 0:
             return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
-        p50, p99 = np.percentile(arr, [50.0, 99.0])
-        return {"p50_us": float(p50), "p99_us": float(p99), "max_us": float(arr.max())}
+        cumulative = np.cumsum(counts)
+        out = {}
+        for name, q in (("p50_us", 0.50), ("p99_us", 0.99)):
+            i = int(np.searchsorted(cumulative, q * n))  # the bin holding the q-th sample
+            out[name] = float(min(self._lower_us[i] + self._width_us[i] / 2, max_us))
+        out["max_us"] = float(max_us)
+        return out
 
     def values(self, prefix: str) -> dict[str, str]:
         return {f"{prefix}_{key}": f"{value:.1f}" for key, value in self.percentiles_us().items()}
