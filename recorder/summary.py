@@ -46,6 +46,7 @@ class BagTrajectories:
     commands: np.ndarray  # (m, 3) in arrival order
     diagnostics: dict  # node name -> last values (dict)
     missing: list  # samples up to the last answered one lacking a state, reference or controller state
+    sample_set: set  # samples with both a state and a reference
 
     def table(self) -> TableII:
         return TableII.from_arrays(self.x, self.reference, self.u)
@@ -101,7 +102,8 @@ def read_bag(bag_dir, rate_hz: float = c.DEFAULT_RATE_HZ) -> BagTrajectories:
         u=np.array([cstates[k][u_slice] for k in ks]).reshape(-1, 3),
         controller_state=np.array([cstates[k] for k in ks]).reshape(-1, c.CONTROLLER_STATE_SIZE),
         grf=np.array([grfs.get(k, (np.nan, np.nan)) for k in ks]).reshape(-1, 2),
-        counts=counts, commands=np.array(commands).reshape(-1, 3), diagnostics=diags, missing=missing)
+        counts=counts, commands=np.array(commands).reshape(-1, 3), diagnostics=diags, missing=missing,
+        sample_set={k for k in states if k in refs})
 
 
 def summary(bag_dir) -> dict:
@@ -110,8 +112,15 @@ def summary(bag_dir) -> dict:
     # The plant's report: the sim's, or the hardware bridge's (the same keys).
     sim = next((traj.diagnostics[n] for n in c.PLANT_NODES if n in traj.diagnostics), {})
     ctrl = traj.diagnostics.get(c.CONTROLLER_NODE, {})
+    # A sample with its state and reference but no controller state was not answered: in
+    # realtime the controller answers the newest state (a skipped one is the loop's, not
+    # the bag's); in lockstep it cannot happen. A sample without state or reference is lost.
+    unanswered = [k for k in traj.missing if k in traj.sample_set]
+    lost = [k for k in traj.missing if k not in traj.sample_set]
     return {"bag": str(bag_dir), "samples": int(len(traj.k)), "missing_samples": len(traj.missing),
             "first_missing_sample": traj.missing[0] if traj.missing else None,
+            "lost_samples": len(lost), "first_lost_sample": lost[0] if lost else None,
+            "unanswered_samples": len(unanswered),
             "counts": traj.counts, "sim": sim, "controller": ctrl, **table.to_dict()}
 
 
@@ -137,13 +146,19 @@ def format_summary(s: dict) -> str:
 INCOMPLETE_LOCKSTEP_BAG = 3  # exit status: launch.sh fails the run
 
 
-def completeness_problem(s: dict) -> str | None:
-    """Why the bag breaks the contract's promise, or None. In lockstep nothing is dropped
-    by construction, so a missing sample is data lost between the nodes and the bag."""
+def completeness_problem(s: dict) -> tuple[str, str] | None:
+    """("error" | "warning" | "note", why), or None for a complete bag. In lockstep nothing is
+    dropped or skipped by construction: any gap is data lost between the nodes and the bag."""
     if not s["missing_samples"]:
         return None
-    return (f"{s['missing_samples']} sample(s) up to the last answered one lack a state, reference or "
-            f"controller state (the first: sample {s['first_missing_sample']})")
+    if s["sim"].get("mode") == "lockstep":
+        return "error", (f"{s['missing_samples']} sample(s) up to the last answered one lack a state, "
+                         f"reference or controller state (the first: sample {s['first_missing_sample']})")
+    if s["lost_samples"]:
+        return "warning", (f"{s['lost_samples']} sample(s) lack a state or reference (the first: "
+                           f"sample {s['first_lost_sample']}), {s['unanswered_samples']} unanswered")
+    return "note", (f"{s['unanswered_samples']} state(s) not answered: in realtime the controller "
+                    "answers the newest state, and one that arrived while it was busy was skipped")
 
 
 def main(argv=None) -> int:
@@ -157,9 +172,9 @@ def main(argv=None) -> int:
     print(json.dumps(s) if args.json else format_summary(s))
     problem = completeness_problem(s)
     if problem is not None:
-        lockstep = s["sim"].get("mode") == "lockstep"
-        print(f"{'error' if lockstep else 'warning'}: {args.bag}: {problem}", file=sys.stderr)
-        if lockstep:
+        level, why = problem
+        print(f"{level}: {args.bag}: {why}", file=sys.stderr)
+        if level == "error":
             return INCOMPLETE_LOCKSTEP_BAG
     return 0
 

@@ -22,13 +22,14 @@ RATE = 1000.0
 
 
 def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = None,
-              unanswered_last: bool = False) -> None:
+              unanswered_last: bool = False, lose_state_of: int | None = None) -> None:
     bag = BagWriter(path)
     topics = {name: bag.add_topic(name, msg_type, []) for name, msg_type, _ in c.TOPICS}
     for k in range(n):
         t = k * 1_000_000
         bag.write(topics[c.REFERENCE], reference_cdr(k, RATE, np.zeros(9)), t, t)
-        bag.write(topics[c.JOINT_STATES], joint_state_cdr(k, RATE, np.zeros(6), np.zeros(3)), t, t)
+        if k != lose_state_of:
+            bag.write(topics[c.JOINT_STATES], joint_state_cdr(k, RATE, np.zeros(6), np.zeros(3)), t, t)
         if k != lose_controller_state_of and not (unanswered_last and k == n - 1):
             bag.write(topics[c.CONTROLLER_STATE],
                       controller_state_cdr(k / RATE, np.zeros(20), np.zeros(3), np.zeros(3)), t, t)
@@ -57,7 +58,14 @@ def test_a_lockstep_bag_that_lost_a_sample_fails_naming_it(tmp_path, capsys):
     assert "error:" in err and "1 sample(s)" in err and "sample 7" in err
 
 
-def test_the_same_gap_in_a_realtime_bag_is_a_warning(tmp_path, capsys):
+def test_an_unanswered_state_in_a_realtime_bag_is_a_note(tmp_path, capsys):
     write_bag(tmp_path / "bag", "realtime", 20, lose_controller_state_of=7)
     assert summary.main([str(tmp_path / "bag")]) == 0
-    assert "warning:" in capsys.readouterr().err
+    assert "note:" in capsys.readouterr().err  # the controller skipped it: not the bag's loss
+
+
+def test_a_lost_state_in_a_realtime_bag_is_a_warning(tmp_path, capsys):
+    write_bag(tmp_path / "bag", "realtime", 20, lose_state_of=7)
+    assert summary.main([str(tmp_path / "bag")]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "sample 7" in err
