@@ -8,6 +8,7 @@ node and the rig emulator.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -137,6 +138,7 @@ class PlantSimulator:
         parameter_vector(self._leg, self._p)
         self._next = np.empty(6)
         self._work = plant_workspace()
+        self._period_s = self.config.period_s
         self.reset(self.x0)
 
     def reset(self, x0) -> None:
@@ -151,10 +153,11 @@ class PlantSimulator:
     def step(self, effort) -> None:
         u = np.asarray(effort, dtype=np.float64)
         # The kernel reads u[0..2] unchecked; a short or non-finite effort must not get there.
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
+        # (Three plain checks: numpy's isfinite().all() costs microseconds at 1 kHz.)
+        if u.shape != (3,) or not all(map(math.isfinite, u.tolist())):
             raise ValueError(f"effort must be 3 finite numbers (N, N·m, N·m), got {effort!r}")
         plant_step(self.state, u, self._p, self._leg, self._treadmill,
-                   self.config.period_s, self.config.substeps, self._next, self._work)
+                   self._period_s, self.config.substeps, self._next, self._work)
         self.state, self._next = self._next, self.state
         ground_reaction(self.state[:3], self._leg, self._treadmill, self.grf)
         self.steps += 1
