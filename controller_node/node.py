@@ -45,6 +45,7 @@ from stack_common.parameters import (
     positive_number,
     read_mapping,
 )
+from stack_common.polled import PolledSubscriptions
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 from .session import DUPLICATE, STARTUP_TIMEOUT_S, ControllerSession
@@ -98,8 +99,11 @@ class ControllerNode(Node):
         # Serialized in and out (stack_common.cdr): rclpy's message conversion was a fifth of
         # this node's time on the lockstep critical path.
         self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
-        self.sub_reference = self.create_subscription(JointTrajectory, c.REFERENCE, self._on_reference,
-                                                      c.REFERENCE_QOS, raw=True)
+        # References are published far ahead (the reference node's look-ahead): taken in
+        # batches by the watchdog timer, or when a state's own is not in yet, instead of a
+        # callback each (which arrived ten at a time, on the critical path of every 10th step).
+        self._polled = PolledSubscriptions(self)
+        self.sub_reference = self._polled.create(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
         self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
                                  raw=True)
         clock = steady_clock()
@@ -120,6 +124,8 @@ class ControllerNode(Node):
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
             return
+        if sample.k not in self.session.references:
+            self._take_references()
         answer, rejected = self.session.on_state(sample, time.monotonic(), self._is_ready())
         self._report(rejected)
         self._answer(answer, t0)
@@ -133,14 +139,13 @@ class ControllerNode(Node):
             return
         self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
 
-    def _on_reference(self, data: bytes) -> None:
-        t0 = time.perf_counter()
-        try:
-            self.session.on_reference(reference_from_cdr(data, self.session.rate_hz))
-        except MessageRejected as exc:
-            self.rejects.reject("reference_" + exc.reason, exc.detail)
-            return
-        self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
+    def _take_references(self) -> None:
+        """Every /reference message waiting, into the session (a bad one counted)."""
+        while (taken := self.sub_reference.take()) is not None:
+            try:
+                self.session.on_reference(reference_from_cdr(taken[0], self.session.rate_hz))
+            except MessageRejected as exc:
+                self.rejects.reject("reference_" + exc.reason, exc.detail)
 
     def _is_ready(self) -> bool:
         if not self.ready:
@@ -178,6 +183,7 @@ class ControllerNode(Node):
                                                         answer.monitor, answer.effort, answer.te_hat))
 
     def _on_watchdog(self) -> None:
+        self._take_references()
         now = time.monotonic()
         if self.session.pending is not None and self._is_ready():
             self._answer(self.session.try_step(now), time.perf_counter())
@@ -212,6 +218,10 @@ class ControllerNode(Node):
                   **self.latency.values("state_to_command_latency"), **self.rejects.values()}
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,
                                                level, message, values))
+
+    def destroy_node(self) -> None:
+        self._polled.destroy()
+        super().destroy_node()
 
     def _adapting_now(self) -> bool:
         return bool((self.session.controller.monitor[9:12] != 0.0).any())

@@ -28,6 +28,7 @@ from rclpy.signals import SignalHandlerOptions
 from stack_common import contract as c
 from stack_common.node_main import die_with_parent, make_executor
 from stack_common.parameters import declare_mapping, read_mapping
+from stack_common.polled import PolledSubscription, PolledSubscriptions
 from stack_common.ros_time import set_fifo_priority, steady_clock
 
 from .bag import INFINITE_NSEC, INFINITE_SEC, BagWriter, QosRecord
@@ -104,10 +105,10 @@ class RecorderNode(Node):
         self.last_message_time = time.monotonic()
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
         # The subscriptions' node is never added to an executor: nothing runs per message.
-        self._intake = Node(f"{c.RECORDER_NODE}_intake", context=self.context)
-        self._sources = [_Source(topic, self._intake.create_subscription(
-            message_class(TOPIC_TYPES[topic]), topic, _never_called, recording_qos(topic), raw=True))
-            for topic in values["topics"]]
+        self._intake = PolledSubscriptions(self)
+        self._sources = [_Source(topic, self._intake.create(message_class(TOPIC_TYPES[topic]), topic,
+                                                            recording_qos(topic)))
+                         for topic in values["topics"]]
         self.create_timer(float(values["drain_period_s"]), self.drain, clock=steady_clock())
         set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, all_threads=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
@@ -116,7 +117,7 @@ class RecorderNode(Node):
         """Write every message waiting in the readers' histories; returns how many."""
         written = 0
         for source in self._sources:
-            while (taken := source.take()) is not None:
+            while (taken := source.subscription.take()) is not None:
                 data, info = taken
                 if source.bag_topic is None:
                     offered = [qos_record(i.qos_profile)
@@ -133,7 +134,7 @@ class RecorderNode(Node):
         return written
 
     def destroy_node(self) -> None:
-        self._intake.destroy_node()
+        self._intake.destroy()
         super().destroy_node()
 
     def close(self) -> None:
@@ -144,23 +145,13 @@ class RecorderNode(Node):
                                f"({self.bag.message_count} messages: {counts})")
 
 
-def _never_called(_data) -> None:  # the intake node is never spun
-    raise AssertionError("recorder subscriptions are drained, not called back")
-
-
 class _Source:
     """One recorded topic: its subscription and, once the first message came, its bag channel."""
 
-    def __init__(self, topic: str, subscription) -> None:
+    def __init__(self, topic: str, subscription: PolledSubscription) -> None:
         self.topic = topic
         self.subscription = subscription
         self.bag_topic = None
-
-    def take(self):
-        """(serialized bytes, message info) of the oldest waiting message, or None; the
-        same call an rclpy executor makes for a ready subscription."""
-        with self.subscription.handle:
-            return self.subscription.handle.take_message(self.subscription.msg_type, True)
 
 
 def main(args=None) -> int:
