@@ -214,6 +214,8 @@ class FixedLayout:
 
     def write(self, stamp_ns: int | None, values) -> bytes:
         """The message with this stamp (ignored if unstamped) and ``n_values`` floats."""
+        if len(values) != self.n_values:
+            raise ValueError(f"this message holds {self.n_values} values, got {len(values)}")
         buf = bytearray(self._template)
         if self._stamped:
             self._STAMP.pack_into(buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)

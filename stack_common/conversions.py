@@ -132,8 +132,9 @@ def _joint_order(names, what: str) -> list[int]:
 
 def joint_state_cdr(k: int, rate_hz: float, state, effort) -> bytes:
     """As :func:`joint_state_msg`, serialized."""
-    return _JOINT_STATE_LAYOUT.write(stamp_ns(k, rate_hz), (*np.asarray(state[:6], dtype=np.float64).tolist(),
-                                                            *np.asarray(effort, dtype=np.float64).tolist()))
+    state = np.asarray(state, dtype=np.float64)[:6].tolist()
+    return _JOINT_STATE_LAYOUT.write(stamp_ns(k, rate_hz),
+                                     [*state, *np.asarray(effort, dtype=np.float64).tolist()])
 
 
 def joint_state_msg(k: int, rate_hz: float, state, effort) -> JointState:

@@ -248,3 +248,5 @@ def test_any_changed_byte_outside_stamp_values_and_padding_leaves_the_template_p
         changed[i] ^= 0x01
         assert layout.read(bytes(changed)) is None, i
     assert layout.read(data[:-1]) is None  # shorter than the shape
+    with pytest.raises(ValueError, match="values"):
+        layout.write(7_000_000, [1.0] * (layout.n_values + 1))
