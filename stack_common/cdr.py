@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 LITTLE_ENDIAN_HEADER = b"\x00\x01\x00\x00"
 _ENCAPSULATION = {b"\x00\x01": "<", b"\x00\x00": ">"}  # CDR_LE, CDR_BE
+_STAMP_LE = struct.Struct("<iI")  # builtin_interfaces/Time: int32 sec, uint32 nanosec
 
 
 class CdrError(ValueError):
@@ -45,7 +46,6 @@ class CdrReader:
         self._order = order
         self._uint32 = struct.Struct(order + "I")
         self._stamp = struct.Struct(order + "iI")
-        self._float64 = struct.Struct(order + "d")
 
     def _align(self, size: int) -> None:
         self._pos += -(self._pos - 4) % size
@@ -55,19 +55,20 @@ class CdrReader:
             raise CdrError(f"message ends inside {what} (needs {n_bytes} bytes at offset "
                            f"{self._pos}, has {len(self._data) - self._pos})")
 
-    def uint32(self, what: str = "a count") -> int:
+    def _unpack(self, fields: struct.Struct, what: str) -> tuple:
+        """Fields of 4-byte alignment (a uint32, a time stamp)."""
         self._align(4)
-        self.require(4, what)
-        (value,) = self._uint32.unpack_from(self._data, self._pos)
-        self._pos += 4
-        return value
+        self.require(fields.size, what)
+        values = fields.unpack_from(self._data, self._pos)
+        self._pos += fields.size
+        return values
+
+    def uint32(self, what: str = "a count") -> int:
+        return self._unpack(self._uint32, what)[0]
 
     def stamp_ns(self) -> int:
         """builtin_interfaces/Time (int32 sec, uint32 nanosec) as integer nanoseconds."""
-        self._align(4)
-        self.require(8, "a time stamp")
-        sec, nanosec = self._stamp.unpack_from(self._data, self._pos)
-        self._pos += 8
+        sec, nanosec = self._unpack(self._stamp, "a time stamp")
         return sec * 1_000_000_000 + nanosec
 
     def string(self, what: str = "a string") -> str:
@@ -86,13 +87,6 @@ class CdrReader:
         count = self.uint32(what)
         self.require(4 * count, what)  # every string takes at least its length field
         return tuple(self.string(what) for _ in range(count))
-
-    def float64(self, what: str = "a float64") -> float:
-        self._align(8)
-        self.require(8, what)
-        (value,) = self._float64.unpack_from(self._data, self._pos)
-        self._pos += 8
-        return value
 
     def float64s(self, count: int, what: str = "float64 values") -> tuple[float, ...]:
         if count == 0:
@@ -113,7 +107,6 @@ class CdrWriter:
     """Appends fields in order; ``bytes()`` is the serialized message (little endian)."""
 
     _UINT32 = struct.Struct("<I")
-    _STAMP = struct.Struct("<iI")
 
     def __init__(self) -> None:
         self._buf = bytearray(LITTLE_ENDIAN_HEADER)
@@ -133,7 +126,7 @@ class CdrWriter:
 
     def stamp_ns(self, ns: int) -> CdrWriter:
         self._align(4)
-        self._buf += self._STAMP.pack(ns // 1_000_000_000, ns % 1_000_000_000)
+        self._buf += _STAMP_LE.pack(ns // 1_000_000_000, ns % 1_000_000_000)
         return self
 
     def string(self, value: str) -> CdrWriter:
@@ -159,11 +152,6 @@ class CdrWriter:
         self.uint32(len(values))
         return self.float64s(values)
 
-    def raw(self, data: bytes) -> CdrWriter:
-        """Bytes already in the wire format (a constant part written once)."""
-        self._buf += data
-        return self
-
     def bytes(self) -> bytes:
         return bytes(self._buf)
 
@@ -182,8 +170,6 @@ class FixedLayout:
     ``template``: a writer that wrote one such message (any values); ``stamped``: the
     message starts with a std_msgs/Header (the stamp at offset 4).
     """
-
-    _STAMP = struct.Struct("<iI")
 
     def __init__(self, template: CdrWriter, stamped: bool) -> None:
         self._template = template.bytes()
@@ -209,7 +195,7 @@ class FixedLayout:
         values = [v for offset, block in self._blocks for v in block.unpack_from(data, offset)]
         if not self._stamped:
             return None, values
-        sec, nanosec = self._STAMP.unpack_from(data, 4)
+        sec, nanosec = _STAMP_LE.unpack_from(data, 4)
         return sec * 1_000_000_000 + nanosec, values
 
     def write(self, stamp_ns: int | None, values) -> bytes:
@@ -218,7 +204,7 @@ class FixedLayout:
             raise ValueError(f"this message holds {self.n_values} values, got {len(values)}")
         buf = bytearray(self._template)
         if self._stamped:
-            self._STAMP.pack_into(buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+            _STAMP_LE.pack_into(buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
         i = 0
         for offset, block in self._blocks:
             n = block.size // 8
@@ -252,10 +238,6 @@ def joint_state_writer(stamp_ns: int, names, position, velocity, effort, frame_i
             .float64_sequence(position).float64_sequence(velocity).float64_sequence(effort))
 
 
-def write_joint_state(stamp_ns: int, names, position, velocity, effort, frame_id: str = "") -> bytes:
-    return joint_state_writer(stamp_ns, names, position, velocity, effort, frame_id).bytes()
-
-
 class WrenchStampedFields(NamedTuple):
     """geometry_msgs/WrenchStamped."""
 
@@ -274,10 +256,6 @@ def read_wrench_stamped(data: bytes) -> WrenchStampedFields:
 
 def wrench_stamped_writer(stamp_ns: int, frame_id: str, force, torque) -> CdrWriter:
     return CdrWriter().stamp_ns(stamp_ns).string(frame_id).float64s((*force, *torque))
-
-
-def write_wrench_stamped(stamp_ns: int, frame_id: str, force, torque) -> bytes:
-    return wrench_stamped_writer(stamp_ns, frame_id, force, torque).bytes()
 
 
 class Dimension(NamedTuple):
@@ -305,20 +283,10 @@ def read_float64_multi_array(data: bytes) -> Float64MultiArrayFields:
     return Float64MultiArrayFields(dims, offset, r.float64_sequence("data"))
 
 
-def layout_bytes(label: str, size: int) -> bytes:
-    """The wire form of a one-dimension layout {label, size, stride = size}, offset 0,
-    without the encapsulation header: a message's constant part, written once."""
-    layout = CdrWriter().uint32(1).string(label).uint32(size).uint32(size).uint32(0).bytes()
-    return layout[len(LITTLE_ENDIAN_HEADER):]
-
-
-def float64_multi_array_writer(layout: bytes, data) -> CdrWriter:
-    """``layout`` from :func:`layout_bytes`; it ends 4-aligned, as the header does."""
-    return CdrWriter().raw(layout).float64_sequence(data)
-
-
-def write_float64_multi_array(layout: bytes, data) -> bytes:
-    return float64_multi_array_writer(layout, data).bytes()
+def float64_multi_array_writer(label: str, data) -> CdrWriter:
+    """One layout dimension {label, size = stride = len(data)}, data_offset 0."""
+    n = len(data)
+    return CdrWriter().uint32(1).string(label).uint32(n).uint32(n).uint32(0).float64_sequence(data)
 
 
 class TrajectoryPointFields(NamedTuple):
@@ -359,12 +327,6 @@ def joint_trajectory_point_writer(stamp_ns: int, joint_names, positions, velocit
     return (CdrWriter().stamp_ns(stamp_ns).string("").strings(joint_names).uint32(1)
             .float64_sequence(positions).float64_sequence(velocities)
             .float64_sequence(accelerations).float64_sequence(()).stamp_ns(0))
-
-
-def write_joint_trajectory_point(stamp_ns: int, joint_names, positions, velocities,
-                                 accelerations) -> bytes:
-    return joint_trajectory_point_writer(stamp_ns, joint_names, positions, velocities,
-                                         accelerations).bytes()
 
 
 def read_clock(data: bytes) -> int:

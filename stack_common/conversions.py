@@ -69,11 +69,6 @@ def time_to_ns(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
-def sample_from_stamp(stamp: Time, rate_hz: float) -> int:
-    """The sample index k a stamp stands for (nearest sample)."""
-    return sample_from_ns(time_to_ns(stamp), rate_hz)
-
-
 def clock_msg(k: int, rate_hz: float) -> Clock:
     return Clock(clock=stamp_for_sample(k, rate_hz))
 
@@ -92,6 +87,7 @@ _JOINT_STATE_LAYOUT = cdr.FixedLayout(
 _GRF_LAYOUT = cdr.FixedLayout(cdr.wrench_stamped_writer(0, GRF_FRAME, _ZEROS3, _ZEROS3), stamped=True)
 _REFERENCE_LAYOUT = cdr.FixedLayout(
     cdr.joint_trajectory_point_writer(0, JOINT_NAMES, _ZEROS3, _ZEROS3, _ZEROS3), stamped=True)
+
 
 def _decoded(read, data: bytes, topic: str):
     """``read(data)`` from stack_common.cdr, a malformed message as MessageRejected."""
@@ -248,7 +244,7 @@ def grf_sample(ns: int, frame_id: str, force, torque, rate_hz: float) -> GrfSamp
     if frame_id != GRF_FRAME:
         raise MessageRejected(BAD_FRAME, f"/grf frame_id {frame_id!r}, expected {GRF_FRAME!r}")
     values = (*force, *torque)
-    if not all(math.isfinite(v) for v in values):
+    if not _all_finite(values):
         raise MessageRejected(NON_FINITE, f"/grf has a non-finite component {list(values)}")
     return GrfSample(sample_from_ns(ns, rate_hz), ns, -force[0], force[2])
 
@@ -268,11 +264,9 @@ def command_msg(effort) -> Float64MultiArray:
     return msg
 
 
-_COMMAND_LAYOUT = cdr.FixedLayout(cdr.float64_multi_array_writer(
-    cdr.layout_bytes(COMMAND_LABEL, N_JOINTS), _ZEROS3), stamped=False)
-_CONTROLLER_STATE_LAYOUT = cdr.FixedLayout(cdr.float64_multi_array_writer(
-    cdr.layout_bytes(CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SIZE), (0.0,) * CONTROLLER_STATE_SIZE),
-    stamped=False)
+_COMMAND_LAYOUT = cdr.FixedLayout(cdr.float64_multi_array_writer(COMMAND_LABEL, _ZEROS3), stamped=False)
+_CONTROLLER_STATE_LAYOUT = cdr.FixedLayout(
+    cdr.float64_multi_array_writer(CONTROLLER_STATE_LABEL, (0.0,) * CONTROLLER_STATE_SIZE), stamped=False)
 
 
 def command_cdr(effort) -> bytes:

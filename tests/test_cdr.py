@@ -50,8 +50,8 @@ def test_joint_state_reads_what_rclpy_writes_and_back(stamp, frame, name, positi
     assert (fields.frame_id, list(fields.name)) == (frame, name)
     for mine, theirs in ((fields.position, position), (fields.velocity, velocity), (fields.effort, effort)):
         assert same_floats(mine, theirs)
-    back = deserialize_message(cdr.write_joint_state(fields.stamp_ns, name, position, velocity, effort,
-                                                     frame), JointState)
+    back = deserialize_message(cdr.joint_state_writer(fields.stamp_ns, name, position, velocity, effort,
+                                                      frame).bytes(), JointState)
     assert (back.header.stamp.sec, back.header.stamp.nanosec) == stamp
     assert back.header.frame_id == frame and list(back.name) == name
     assert same_floats(back.position, position) and same_floats(back.effort, effort)
@@ -67,8 +67,8 @@ def test_wrench_stamped_both_ways(stamp, frame, values):
     f.x, f.y, f.z, t.x, t.y, t.z = values
     fields = cdr.read_wrench_stamped(serialize_message(msg))
     assert fields.frame_id == frame and same_floats((*fields.force, *fields.torque), values)
-    back = deserialize_message(cdr.write_wrench_stamped(fields.stamp_ns, frame, values[:3], values[3:]),
-                               WrenchStamped)
+    written = cdr.wrench_stamped_writer(fields.stamp_ns, frame, values[:3], values[3:]).bytes()
+    back = deserialize_message(written, WrenchStamped)
     bf, bt = back.wrench.force, back.wrench.torque
     assert back.header == msg.header and same_floats((bf.x, bf.y, bf.z, bt.x, bt.y, bt.z), values)
 
@@ -89,7 +89,7 @@ def test_float64_multi_array_reads_what_rclpy_writes(dims, offset, data):
 @settings(max_examples=100, deadline=None)
 @given(texts, st.lists(st.floats(allow_nan=False), max_size=30))
 def test_float64_multi_array_writes_what_rclpy_reads(label, data):
-    back = deserialize_message(cdr.write_float64_multi_array(cdr.layout_bytes(label, len(data)), data),
+    back = deserialize_message(cdr.float64_multi_array_writer(label, data).bytes(),
                                Float64MultiArray)
     assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [(label, len(data), len(data))]
     assert back.layout.data_offset == 0 and list(back.data) == data
@@ -115,7 +115,8 @@ def test_joint_trajectory_reads_what_rclpy_writes(stamp, joint_names, points):
 
 
 def test_one_point_trajectory_and_clock_write_what_rclpy_reads():
-    data = cdr.write_joint_trajectory_point(1_500_000_000, ["a", "b"], [1.0, 2.0], [3.0, 4.0], [5.0, 6.0])
+    data = cdr.joint_trajectory_point_writer(1_500_000_000, ["a", "b"], [1.0, 2.0], [3.0, 4.0],
+                                             [5.0, 6.0]).bytes()
     msg = deserialize_message(data, JointTrajectory)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1, 500_000_000)
     assert list(msg.joint_names) == ["a", "b"] and len(msg.points) == 1
@@ -135,8 +136,8 @@ def test_big_endian_messages_are_read():
 
 
 def test_every_truncation_and_bad_header_is_a_cdr_error():
-    data = cdr.write_joint_state(7, ("hip_vertical", "thigh", "knee"), [1.0, 2.0, 3.0], [4.0, 5.0, 6.0],
-                                 [7.0, 8.0, 9.0])
+    data = cdr.joint_state_writer(7, ("hip_vertical", "thigh", "knee"), [1.0, 2.0, 3.0], [4.0, 5.0, 6.0],
+                                  [7.0, 8.0, 9.0]).bytes()
     for end in range(len(data)):
         with pytest.raises(cdr.CdrError):
             cdr.read_joint_state(data[:end])
