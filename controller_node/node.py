@@ -211,7 +211,7 @@ class ControllerNode(Node):
                   "duplicates_resent": self.duplicates, "watchdog_events": self.watchdog_events,
                   "zero_effort": str(bool(self.watchdog_message) or s.faulted).lower(),
                   "adaptation_active": str(steps > 0 and s.adaptation_active_samples > 0
-                                           and self._adapting_now()).lower(),
+                                           and s.adapting_now()).lower(),
                   "adaptation_active_fraction":
                       f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
                   "effort_clamped_samples": s.clamped_samples,
@@ -222,9 +222,6 @@ class ControllerNode(Node):
     def destroy_node(self) -> None:
         self._polled.destroy()
         super().destroy_node()
-
-    def _adapting_now(self) -> bool:
-        return bool((self.session.controller.monitor[9:12] != 0.0).any())
 
 
 def main(args=None) -> int:

@@ -160,10 +160,15 @@ class ControllerSession:
         if clamped:
             self.clamped_samples += 1
             u = np.clip(u, -self._limit, self._limit)
-        if monitor[9] != 0.0 or monitor[10] != 0.0 or monitor[11] != 0.0:  # s∆ ≠ 0: adapting
+        if self.adapting_now():
             self.adaptation_active_samples += 1
         self._answered(sample.k, u, now)
         return Answer(sample.k, u, monitor, te_hat, stepped=True, clamped=clamped)
+
+    def adapting_now(self) -> bool:
+        """s∆ ≠ 0 at the last sample: outside the dead zone, p̂ adapting (Eq. 27)."""
+        m = self.controller.monitor
+        return m[9] != 0.0 or m[10] != 0.0 or m[11] != 0.0
 
     def _answered(self, k: int, effort: np.ndarray, now: float) -> None:
         self.last_answered = k
