@@ -59,10 +59,12 @@ class LatencyStats:
     _RANGES = ((5_000, 1), (50_000, 10), (10_000_000, 1_000))
 
     def __init__(self) -> None:
-        lower, edges = 0, []
+        lower, edges, self._bins = 0, [], []  # _bins: (upper, lower, width, first bin) per range
         for upper, width in self._RANGES:
+            self._bins.append((upper, lower, width, sum(e.size for e in edges)))
             edges.append(np.arange(lower, upper, width, dtype=np.float64))
             lower = upper
+        self._overflow_bin = sum(e.size for e in edges)
         self._lower_us = np.concatenate([*edges, [float(lower)]])  # the last bin: overflow
         self._width_us = np.diff(np.append(self._lower_us, lower + self._RANGES[-1][1]))
         self._counts = array("q", bytes(8 * self._lower_us.size))
@@ -71,13 +73,10 @@ class LatencyStats:
         self._lock = threading.Lock()
 
     def _bin(self, us: float) -> int:
-        lower, first = 0, 0
-        for upper, width in self._RANGES:
+        for upper, lower, width, first in self._bins:
             if us < upper:
                 return first + int((us - lower) // width) if us > lower else first
-            first += (upper - lower) // width
-            lower = upper
-        return first  # overflow
+        return self._overflow_bin
 
     def add(self, seconds: float) -> None:
         us = seconds * 1e6
