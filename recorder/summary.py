@@ -46,7 +46,7 @@ class BagTrajectories:
     commands: np.ndarray  # (m, 3) in arrival order
     diagnostics: dict  # node name -> last values (dict)
     missing: list  # samples up to the last answered one lacking a state, reference or controller state
-    sample_set: set  # samples with both a state and a reference
+    unanswered: list  # those of them with a state and a reference: no controller state only
 
     def table(self) -> TableII:
         return TableII.from_arrays(self.x, self.reference, self.u)
@@ -103,7 +103,7 @@ def read_bag(bag_dir, rate_hz: float = c.DEFAULT_RATE_HZ) -> BagTrajectories:
         controller_state=np.array([cstates[k] for k in ks]).reshape(-1, c.CONTROLLER_STATE_SIZE),
         grf=np.array([grfs.get(k, (np.nan, np.nan)) for k in ks]).reshape(-1, 2),
         counts=counts, commands=np.array(commands).reshape(-1, 3), diagnostics=diags, missing=missing,
-        sample_set={k for k in states if k in refs})
+        unanswered=[k for k in missing if k in states and k in refs])
 
 
 def summary(bag_dir) -> dict:
@@ -115,12 +115,11 @@ def summary(bag_dir) -> dict:
     # A sample with its state and reference but no controller state was not answered: in
     # realtime the controller answers the newest state (a skipped one is the loop's, not
     # the bag's); in lockstep it cannot happen. A sample without state or reference is lost.
-    unanswered = [k for k in traj.missing if k in traj.sample_set]
-    lost = [k for k in traj.missing if k not in traj.sample_set]
+    lost = sorted(set(traj.missing) - set(traj.unanswered))
     return {"bag": str(bag_dir), "samples": int(len(traj.k)), "missing_samples": len(traj.missing),
             "first_missing_sample": traj.missing[0] if traj.missing else None,
             "lost_samples": len(lost), "first_lost_sample": lost[0] if lost else None,
-            "unanswered_samples": len(unanswered),
+            "unanswered_samples": len(traj.unanswered),
             "counts": traj.counts, "sim": sim, "controller": ctrl, **table.to_dict()}
 
 
