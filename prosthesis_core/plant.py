@@ -138,7 +138,6 @@ class PlantSimulator:
         parameter_vector(self._leg, self._p)
         self._next = np.empty(6)
         self._work = plant_workspace()
-        self._period_s = self.config.period_s
         self.reset(self.x0)
 
     def reset(self, x0) -> None:
@@ -157,7 +156,7 @@ class PlantSimulator:
         if u.shape != (3,) or not all(map(math.isfinite, u.tolist())):
             raise ValueError(f"effort must be 3 finite numbers (N, N·m, N·m), got {effort!r}")
         plant_step(self.state, u, self._p, self._leg, self._treadmill,
-                   self._period_s, self.config.substeps, self._next, self._work)
+                   self.config.period_s, self.config.substeps, self._next, self._work)
         self.state, self._next = self._next, self.state
         ground_reaction(self.state[:3], self._leg, self._treadmill, self.grf)
         self.steps += 1
