@@ -5,13 +5,15 @@
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
 #                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
 #                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
-#                     [--clock-every N] [--background-nice N]
+#                     [--clock-every N] [--background-nice N] [--cpu-latency US]
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
 # nodes and still leaves a finalised bag. --compose runs all nodes in one process;
 # --rt-priority N (realtime) runs the plant loop and the controller SCHED_FIFO at N.
 # --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
 # --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
+# --cpu-latency US: hold /dev/cpu_dma_latency at US for the run (0: idle CPUs poll, not
+# halt; real-time tuning, needs write access; refused = a warning, the run goes on).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -35,9 +37,10 @@ MODE_SET=0  # --plant hardware defaults to realtime
 RIG=""
 CLOCK_EVERY=10
 BACKGROUND_NICE=10
+CPU_LATENCY=""
 
 usage() {
-    sed -n '2,15p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -58,6 +61,7 @@ while [[ $# -gt 0 ]]; do
         --rig) need_value "$@"; RIG="$2"; shift 2 ;;
         --clock-every) need_value "$@"; CLOCK_EVERY="$2"; shift 2 ;;
         --background-nice) need_value "$@"; BACKGROUND_NICE="$2"; shift 2 ;;
+        --cpu-latency) need_value "$@"; CPU_LATENCY="$2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
     esac
@@ -70,6 +74,8 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
 [[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )) || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
 [[ "$CLOCK_EVERY" =~ ^[0-9]+$ ]] && (( CLOCK_EVERY >= 1 )) || die_usage "--clock-every must be an integer >= 1, got '$CLOCK_EVERY'"
 [[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )) || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
+[[ -z "$CPU_LATENCY" || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] && (( ${CPU_LATENCY:-0} <= 2000000000 )) \
+    || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
 PLANT_CMD=()
@@ -169,7 +175,6 @@ TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PL
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
 # The lockstep sim applies each command over its own sample's period, by construction.
 [[ "$PLANT" == sim && "$MODE" == lockstep ]] && TRIAL_DATA+=";command_delay=0"
-RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 
 # The recorder is off the critical path (it drains a 1000-deep history): niced, it yields
 # the cores to the plant and the controller whenever those wake (docs/ros_stack.md has the
@@ -200,6 +205,27 @@ stop_node() {  # stop_node NAME [SECONDS]: SIGINT, then SIGTERM, then SIGKILL
     return 0
 }
 
+hold_cpu_latency() {  # --cpu-latency: the kernel's request lives as long as its holder process
+    [[ -n "$CPU_LATENCY" ]] || return 0
+    # CPU_LATENCY_DEVICE: another device file (the tests use one that cannot be opened).
+    start_node cpu_latency "$PY" -m stack_common.cpu_latency "$CPU_LATENCY" \
+        --device "${CPU_LATENCY_DEVICE:-/dev/cpu_dma_latency}"
+    local t=0
+    while (( t < 300 )); do
+        if grep -q "holding" "$LOGS/cpu_latency.log" 2>/dev/null; then
+            echo "launch.sh: /dev/cpu_dma_latency held at $CPU_LATENCY us for the run"
+            TRIAL_DATA+=";cpu_latency_us=$CPU_LATENCY"
+            return 0
+        fi
+        alive "$(pid_of cpu_latency)" || break
+        sleep 0.1; t=$((t + 1))
+    done
+    echo "launch.sh: warning: --cpu-latency $CPU_LATENCY not applied, running without it:" \
+         "$(tail -n 1 "$LOGS/cpu_latency.log")" >&2
+    stop_node cpu_latency 1
+    unset 'NAMES[-1]' 'PIDS[-1]'
+}
+
 STOPPING=0
 stop_all() {  # the recorder last: it drains what the others sent, then finalises the bag
     (( STOPPING )) && return
@@ -218,6 +244,8 @@ trap 'stop_all' EXIT
 
 echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID"
 echo "launch.sh: bag $BAG, logs $LOGS"
+hold_cpu_latency
+RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
         --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"}

@@ -158,6 +158,8 @@ def test_rosbags_reads_and_decodes_the_bag(bag):
     (["--plant", "/nonexistent/plant"], "--plant"),
     (["--clock-every", "0"], "--clock-every"),
     (["--background-nice", "20"], "--background-nice"),
+    (["--cpu-latency", "-1"], "--cpu-latency"),
+    (["--cpu-latency", "12345678901"], "--cpu-latency"),
     (["--bogus"], "unknown option"),
     (["--duration"], "needs a value"),
 ])
