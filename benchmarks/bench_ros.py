@@ -1,7 +1,8 @@
 """ROS stack speed figures (printed, never asserted): see docs/ros_stack.md.
 
     .venv/bin/python benchmarks/bench_ros.py [--domain-id N] [--duration S] [--realtime-s S]
-                                             [--skip-realtime] [--rt-priority N] [--json]
+                                             [--skip-realtime] [--rt-priority N]
+                                             [--cpu-latency US] [--json]
 
 1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
    reliable, Float64MultiArray of 3) under launch.sh's middleware settings: the
@@ -10,11 +11,14 @@
    steps per second, real-time factor, and the ratio to the ping-pong rate; each of
    launch.sh's speed settings undone in turn (``lockstep_async``,
    ``lockstep_clock_every_1``, ``lockstep_not_niced``); also with ``--rt-priority``
-   (``lockstep_fifo``: plant and controller SCHED_FIFO).
+   (``lockstep_fifo``: plant and controller SCHED_FIFO). With ``--cpu-latency``
+   (default 0; ``-1`` skips): the ping-pong and the lockstep run again with
+   /dev/cpu_dma_latency held (``*_cpu_latency``), the ratio against that ping-pong.
 3. ``composed``: the same, all nodes in one process (launch.sh --compose); and
    ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
 4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz with ``--rt-priority``,
-   and ``realtime_normal_priority`` without: missed periods, late commands,
+   ``realtime_cpu_latency`` with ``--cpu-latency`` as well, and
+   ``realtime_normal_priority`` with neither: missed periods, late commands,
    state→command latency p50/p99/max; each right after the machine's own floor at the
    same priority (``*_timer_floor``: benchmarks/timer_floor.py, a bare 1 kHz loop).
 
@@ -36,6 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
+from stack_common import cpu_latency  # noqa: E402
 
 PY = sys.executable
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
@@ -165,8 +170,13 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--rt-priority", type=int, default=50,
                         help="SCHED_FIFO priority of the realtime and lockstep_fifo runs")
+    parser.add_argument("--cpu-latency", type=int, default=0,
+                        help="the /dev/cpu_dma_latency value of the *_cpu_latency runs (-1: none)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    if args.cpu_latency < -1:
+        parser.error(f"--cpu-latency must be >= 0, or -1 for no such runs; got {args.cpu_latency}")
+    latency = None if args.cpu_latency < 0 else args.cpu_latency
     if args.mode == "_pong":
         _pong(args.domain_id)
         return 0
@@ -186,11 +196,27 @@ def main(argv=None) -> int:
                 "lockstep_fifo", "lockstep_single_executor", "composed")
     for key in variants:
         results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
+    if latency is not None:
+        # The ping-pong under the same tuning: the ratio compares like with like.
+        with cpu_latency.held(latency):
+            results["pingpong_cpu_latency"] = pingpong(args.domain_id)
+        for key, extra in (("lockstep_cpu_latency", ()), ("lockstep_fifo_cpu_latency",
+                                                           ("--rt-priority", str(args.rt_priority)))):
+            results[key] = launch(args.domain_id, args.duration, "--cpu-latency", str(latency), *extra)
+            results[key]["ratio_to_pingpong"] = (results[key]["step_rate_hz"]
+                                                 / results["pingpong_cpu_latency"]["rate_hz"])
+            results[key]["ratio_to_pingpong_untuned"] = (results[key]["step_rate_hz"]
+                                                         / results["pingpong"]["rate_hz"])
     if not args.skip_realtime:
-        for key, priority in (("realtime", args.rt_priority), ("realtime_normal_priority", 0)):
-            # The machine's own floor at the same priority, just before: what a bare loop misses.
-            results[key + "_timer_floor"] = measure_in_subprocess(args.realtime_s, priority)
-            rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime", "--rt-priority", str(priority))
+        runs = [("realtime", args.rt_priority, None), ("realtime_normal_priority", 0, None)]
+        if latency is not None:
+            runs.insert(1, ("realtime_cpu_latency", args.rt_priority, latency))
+        for key, priority, held in runs:
+            # The machine's own floor at the same settings, just before: what a bare loop misses.
+            results[key + "_timer_floor"] = measure_in_subprocess(args.realtime_s, priority, held)
+            extra = () if held is None else ("--cpu-latency", str(held))
+            rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime", "--rt-priority", str(priority),
+                        *extra)
             rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
             results[key] = rt
     if args.json:
@@ -200,6 +226,14 @@ def main(argv=None) -> int:
     print(f"load average {results['load_average']}")
     print(f"ping-pong, 2 processes: {pp['rate_hz']:.0f} round trips/s "
           f"(asynchronous publication: {results['pingpong_async']['rate_hz']:.0f})")
+    if latency is not None:
+        print(f"ping-pong, 2 processes, CPU latency {latency} us: "
+              f"{results['pingpong_cpu_latency']['rate_hz']:.0f} round trips/s")
+    tuned = [] if latency is None else [
+        (f"lockstep, separate processes + recorder, CPU latency {latency} us (x its ping-pong)",
+         results["lockstep_cpu_latency"]),
+        (f"lockstep, separate processes + recorder, SCHED_FIFO, CPU latency {latency} us (x its ping-pong)",
+         results["lockstep_fifo_cpu_latency"])]
     for name, r in (("lockstep, separate processes + recorder", ls),
                     ("  same, asynchronous publication", results["lockstep_async"]),
                     ("  same, /clock every sample", results["lockstep_clock_every_1"]),
@@ -207,18 +241,19 @@ def main(argv=None) -> int:
                     ("lockstep, separate processes + recorder, SCHED_FIFO", results["lockstep_fifo"]),
                     ("lockstep, composed", co),
                     ("lockstep, separate processes, SingleThreadedExecutor",
-                     results["lockstep_single_executor"])):
+                     results["lockstep_single_executor"]), *tuned):
         print(f"{name}: {r['step_rate_hz']:.0f} steps/s, real-time factor {r['real_time_factor']:.2f} "
               f"(target >= 2), {r['ratio_to_pingpong']:.2f} x ping-pong (target >= 0.5), "
               f"round trip p50 {r['latency_p50_us']:.0f} us; bag {r['bag_joint_states']} states, "
               f"{r['bag_missing_samples']} samples incomplete")
-    for key, label in (("realtime", f"SCHED_FIFO {args.rt_priority}"),
-                       ("realtime_normal_priority", "normal")):
+    fifo = f"SCHED_FIFO {args.rt_priority} priority"
+    for key, label in (("realtime", fifo), ("realtime_cpu_latency", f"{fifo}, CPU latency {latency} us"),
+                       ("realtime_normal_priority", "normal priority")):
         if key not in results:
             continue
         rt = results[key]
         print("  " + describe(results[key + "_timer_floor"]))
-        print(f"realtime ({label} priority) {rt['steps']} steps: missed periods {rt['missed_periods']} "
+        print(f"realtime ({label}) {rt['steps']} steps: missed periods {rt['missed_periods']} "
               f"({100 * rt['missed_fraction']:.3f} %, target <= 0.1 %), late commands {rt['late_commands']}, "
               f"state->command latency p50 {rt['latency_p50_us']:.0f} us, p99 {rt['latency_p99_us']:.0f} us "
               f"(target <= 500), max {rt['latency_max_us']:.0f} us")

@@ -1,10 +1,12 @@
 """The machine's own floor for a 1 kHz loop: a bare timer loop and nothing else.
 
-    .venv/bin/python benchmarks/timer_floor.py [--duration 60] [--rt-priority 50] [--json]
+    .venv/bin/python benchmarks/timer_floor.py [--duration 60] [--rt-priority 50]
+                                               [--cpu-latency US] [--json]
 
 The loop is the sim node's realtime loop without the node: sleep to the next 1 ms
 deadline, count a missed period when a tick starts more than one period late, catch
-up without skipping ticks. What this misses, any 1 kHz process on the machine misses;
+up without skipping ticks (``--cpu-latency``: with /dev/cpu_dma_latency held, as
+launch.sh --cpu-latency holds it). What this misses, any 1 kHz process on the machine misses;
 bench_ros and bench_bridge run it beside their realtime runs, at the same priority.
 """
 
@@ -19,6 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from stack_common import cpu_latency  # noqa: E402
 
 RATE_HZ = 1000.0
 
@@ -53,10 +58,11 @@ def measure(duration_s: float, rt_priority: int = 0) -> dict:
                             "max": float(lateness.max() * 1e6)}}
 
 
-def measure_in_subprocess(duration_s: float, rt_priority: int = 0) -> dict:
+def measure_in_subprocess(duration_s: float, rt_priority: int = 0, cpu_latency_us: int | None = None) -> dict:
     """The same in a fresh process, so the priority applies to the loop alone."""
+    latency = [] if cpu_latency_us is None else ["--cpu-latency", str(cpu_latency_us)]
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--duration", str(duration_s),
-                          "--rt-priority", str(rt_priority), "--json"],
+                          "--rt-priority", str(rt_priority), *latency, "--json"],
                          capture_output=True, text=True, check=True, timeout=duration_s * 2 + 60)
     return json.loads(out.stdout)
 
@@ -64,7 +70,11 @@ def measure_in_subprocess(duration_s: float, rt_priority: int = 0) -> dict:
 def describe(floor: dict) -> str:
     lat = floor["lateness_us"]
     priority = f"SCHED_FIFO {floor['rt_priority']}" if floor["rt_priority"] else "normal"
-    return (f"bare 1 kHz timer loop ({priority} priority), {floor['ticks']} ticks: "
+    if floor.get("cpu_latency_us") is not None:
+        priority += f" priority, CPU latency {floor['cpu_latency_us']} us"
+    else:
+        priority += " priority"
+    return (f"bare 1 kHz timer loop ({priority}), {floor['ticks']} ticks: "
             f"missed {floor['missed_periods']} "
             f"({100 * floor['missed_fraction']:.3f} %), stalls > 10 ms {floor['stalls_over_10ms']}, "
             f"lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max'] / 1e3:.1f} ms")
@@ -74,13 +84,22 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--rt-priority", type=int, default=0)
+    parser.add_argument("--cpu-latency", type=int, default=None,
+                        help="hold /dev/cpu_dma_latency at this many us during the loop")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     if not args.duration > 0:
         parser.error("--duration must be > 0")
     if not 0 <= args.rt_priority <= 99:
         parser.error("--rt-priority must be 0..99")
-    floor = measure(args.duration, args.rt_priority)
+    if args.cpu_latency is not None and args.cpu_latency < 0:
+        parser.error("--cpu-latency must be >= 0")
+    try:
+        with cpu_latency.held(args.cpu_latency):
+            floor = measure(args.duration, args.rt_priority)
+    except cpu_latency.CpuLatencyRefused as exc:
+        parser.exit(1, f"timer_floor: {exc}\n")
+    floor["cpu_latency_us"] = args.cpu_latency
     print(json.dumps(floor) if args.json else describe(floor))
     return 0
 
