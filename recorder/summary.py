@@ -134,7 +134,11 @@ def format_summary(s: dict) -> str:
              f"late commands {sim.get('late_commands', '?')}, "
              f"state->command latency p50 {sim.get('state_to_command_latency_p50_us', '?')} us, "
              f"p99 {sim.get('state_to_command_latency_p99_us', '?')} us, "
-             f"max {sim.get('state_to_command_latency_max_us', '?')} us",
+             f"max {sim.get('state_to_command_latency_max_us', '?')} us"
+             + (f" (sample 0's start-up answer: {sim['first_answer_ms']} ms)"
+                if sim.get("first_answer_ms") else "")
+             + (f"; worst tick {sim['max_tick_lateness_us']} us late"
+                if sim.get("mode") == "realtime" and "max_tick_lateness_us" in sim else ""),
              f"controller: {ctrl.get('message', '?')}; rejected {ctrl.get('rejected_total', '?')}, "
              f"compute latency p99 {ctrl.get('state_to_command_latency_p99_us', '?')} us",
              f"Table II from the bag ({s['samples']} samples, {s['missing_samples']} missing):"]

@@ -8,6 +8,9 @@ of :mod:`prosthesis_core.closed_loop` does:
   sample k has arrived, so a run equals ``tuner evaluate`` sample for sample;
 * ``realtime``: a 1 kHz wall-clock loop applies the newest command, like a rig, and
   counts missed periods, late commands and the state→command latency.
+
+The latency statistics are the loop's, samples 1 on: sample 0 waits for the controller
+to come up (``first_answer_ms`` reports that hand-shake on its own).
 """
 
 from __future__ import annotations
@@ -133,6 +136,8 @@ class SimNode(Node):
         self.latency = LatencyStats()
         self.steps = RateMeter()
         self.missed_periods = 0
+        self.max_tick_lateness = 0.0  # realtime: the loop's worst wake-up (s)
+        self.first_answer_s = None  # sample 0 published → its answer (the start-up hand-shake)
         self.late_commands = 0
         self.commands_received = 0
         self._sent_at: deque[tuple[int, float]] = deque()
@@ -233,8 +238,8 @@ class SimNode(Node):
                 # a slow discovery at start-up is not part of the real-time factor.
                 self._t_start = now
             if self.config.mode == "lockstep" and self._sent_at:  # one command per state
-                _, sent = self._sent_at.popleft()
-                self.latency.add(now - sent)
+                k, sent = self._sent_at.popleft()
+                self._add_latency(k, now - sent)
             self.commands_received += 1
             self._last_command_time = now
             self._newest_command = effort
@@ -243,6 +248,7 @@ class SimNode(Node):
         if self.config.mode == "realtime":
             if not self._rt_thread_started:  # the controller is up: start the 1 kHz loop
                 self._rt_thread_started = True
+                self.get_logger().info("sample 0 answered: the 1 kHz loop starts")
                 threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
             return
         self._advance(effort)
@@ -263,8 +269,14 @@ class SimNode(Node):
             for old in [key for key in self._sent_times if key < k]:
                 del self._sent_times[old]
             if sent is not None and self._last_command_time >= sent:
-                self.latency.add(self._last_command_time - sent)
+                self._add_latency(k, self._last_command_time - sent)
                 self.answered_k = max(self.answered_k, k)
+
+    def _add_latency(self, k: int, seconds: float) -> None:
+        if k == 0:
+            self.first_answer_s = seconds
+        else:
+            self.latency.add(seconds)
 
     def _realtime_loop(self) -> None:
         period = 1.0 / self.config.rate_hz
@@ -277,10 +289,14 @@ class SimNode(Node):
                 time.sleep(deadline - now)
                 now = time.perf_counter()
             late = now - deadline
-            if late > period:
+            self.max_tick_lateness = max(self.max_tick_lateness, late)
+            if late > 50 * period:
+                # The schedule is lost (the machine stalled, or the process was stopped):
+                # the periods that went by are skipped, not replayed, and each is a miss.
+                self.missed_periods += int(late / period)
+                deadline = now
+            elif late > period:
                 self.missed_periods += 1
-                if late > 50 * period:  # the schedule is lost (e.g. stopped): restart it
-                    deadline = now
             with self._lock:
                 answered = self.commands_received > self._commands_at_last_tick
                 self._commands_at_last_tick = self.commands_received
@@ -302,6 +318,8 @@ class SimNode(Node):
                 "sim_time_s": sim_time, "wall_time_s": wall,
                 "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
+                "max_tick_lateness_us": self.max_tick_lateness * 1e6,
+                "first_answer_ms": None if self.first_answer_s is None else self.first_answer_s * 1e3,
                 "rejected": dict(self.rejects.counts), **self.latency.percentiles_us()}
 
     def _publish_diagnostics(self, final: bool = False) -> None:
@@ -316,6 +334,8 @@ class SimNode(Node):
                   "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.steps.rate():.1f}",
                   "real_time_factor": f"{s['real_time_factor']:.4f}",
                   "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
+                  "max_tick_lateness_us": f"{s['max_tick_lateness_us']:.1f}",
+                  "first_answer_ms": "" if s["first_answer_ms"] is None else f"{s['first_answer_ms']:.3f}",
                   **self.latency.values("state_to_command_latency"), **self.rejects.values(),
                   "final": str(final).lower()}
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(self.k, self.config.rate_hz),

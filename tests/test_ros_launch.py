@@ -9,6 +9,7 @@ ROS domain ids 30–39 are this file's.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -217,3 +218,50 @@ def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
     out = launch("--plant", plant, "--duration", "0.3", "--domain-id", 33, "--bag", tmp_path / "bag")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "steps 300 (lockstep)" in out.stdout and "(300 samples, 0 missing)" in out.stdout
+
+
+def processes_on_domain(domain_id: int, module: str) -> list[int]:
+    """PIDs of ``python -m module`` processes running with ROS_DOMAIN_ID=domain_id."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if module.encode() in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
+            found.append(int(entry.name))
+    return found
+
+
+def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path):
+    """SIGSTOP the sim for 0.3 s: its 1 kHz loop skips the periods that went by (it does
+    not replay them) and counts each one as missed, and reports the stall as its worst tick."""
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--mode", "realtime", "--duration", "3",
+                             "--domain-id", "36", "--bag", str(tmp_path / "bag")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    try:
+        while "logs " not in (line := proc.stdout.readline()):
+            assert line, "launch.sh ended before it named its log directory"
+        sim_log = Path(line.split("logs ", 1)[1].strip()) / "sim_node.log"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+                sim_log.exists() and "the 1 kHz loop starts" in sim_log.read_text()):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        (sim,) = processes_on_domain(36, "sim_node")
+        os.kill(sim, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(sim, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stdout + stderr
+    read = subprocess.run([sys.executable, "-m", "recorder.summary", str(tmp_path / "bag"), "--json"],
+                          capture_output=True, text=True, cwd=ROOT, check=True)
+    summary = json.loads(read.stdout)["sim"]
+    assert int(summary["missed_periods"]) >= 290
+    assert float(summary["max_tick_lateness_us"]) >= 290_000
+    assert float(summary["first_answer_ms"]) > 0  # the hand-shake, reported apart from the loop's latency
+    assert "worst tick" in stdout
