@@ -2,7 +2,8 @@
 command round trip, and tracking (Table II) against the lockstep sim's.
 
     .venv/bin/python benchmarks/bench_bridge.py [--duration 60] [--gains paper,delay_tuned,tolerant]
-                                                [--rt-priority N] [--domain-id 150] [--json]
+                                                [--rt-priority N] [--cpu-latency US]
+                                                [--domain-id 150] [--json]
 
 Each run is ``ros2_ws/launch.sh --plant hardware`` (recorder, reference, controller, bridge,
 emulator as separate processes). Figures:
@@ -162,6 +163,8 @@ def run(kind: str, args, tmp: Path) -> dict:
            "--duration", str(args.duration),
            "--params", str(gains_file(kind, tmp)), "--domain-id", str(args.domain_id),
            "--bag", str(tmp / f"bag_{kind}"), "--rt-priority", str(args.rt_priority)]
+    if args.cpu_latency is not None:
+        cmd += ["--cpu-latency", str(args.cpu_latency)]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
                          timeout=args.duration * 3 + 120)
     logs = re.search(r"logs (\S+)", out.stdout)
@@ -203,6 +206,8 @@ def main() -> int:
     p.add_argument("--gains", type=gain_sets, default=("paper", "delay_tuned"),
                    help=f"comma-separated, of {','.join(GAIN_SETS)} (default paper,delay_tuned)")
     p.add_argument("--rt-priority", type=int, default=0)
+    p.add_argument("--cpu-latency", type=int, default=None,
+                   help="launch.sh --cpu-latency for every run (and the timer floor); default: not held")
     p.add_argument("--domain-id", type=int, default=150)
     p.add_argument("--json", action="store_true")
     p.add_argument("--delay-study", action="store_true",
@@ -222,17 +227,21 @@ def main() -> int:
         return 0
     if not args.duration > 0:
         p.error("--duration must be > 0")
+    if args.cpu_latency is not None and args.cpu_latency < 0:
+        p.error(f"--cpu-latency must be >= 0, got {args.cpu_latency}")
     kinds = args.gains
     with tempfile.TemporaryDirectory(prefix="bench_bridge_") as tmp:
         results = {"duration_s": args.duration, "load_average": os.getloadavg(),
                    "lockstep_table_ii_paper_gains": lockstep_table(args.duration),
-                   "timer_floor": measure_in_subprocess(args.duration, args.rt_priority),
+                   "timer_floor": measure_in_subprocess(args.duration, args.rt_priority, args.cpu_latency),
                    "runs": [run(kind, args, Path(tmp)) for kind in kinds]}
     if args.json:
         print(json.dumps(results))
         return 0
     lock = results["lockstep_table_ii_paper_gains"]
-    print(f"bridge + emulator, realtime 1 kHz, {args.duration:g} s, load average {results['load_average']}")
+    held = "" if args.cpu_latency is None else f", CPU latency {args.cpu_latency} us"
+    print(f"bridge + emulator, realtime 1 kHz, {args.duration:g} s{held}, "
+          f"load average {results['load_average']}")
     print(f"lockstep (tuner evaluate, paper gains): Cost {lock['Cost']:.4f}  RMSE1 {lock['RMSE'][0]:.3g} m  "
           f"RMSE2 {lock['RMSE'][1]:.3g} rad  RMSE3 {lock['RMSE'][2]:.3g} rad")
     print(describe(results["timer_floor"]) + "  (just before the runs)")
