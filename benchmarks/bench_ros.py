@@ -154,6 +154,8 @@ def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None
             "latency_p50_us": float(sim["state_to_command_latency_p50_us"]),
             "latency_p99_us": float(sim["state_to_command_latency_p99_us"]),
             "latency_max_us": float(sim["state_to_command_latency_max_us"]),
+            "first_answer_ms": float(sim["first_answer_ms"]),
+            "max_tick_lateness_us": float(sim["max_tick_lateness_us"]),
             "bag_messages": sum(summary["counts"].values()), "cost": summary["Cost"],
             "bag_joint_states": summary["counts"].get("/joint_states", 0),
             "bag_missing_samples": summary["missing_samples"],
@@ -256,7 +258,9 @@ def main(argv=None) -> int:
         print(f"realtime ({label}) {rt['steps']} steps: missed periods {rt['missed_periods']} "
               f"({100 * rt['missed_fraction']:.3f} %, target <= 0.1 %), late commands {rt['late_commands']}, "
               f"state->command latency p50 {rt['latency_p50_us']:.0f} us, p99 {rt['latency_p99_us']:.0f} us "
-              f"(target <= 500), max {rt['latency_max_us']:.0f} us")
+              f"(target <= 500), max {rt['latency_max_us']:.0f} us; worst tick "
+              f"{rt['max_tick_lateness_us'] / 1e3:.1f} ms late; sample 0 answered after "
+              f"{rt['first_answer_ms']:.0f} ms")
     return 0
 
 
