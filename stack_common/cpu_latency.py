@@ -20,6 +20,7 @@ import struct
 import sys
 
 DEVICE = "/dev/cpu_dma_latency"
+MAX_US = 2_000_000_000  # the kernel's default, "no limit"; the value is a signed 32-bit int
 
 
 class CpuLatencyRefused(OSError):
@@ -29,8 +30,9 @@ class CpuLatencyRefused(OSError):
 def hold(microseconds: int, device: str = DEVICE) -> int:
     """Open ``device`` and request ``microseconds`` as the longest idle-exit latency;
     returns the file descriptor, which holds the request until it is closed."""
-    if isinstance(microseconds, bool) or not isinstance(microseconds, int) or microseconds < 0:
-        raise ValueError(f"CPU latency must be an integer number of microseconds >= 0, got {microseconds!r}")
+    if isinstance(microseconds, bool) or not isinstance(microseconds, int) or not 0 <= microseconds <= MAX_US:
+        raise ValueError(f"CPU latency must be an integer number of microseconds in 0..{MAX_US}, "
+                         f"got {microseconds!r}")
     try:
         fd = os.open(device, os.O_WRONLY)
     except OSError as exc:
@@ -67,8 +69,8 @@ def main(argv=None) -> int:
     parser.add_argument("microseconds", type=int, help="longest idle-exit latency allowed (0: poll)")
     parser.add_argument("--device", default=DEVICE)
     args = parser.parse_args(argv)
-    if args.microseconds < 0:
-        parser.error(f"microseconds must be >= 0, got {args.microseconds}")
+    if not 0 <= args.microseconds <= MAX_US:
+        parser.error(f"microseconds must be in 0..{MAX_US}, got {args.microseconds}")
     from stack_common.node_main import die_with_parent
 
     die_with_parent()

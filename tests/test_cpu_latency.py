@@ -30,7 +30,7 @@ def test_the_request_holds_while_open_and_ends_when_closed():
     assert cpu_latency.current() == before
 
 
-@pytest.mark.parametrize("value", [-1, 1.5, True, "0"])
+@pytest.mark.parametrize("value", [-1, 2_000_000_001, 1.5, True, "0"])
 def test_a_bad_latency_is_refused_naming_it(value):
     with pytest.raises(ValueError, match="microseconds"):
         cpu_latency.hold(value)
