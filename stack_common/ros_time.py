@@ -29,18 +29,40 @@ def matched(publishers_or_subscriptions: dict, minimum: dict) -> bool:
 
 
 def set_fifo_priority(priority: int, log, all_threads: bool = False) -> bool:
-    """SCHED_FIFO at ``priority`` (1–99) for the calling thread, or every thread of the
-    process (the middleware's too), as a rig's control loop would run. Best effort: says
-    why when the system refuses. 0 leaves the scheduling alone."""
+    """SCHED_FIFO at ``priority`` (1–99) for the calling thread, or for every thread of the
+    process on the message path, as a rig's control loop would run. Best effort: says why
+    when the system refuses. 0 leaves the scheduling alone.
+
+    ``all_threads`` leaves Fast DDS's housekeeping threads (see ``_stays_normal``) at normal
+    priority: with every thread at SCHED_FIFO, a flow-controller thread once spun for
+    minutes re-opening a starved reader's shared-memory port, and with both cores taken
+    no other process ran and the nodes could not even handle SIGTERM (docs/ros_stack.md)."""
     if priority <= 0:
         return False
     import os
 
-    tasks = [int(t) for t in os.listdir("/proc/self/task")] if all_threads else [0]
+    tasks = [int(t) for t in os.listdir("/proc/self/task") if not _stays_normal(t)] if all_threads else [0]
     try:
         for task in tasks:
-            os.sched_setscheduler(task, os.SCHED_FIFO, os.sched_param(priority))
+            try:
+                os.sched_setscheduler(task, os.SCHED_FIFO, os.sched_param(priority))
+            except ProcessLookupError:  # the thread ended meanwhile
+                continue
     except (OSError, AttributeError) as exc:
         log(f"SCHED_FIFO priority {priority} refused ({exc}); running at normal priority")
         return False
     return True
+
+
+def _stays_normal(task: str) -> bool:
+    """Fast DDS threads off the message path: flow controller (``dds.asyn.*``), timed events
+    (``dds.ev.*``), the shared-memory watchdog and the UDP receivers (discovery). Its
+    shared-memory receivers (``dds.shm.<port>``) deliver every sample and are elevated."""
+    try:
+        with open(f"/proc/self/task/{task}/comm") as f:
+            name = f.read().strip()
+    except OSError:
+        return True
+    if not name.startswith("dds."):
+        return False
+    return not (name.startswith("dds.shm.") and name[len("dds.shm."):].isdigit())

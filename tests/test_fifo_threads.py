@@ -1,0 +1,63 @@
+"""stack_common.ros_time.set_fifo_priority(all_threads=True): the threads on the message path
+(Python's, Fast DDS's shared-memory receivers) go SCHED_FIFO; Fast DDS's housekeeping
+threads stay at normal priority, so a spin in one of them cannot starve the machine.
+Runs in a child process (SCHED_FIFO needs root; the test process keeps its own policy).
+ROS domain id 42 is this file's."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+CHILD = r"""
+import json, os, sys
+import rclpy
+from std_msgs.msg import Float64MultiArray
+from stack_common.ros_time import set_fifo_priority
+
+rclpy.init(domain_id=42)
+node = rclpy.create_node("fifo_probe")
+node.create_publisher(Float64MultiArray, "/probe", 10)
+node.create_subscription(Float64MultiArray, "/probe", lambda m: None, 10)
+ok = set_fifo_priority(10, lambda text: print(text, file=sys.stderr), all_threads=True)
+policies = {}
+for task in os.listdir("/proc/self/task"):
+    name = open(f"/proc/self/task/{task}/comm").read().strip()
+    fifo = os.sched_getscheduler(int(task)) == os.SCHED_FIFO
+    policies.setdefault(name, []).append(fifo)
+print(json.dumps({"ok": ok, "main": os.sched_getscheduler(0) == os.SCHED_FIFO, "threads": policies}))
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def can_use_fifo() -> bool:
+    try:
+        return os.sched_get_priority_max(os.SCHED_FIFO) > 0 and os.geteuid() == 0
+    except (AttributeError, OSError):
+        return False
+
+
+@pytest.mark.skipif(not can_use_fifo(), reason="SCHED_FIFO needs root here")
+def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
+    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["ok"] and report["main"]
+    threads = report["threads"]
+    receivers = [n for n in threads if n.startswith("dds.shm.") and n[8:].isdigit()]
+    housekeeping = [n for n in threads if n.startswith("dds.") and n not in receivers]
+    assert receivers and all(all(threads[n]) for n in receivers), threads
+    assert any(n.startswith("dds.ev") for n in housekeeping), threads
+    assert not any(any(threads[n]) for n in housekeeping), threads
+    assert all(threads["python"]), threads  # Python's own threads (executor, loops) are elevated
