@@ -111,7 +111,7 @@ class ControllerNode(Node):
         self.create_timer(float(period), self._on_watchdog, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
         set_fifo_priority(int(self.get_parameter("fifo_priority").value), self.get_logger().warning,
-                          all_threads=True)
+                          whole_process=True)
         g = params.gains
         self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
                                f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")

@@ -72,7 +72,7 @@ BRIDGE_DEFAULTS = {
     "wait_timeout_s": 30.0,
     "hello_period_s": 0.01,  # SAFE zero commands while the rig is silent, so it knows its peer
     "latch_on_rig_restart": True,
-    "fifo_priority": 0,  # > 0: every thread of the bridge SCHED_FIFO at this priority (as sim_node)
+    "fifo_priority": 0,  # > 0: the bridge SCHED_FIFO at this priority (as sim_node; set_fifo_priority)
     "clock_every": CLOCK_EVERY_DEFAULT,  # /clock carries every n-th sample (as sim_node)
     "safety.effort_limit": list(_SAFETY.effort_limit),
     "safety.effort_mode": _SAFETY.effort_mode,
@@ -195,7 +195,7 @@ class HardwareBridge(Node):
         self._stop_io = threading.Event()
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
         self._io.start()
-        set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, all_threads=True)
+        set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, whole_process=True)
         self.get_logger().info(
             f"rig {cfg.rig_addr[0]}:{cfg.rig_addr[1]} from local port {self.sock.getsockname()[1]}, "
             f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "

@@ -110,7 +110,7 @@ class RecorderNode(Node):
                                                             recording_qos(topic)))
                          for topic in values["topics"]]
         self.create_timer(float(values["drain_period_s"]), self.drain, clock=steady_clock())
-        set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, all_threads=True)
+        set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, whole_process=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
 
     def drain(self) -> int:

@@ -196,7 +196,7 @@ class SimNode(Node):
         self._start_timer.cancel()
         self.started = True
         self._t_start = time.perf_counter()
-        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, all_threads=True)
+        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, whole_process=True)
         # Sample 0 waits for its answer in both modes; realtime then runs on the wall clock.
         self._publish_sample()
 
@@ -281,7 +281,7 @@ class SimNode(Node):
     def _realtime_loop(self) -> None:
         period = 1.0 / self.config.rate_hz
         self._commands_at_last_tick = 0
-        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, all_threads=True)
+        set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, whole_process=True)
         deadline = time.perf_counter()  # sample 0 is answered: step now
         while not self.finished:
             now = time.perf_counter()

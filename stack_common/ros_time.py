@@ -28,12 +28,12 @@ def matched(publishers_or_subscriptions: dict, minimum: dict) -> bool:
     return True
 
 
-def set_fifo_priority(priority: int, log, all_threads: bool = False) -> bool:
+def set_fifo_priority(priority: int, log, whole_process: bool = False) -> bool:
     """SCHED_FIFO at ``priority`` (1–99) for the calling thread, or for every thread of the
     process on the message path, as a rig's control loop would run. Best effort: says why
     when the system refuses. 0 leaves the scheduling alone.
 
-    ``all_threads`` leaves Fast DDS's housekeeping threads (see ``_stays_normal``) at normal
+    ``whole_process`` leaves Fast DDS's housekeeping threads (see ``_stays_normal``) at normal
     priority: with every thread at SCHED_FIFO, a flow-controller thread once spun for
     minutes re-opening a starved reader's shared-memory port, and with both cores taken
     no other process ran and the nodes could not even handle SIGTERM (docs/ros_stack.md)."""
@@ -41,7 +41,7 @@ def set_fifo_priority(priority: int, log, all_threads: bool = False) -> bool:
         return False
     import os
 
-    tasks = [int(t) for t in os.listdir("/proc/self/task") if not _stays_normal(t)] if all_threads else [0]
+    tasks = [int(t) for t in os.listdir("/proc/self/task") if not _stays_normal(t)] if whole_process else [0]
     try:
         for task in tasks:
             try:

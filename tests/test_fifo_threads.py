@@ -1,4 +1,4 @@
-"""stack_common.ros_time.set_fifo_priority(all_threads=True): the threads on the message path
+"""stack_common.ros_time.set_fifo_priority(whole_process=True): the threads on the message path
 (Python's, Fast DDS's shared-memory receivers) go SCHED_FIFO; Fast DDS's housekeeping
 threads stay at normal priority, so a spin in one of them cannot starve the machine.
 Runs in a child process (SCHED_FIFO needs root; the test process keeps its own policy).
@@ -26,7 +26,7 @@ rclpy.init(domain_id=42)
 node = rclpy.create_node("fifo_probe")
 node.create_publisher(Float64MultiArray, "/probe", 10)
 node.create_subscription(Float64MultiArray, "/probe", lambda m: None, 10)
-ok = set_fifo_priority(10, lambda text: print(text, file=sys.stderr), all_threads=True)
+ok = set_fifo_priority(10, lambda text: print(text, file=sys.stderr), whole_process=True)
 policies = {}
 for task in os.listdir("/proc/self/task"):
     name = open(f"/proc/self/task/{task}/comm").read().strip()
