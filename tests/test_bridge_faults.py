@@ -34,11 +34,13 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from hardware_bridge import protocol as P
 from hardware_bridge.safety import SafetyConfig
 from rig_emulator.process import REPO, EmulatorProcess
+from stack_common.contract import COMMAND_QOS, COMMANDS
 
 LIMITS = np.array(SafetyConfig().effort_limit)
 WATCHDOG_S = SafetyConfig().watchdog_s
@@ -178,6 +180,8 @@ class DiagnosticsWatch:
         self.node = rclpy.create_node("fault_test_watch", context=self.context)
         self.latest: dict | None = None
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.commands_seen = 0
+        self.node.create_subscription(Float64MultiArray, COMMANDS, self._on_command, COMMAND_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -185,6 +189,17 @@ class DiagnosticsWatch:
         for status in msg.status:
             if status.name == "hardware_bridge":
                 self.latest = {kv.key: kv.value for kv in status.values} | {"message": status.message}
+
+    def _on_command(self, _msg) -> None:
+        self.commands_seen += 1
+
+    def wait_for_commands(self, n: int, timeout_s: float) -> None:
+        """Until ``n`` controller commands went by: sooner than the bridge's 2 Hz report."""
+        end = time.monotonic() + timeout_s
+        while self.commands_seen < n and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+        if self.commands_seen < n:
+            pytest.fail(f"only {self.commands_seen} controller commands in {timeout_s:g} s")
 
     def wait_for(self, predicate, timeout_s: float, what: str) -> dict:
         end = time.monotonic() + timeout_s
@@ -282,7 +297,10 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
     stack = stack_factory(132, 30.0, controller="hold")
     watch = DiagnosticsWatch(132)
     try:
-        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        # Killed 50 commands in: the posture hold lets the leg drift on the treadmill until
+        # a limit latches the bridge (0.45 s at the earliest seen, in a full-suite run), and
+        # a latched bridge sends zero already, so its watchdog would have nothing to do.
+        watch.wait_for_commands(50, 40.0)
     finally:
         watch.close()
     killed_at = time.monotonic_ns()
