@@ -42,6 +42,7 @@ from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
 from hardware_bridge import protocol  # noqa: E402
 from prosthesis_core.cost import TableII, accumulate_sample, new_accumulator  # noqa: E402
 from prosthesis_core.gait import load_gait  # noqa: E402
+from stack_common import cpu_latency  # noqa: E402
 
 PY = REPO / ".venv" / "bin" / "python"
 PAPER = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
@@ -227,8 +228,14 @@ def main() -> int:
         return 0
     if not args.duration > 0:
         p.error("--duration must be > 0")
-    if args.cpu_latency is not None and args.cpu_latency < 0:
-        p.error(f"--cpu-latency must be >= 0, got {args.cpu_latency}")
+    if args.cpu_latency is not None:
+        if not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
+            p.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
+        try:  # launch.sh would only warn, and the runs would be untuned
+            with cpu_latency.held(args.cpu_latency):
+                pass
+        except cpu_latency.CpuLatencyRefused as exc:
+            p.error(f"--cpu-latency: {exc}")
     kinds = args.gains
     with tempfile.TemporaryDirectory(prefix="bench_bridge_") as tmp:
         results = {"duration_s": args.duration, "load_average": os.getloadavg(),

@@ -176,9 +176,17 @@ def main(argv=None) -> int:
                         help="the /dev/cpu_dma_latency value of the *_cpu_latency runs (-1: none)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    if args.cpu_latency < -1:
-        parser.error(f"--cpu-latency must be >= 0, or -1 for no such runs; got {args.cpu_latency}")
+    if not -1 <= args.cpu_latency <= cpu_latency.MAX_US:
+        parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, or -1 for no such runs; "
+                     f"got {args.cpu_latency}")
     latency = None if args.cpu_latency < 0 else args.cpu_latency
+    if latency is not None:
+        try:  # the tuned runs would silently run untuned (launch.sh only warns): check first
+            with cpu_latency.held(latency):
+                pass
+        except cpu_latency.CpuLatencyRefused as exc:
+            print(f"bench_ros: no *_cpu_latency runs: {exc}", file=sys.stderr)
+            latency = None
     if args.mode == "_pong":
         _pong(args.domain_id)
         return 0

@@ -92,8 +92,8 @@ def main() -> int:
         parser.error("--duration must be > 0")
     if not 0 <= args.rt_priority <= 99:
         parser.error("--rt-priority must be 0..99")
-    if args.cpu_latency is not None and args.cpu_latency < 0:
-        parser.error("--cpu-latency must be >= 0")
+    if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
+        parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}")
     try:
         with cpu_latency.held(args.cpu_latency):
             floor = measure(args.duration, args.rt_priority)
