@@ -69,12 +69,10 @@ def measure_in_subprocess(duration_s: float, rt_priority: int = 0, cpu_latency_u
 
 def describe(floor: dict) -> str:
     lat = floor["lateness_us"]
-    priority = f"SCHED_FIFO {floor['rt_priority']}" if floor["rt_priority"] else "normal"
+    settings = (f"SCHED_FIFO {floor['rt_priority']}" if floor["rt_priority"] else "normal") + " priority"
     if floor.get("cpu_latency_us") is not None:
-        priority += f" priority, CPU latency {floor['cpu_latency_us']} us"
-    else:
-        priority += " priority"
-    return (f"bare 1 kHz timer loop ({priority}), {floor['ticks']} ticks: "
+        settings += f", CPU latency {floor['cpu_latency_us']} us"
+    return (f"bare 1 kHz timer loop ({settings}), {floor['ticks']} ticks: "
             f"missed {floor['missed_periods']} "
             f"({100 * floor['missed_fraction']:.3f} %), stalls > 10 ms {floor['stalls_over_10ms']}, "
             f"lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max'] / 1e3:.1f} ms")
