@@ -63,8 +63,7 @@ class ControllerSession:
         self.model = model
         self.params = params
         self.controller = AdaptiveImpedanceController(controller_config(params, model))
-        self._limit = np.array(params.node["effort_limit"])
-        self._limit_values = tuple(self._limit.tolist())
+        self._use_limit(params)
         self._geometry = self.controller.config.geometry()
         self.last_answered = -1
         self.last_effort = np.zeros(3)
@@ -89,6 +88,10 @@ class ControllerSession:
         self.controller.p_hat = old.p_hat
         self.controller.steps = old.steps
         self.params = params
+        self._use_limit(params)
+
+    def _use_limit(self, params: ControllerParameters) -> None:
+        # The array clips; the floats are for the per-step check (no numpy reduction).
         self._limit = np.array(params.node["effort_limit"])
         self._limit_values = tuple(self._limit.tolist())
 
