@@ -43,7 +43,7 @@ from stack_common.conversions import (
     joint_state_cdr,
     stamp_for_sample,
 )
-from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, diagnostic_array
+from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, SentStates, diagnostic_array
 from stack_common.parameters import (
     declare_mapping,
     install_validation,
@@ -154,7 +154,7 @@ class HardwareBridge(Node):
         self._first_command_seq: int | None = None
         self._newest: protocol.StatePacket | None = None
         self._newest_k = -1
-        self._sent_times: dict[int, float] = {}  # k -> when its state was published
+        self._sent_states = SentStates()  # paired with /controller/state for the latency
         self._last_command_time = -math.inf
         self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
         self.rig_faults: Counter[str] = Counter()
@@ -346,10 +346,7 @@ class HardwareBridge(Node):
         rate = self.config.rate_hz
         self.k = k
         self._newest_k = k
-        self._sent_times[k] = time.perf_counter()
-        if len(self._sent_times) > 4096:
-            for old in list(self._sent_times)[:2048]:
-                del self._sent_times[old]
+        self._sent_states.published(k, time.perf_counter())
         self.pub_grf.publish(grf_cdr(k, rate, p.grf[0], p.grf[1]))
         self.pub_state.publish(joint_state_cdr(k, rate, p.q + p.dq, p.effort))
         if publishes_clock(k, self.config.clock_every, self.config.n_samples):
@@ -431,9 +428,9 @@ class HardwareBridge(Node):
             return
         k = int(round(t_s * self.config.rate_hz))
         with self._lock:
-            sent = self._sent_times.pop(k, None)
-            if sent is not None and self._last_command_time >= sent:
-                self.latency.add(self._last_command_time - sent)
+            latency = self._sent_states.answered(k, self._last_command_time)
+            if latency is not None:
+                self.latency.add(latency)
 
     def _on_reset(self, request, response):
         with self._lock:

@@ -42,7 +42,16 @@ from stack_common.conversions import (
     joint_state_cdr,
     stamp_for_sample,
 )
-from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
+from stack_common.diagnostics import (
+    ERROR,
+    OK,
+    WARN,
+    LatencyStats,
+    RateMeter,
+    RejectCounter,
+    SentStates,
+    diagnostic_array,
+)
 from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
 from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
@@ -142,7 +151,7 @@ class SimNode(Node):
         self.commands_received = 0
         self._sent_at: deque[tuple[int, float]] = deque()
         self._newest_command = np.zeros(3)
-        self._sent_times: dict[int, float] = {}
+        self._sent_states = SentStates()  # realtime: paired with /controller/state
         self._last_command_time = 0.0
         self.answered_k = -1
         self._lock = threading.Lock()
@@ -208,7 +217,7 @@ class SimNode(Node):
             if self.config.mode == "lockstep":
                 self._sent_at.append((k, sent))
             else:
-                self._sent_times[k] = sent
+                self._sent_states.published(k, sent)
         self.pub_state.publish(joint_state_cdr(k, rate, self.plant.state, self.effort))
         if publishes_clock(k, self.config.clock_every, self.config.n_samples):
             self.pub_clock.publish(clock_cdr(k, rate))
@@ -265,11 +274,9 @@ class SimNode(Node):
             return
         k = int(round(t_s * self.config.rate_hz))
         with self._lock:
-            sent = self._sent_times.pop(k, None)
-            for old in [key for key in self._sent_times if key < k]:
-                del self._sent_times[old]
-            if sent is not None and self._last_command_time >= sent:
-                self._add_latency(k, self._last_command_time - sent)
+            latency = self._sent_states.answered(k, self._last_command_time)
+            if latency is not None:
+                self._add_latency(k, latency)
                 self.answered_k = max(self.answered_k, k)
 
     def _add_latency(self, k: int, seconds: float) -> None:

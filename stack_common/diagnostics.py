@@ -108,6 +108,33 @@ class LatencyStats:
         return {f"{prefix}_{key}": f"{value:.1f}" for key, value in self.percentiles_us().items()}
 
 
+class SentStates:
+    """When each sample's state was published, for pairing it with its answer on a plant
+    whose commands carry no stamp (realtime sim, bridge): /controller/state names the
+    sample a command answered. Answers come in order, so an answer to k retires every
+    older sample too; ``cap`` bounds the store while nothing answers (a dead controller)."""
+
+    def __init__(self, cap: int = 4096) -> None:
+        self._sent: dict[int, float] = {}
+        self._cap = cap
+
+    def published(self, k: int, when: float) -> None:
+        self._sent[k] = when
+        if len(self._sent) > self._cap:
+            for old in list(self._sent)[:self._cap // 2]:
+                del self._sent[old]
+
+    def answered(self, k: int, command_arrived: float) -> float | None:
+        """State k published → the command answering it arrived (s); None when k's state is
+        not known here or the newest command is older than it."""
+        sent = self._sent.pop(k, None)
+        while self._sent and (oldest := next(iter(self._sent))) < k:
+            del self._sent[oldest]
+        if sent is None or command_arrived < sent:
+            return None
+        return command_arrived - sent
+
+
 class RateMeter:
     """Events per second over the interval since the last ``rate()`` call."""
 
