@@ -22,7 +22,9 @@ and resumes on the next fresh command. A late tick is caught up (the plant is st
 once per missed period, so rig time stays wall time) and counted as missed periods.
 
 Fault injection, seeded: each datagram in either direction is dropped with probability
-``loss`` and held ``delay_s`` (+ uniform ``jitter_s``) before it is sent or handled.
+``loss`` and held ``delay_s`` (+ uniform ``jitter_s``) before it is sent or handled. Whether
+a packet is dropped, and its jitter, follow from the seed and the packet's sequence number
+alone, so a seed drops the same packets however the run's timing falls.
 """
 
 from __future__ import annotations
@@ -111,23 +113,43 @@ class EmulatorStats:
     session: int = 0
 
 
-class _Impairment:
-    """Seeded loss and delay for one direction."""
+_MASK64 = (1 << 64) - 1
 
-    def __init__(self, loss: float, delay_s: float, jitter_s: float, rng: np.random.Generator) -> None:
-        self.loss, self.rng = loss, rng
+
+def _unit_interval(seed: int, stream: int, key: int) -> float:
+    """A uniform number in [0, 1) that depends only on (seed, stream, key): SplitMix64's
+    finaliser over the three, so a packet's fate follows from its sequence number, not
+    from how many packets (or missed periods) came before it."""
+    z = (seed * 0x9E3779B97F4A7C15 + stream * 0xBF58476D1CE4E5B9 + key * 0x94D049BB133111EB) & _MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return ((z ^ (z >> 31)) >> 11) / float(1 << 53)
+
+
+class Impairment:
+    """Seeded loss and delay for one direction (``stream``: 0 in, 1 out), decided per packet
+    from its sequence number ``key``: the same seed drops the same packets whatever the
+    timing of the run."""
+
+    def __init__(self, loss: float, delay_s: float, jitter_s: float, seed: int, stream: int) -> None:
+        self.loss, self.seed, self.stream = loss, seed, stream
         self.delay_ns, self.jitter_ns = int(delay_s * 1e9), int(jitter_s * 1e9)
 
     @property
     def active(self) -> bool:
         return self.loss > 0 or self.delay_ns > 0 or self.jitter_ns > 0
 
-    def due(self, now_ns: int) -> int | None:
-        """When to deliver a datagram seen now, or None to drop it."""
-        if self.loss > 0 and self.rng.random() < self.loss:
+    def drops(self, key: int) -> bool:
+        return self.loss > 0 and _unit_interval(self.seed, 2 * self.stream, key) < self.loss
+
+    def due(self, now_ns: int, key: int) -> int | None:
+        """When to deliver packet ``key`` seen now, or None to drop it."""
+        if self.drops(key):
             return None
-        extra = int(self.rng.random() * self.jitter_ns) if self.jitter_ns else 0
-        return now_ns + self.delay_ns + extra
+        if not self.jitter_ns:
+            return now_ns + self.delay_ns
+        jitter = _unit_interval(self.seed, 2 * self.stream + 1, key)
+        return now_ns + self.delay_ns + int(jitter * self.jitter_ns)
 
 
 class RigEmulator:
@@ -144,9 +166,9 @@ class RigEmulator:
         PlantSimulator(self.plant.leg, self.plant.treadmill, self.plant.config,
                        self.plant.state).step(np.zeros(3))  # compile/load the kernels before t0
         self.period_ns = int(round(1e9 / config.rate_hz))
-        rng = np.random.default_rng(config.seed)
-        self._in = _Impairment(config.loss, config.delay_s, config.jitter_s, rng)
-        self._out = _Impairment(config.loss, config.delay_s, config.jitter_s, rng)
+        self._in = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=0)
+        self._out = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=1)
+        self._unparsed_in = 0  # key of inbound datagrams without a readable sequence number
         # The session id tells the bridge that the rig restarted; it must differ across
         # restarts even with the same seed, so it does not come from the seeded stream.
         self.session = int.from_bytes(os.urandom(4), "little") or 1
@@ -227,13 +249,20 @@ class RigEmulator:
             except OSError:  # e.g. ICMP port unreachable surfaced on Linux; not fatal
                 continue
             if self._in.active:
-                due = self._in.due(now_ns)
+                due = self._in.due(now_ns, self._inbound_key(data))
                 if due is None:
                     self.stats.dropped_in += 1
                 else:
                     self._push(due, "in", data, addr)
             else:
                 self._handle(data, addr, now_ns)
+
+    def _inbound_key(self, data: bytes) -> int:
+        """A datagram's sequence number; others (garbage) get keys of their own above 2^32."""
+        if len(data) >= protocol.HEADER.size and data[:4] == protocol.MAGIC:
+            return protocol.HEADER.unpack_from(data)[5]
+        self._unparsed_in += 1
+        return protocol.SEQ_MODULO + self._unparsed_in
 
     def _push(self, due: int, direction: str, data: bytes, addr) -> None:
         self._n += 1
@@ -333,7 +362,7 @@ class RigEmulator:
             return
         data = protocol.encode_state(packet)
         if self._out.active:
-            due = self._out.due(now_ns)
+            due = self._out.due(now_ns, packet.seq)
             if due is None:
                 self.stats.dropped_out += 1
             else:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from hardware_bridge import protocol as P
+from rig_emulator.emulator import Impairment
 from rig_emulator.process import REPO, EmulatorProcess
 
 
@@ -133,11 +134,31 @@ def test_emulator_loss_and_delay_are_seeded_and_take_effect():
         c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
         states = c.states(1.0, answer=lambda s: (1.0, 0.0, 0.0))
         c.close()
-    steps = np.array([s.step for s in states])
-    received = len(np.unique(steps)) / (steps.max() - steps.min() + 1)
-    assert 0.55 < received < 0.85  # 70 % expected
+    # Each state's fate follows from the seed and its sequence number: the states received
+    # are exactly those the seeded decision keeps, whatever periods the emulator missed.
+    seqs = [s.seq for s in states]
+    assert seqs == sorted(seqs) and len(seqs) > 200
+    out = Impairment(0.3, 0.003, 0.0, seed=1, stream=1)
+    expected = [k for k in range(seqs[0], seqs[-1] + 1) if not out.drops(k)]
+    assert seqs == expected
+    received = len(seqs) / (seqs[-1] - seqs[0] + 1)
+    assert 0.6 < received < 0.8  # 70 % expected
     latencies = [s.cmd_latency_ns for s in states if s.cmd_seq and s.cmd_latency_ns != P.LATENCY_UNKNOWN]
     assert latencies and min(latencies) >= 6_000_000  # 3 ms each way
+
+
+def test_impairment_decisions_depend_on_seed_and_packet_only():
+    a = Impairment(0.3, 0.0, 0.002, seed=7, stream=1)
+    keys = range(1, 20_001)
+    first = [a.due(0, k) for k in keys]
+    assert [a.due(0, k) for k in reversed(keys)][::-1] == first  # order of asking does not matter
+    kept = [d for d in first if d is not None]
+    assert 0.29 < 1 - len(kept) / len(first) < 0.31
+    assert min(kept) >= 0 and max(kept) < 2_000_000 and len(set(kept)) > 1000  # jitter spread
+    other_seed = Impairment(0.3, 0.0, 0.002, seed=8, stream=1)
+    other_stream = Impairment(0.3, 0.0, 0.002, seed=7, stream=0)
+    assert [other_seed.due(0, k) for k in keys] != first
+    assert [other_stream.due(0, k) for k in keys] != first
 
 
 @pytest.mark.parametrize("args", [["--port", "70000"], ["--port", "0", "--loss", "1.5"],
