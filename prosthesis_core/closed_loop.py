@@ -16,6 +16,7 @@ over a network link to a real-time target.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,23 +208,37 @@ def plant_for(settings: ClosedLoopSettings, scale: float, leg: LegParams) -> Leg
     return leg.scaled(scale, geometry=settings.scale_geometry)
 
 
-def simulate_batch(gain_vectors, scales, settings: ClosedLoopSettings = ClosedLoopSettings(),
+def simulate_batch(gain_vectors, scales=None, settings: ClosedLoopSettings = ClosedLoopSettings(),
                    gait: GaitReference | None = None, *, phi=(0.5, 0.5, 0.5),
                    leg: LegParams = LegParams(), treadmill: TreadmillParams = TreadmillParams(),
-                   impedance: ImpedanceModel = ImpedanceModel(), record: bool = False):
-    """Run B rollouts at once: gain_vectors (B, 14) in PSO order, scales (B,).
+                   impedance: ImpedanceModel = ImpedanceModel(), record: bool = False,
+                   plants: Sequence[LegParams] | None = None):
+    """Run B rollouts at once: gain_vectors (B, 14) in PSO order, and either scales (B,)
+    of ``leg`` (``plant_for``) or ``plants``, the B plants themselves (e.g. from
+    ``LegParams.with_factors``). ``leg`` is what the controller knows either way.
 
     Returns a BatchResult, and with ``record`` also the raw logs (dict of arrays).
-    ``settings.scale`` is ignored here: each rollout has its own scale.
+    ``settings.scale`` is ignored here: each rollout has its own plant. Every rollout
+    is independent of the others in its batch: the same row gives the same bits in
+    any batch.
     """
     gain_vectors = np.atleast_2d(np.asarray(gain_vectors, dtype=np.float64))
     # The compiled loop does not bounds-check: a short row would read past its end.
     if gain_vectors.ndim != 2 or gain_vectors.shape[1] != 14:
         raise ValueError(f"gain_vectors must be (B, 14) (mu 8, Kd 3, lambda 3), got {gain_vectors.shape}")
-    scales = np.asarray(scales, dtype=np.float64)
-    if scales.ndim > 1 or scales.size not in (1, gain_vectors.shape[0]):
-        raise ValueError(f"scales must be one number or {gain_vectors.shape[0]}, got shape {scales.shape}")
-    scales = np.broadcast_to(scales.reshape(-1), (gain_vectors.shape[0],))
+    if (scales is None) == (plants is None):
+        raise ValueError("give the plants as scales or as plants, one of the two")
+    if plants is not None:
+        plants = list(plants)
+        if len(plants) != gain_vectors.shape[0] or not all(isinstance(p, LegParams) for p in plants):
+            raise ValueError(f"plants must be {gain_vectors.shape[0]} LegParams, one per gain vector")
+    else:
+        scales = np.asarray(scales, dtype=np.float64)
+        if scales.ndim > 1 or scales.size not in (1, gain_vectors.shape[0]):
+            raise ValueError(f"scales must be one number or {gain_vectors.shape[0]}, "
+                             f"got shape {scales.shape}")
+        scales = np.broadcast_to(scales.reshape(-1), (gain_vectors.shape[0],))
+        plants = [plant_for(settings, s, leg) for s in scales]
     phi_arr = np.asarray(phi, dtype=np.float64)
     if phi_arr.shape != (3,) or not np.all(np.isfinite(phi_arr)) or np.any(phi_arr <= 0):
         raise ValueError(f"phi must be 3 finite numbers > 0, got {phi!r}")
@@ -232,7 +247,7 @@ def simulate_batch(gain_vectors, scales, settings: ClosedLoopSettings = ClosedLo
     config = ControllerConfig(impedance=impedance, model=leg, rate_hz=settings.rate_hz)
     ref_phi, ref_gamma = impedance.discretise(settings.period_s)
     reference = gait.grid(n_samples, settings.rate_hz)
-    legs = np.stack([plant_for(settings, s, leg).as_array() for s in scales])
+    legs = np.stack([p.as_array() for p in plants])
     x0 = np.tile(settings.initial_state(gait), (n_batch, 1))
     p_hat0 = np.tile(config.initial_parameter_estimate(), (n_batch, 1))
     mu = gain_vectors[:, :8]

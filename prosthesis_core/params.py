@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -19,6 +20,7 @@ M1, M2, M3, L2, L3, C2, C3, FRICTION, DAMPING, I2Z, I3Z, GRAVITY = range(len(LEG
 # Parameters the controller does not know, scaled in the robustness study (EQUATIONS.md).
 UNCERTAIN_FIELDS = ("m1", "m2", "m3", "c2", "c3", "I2z", "I3z", "f", "b")
 GEOMETRY_FIELDS = ("l2", "l3")
+FACTOR_FIELDS = UNCERTAIN_FIELDS + GEOMETRY_FIELDS  # what LegParams.with_factors may scale
 
 TREADMILL_FIELDS = ("s_z", "k_b", "beta")
 STANDOFF, BELT_STIFFNESS, FRICTION_RATIO = range(len(TREADMILL_FIELDS))
@@ -74,7 +76,20 @@ class LegParams:
         """
         _require_finite("scale", "factor", factor, positive=True)
         names = UNCERTAIN_FIELDS + (GEOMETRY_FIELDS if geometry else ())
-        return dataclasses.replace(self, **{n: getattr(self, n) * factor for n in names})
+        return self.with_factors({n: factor for n in names})
+
+    def with_factors(self, factors: Mapping[str, float]) -> LegParams:
+        """Each named parameter times its own factor (a subject's leg is no scaled copy).
+
+        Names from ``FACTOR_FIELDS``; every factor finite and > 0. ``scaled(k)`` is the
+        special case of one factor k on every uncertain parameter.
+        """
+        unknown = sorted(set(factors) - set(FACTOR_FIELDS))
+        if unknown:
+            raise ValueError(f"no factor for {unknown}: factors apply to {', '.join(FACTOR_FIELDS)}")
+        for name, factor in factors.items():
+            _require_finite("factor", name, factor, positive=True)
+        return dataclasses.replace(self, **{n: getattr(self, n) * k for n, k in factors.items()})
 
     def as_array(self) -> np.ndarray:
         return np.array([getattr(self, n) for n in LEG_FIELDS], dtype=np.float64)
