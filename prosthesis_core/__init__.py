@@ -10,4 +10,4 @@ from .kernel_cache import kernels_cached_by_source
 # Every module with compiled kernels is defined here, so that their cache is keyed
 # by the whole core's source (see kernel_cache).
 with kernels_cached_by_source():
-    from . import closed_loop, controller, cost, gait, model, plant  # noqa: F401
+    from . import closed_loop, controller, cost, gait, model, plant, stability  # noqa: F401

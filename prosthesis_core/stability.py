@@ -17,23 +17,61 @@ continuous-time analysis cannot see this.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .controller import ControllerGains
-from .model import matrices
+from .gait import GaitReference
+from .model import N_PARAMS, mass_matrix, parameter_vector
 from .params import LegParams
+
+POSITION_STEP_S = 0.004  # "along the gait": one stride sampled every 4 ms
+
+
+@njit(cache=True)
+def _mass_matrices(positions, leg, out):
+    """M(q) at every row of positions (n, 3) into out (n, 3, 3)."""
+    p = np.empty(N_PARAMS)
+    parameter_vector(leg, p)
+    for k in range(positions.shape[0]):
+        mass_matrix(positions[k], p, out[k])
+
+
+def mass_matrices(leg: LegParams, positions: np.ndarray) -> np.ndarray:
+    positions = np.ascontiguousarray(np.atleast_2d(positions), dtype=np.float64)
+    out = np.empty((positions.shape[0], 3, 3))
+    _mass_matrices(positions, leg.as_array(), out)
+    return out
+
+
+def sampled_loop_gains(gains: ControllerGains, plant: LegParams, model: LegParams,
+                       positions: np.ndarray, period_s: float,
+                       model_mass: np.ndarray | None = None) -> np.ndarray:
+    """Largest real eigenvalue of G(q) at each row of positions (n, 3); stable needs < 2.
+
+    ``model_mass``: M̂ at the same positions (``mass_matrices(model, positions)``), for
+    callers that evaluate many plants against one model.
+    """
+    m_true = mass_matrices(plant, positions)
+    m_model = mass_matrices(model, positions) if model_mass is None else model_mass
+    derivative_gain = m_model @ np.diag(gains.lam) + np.diag(np.array(gains.Kd) / np.array(gains.phi))
+    g = period_s * np.linalg.solve(m_true, derivative_gain)
+    return np.max(np.linalg.eigvals(g).real, axis=1)
 
 
 def sampled_loop_gain(gains: ControllerGains, plant: LegParams, model: LegParams,
                       q, period_s: float) -> float:
     """Largest real eigenvalue of G(q) = h M⁻¹ (M̂ Λ + Kd/φ); stable sampling needs < 2."""
-    zero = np.zeros(3)
-    m_true, *_ = matrices(q, zero, plant.as_array())
-    m_model, *_ = matrices(q, zero, model.as_array())
-    derivative_gain = m_model @ np.diag(gains.lam) + np.diag(np.array(gains.Kd) / np.array(gains.phi))
-    return float(np.max(np.linalg.eigvals(period_s * np.linalg.solve(m_true, derivative_gain)).real))
+    return float(sampled_loop_gains(gains, plant, model, np.asarray(q)[None, :], period_s)[0])
 
 
 def worst_sampled_loop_gain(gains: ControllerGains, plant: LegParams, model: LegParams,
-                            positions: np.ndarray, period_s: float) -> float:
-    """The largest G over a set of joint positions (rows of q), e.g. along the gait."""
-    return max(sampled_loop_gain(gains, plant, model, q, period_s) for q in positions)
+                            positions: np.ndarray, period_s: float,
+                            model_mass: np.ndarray | None = None) -> float:
+    """The largest G over a set of joint positions (rows of q), e.g. ``gait_positions``."""
+    return float(np.max(sampled_loop_gains(gains, plant, model, positions, period_s, model_mass)))
+
+
+def gait_positions(gait: GaitReference, step_s: float = POSITION_STEP_S) -> np.ndarray:
+    """Joint positions qd along one stride of the gait, every ``step_s``: (n, 3)."""
+    rate = 1.0 / step_s
+    return gait.grid(max(1, int(gait.period_s * rate)), rate)[:, :3]
