@@ -1,13 +1,13 @@
-"""``python -m tuner {evaluate,…}``: offline trials and gain tuning."""
+"""``python -m tuner {evaluate,pso,study}``: offline trials, gain tuning and robustness studies."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from . import evaluate, pso_cli
+from . import evaluate, pso_cli, study
 
-SUBCOMMANDS = [evaluate, pso_cli]
+SUBCOMMANDS = [evaluate, pso_cli, study]
 
 
 def build_parser() -> argparse.ArgumentParser:
