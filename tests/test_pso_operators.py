@@ -99,10 +99,24 @@ def test_velocity_is_limited_and_bests_only_improve():
 
 def test_record_costs_rejects_what_the_objective_must_not_return():
     swarm = initialise(PSOOptions(population=4), np.random.default_rng(0))
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match="NaN or -inf"):
         record_costs(swarm, [1.0, np.nan, 2.0, 3.0])
+    with pytest.raises(ValueError, match="NaN or -inf"):
+        record_costs(swarm, [1.0, -np.inf, 2.0, 3.0])
     with pytest.raises(ValueError, match="shape"):
         record_costs(swarm, [1.0, 2.0])
+
+
+def test_an_infinite_cost_never_becomes_a_best():
+    """+inf: a particle the objective rules out (diverged on a scenario)."""
+    swarm = initialise(PSOOptions(population=3), np.random.default_rng(0))
+    swarm = record_costs(swarm, [np.inf, 2.0, np.inf])
+    assert swarm.best_cost.tolist() == [np.inf, 2.0, np.inf]
+    assert swarm.global_best_index == 1
+    moved = move(swarm, np.full_like(swarm.position, 1e-4), PSOOptions(population=3))
+    again = record_costs(moved, [1.0, np.inf, np.inf])
+    assert again.best_cost.tolist() == [1.0, 2.0, np.inf]
+    assert np.array_equal(again.best_position[1], swarm.position[1])
 
 
 def test_inertia_is_damped_per_generation():

@@ -20,7 +20,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.subcommand_argv = argv[1:]  # for given_options: what was typed, not defaulted
     subparser = parser._subparsers._group_actions[0].choices[args.command]  # noqa: SLF001
     return args.run(args, subparser)
 

@@ -12,7 +12,8 @@ from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
 from stack_common.cli_args import non_negative_int, positive_float, positive_int
 
-__all__ = ["add_trial_arguments", "positive_float", "positive_int", "resolve_gait", "resolve_gains"]
+__all__ = ["add_trial_arguments", "given_options", "positive_float", "positive_int", "resolve_gait",
+           "resolve_gains"]
 
 
 def delay_list(text: str) -> tuple[int, ...]:
@@ -46,6 +47,20 @@ def add_trial_arguments(parser: argparse.ArgumentParser, *, several_delays: bool
     else:
         parser.add_argument("--command-delay", type=non_negative_int, default=0, metavar="N",
                             help=delay_help + " (default 0, the paper's loop)")
+
+
+class _NotGiven:
+    def __repr__(self) -> str:
+        return "<not given>"
+
+
+def given_options(parser: argparse.ArgumentParser, argv, dests) -> set[str]:
+    """Which of ``dests`` the command line set itself (argparse fills in a default only
+    where the namespace lacks the attribute, so a pre-filled marker survives)."""
+    marker = _NotGiven()
+    namespace = argparse.Namespace(**{d: marker for d in dests})
+    parser.parse_args(argv, namespace=namespace)
+    return {d for d in dests if getattr(namespace, d) is not marker}
 
 
 def resolve_gait(parser: argparse.ArgumentParser, path):

@@ -29,6 +29,11 @@ with its commands applied 0, 1, … periods late (``ClosedLoopSettings.command_d
 every delay on every scale, aggregated the same way. A rig behind a network link
 applies some commands a period late; the paper's gains leave the limits within
 ~30 ms of that, gains tuned over delays 0–3 do not.
+
+Where the rollouts run (``backend``): by default one ``simulate_batch`` call per delay
+in this process; with a ``tuner.study_backend`` backend (``tuner pso --scheduler``)
+the same rollouts go out in chunks, to a Dask cluster for instance, and come back as
+the same bits, so a seed gives the same tuning either way.
 """
 
 from __future__ import annotations
@@ -41,6 +46,9 @@ import numpy as np
 from prosthesis_core.closed_loop import BatchResult, ClosedLoopSettings, simulate_batch
 from prosthesis_core.gait import GaitReference, load_gait
 from prosthesis_core.impedance import ImpedanceModel
+from prosthesis_core.params import FACTOR_FIELDS, GEOMETRY_FIELDS
+
+from .study_backend import DEFAULT_CHUNK_ROLLOUTS, RolloutPlan
 
 COST_CEILING = 9.0  # six CostE terms and three CostU terms, each at most 1
 NOMINAL_SCALES = (1.0,)
@@ -49,7 +57,8 @@ AGGREGATES = ("worst", "mean")
 
 
 def penalised_cost(batch: BatchResult) -> np.ndarray:
-    """Cost of each rollout, with the divergence penalty of the module docstring."""
+    """Cost of each rollout, with the divergence penalty of the module docstring
+    (``batch``: a BatchResult or anything with its cost, diverged and completed_fraction)."""
     cost = batch.cost
     graded = COST_CEILING * (2.0 - batch.completed_fraction)
     # A non-finite cost without a divergence flag cannot come out of the loop;
@@ -69,6 +78,8 @@ class RolloutObjective:
     phi: tuple[float, float, float] = (0.5, 0.5, 0.5)
     impedance: ImpedanceModel = field(default_factory=ImpedanceModel)
     command_delays: tuple[int, ...] = ()  # empty: the settings' command_delay alone
+    backend: object | None = None  # None: simulate_batch here; else tuner.study_backend's
+    chunk_rollouts: int = DEFAULT_CHUNK_ROLLOUTS
     rollouts: int = 0
     diverged_rollouts: int = 0
 
@@ -93,6 +104,8 @@ class RolloutObjective:
         """Penalised costs and divergence flags, both (n, len(cases))."""
         positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
         n, n_scales = positions.shape[0], len(self.scales)
+        if self.backend is not None:
+            return self._per_case_on_backend(positions)
         # Particle-major: row i * n_scales + j is particle i on scale j.
         gains = np.repeat(positions, n_scales, axis=0)
         scales = np.tile(np.array(self.scales), n)
@@ -108,6 +121,27 @@ class RolloutObjective:
             costs.append(penalised_cost(batch).reshape(n, n_scales))
             diverged.append(batch.diverged.reshape(n, n_scales))
         return np.hstack(costs), np.hstack(diverged)
+
+    def _per_case_on_backend(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``per_case`` through a study backend: the same rollouts, so the same bits."""
+        n, n_scales, n_delays = positions.shape[0], len(self.scales), len(self.command_delays)
+        cases = n_scales * n_delays  # case j * n_scales + i: scale i at delay j
+        scale = np.tile(np.array(self.scales), n_delays)
+        factors = np.repeat(scale[:, None], len(FACTOR_FIELDS), axis=1)
+        if not self.settings.scale_geometry:
+            factors[:, [FACTOR_FIELDS.index(g) for g in GEOMETRY_FIELDS]] = 1.0
+        plan = RolloutPlan(
+            gains=positions, family=np.zeros(n, dtype=np.int64), families=((self.impedance, self.phi),),
+            scenarios=cases, plant_rows=np.arange(cases).reshape(n_delays, n_scales).T, factors=factors,
+            command_delay=np.repeat(np.array(self.command_delays), n_scales),
+            rate_hz=np.full(cases, self.settings.rate_hz),
+            duration_s=np.full(cases, self.settings.duration_s),
+            gait=np.zeros(cases, dtype=np.int64), gaits=(self.gait,), base_settings=self.settings,
+            margins=False)
+        results = plan.run(self.backend, self.chunk_rollouts)
+        self.rollouts += plan.rollouts
+        self.diverged_rollouts += int(np.count_nonzero(results.diverged))
+        return penalised_cost(results).reshape(n, cases), results.diverged.reshape(n, cases)
 
     def __call__(self, positions) -> np.ndarray:
         cost, _ = self.per_case(positions)

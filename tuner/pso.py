@@ -163,15 +163,16 @@ def initialise(options: PSOOptions, rng: np.random.Generator) -> Swarm:
 def record_costs(swarm: Swarm, cost) -> Swarm:
     """Attach the costs of the current positions and update the personal bests.
 
-    A non-finite cost is an error of the objective, not a bad particle: the
-    objective owns the penalty for diverged rollouts.
+    +inf is a particle the objective rules out (``tuner.study_objective``: it diverged
+    on a scenario) and never becomes a best; NaN or −inf is an error of the objective,
+    not a bad particle.
     """
     cost = np.asarray(cost, dtype=np.float64)
     if cost.shape != swarm.cost.shape:
         raise ValueError(f"objective returned shape {cost.shape}, expected {swarm.cost.shape}")
-    if not np.all(np.isfinite(cost)):
-        bad = np.flatnonzero(~np.isfinite(cost))
-        raise ValueError(f"objective returned non-finite costs at particles {bad.tolist()}")
+    if np.any(np.isnan(cost) | (cost == -np.inf)):
+        bad = np.flatnonzero(np.isnan(cost) | (cost == -np.inf))
+        raise ValueError(f"objective returned NaN or -inf costs at particles {bad.tolist()}")
     improved = cost < swarm.best_cost
     return replace(swarm, cost=cost,
                    best_position=np.where(improved[:, None], swarm.position, swarm.best_position),

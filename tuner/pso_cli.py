@@ -8,6 +8,13 @@ paper's Fig. 4). Every option is checked before the first rollout.
 ``--workers N`` is the number of numba threads the batched rollouts run on
 (``numba.set_num_threads``); at most the NUMBA_NUM_THREADS the process started
 with (by default the number of cores).
+
+``--scheduler local[:N]|ADDRESS`` sends each generation's rollouts to a Dask cluster
+(``tuner.study_backend``); the rollouts come back as the same bits, so a seed gives
+the same gains. ``--scenarios SPEC.yaml`` tunes over a study spec's scenarios
+(``tuner.study_objective``: the worst Cost or ``--quantile Q``, a diverged rollout
+costing +inf); the spec then says the plants, delays, rates, gaits and durations, and
+the flags that say them here are refused beside it.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import shlex
 import sys
@@ -29,9 +37,13 @@ from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gains_file import NODE_PARAMETER_DEFAULTS, ControllerParameters, dump_parameters
 from stack_common.cli_args import positive_float, whole_number
 
-from .cli_common import add_trial_arguments, resolve_gait
+from .cli_common import add_trial_arguments, given_options, positive_int, resolve_gait
 from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
 from .pso import KD_BOUNDS, LAMBDA_BOUNDS, MU_BOUNDS, Generation, PSOOptions, optimise, paper_bounds
+from .study import open_backend_or_exit, scheduler_arg
+from .study_backend import DEFAULT_CHUNK_ROLLOUTS
+from .study_objective import ScenarioObjective
+from .study_spec import StudySpecError, load_spec
 
 OUTPUT_SUFFIXES = (".yaml", ".yml")
 
@@ -88,11 +100,37 @@ def add_parser(subparsers) -> None:
                            help="combine the scales' costs by their worst (default) or mean")
     objective.add_argument("--scale-geometry", action="store_true",
                            help="the scaled plants also scale the link lengths l2, l3")
+    objective.add_argument("--scenarios", type=Path, default=None, metavar="SPEC.yaml",
+                           help="tune over a study spec's scenarios (docs/studies.md) instead of "
+                                "--robust-scales, --command-delay and the trial flags")
+    objective.add_argument("--quantile", type=quantile_arg, default=None, metavar="Q",
+                           help="with --scenarios: the objective is the Q-quantile of the scenarios' "
+                                "Costs, 0 < Q <= 1 (default: the worst)")
     parser.add_argument("--workers", type=whole_number, default=None, metavar="N",
                         help=f"numba threads for the rollouts, 1..{numba.config.NUMBA_NUM_THREADS} "
                              "(default: all)")
+    parser.add_argument("--scheduler", type=scheduler_arg, default=None, metavar="ADDRESS|local[:N]",
+                        help="run the rollouts on Dask: local[:N] starts a LocalCluster of N worker "
+                             "processes, an address joins a running scheduler (default: this process)")
+    parser.add_argument("--chunk-size", type=positive_int, default=DEFAULT_CHUNK_ROLLOUTS, metavar="N",
+                        help=f"with --scheduler or --scenarios: rollouts per task (default "
+                             f"{DEFAULT_CHUNK_ROLLOUTS}); the result does not depend on it")
     add_trial_arguments(parser, several_delays=True)
     parser.set_defaults(run=run)
+
+
+# What a study spec says for --scenarios: these flags would say it twice.
+SCENARIO_EXCLUSIVE = {"robust": "--robust", "robust_scales": "--robust-scales",
+                      "command_delay": "--command-delay", "rate": "--rate", "duration": "--duration",
+                      "gait": "--gait", "substeps": "--substeps", "x0": "--x0",
+                      "scale_geometry": "--scale-geometry"}
+
+
+def quantile_arg(text: str) -> float:
+    value = positive_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a quantile in (0, 1]")
+    return value
 
 
 def sidecar_paths(out: Path) -> tuple[Path, Path]:
@@ -185,8 +223,9 @@ def write_plot(path: Path, history: list[Generation], title: str) -> None:
 def reproduce_command(args: argparse.Namespace) -> str:
     """The command line that reruns this tuning (options that differ from the defaults)."""
     parts = ["python", "-m", "tuner", "pso", "--population", str(args.population),
-             "--iterations", str(args.iterations), "--seed", str(args.seed),
-             "--rate", f"{args.rate:g}", "--duration", f"{args.duration:g}"]
+             "--iterations", str(args.iterations), "--seed", str(args.seed)]
+    if args.scenarios is None:
+        parts += ["--rate", f"{args.rate:g}", "--duration", f"{args.duration:g}"]
     if args.robust:
         parts += ["--robust", "--robust-scales", ",".join(f"{s:g}" for s in args.robust_scales),
                   "--aggregate", args.aggregate]
@@ -210,58 +249,112 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append("--scale-geometry")
     if args.gait is not None:
         parts += ["--gait", str(args.gait)]
+    if args.scenarios is not None:
+        parts += ["--scenarios", str(args.scenarios)]
+        if args.quantile is not None:
+            parts += ["--quantile", f"{args.quantile:g}"]
     return shlex.join(parts + ["--out", str(args.out)])
+
+
+def check_scenario_flags(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """--scenarios, --quantile, --scheduler and --workers against the rest; the spec or None."""
+    given = given_options(parser, getattr(args, "subcommand_argv", []),
+                          (*SCENARIO_EXCLUSIVE, "aggregate", "workers"))
+    if args.scheduler is not None and "workers" in given:
+        parser.error("--workers sets this process's numba threads; with --scheduler the rollouts run "
+                     "on the cluster's workers (one numba thread per worker thread)")
+    if args.scenarios is None:
+        if args.quantile is not None:
+            parser.error("--quantile needs --scenarios (the robust scales take --aggregate worst|mean)")
+        return None
+    for dest, flag in SCENARIO_EXCLUSIVE.items():
+        if dest in given:
+            parser.error(f"{flag} and --scenarios are exclusive: {args.scenarios} says the plants, "
+                         "delays, rates, gaits and durations")
+    if "aggregate" in given and args.aggregate != "worst":
+        parser.error(f"--aggregate {args.aggregate} and --scenarios: the objective over scenarios is "
+                     "their worst Cost (default) or --quantile Q")
+    try:
+        return load_spec(args.scenarios)
+    except StudySpecError as exc:
+        parser.error(f"--scenarios: {exc}")
+
+
+def _finite(value: float):
+    return float(value) if math.isfinite(value) else None
 
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     options = build_options(parser, args)
     check_output(parser, args.out)
-    gait = resolve_gait(parser, args.gait)
+    spec = check_scenario_flags(parser, args)
+    gait = resolve_gait(parser, args.gait) if spec is None else None
+    phi = (args.boundary_layer,) * 3
     try:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale_geometry=args.scale_geometry,
                                       x0=args.x0, command_delay=args.command_delay[0])
-        phi = (args.boundary_layer,) * 3
         ControllerGains.from_vector(np.array(options.lower), phi=phi)  # validates phi
         scales = tuple(args.robust_scales) if args.robust else (1.0,)
-        objective = RolloutObjective(settings, gait, scales, args.aggregate, phi,
-                                     command_delays=args.command_delay)
+        if spec is None:
+            RolloutObjective(settings, gait, scales, args.aggregate, phi, command_delays=args.command_delay)
     except ValueError as exc:
         parser.error(str(exc))
-    workers = set_workers(parser, args.workers)
+    workers = set_workers(parser, args.workers) if args.scheduler is None else None
+    backend = open_backend_or_exit(parser, args.scheduler)
+    with backend:
+        def objective_for() -> RolloutObjective | ScenarioObjective:
+            if spec is not None:
+                return ScenarioObjective(spec, "quantile" if args.quantile else "worst", args.quantile,
+                                         phi, backend=backend, chunk_rollouts=args.chunk_size)
+            return RolloutObjective(settings, gait, scales, args.aggregate, phi,
+                                    command_delays=args.command_delay,
+                                    backend=None if args.scheduler is None else backend,
+                                    chunk_rollouts=args.chunk_size)
 
-    rng = np.random.default_rng(args.seed)
-    show_bar = not args.json and sys.stderr.isatty()
-    callback = ProgressBar(sys.stderr, options.iterations) if show_bar else None
-    start = time.perf_counter()
-    try:
-        result = optimise(objective, options, rng, callback)
-    except KeyboardInterrupt:
-        print(("\n" if show_bar else "") + "pso: interrupted, nothing written", file=sys.stderr)
-        return 130
-    wall_s = time.perf_counter() - start
+        objective = objective_for()
+        rng = np.random.default_rng(args.seed)
+        show_bar = not args.json and sys.stderr.isatty()
+        callback = ProgressBar(sys.stderr, options.iterations) if show_bar else None
+        start = time.perf_counter()
+        try:
+            result = optimise(objective, options, rng, callback)
+        except KeyboardInterrupt:
+            print(("\n" if show_bar else "") + "pso: interrupted, nothing written", file=sys.stderr)
+            return 130
+        wall_s = time.perf_counter() - start
+        check = objective_for()
+        best_costs, best_diverged = (a[0] for a in check.per_case(result.best_position))
 
     gains = ControllerGains.from_vector(result.best_position, phi=phi)
-    check = RolloutObjective(settings, gait, scales, args.aggregate, phi, command_delays=args.command_delay)
-    best_costs, best_diverged = (a[0] for a in check.per_case(result.best_position))
-    per_case = [{"scale": s, "command_delay": delay, "cost": float(c), "diverged": bool(d)}
-                for (s, delay), c, d in zip(check.cases, best_costs, best_diverged, strict=True)]
     history_path, plot_path = sidecar_paths(args.out)
     command = reproduce_command(args)
-    mode = f"robust ({args.aggregate} of scales {','.join(f'{s:g}' for s in scales)})" \
-        if args.robust else "nominal plant"
-    delays = ",".join(str(d) for d in args.command_delay)
+    if spec is not None:
+        aggregate = f"{args.quantile:g}-quantile" if args.quantile else "worst"
+        mode = f"robust ({aggregate} of the {spec.scenarios} scenarios of {args.scenarios})"
+        trial = f"scenarios {args.scenarios}"
+        per_case = None
+        best_scenarios = {"scenarios": spec.scenarios, "stable": int(np.count_nonzero(~best_diverged)),
+                          "worst_cost": _finite(np.max(best_costs)),
+                          "diverged_somewhere": bool(best_diverged.any())}
+    else:
+        mode = f"robust ({args.aggregate} of scales {','.join(f'{s:g}' for s in scales)})" \
+            if args.robust else "nominal plant"
+        delays = ",".join(str(d) for d in args.command_delay)
+        trial = (f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}"
+                 + (f", commands applied {delays} period(s) late" if args.command_delay != (0,) else ""))
+        per_case = [{"scale": s, "command_delay": delay, "cost": float(c), "diverged": bool(d)}
+                    for (s, delay), c, d in zip(check.cases, best_costs, best_diverged, strict=True)]
+        best_scenarios = None
     comment = (f"Tuned by the paper's PSO (tuner pso), {mode}, seed {args.seed}\n"
-               f"{options.population} particles x {options.iterations} generations, "
-               f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}"
-               + (f", commands applied {delays} period(s) late" if args.command_delay != (0,) else "")
-               + "\n"
+               f"{options.population} particles x {options.iterations} generations, {trial}\n"
                f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f}), "
                f"{objective.rollouts} rollouts\nreproduce: {command}")
-    node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": settings.rate_hz}  # the rate it was tuned for
+    rate = settings.rate_hz if spec is None else float(spec.axes["rate_hz"].values[0])
+    node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": rate}  # the rate it was tuned for
     try:
         dump_parameters(ControllerParameters(gains=gains, node=node), args.out, comment=comment)
-        write_history(history_path, result.history, len(check.cases))
+        write_history(history_path, result.history, objective.rollouts // result.evaluations)
         write_plot(plot_path, result.history,
                    f"PSO, {mode}: {result.initial_best_cost:.3f} -> {result.best_cost:.3f}")
     except OSError as exc:
@@ -269,26 +362,32 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
 
     summary = {
-        "initial_best_cost": result.initial_best_cost,
-        "best_cost": result.best_cost,
-        "history": [g.best_cost for g in result.history],
+        "initial_best_cost": _finite(result.initial_best_cost),
+        "best_cost": _finite(result.best_cost),
+        # null where no particle was stable on every scenario (+inf, see tuner.study_objective)
+        "best_cost_infinite": not math.isfinite(result.best_cost),
+        "history": [_finite(g.best_cost) for g in result.history],
         "gains": gains.to_dict(),
         "rollouts": objective.rollouts,
         "wall_s": wall_s,
         "diverged_rollouts": objective.diverged_rollouts,
         "best_per_scale": per_case,
+        "best_scenarios": best_scenarios,
         "seed": args.seed,
         "robust": args.robust,
-        "scales": list(scales),
-        "aggregate": args.aggregate,
-        "command_delays": list(args.command_delay),
+        "scales": list(scales) if spec is None else None,
+        "aggregate": args.aggregate if spec is None else ("quantile" if args.quantile else "worst"),
+        "quantile": args.quantile,
+        "scenarios": str(args.scenarios) if spec is not None else None,
+        "command_delays": list(args.command_delay) if spec is None else None,
         "workers": workers,
+        "backend": backend.name,
         "pso": options.to_dict(),
-        **{k: v for k, v in settings.to_dict().items() if k != "scale"},
+        **({k: v for k, v in settings.to_dict().items() if k != "scale"} if spec is None else {}),
         "out": str(args.out), "history_csv": str(history_path), "plot_png": str(plot_path),
     }
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
     else:
         print(format_summary(summary))
     return 0
@@ -297,14 +396,26 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def format_summary(summary: dict) -> str:
     first, best = summary["initial_best_cost"], summary["best_cost"]
     gains = summary["gains"]
-    lines = [f"PSO {'robust' if summary['robust'] else 'nominal'}: cost {first:.4f} (first generation)"
-             f" -> {best:.4f}, {100 * (first - best) / first:.1f}% lower",
+    kind = "scenarios" if summary["scenarios"] else "robust" if summary["robust"] else "nominal"
+    if best is None:
+        progress = "inf: no particle was stable on every scenario"
+    elif first is None:
+        progress = f"inf (first generation) -> {best:.4f}"
+    else:
+        progress = f"{first:.4f} (first generation) -> {best:.4f}, {100 * (first - best) / first:.1f}% lower"
+    where = f"{summary['workers']} thread(s)" if summary["workers"] else summary["backend"]
+    lines = [f"PSO {kind}: cost {progress}",
              f"  {summary['rollouts']} rollouts ({summary['diverged_rollouts']} diverged) "
-             f"in {summary['wall_s']:.1f} s on {summary['workers']} thread(s)",
+             f"in {summary['wall_s']:.1f} s on {where}",
              "  Kd     " + " ".join(f"{v:9.3f}" for v in gains["Kd"]),
              "  lambda " + " ".join(f"{v:9.3f}" for v in gains["lambda"]),
              "  mu     " + " ".join(f"{v:9.5f}" for v in gains["mu"])]
-    for row in summary["best_per_scale"]:
+    scenarios = summary["best_scenarios"]
+    if scenarios is not None:
+        worst = "inf" if scenarios["worst_cost"] is None else f"{scenarios['worst_cost']:.4f}"
+        lines.append(f"  best gains stable on {scenarios['stable']} of {scenarios['scenarios']} "
+                     f"scenarios, worst Cost {worst}")
+    for row in summary["best_per_scale"] or ():
         status = "DIVERGED" if row["diverged"] else "stable"
         delay = f", commands {row['command_delay']} period(s) late" if row["command_delay"] else ""
         lines.append(f"  scale {row['scale']:g}{delay}: cost {row['cost']:.4f} {status}")

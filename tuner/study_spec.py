@@ -294,10 +294,10 @@ def _parse_axis(check: _Checker, name: str, raw, base: Path) -> Axis:
         forms = [k for k in raw if k in DISTRIBUTIONS + GRID_FORMS]
         if len(forms) != 1:
             check.fail(key, f"expected one of {', '.join(DISTRIBUTIONS + GRID_FORMS)}, "
-                            f"got keys {sorted(raw)}")
+                            f"got keys {sorted(map(str, raw))}")
         form = forms[0]
         allowed = {form, "within"} if form == "normal" else {form}
-        unknown = sorted(set(raw) - allowed)
+        unknown = sorted(map(str, set(raw) - allowed))
         if unknown:
             check.fail(key, f"unknown key(s) {unknown} beside {form!r}")
         if form != "choice" and name not in CONTINUOUS_AXES:
