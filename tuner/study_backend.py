@@ -233,8 +233,10 @@ class DaskBackend:
         self.warm_up_s = time.perf_counter() - start
 
     @classmethod
-    def open(cls, scheduler: str, timeout_s: float = 30.0) -> DaskBackend:
-        """'local', 'local:N' or an address (see ``parse_scheduler``)."""
+    def open(cls, scheduler: str) -> DaskBackend:
+        """'local', 'local:N' or an address (see ``parse_scheduler``); an address that does not
+        answer within Dask's connect timeout (``distributed.comm.timeouts.connect``, 30 s)
+        raises OSError."""
         from distributed import Client, LocalCluster
 
         target, count = parse_scheduler(scheduler)
@@ -245,7 +247,7 @@ class DaskBackend:
                                    dashboard_address=":0", silence_logs=40)
             client = Client(cluster)
             return cls(client, cluster, f"local:{workers}")
-        client = Client(target, timeout=f"{timeout_s}s")
+        client = Client(target)
         return cls(client, None, target)
 
     @property
