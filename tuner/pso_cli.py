@@ -41,7 +41,7 @@ from .cli_common import add_trial_arguments, given_options, positive_int, resolv
 from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
 from .pso import KD_BOUNDS, LAMBDA_BOUNDS, MU_BOUNDS, Generation, PSOOptions, optimise, paper_bounds
 from .study import open_backend_or_exit, scheduler_arg
-from .study_backend import DEFAULT_CHUNK_ROLLOUTS
+from .study_backend import DEFAULT_CHUNK_ROLLOUTS, ClusterError
 from .study_objective import ScenarioObjective
 from .study_spec import StudySpecError, load_spec
 
@@ -319,12 +319,15 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         start = time.perf_counter()
         try:
             result = optimise(objective, options, rng, callback)
+            wall_s = time.perf_counter() - start
+            check = objective_for()
+            best_costs, best_diverged = (a[0] for a in check.per_case(result.best_position))
         except KeyboardInterrupt:
             print(("\n" if show_bar else "") + "pso: interrupted, nothing written", file=sys.stderr)
             return 130
-        wall_s = time.perf_counter() - start
-        check = objective_for()
-        best_costs, best_diverged = (a[0] for a in check.per_case(result.best_position))
+        except ClusterError as exc:
+            print(("\n" if show_bar else "") + f"pso: {exc}; nothing written", file=sys.stderr)
+            return 1
 
     gains = ControllerGains.from_vector(result.best_position, phi=phi)
     history_path, plot_path = sidecar_paths(args.out)

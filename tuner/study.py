@@ -44,6 +44,7 @@ from stack_common.cli_args import positive_int
 from .study_backend import (
     DEFAULT_CHUNK_ROLLOUTS,
     ChunkResult,
+    ClusterError,
     DaskBackend,
     InProcess,
     RolloutPlan,
@@ -320,13 +321,16 @@ def check_out_dir(parser: argparse.ArgumentParser, out: Path) -> None:
 
 
 def open_backend_or_exit(parser: argparse.ArgumentParser, scheduler: str | None):
-    """The backend of --scheduler; a scheduler that cannot be reached exits 2 before any work."""
+    """The backend of --scheduler; one that cannot be reached or started (or whose workers
+    run other code) exits 2 before any work."""
     if scheduler is None:
         return InProcess()
     try:
         return DaskBackend.open(scheduler)
     except (OSError, TimeoutError) as exc:
         parser.error(f"--scheduler {scheduler}: cannot connect ({exc})")
+    except Exception as exc:  # a LocalCluster that fails to start, a refused worker
+        parser.error(f"--scheduler {scheduler}: {type(exc).__name__}: {exc}")
 
 
 def reproduce_command(args: argparse.Namespace) -> str:
@@ -353,6 +357,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except KeyboardInterrupt:
         print(("\n" if show else "") + "study: interrupted, nothing written", file=sys.stderr)
         return 130
+    except ClusterError as exc:
+        print(("\n" if show else "") + f"study: {exc}; nothing written", file=sys.stderr)
+        return 1
     try:
         summary = write_outputs(result, args.out, reproduce_command(args))
     except OSError as exc:

@@ -45,7 +45,9 @@ from prosthesis_core.params import FACTOR_FIELDS, LegParams
 from prosthesis_core.stability import gait_positions, mass_matrices, sampled_loop_gains
 
 LOCAL_PREFIX = "local"
-DEFAULT_CHUNK_ROLLOUTS = 64  # see docs/studies.md: ≥ 99 % efficiency up to 256 workers
+# ~0.6 s of work a task here: the per-task overhead is < 1 % of it, and the scheduler keeps
+# ~300 workers busy (docs/studies.md, benchmarks/bench_study.py).
+DEFAULT_CHUNK_ROLLOUTS = 64
 
 
 def code_digest() -> str:
@@ -99,7 +101,12 @@ class ChunkResult:
         return sum(len(b.tables) for b in self.batches)
 
 
-class WorkerCodeMismatch(RuntimeError):
+class ClusterError(RuntimeError):
+    """The cluster could not run the rollouts (a task failed, a worker died too often,
+    the scheduler went away); the message says what."""
+
+
+class WorkerCodeMismatch(ClusterError):
     """A worker runs other code than the client: its results would not be the same."""
 
 
@@ -229,7 +236,11 @@ class DaskBackend:
         from .study_worker import KernelWarmUp
 
         start = time.perf_counter()
-        client.register_plugin(KernelWarmUp(_CODE))
+        try:
+            client.register_plugin(KernelWarmUp(_CODE))
+        except BaseException:  # a refused worker: leave nothing connected behind
+            self.close()
+            raise
         self.warm_up_s = time.perf_counter() - start
 
     @classmethod
@@ -280,7 +291,13 @@ class DaskBackend:
                 self.stats.add(result)
                 if on_result is not None:
                     on_result(result)
-        except BaseException:
+        except ClusterError:
+            self.client.cancel(futures)
+            raise
+        except Exception as exc:  # KilledWorker, a lost scheduler, …: say so, no traceback
+            self.client.cancel(futures)
+            raise ClusterError(f"the cluster failed: {type(exc).__name__}: {exc}") from exc
+        except BaseException:  # Ctrl-C: stop the cluster's work too
             self.client.cancel(futures)
             raise
         self.stats.wall_s += time.perf_counter() - start
