@@ -239,3 +239,35 @@ def test_an_unreachable_scheduler_exits_2(tmp_path, capsys, no_rollouts):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert f"--scheduler tcp://127.0.0.1:{port}: cannot connect" in err
+
+
+def test_a_cluster_failure_mid_study_is_exit_1_with_the_reason(tmp_path, capsys, monkeypatch):
+    """What the command does with a ClusterError (a task failed on the workers, a worker died
+    too often): the reason on stderr, exit 1, nothing written. The cluster side of it is in
+    tests/test_study_dask.py."""
+    import tuner.study
+    from tuner.study_backend import ClusterError
+
+    def failing(*args, **kwargs):
+        raise ClusterError("the cluster failed: KilledWorker: chunk 3")
+    monkeypatch.setattr(tuner.study, "run_study", failing)
+    spec = write_spec(tmp_path, {})
+    assert main(["study", str(spec), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "study: the cluster failed: KilledWorker: chunk 3; nothing written" in err
+    assert not (tmp_path / "o" / "rollouts.csv").exists()
+
+
+def test_the_example_study_gives_the_figures_in_the_docs(tmp_path, capsys):
+    """docs/studies.md shows this run's output: 600 rollouts, and per gains and delay the
+    stable counts below."""
+    assert main(["study", str(REPO / "data" / "studies" / "example.yaml"), "--out", str(tmp_path),
+                 "--json"]) == 0
+    summary = strict_json(capsys.readouterr().out)
+    assert summary["rollouts"] == 600 and summary["stable"] == 347
+    stable = {(g["gains"], g["command_delay"]): g["stable"] for g in summary["groups"]}
+    assert stable == {("paper", 0): 99, ("paper", 1): 23, ("paper", 2): 0,
+                      ("robust", 0): 100, ("robust", 1): 94, ("robust", 2): 31}
+    assert summary["worst"]["rollout"] == 379 and round(summary["worst"]["Cost"], 4) == 3.5760
+    docs = (REPO / "docs" / "studies.md").read_text()
+    assert "study: 600 rollouts, 347 stable (57.8 %)" in docs

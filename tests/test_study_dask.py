@@ -79,13 +79,40 @@ def test_the_cli_on_a_scheduler_address_writes_the_same_rows(cluster, tmp_path, 
         assert summaries[0][key] == summaries[1][key]
 
 
-def test_a_worker_running_other_code_is_refused(cluster):
+OTHER_CODE = "0123456789abcdef-other"
+
+
+@pytest.fixture
+def forget_other_code_plugin(cluster):
+    """A refused plugin stays registered with the scheduler (and would run on every worker
+    that joins later): take it out again."""
+    yield
+    cluster.client.unregister_worker_plugin(f"prosthesis-kernels-{OTHER_CODE}")
+
+
+def test_a_worker_running_other_code_is_refused(cluster, forget_other_code_plugin):
     with pytest.raises(WorkerCodeMismatch, match="install the same version"):
-        cluster.client.register_plugin(KernelWarmUp("0123456789abcdef-other"))
+        cluster.client.register_plugin(KernelWarmUp(OTHER_CODE))
     from dataclasses import replace
 
     with pytest.raises(WorkerCodeMismatch, match="runs code"):
-        cluster.run([replace(warm_up_chunk(), index=0, code="0123456789abcdef-other")])
+        cluster.run([replace(warm_up_chunk(), index=0, code=OTHER_CODE)])
+
+
+def test_a_client_of_other_code_is_refused_before_any_rollout(cluster, tmp_path, capsys, monkeypatch,
+                                                              forget_other_code_plugin):
+    """The plugin compares the client's code digest with each worker's: here the client's
+    stamp differs (as another version's would), so the study exits 2 and writes nothing."""
+    import tuner.study_backend as backend_module
+
+    monkeypatch.setattr(backend_module, "_CODE", OTHER_CODE)
+    spec = write_spec(tmp_path, {"axes": {"scale": [0.9, 1.0], "duration_s": 0.05}})
+    with pytest.raises(SystemExit) as info:
+        main(["study", str(spec), "--out", str(tmp_path / "o"),
+              "--scheduler", cluster.cluster.scheduler_address])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "WorkerCodeMismatch" in err and "install the same version" in err
+    assert not (tmp_path / "o" / "rollouts.csv").exists()
 
 
 def run_pso(argv, capsys):
