@@ -33,6 +33,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_core.py
 	$(PY) benchmarks/bench_pso.py
+	$(PY) benchmarks/bench_study.py
 	$(PY) benchmarks/bench_analysis.py
 	$(PY) benchmarks/bench_ros.py
 	$(PY) benchmarks/bench_bridge.py
