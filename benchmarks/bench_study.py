@@ -98,8 +98,9 @@ def main() -> None:
               f"results identical: {identical}")
         print(f"  one rollout on one worker core: {1e3 * t_rollout:.2f} ms; chunk of {chunk}: "
               f"{chunk * t_rollout:.3f} s")
+        share = 100 * study_overhead / (chunk * t_rollout)
         print(f"  non-compute time per task in the study (the idle tail included): "
-              f"{1e3 * study_overhead:.2f} ms = {100 * study_overhead / (chunk * t_rollout):.1f} % of a chunk")
+              f"{1e3 * study_overhead:.2f} ms = {share:.1f} % of a chunk")
 
         client = cluster.client
         empty = 2000
