@@ -38,11 +38,12 @@ import numba
 import numpy as np
 
 from prosthesis_core.closed_loop import BatchResult, ClosedLoopSettings, simulate_batch
+from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gait import GaitReference
 from prosthesis_core.impedance import ImpedanceModel
 from prosthesis_core.kernel_cache import source_digest
 from prosthesis_core.params import FACTOR_FIELDS, LegParams
-from prosthesis_core.stability import gait_positions, mass_matrices, sampled_loop_gains
+from prosthesis_core.stability import gait_positions, mass_matrices, worst_sampled_loop_gain
 
 LOCAL_PREFIX = "local"
 # ~0.6 s of work a task here: the per-task overhead is < 1 % of it, and the scheduler keeps
@@ -127,13 +128,10 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
             for d in chunk.delays)
     max_g = None
     if chunk.margins:
-        from prosthesis_core.controller import ControllerGains
-
         positions = gait_positions(chunk.gait)
-        model_mass = mass_matrices(chunk.leg, positions)
-        max_g = np.array([np.max(sampled_loop_gains(ControllerGains.from_vector(g, phi=chunk.phi), plant,
-                                                    chunk.leg, positions, chunk.settings.period_s,
-                                                    model_mass))
+        model_mass = mass_matrices(chunk.leg, positions)  # M̂ once for every row
+        max_g = np.array([worst_sampled_loop_gain(ControllerGains.from_vector(g, phi=chunk.phi), plant,
+                                                  chunk.leg, positions, chunk.settings.period_s, model_mass)
                           for g, plant in zip(chunk.gains, plants, strict=True)])
     return ChunkResult(chunk.index, batches, max_g, socket.gethostname(), os.getpid(),
                        time.perf_counter() - start)
