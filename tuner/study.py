@@ -51,7 +51,7 @@ from .study_backend import (
     RolloutResults,
     parse_scheduler,
 )
-from .study_spec import FACTOR_AXES, StudySpec, StudySpecError, load_spec
+from .study_spec import FACTOR_AXES, ScenarioTable, StudySpec, StudySpecError, load_spec
 
 OUTPUT_FILES = ("rollouts.csv", "summary.json", "stability_map.png", "cost_histogram.png")
 TRIAL_AXES = ("command_delay", "rate_hz", "duration_s", "gait")
@@ -120,7 +120,7 @@ def plan(spec: StudySpec, gains: np.ndarray | None = None, families=None, family
 @dataclass(frozen=True)
 class StudyResult:
     spec: StudySpec
-    table: object  # ScenarioTable
+    table: ScenarioTable
     results: RolloutResults
     backend: str
     workers: int
