@@ -16,8 +16,8 @@ import numpy as np
 from prosthesis_core.closed_loop import ClosedLoopResult
 from prosthesis_core.controller import ControllerConfig
 from prosthesis_core.model import grf_joint_torque
-from stack_common.names import COMMAND_LABEL, stamp_ns
-from stack_common.names import CONTROLLER_STATE_LABEL as STATE_LABEL
+from stack_contract.names import COMMAND_LABEL, stamp_ns
+from stack_contract.names import CONTROLLER_STATE_LABEL as STATE_LABEL
 
 from . import cdr
 from .trial import CONTRACT, JOINTS

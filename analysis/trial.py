@@ -26,7 +26,7 @@ from prosthesis_core.controller import PAPER_GAINS
 from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS, TableII, accumulate_chunk, new_accumulator
 from prosthesis_core.gait import HEEL_STRIKE_THRESHOLD_N
 from prosthesis_core.params import PAPER_X0
-from stack_common.names import JOINT_NAMES, SIM_NODE, sample_from_ns
+from stack_contract.names import JOINT_NAMES, SIM_NODE, sample_from_ns
 
 from . import cdr
 from .bag import Bag, BagError, parse_custom_value

@@ -22,7 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.plant import sample_time
 from stack_common import contract as c
-from stack_common.cdr import CdrError, read_clock, read_joint_state
+from stack_contract.cdr import CdrError, read_clock, read_joint_state
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .names import (  # noqa: F401 (re-exported: the contract is these names plus the QoS)
+from stack_contract.names import (  # noqa: F401 (re-exported: the contract is these names plus the QoS)
     BRIDGE_NODE,
     CLOCK,
     COMMAND_LABEL,

@@ -26,7 +26,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from . import cdr
+from stack_contract import cdr
 from .contract import (
     COMMAND_LABEL,
     CONTROLLER_STATE_LABEL,
@@ -36,7 +36,7 @@ from .contract import (
     JOINT_NAMES,
     N_JOINTS,
 )
-from .names import sample_from_ns, stamp_ns  # noqa: F401 (part of this module's API)
+from stack_contract.names import sample_from_ns, stamp_ns  # noqa: F401 (part of this module's API)
 
 # Rejection reasons (the keys of the rejected-message counters).
 NON_FINITE = "non_finite"

@@ -18,7 +18,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from stack_common import cdr
+from stack_contract import cdr
 from stack_common import conversions as conv
 
 # ROS strings are C strings of UTF-8: no NUL, no lone surrogates

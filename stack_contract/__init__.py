@@ -1,0 +1,1 @@
+"""The stack's topic contract (ros2_ws/INTERFACES.md) as plain Python, without rclpy."""
