@@ -1,20 +1,25 @@
-"""CDR (OMG XCDR1, as rmw_fastrtps writes it) for the contract's hot-path messages.
+"""CDR (OMG XCDR1, as rmw_fastrtps writes it) for the contract's messages: the one codec.
 
 Parsing a message with rclpy costs a C-to-Python conversion and a Python object per
 field; on the lockstep critical path (state and GRF out, command back, at 1 kHz) that
 was a fifth of the controller's time (py-spy, docs/ros_stack.md). The nodes therefore
 take and publish these topics as serialized bytes and use this module, which reads and
 writes exactly the wire format, for any content a sender may put in the message
-(names in any order, any lengths, a stamped frame, several trajectory points).
+(names in any order, any lengths, a stamped frame, several trajectory points). The
+offline analysis reads bags with the same code; :meth:`FixedLayout.read_many` reads a
+whole batch of one message shape in a compiled loop.
 
 Layout rules (checked against ``rclpy.serialization`` in tests/test_cdr.py): a 4-byte
 encapsulation header (``00 01`` little endian, ``00 00`` big endian, two option bytes),
 then the fields in order, each aligned to its own size counted from the end of the
 header; a string is a uint32 length including the NUL, the bytes and the NUL; a
 sequence is a uint32 count and the elements (no alignment when it is empty). Padding is
-written as zeros; trailing bytes after the last field are ignored when reading.
+written as zeros; trailing bytes after the last field are ignored when reading
+(rmw_fastrtps pads its buffers). Reading refuses what no conforming writer produces: a
+string whose last byte is not its NUL, a time stamp with nanosec ≥ 10⁹.
 
-No rclpy here: the codec is plain Python and is tested against rclpy's own serializer.
+No rclpy here: the codec is plain Python (and numba for the batch reader) and is tested
+against rclpy's own serializer.
 """
 
 from __future__ import annotations
@@ -22,9 +27,13 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
+import numpy as np
+from numba import njit
+
 LITTLE_ENDIAN_HEADER = b"\x00\x01\x00\x00"
 _ENCAPSULATION = {b"\x00\x01": "<", b"\x00\x00": ">"}  # CDR_LE, CDR_BE
 _STAMP_LE = struct.Struct("<iI")  # builtin_interfaces/Time: int32 sec, uint32 nanosec
+NS_PER_S = 1_000_000_000
 
 
 class CdrError(ValueError):
@@ -66,16 +75,25 @@ class CdrReader:
     def uint32(self, what: str = "a count") -> int:
         return self._unpack(self._uint32, what)[0]
 
-    def stamp_ns(self) -> int:
+    def uint8(self, what: str = "a byte") -> int:
+        self.require(1, what)
+        self._pos += 1
+        return self._data[self._pos - 1]
+
+    def stamp_ns(self, what: str = "a time stamp") -> int:
         """builtin_interfaces/Time (int32 sec, uint32 nanosec) as integer nanoseconds."""
-        sec, nanosec = self._unpack(self._stamp, "a time stamp")
-        return sec * 1_000_000_000 + nanosec
+        sec, nanosec = self._unpack(self._stamp, what)
+        if nanosec >= NS_PER_S:
+            raise CdrError(f"{what} has nanosec {nanosec}, not below 10^9")
+        return sec * NS_PER_S + nanosec
 
     def string(self, what: str = "a string") -> str:
         length = self.uint32(what)
         if length == 0:  # some writers send an empty string without its NUL
             return ""
         self.require(length, what)
+        if self._data[self._pos + length - 1] != 0:
+            raise CdrError(f"{what} does not end in its NUL (length {length})")
         raw = bytes(self._data[self._pos:self._pos + length - 1])
         self._pos += length
         try:
@@ -124,9 +142,13 @@ class CdrWriter:
         self._buf += self._UINT32.pack(value)
         return self
 
+    def uint8(self, value: int) -> CdrWriter:
+        self._buf.append(value)
+        return self
+
     def stamp_ns(self, ns: int) -> CdrWriter:
         self._align(4)
-        self._buf += _STAMP_LE.pack(ns // 1_000_000_000, ns % 1_000_000_000)
+        self._buf += _STAMP_LE.pack(ns // NS_PER_S, ns % NS_PER_S)
         return self
 
     def string(self, value: str) -> CdrWriter:
@@ -164,8 +186,8 @@ class FixedLayout:
     joint names, frame and lengths it fixes. Reading checks every other byte but the
     padding (which other writers leave uninitialised) against the template and unpacks
     the values at their known offsets, instead of a parse per field; a message of any
-    other shape returns None and goes through the general reader. Writing fills a copy
-    of the template.
+    other shape (or with a stamp no conforming writer sends) returns None and goes
+    through the general reader. Writing fills a copy of the template.
 
     ``template``: a writer that wrote one such message (any values); ``stamped``: the
     message starts with a std_msgs/Header (the stamp at offset 4).
@@ -176,6 +198,7 @@ class FixedLayout:
         self._stamped = stamped
         self._blocks = [(offset, struct.Struct(f"<{count}d")) for offset, count in template.float64_blocks]
         self.n_values = sum(count for _, count in template.float64_blocks)
+        self.size = len(self._template)
         variable = sorted([(offset, offset + 8 * count) for offset, count in template.float64_blocks]
                           + template.padding + ([(4, 12)] if stamped else []))
         start = 4  # after the encapsulation header (checked on its own)
@@ -184,6 +207,11 @@ class FixedLayout:
             if begin > start:
                 self._constant.append((start, begin, self._template[start:begin]))
             start = max(start, end)
+        # The same description as arrays, for read_many's compiled loop.
+        self._template_array = np.frombuffer(self._template, dtype=np.uint8)
+        self._constant_ranges = np.array([(0, 4)] + [(b, e) for b, e, _ in self._constant], dtype=np.int64)
+        self._value_offsets = np.array([offset + 8 * i for offset, block in self._blocks
+                                        for i in range(block.size // 8)], dtype=np.int64)
 
     def read(self, data: bytes):
         """(stamp_ns or None, values) if ``data`` has exactly this shape, else None."""
@@ -196,7 +224,23 @@ class FixedLayout:
         if not self._stamped:
             return None, values
         sec, nanosec = _STAMP_LE.unpack_from(data, 4)
-        return sec * 1_000_000_000 + nanosec, values
+        if nanosec >= NS_PER_S:
+            return None
+        return sec * NS_PER_S + nanosec, values
+
+    def read_many(self, buffer: np.ndarray, offsets: np.ndarray, lengths: np.ndarray):
+        """:meth:`read` for many messages at once: message i is ``buffer[offsets[i]:
+        offsets[i] + lengths[i]]`` (``buffer`` a uint8 array, e.g. a decompressed bag
+        chunk). Returns (ok, stamps_ns, values): ok[i] where :meth:`read` would return
+        values, stamps (int64, 0 when unstamped) and values (n, n_values) valid there."""
+        n = len(offsets)
+        ok = np.empty(n, dtype=np.bool_)
+        stamps = np.zeros(n, dtype=np.int64)
+        raw = np.empty((n, 8 * self.n_values), dtype=np.uint8)
+        _read_fixed(buffer, np.asarray(offsets, dtype=np.int64), np.asarray(lengths, dtype=np.int64),
+                    self._template_array, self._constant_ranges, self._value_offsets, self._stamped,
+                    ok, stamps, raw)
+        return ok, stamps, raw.view("<f8").astype(np.float64, copy=False)
 
     def write(self, stamp_ns: int | None, values) -> bytes:
         """The message with this stamp (ignored if unstamped) and ``n_values`` floats."""
@@ -204,13 +248,47 @@ class FixedLayout:
             raise ValueError(f"this message holds {self.n_values} values, got {len(values)}")
         buf = bytearray(self._template)
         if self._stamped:
-            _STAMP_LE.pack_into(buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+            _STAMP_LE.pack_into(buf, 4, stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)
         i = 0
         for offset, block in self._blocks:
             n = block.size // 8
             block.pack_into(buf, offset, *values[i:i + n])
             i += n
         return bytes(buf)
+
+
+@njit(cache=True, nogil=True)
+def _read_fixed(buffer, offsets, lengths, template, constant_ranges, value_offsets, stamped,
+                ok, stamps, raw):  # pragma: no cover (compiled; tested through read_many)
+    size = template.size
+    for i in range(offsets.size):
+        start = offsets[i]
+        good = lengths[i] >= size
+        r = 0
+        while good and r < constant_ranges.shape[0]:
+            for j in range(constant_ranges[r, 0], constant_ranges[r, 1]):
+                if buffer[start + j] != template[j]:
+                    good = False
+                    break
+            r += 1
+        if good and stamped:
+            sec = np.int64(0)
+            nanosec = np.int64(0)
+            for b in range(4):
+                sec |= np.int64(buffer[start + 4 + b]) << (8 * b)
+                nanosec |= np.int64(buffer[start + 8 + b]) << (8 * b)
+            if sec >= 2**31:
+                sec -= 2**32
+            if nanosec >= 1_000_000_000:
+                good = False
+            else:
+                stamps[i] = sec * 1_000_000_000 + nanosec
+        ok[i] = good
+        if good:
+            for v in range(value_offsets.size):
+                at = start + value_offsets[v]
+                for b in range(8):
+                    raw[i, 8 * v + b] = buffer[at + b]
 
 
 # --- the contract's messages -------------------------------------------------------------
@@ -228,7 +306,7 @@ class JointStateFields(NamedTuple):
 
 def read_joint_state(data: bytes) -> JointStateFields:
     r = CdrReader(data)
-    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    stamp, frame = r.stamp_ns("header.stamp"), r.string("header.frame_id")
     return JointStateFields(stamp, frame, r.strings("name"), r.float64_sequence("position"),
                             r.float64_sequence("velocity"), r.float64_sequence("effort"))
 
@@ -249,7 +327,7 @@ class WrenchStampedFields(NamedTuple):
 
 def read_wrench_stamped(data: bytes) -> WrenchStampedFields:
     r = CdrReader(data)
-    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    stamp, frame = r.stamp_ns("header.stamp"), r.string("header.frame_id")
     values = r.float64s(6, "wrench")
     return WrenchStampedFields(stamp, frame, values[0:3], values[3:6])
 
@@ -283,10 +361,15 @@ def read_float64_multi_array(data: bytes) -> Float64MultiArrayFields:
     return Float64MultiArrayFields(dims, offset, r.float64_sequence("data"))
 
 
-def float64_multi_array_writer(label: str, data) -> CdrWriter:
-    """One layout dimension {label, size = stride = len(data)}, data_offset 0."""
+def float64_multi_array_writer(label: str, data, dims=None) -> CdrWriter:
+    """One layout dimension {label, size = stride = len(data)}, data_offset 0; or the
+    layout ``dims`` as (label, size, stride) triples (``label`` then unused)."""
     n = len(data)
-    return CdrWriter().uint32(1).string(label).uint32(n).uint32(n).uint32(0).float64_sequence(data)
+    dims = [(label, n, n)] if dims is None else list(dims)
+    w = CdrWriter().uint32(len(dims))
+    for dim_label, size, stride in dims:
+        w.string(dim_label).uint32(size).uint32(stride)
+    return w.uint32(0).float64_sequence(data)
 
 
 class TrajectoryPointFields(NamedTuple):
@@ -310,28 +393,80 @@ class JointTrajectoryFields(NamedTuple):
 
 def read_joint_trajectory(data: bytes) -> JointTrajectoryFields:
     r = CdrReader(data)
-    stamp, frame = r.stamp_ns(), r.string("header.frame_id")
+    stamp, frame = r.stamp_ns("header.stamp"), r.string("header.frame_id")
     names = r.strings("joint_names")
     n_points = r.uint32("points")
-    r.require(16 * n_points, "points")  # each point holds at least four counts
+    r.require(24 * n_points, "points")  # each point holds four counts and a duration
     points = tuple(TrajectoryPointFields(
         r.float64_sequence("positions"), r.float64_sequence("velocities"),
         r.float64_sequence("accelerations"), r.float64_sequence("effort"),
-        r.stamp_ns()) for _ in range(n_points))
+        r.stamp_ns("time_from_start")) for _ in range(n_points))
     return JointTrajectoryFields(stamp, frame, names, points)
+
+
+def joint_trajectory_writer(stamp_ns: int, joint_names, points, frame_id: str = "") -> CdrWriter:
+    """``points``: (positions, velocities, accelerations, effort, time_from_start_ns) each."""
+    w = CdrWriter().stamp_ns(stamp_ns).string(frame_id).strings(joint_names).uint32(len(points))
+    for positions, velocities, accelerations, effort, time_from_start_ns in points:
+        (w.float64_sequence(positions).float64_sequence(velocities).float64_sequence(accelerations)
+         .float64_sequence(effort).stamp_ns(time_from_start_ns))
+    return w
 
 
 def joint_trajectory_point_writer(stamp_ns: int, joint_names, positions, velocities,
                                   accelerations) -> CdrWriter:
     """One point, no effort, time_from_start 0 (the contract's /reference)."""
-    return (CdrWriter().stamp_ns(stamp_ns).string("").strings(joint_names).uint32(1)
-            .float64_sequence(positions).float64_sequence(velocities)
-            .float64_sequence(accelerations).float64_sequence(()).stamp_ns(0))
+    return joint_trajectory_writer(stamp_ns, joint_names, [(positions, velocities, accelerations, (), 0)])
+
+
+class DiagnosticStatusFields(NamedTuple):
+    """diagnostic_msgs/DiagnosticStatus."""
+
+    level: int  # OK 0, WARN 1, ERROR 2, STALE 3
+    name: str
+    message: str
+    hardware_id: str
+    values: tuple[tuple[str, str], ...]  # KeyValue (key, value) pairs
+
+
+class DiagnosticArrayFields(NamedTuple):
+    """diagnostic_msgs/DiagnosticArray."""
+
+    stamp_ns: int
+    frame_id: str
+    status: tuple[DiagnosticStatusFields, ...]
+
+
+def read_diagnostic_array(data: bytes) -> DiagnosticArrayFields:
+    r = CdrReader(data)
+    stamp, frame = r.stamp_ns("header.stamp"), r.string("header.frame_id")
+    n_status = r.uint32("status")
+    r.require(17 * n_status, "status")  # a level byte and four counts each
+    status = []
+    for _ in range(n_status):
+        level = r.uint8("status level")
+        name, message, hardware_id = (r.string(f"status {what}")
+                                      for what in ("name", "message", "hardware_id"))
+        n_values = r.uint32("status values")
+        r.require(8 * n_values, "status values")
+        values = tuple((r.string("key"), r.string("value")) for _ in range(n_values))
+        status.append(DiagnosticStatusFields(level, name, message, hardware_id, values))
+    return DiagnosticArrayFields(stamp, frame, tuple(status))
+
+
+def diagnostic_array_writer(stamp_ns: int, status, frame_id: str = "") -> CdrWriter:
+    """``status``: (level, name, message, hardware_id, [(key, value), ...]) each."""
+    w = CdrWriter().stamp_ns(stamp_ns).string(frame_id).uint32(len(status))
+    for level, name, message, hardware_id, values in status:
+        w.uint8(level).string(name).string(message).string(hardware_id).uint32(len(values))
+        for key, value in values:
+            w.string(key).string(value)
+    return w
 
 
 def read_clock(data: bytes) -> int:
     """rosgraph_msgs/Clock: the time in nanoseconds."""
-    return CdrReader(data).stamp_ns()
+    return CdrReader(data).stamp_ns("clock")
 
 
 def write_clock(stamp_ns: int) -> bytes:

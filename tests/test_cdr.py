@@ -18,8 +18,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from stack_contract import cdr
 from stack_common import conversions as conv
+from stack_contract import cdr, samples
 
 # ROS strings are C strings of UTF-8: no NUL, no lone surrogates
 texts = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)
@@ -200,16 +200,16 @@ def test_malformed_bytes_are_rejected_with_their_own_reason():
 # --- the contract's fixed shapes: template path == general path --------------------------------
 
 LAYOUTS = {  # name: (layout, rclpy message writer, general cdr reader -> (stamp or None, values))
-    "joint_state": (conv._JOINT_STATE_LAYOUT,
+    "joint_state": (samples.JOINT_STATE_LAYOUT,
                     lambda v: conv.joint_state_msg(7, 1000.0, v[:6], v[6:9]),
                     lambda d: (lambda m: (m.stamp_ns, [*m.position, *m.velocity, *m.effort]))(
                         cdr.read_joint_state(d))),
-    "grf": (conv._GRF_LAYOUT, lambda v: _wrench(v), lambda d: (lambda m: (m.stamp_ns, [*m.force, *m.torque]))(
-        cdr.read_wrench_stamped(d))),
-    "reference": (conv._REFERENCE_LAYOUT, lambda v: conv.reference_msg(7, 1000.0, v[:9]),
+    "grf": (samples.GRF_LAYOUT, lambda v: _wrench(v),
+            lambda d: (lambda m: (m.stamp_ns, [*m.force, *m.torque]))(cdr.read_wrench_stamped(d))),
+    "reference": (samples.REFERENCE_LAYOUT, lambda v: conv.reference_msg(7, 1000.0, v[:9]),
                   lambda d: (lambda m: (m.stamp_ns, [*m.points[0].positions, *m.points[0].velocities,
                                                      *m.points[0].accelerations]))(cdr.read_joint_trajectory(d))),
-    "command": (conv._COMMAND_LAYOUT, lambda v: conv.command_msg(v[:3]),
+    "command": (samples.COMMAND_LAYOUT, lambda v: conv.command_msg(v[:3]),
                 lambda d: (None, list(cdr.read_float64_multi_array(d).data))),
 }
 
@@ -251,3 +251,92 @@ def test_any_changed_byte_outside_stamp_values_and_padding_leaves_the_template_p
     assert layout.read(data[:-1]) is None  # shorter than the shape
     with pytest.raises(ValueError, match="values"):
         layout.write(7_000_000, [1.0] * (layout.n_values + 1))
+
+
+# --- what no conforming writer sends ------------------------------------------------------------
+
+def _joint_state_bytes(stamp_ns=7, names=("hip_vertical", "thigh", "knee"), frame=""):
+    return cdr.joint_state_writer(stamp_ns, names, [1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0],
+                                  frame).bytes()
+
+
+@pytest.mark.parametrize("payload, match", [
+    (b"\x00\x01", "encapsulation"),
+    (b"\x01\x00\x00\x00" + bytes(40), "encapsulation"),
+    (_joint_state_bytes()[:-9], "ends inside"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00" + bytes(4) + b"\xff\xff\xff\x7f", "ends inside"),
+    (b"\x00\x01\x00\x00" + bytes(4) + b"\xff\xff\xff\x7f", "nanosec"),  # nanosec ≥ 1e9
+    (b"\x00\x01\x00\x00" + bytes(4) + struct.pack("<I", 1_000_000_000) + bytes(40), "nanosec"),
+])
+def test_reader_refuses_bad_payloads(payload, match):
+    with pytest.raises(cdr.CdrError, match=match):
+        cdr.read_joint_state(payload)
+
+
+def test_a_string_without_its_nul_is_refused():
+    data = bytearray(_joint_state_bytes(frame="abc"))
+    assert data[16:20] == b"abc\x00"
+    data[19] = ord("d")
+    with pytest.raises(cdr.CdrError, match="NUL"):
+        cdr.read_joint_state(bytes(data))
+
+
+def test_a_message_of_another_type_is_refused():
+    with pytest.raises(cdr.CdrError):  # a Clock is too short for a JointState's sequences
+        cdr.read_joint_state(cdr.write_clock(5))
+
+
+@settings(max_examples=50, deadline=None)
+@given(stamps, st.lists(st.tuples(st.integers(0, 3), texts, texts, texts, st.lists(st.tuples(texts, texts),
+                                                                                     max_size=3)),
+                        max_size=3))
+def test_diagnostic_array_both_ways(stamp, status):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    msg = DiagnosticArray(status=[DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                                                   hardware_id=hw, values=[KeyValue(key=k, value=v)
+                                                                           for k, v in values])
+                                  for level, name, message, hw, values in status])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    fields = cdr.read_diagnostic_array(serialize_message(msg))
+    assert fields.stamp_ns == stamp[0] * 1_000_000_000 + stamp[1]
+    assert [tuple(s[:4]) + (list(s.values),) for s in fields.status] == \
+        [(level, name, message, hw, values) for level, name, message, hw, values in status]
+    written = cdr.diagnostic_array_writer(fields.stamp_ns, status).bytes()
+    assert deserialize_message(written, DiagnosticArray) == msg
+
+
+# --- the batch reader reads as the one-message reader -------------------------------------------
+
+ALL_LAYOUTS = {name: v for name, v in vars(samples).items() if isinstance(v, cdr.FixedLayout)}
+
+
+@pytest.mark.parametrize("name", sorted(ALL_LAYOUTS))
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_read_many_equals_read_for_every_message(name, data):
+    """Valid messages, messages with a byte flipped anywhere (stamp and padding included), cut
+    and padded ones, concatenated in one buffer: read_many says what read says, message by message."""
+    layout = ALL_LAYOUTS[name]
+    payloads = []
+    for _ in range(data.draw(st.integers(1, 8))):
+        values = data.draw(st.lists(st.floats(), min_size=layout.n_values, max_size=layout.n_values))
+        payload = bytearray(layout.write(data.draw(st.integers(-2**31 * 10**9, 2**31 * 10**9 - 1)), values))
+        change = data.draw(st.sampled_from(["none", "flip", "cut", "pad"]))
+        if change == "flip":
+            payload[data.draw(st.integers(0, len(payload) - 1))] ^= 1 << data.draw(st.integers(0, 7))
+        elif change == "cut":
+            payload = payload[:data.draw(st.integers(0, len(payload) - 1))]
+        elif change == "pad":
+            payload += bytes(data.draw(st.integers(1, 12)))
+        payloads.append(bytes(payload))
+    buffer = np.frombuffer(b"\xaa" * 3 + b"".join(payloads), dtype=np.uint8)
+    lengths = np.array([len(p) for p in payloads], dtype=np.int64)
+    offsets = 3 + np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    ok, stamps, values = layout.read_many(buffer, offsets, lengths)
+    for i, payload in enumerate(payloads):
+        one = layout.read(payload)
+        assert ok[i] == (one is not None)
+        if one is not None:
+            assert (stamps[i] if layout._stamped else None) == one[0]
+            assert same_floats(values[i].tolist(), one[1])
