@@ -22,11 +22,11 @@ from trajectory_msgs.msg import JointTrajectory
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.plant import sample_time
 from stack_common import contract as c
-from stack_contract.cdr import CdrError, read_clock, read_joint_state
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
 from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
+from stack_contract.cdr import CdrError, read_clock, read_joint_state
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
 BURST_PERIOD_S = 0.002  # catching up on the look-ahead: max_burst samples this often

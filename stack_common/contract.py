@@ -1,14 +1,16 @@
-"""The interface contract of ros2_ws/INTERFACES.md as constants: names, topics, QoS, layouts.
+"""The interface contract of ros2_ws/INTERFACES.md for the nodes: names, topics, rclpy QoS.
 
 Every node of the stack (sim, controller, reference, recorder) and any hardware
-bridge import these, so the contract is written down once in code. The names and
-layouts live in the rclpy-free ``stack_common.names``; this module adds the QoS.
+bridge import these. The contract itself is the rclpy-free :mod:`stack_contract`
+(names, layouts, the QoS as plain data); this module re-exports its names and builds
+the rclpy QoS profiles from it.
 """
 
 from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from stack_contract import topics
 from stack_contract.names import (  # noqa: F401 (re-exported: the contract is these names plus the QoS)
     BRIDGE_NODE,
     CLOCK,
@@ -36,32 +38,20 @@ from stack_contract.names import (  # noqa: F401 (re-exported: the contract is t
 )
 
 
-def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+def qos_profile(qos: topics.Qos) -> QoSProfile:
+    """The rclpy profile of a contract QoS (KEEP_LAST, RELIABLE)."""
+    durability = DurabilityPolicy.TRANSIENT_LOCAL if qos.transient_local else DurabilityPolicy.VOLATILE
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=qos.depth,
                       reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
 
-# Writers keep 1000 samples (1 s at 1 kHz): a reliable KEEP_LAST writer drops samples a
-# slow reader (the recorder, starved by a SCHED_FIFO plant and controller) has not yet
-# acknowledged once its history is full, so the history is what bounds a bag's completeness.
-STATE_QOS = _reliable(1000)  # /joint_states and /grf
-# The controller reads states and GRFs with a history of one: in lockstep at most one is
-# in flight; in realtime a controller that fell behind answers the newest sample instead
-# of working through a backlog of stale ones.
-CONTROLLER_INPUT_QOS = _reliable(1)
-COMMAND_QOS = _reliable(1000)
-REFERENCE_QOS = _reliable(1000, DurabilityPolicy.TRANSIENT_LOCAL)
-CONTROLLER_STATE_QOS = _reliable(1000)
-DIAGNOSTICS_QOS = _reliable(10)
-CLOCK_QOS = _reliable(1000)
+STATE_QOS = qos_profile(topics.STATE_QOS)  # /joint_states and /grf
+CONTROLLER_INPUT_QOS = qos_profile(topics.CONTROLLER_INPUT_QOS)
+COMMAND_QOS = qos_profile(topics.COMMAND_QOS)
+REFERENCE_QOS = qos_profile(topics.REFERENCE_QOS)
+CONTROLLER_STATE_QOS = qos_profile(topics.CONTROLLER_STATE_QOS)
+DIAGNOSTICS_QOS = qos_profile(topics.DIAGNOSTICS_QOS)
+CLOCK_QOS = qos_profile(topics.CLOCK_QOS)
 
 # (topic, message type as "pkg/msg/Name", publisher QoS): what the stack publishes.
-TOPICS = (
-    (JOINT_STATES, "sensor_msgs/msg/JointState", STATE_QOS),
-    (GRF, "geometry_msgs/msg/WrenchStamped", STATE_QOS),
-    (COMMANDS, "std_msgs/msg/Float64MultiArray", COMMAND_QOS),
-    (REFERENCE, "trajectory_msgs/msg/JointTrajectory", REFERENCE_QOS),
-    (CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray", CONTROLLER_STATE_QOS),
-    (DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS_QOS),
-    (CLOCK, "rosgraph_msgs/msg/Clock", CLOCK_QOS),
-)
+TOPICS = tuple((t.name, t.msgtype, qos_profile(t.qos)) for t in topics.TOPICS)

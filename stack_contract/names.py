@@ -1,11 +1,10 @@
-"""The rclpy-free part of the interface contract (ros2_ws/INTERFACES.md): joint, topic and
-node names, the /controller/state layout, and stamp <-> sample index.
-
-``stack_common.contract`` adds the QoS profiles; the offline analysis, which must run
-without ROS, imports this module directly.
+"""Names of the interface contract (ros2_ws/INTERFACES.md): joints, topics, nodes, the
+/controller/state layout, and stamp <-> sample index.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from prosthesis_core.controller import MONITOR_SLICES
 from prosthesis_core.model import N_PARAMS
@@ -69,3 +68,18 @@ def stamp_ns(k: int, rate_hz: float) -> int:
 def sample_from_ns(ns: int, rate_hz: float) -> int:
     """The sample index k a stamp in nanoseconds stands for (nearest sample)."""
     return int(round(ns * rate_hz / 1e9))
+
+
+def sample_from_seconds(t_s: float, rate_hz: float) -> int:
+    """The sample index k of a time in seconds (a /controller/state t_s; nearest sample)."""
+    return int(round(t_s * rate_hz))
+
+
+# The same two for arrays (the same floating-point operations, rounding half to even as
+# Python's round does).
+def samples_from_ns(ns, rate_hz: float) -> np.ndarray:
+    return np.rint(np.asarray(ns, dtype=np.int64).astype(np.float64) * rate_hz / 1e9).astype(np.int64)
+
+
+def samples_from_seconds(t_s, rate_hz: float) -> np.ndarray:
+    return np.rint(np.asarray(t_s, dtype=np.float64) * rate_hz).astype(np.int64)
