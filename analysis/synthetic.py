@@ -16,11 +16,12 @@ import numpy as np
 from prosthesis_core.closed_loop import ClosedLoopResult
 from prosthesis_core.controller import ControllerConfig
 from prosthesis_core.model import grf_joint_torque
-from stack_contract.names import COMMAND_LABEL, stamp_ns
+from stack_contract import cdr
+from stack_contract.names import COMMAND_LABEL, GRF_FRAME, JOINT_NAMES, stamp_ns
 from stack_contract.names import CONTROLLER_STATE_LABEL as STATE_LABEL
+from stack_contract.topics import TOPIC_TYPES as CONTRACT
 
-from . import cdr
-from .trial import CONTRACT, JOINTS
+JOINTS = JOINT_NAMES
 
 
 def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead: int = 1):
@@ -40,21 +41,21 @@ def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead:
             fx, fz = result.grf[i]
             grf_joint_torque(np.ascontiguousarray(q), fx, fz, geometry[0], geometry[1], te)
             r = result.reference[i]
-            yield "/reference", max(t_ns - reference_lead * 1_000_000, 0), cdr.encode_joint_trajectory(
-                t_ns, JOINTS, [(r[:3], r[3:6], r[6:9], (), 0)])
-            yield "/clock", t_ns, cdr.encode_clock(t_ns)
-            yield "/joint_states", t_ns, cdr.encode_joint_state(
-                t_ns, JOINTS, q, dq, result.u[i - 1] if i else np.zeros(3))
-            yield "/grf", t_ns, cdr.encode_wrench_stamped(t_ns, (-fx, 0.0, fz), frame_id="treadmill")
-            yield "/effort_controller/commands", t_ns + 1000, cdr.encode_float64_multi_array(
-                result.u[i], [COMMAND_LABEL], [3], [3])
+            yield "/reference", max(t_ns - reference_lead * 1_000_000, 0), cdr.joint_trajectory_writer(
+                t_ns, JOINTS, [(r[:3], r[3:6], r[6:9], (), 0)]).bytes()
+            yield "/clock", t_ns, cdr.write_clock(t_ns)
+            yield "/joint_states", t_ns, cdr.joint_state_writer(
+                t_ns, JOINTS, q, dq, result.u[i - 1] if i else np.zeros(3)).bytes()
+            yield "/grf", t_ns, cdr.wrench_stamped_writer(t_ns, GRF_FRAME, (-fx, 0.0, fz),
+                                                          (0.0, 0.0, 0.0)).bytes()
+            yield "/effort_controller/commands", t_ns + 1000, cdr.float64_multi_array_writer(
+                COMMAND_LABEL, result.u[i]).bytes()
             state = np.concatenate([[k / rate], result.qr[i], result.dqr[i], result.s[i],
                                     result.s_delta[i], result.p_hat[i], result.u[i], te])
-            yield "/controller/state", t_ns + 2000, cdr.encode_float64_multi_array(
-                state, [STATE_LABEL], [state.size], [state.size])
+            yield "/controller/state", t_ns + 2000, cdr.float64_multi_array_writer(STATE_LABEL, state).bytes()
             if i % 100 == 0:
-                yield "/diagnostics", t_ns + 3000, cdr.encode_diagnostic_array(
-                    t_ns, [(0, "controller_node", "ok", "", [("rate_hz", f"{rate:g}")])])
+                yield "/diagnostics", t_ns + 3000, cdr.diagnostic_array_writer(
+                    t_ns, [(0, "controller_node", "ok", "", [("rate_hz", f"{rate:g}")])]).bytes()
 
 
 def write_trial_bag(path, result: ClosedLoopResult, *, repeat: int = 1, custom_data: dict | None = None,

@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis import cdr
 from analysis import trial as trial_module
 from analysis.bag import open_bag
 from analysis.figures import FIGURES, write_figures
 from analysis.report import write_markdown
 from analysis.robustness import write_study
-from analysis.synthetic import STATE_LABEL, trial_messages, write_trial_bag, write_trial_mcap
-from analysis.trial import COLUMNS, ROW, _Decimated, analyse, state_layout
+from analysis.synthetic import trial_messages, write_trial_bag, write_trial_mcap
+from analysis.trial import COLUMNS, ROW, Decimated, analyse
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from stack_contract import cdr
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -55,117 +55,6 @@ def nominal():
 @pytest.fixture(scope="module")
 def nominal_bag(nominal, tmp_path_factory):
     return write_trial_bag(tmp_path_factory.mktemp("bags") / "nominal", nominal)
-
-
-# --- CDR codec ------------------------------------------------------------------------
-
-def test_decoder_reads_rclpy_serialisation():
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import WrenchStamped
-    from rclpy.serialization import serialize_message
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-    rng = np.random.default_rng(5)
-    for trial in range(20):
-        names = ["knee", "hip_vertical", "thigh"][: 1 + trial % 3]
-        values = rng.normal(size=(3, len(names)))
-        js = JointState(name=names, position=values[0].tolist(), velocity=values[1].tolist(),
-                        effort=values[2].tolist() if trial % 2 else [])
-        js.header.stamp.sec, js.header.stamp.nanosec = trial, 1000 * trial + 7
-        js.header.frame_id = "f" * (trial % 5)
-        got = cdr.decode_joint_state(serialize_message(js))
-        assert got.stamp_ns == trial * 1_000_000_000 + 1000 * trial + 7
-        assert got.name == tuple(names) and got.frame_id == js.header.frame_id
-        np.testing.assert_array_equal(got.position, values[0])
-        np.testing.assert_array_equal(got.effort, values[2] if trial % 2 else [])
-
-        force = rng.normal(size=6)
-        ws = WrenchStamped()
-        ws.header.frame_id = "treadmill"
-        ws.wrench.force.x, ws.wrench.force.y, ws.wrench.force.z = force[:3]
-        ws.wrench.torque.x, ws.wrench.torque.y, ws.wrench.torque.z = force[3:]
-        got = cdr.decode_wrench_stamped(serialize_message(ws))
-        np.testing.assert_array_equal(np.concatenate([got.force, got.torque]), force)
-
-        data = rng.normal(size=trial)
-        fa = Float64MultiArray(data=data.tolist())
-        fa.layout.dim = [MultiArrayDimension(label=STATE_LABEL[: trial * 3], size=trial, stride=trial)]
-        got = cdr.decode_float64_multi_array(serialize_message(fa))
-        assert got.labels == (STATE_LABEL[: trial * 3],) and got.sizes == (trial,)
-        np.testing.assert_array_equal(got.data, data)
-
-        point = JointTrajectoryPoint(positions=values[0].tolist(), velocities=values[1].tolist(),
-                                     accelerations=values[2].tolist())
-        point.time_from_start.nanosec = trial
-        jt = JointTrajectory(joint_names=names, points=[point] * (trial % 3))
-        jt.header.stamp.sec = trial
-        got = cdr.decode_joint_trajectory(serialize_message(jt))
-        assert got.joint_names == tuple(names) and len(got.points) == trial % 3
-        for p in got.points:
-            np.testing.assert_array_equal(p.accelerations, values[2])
-            assert p.time_from_start_ns == trial
-
-        status = DiagnosticStatus(level=bytes([trial % 4]), name="sim_node", message="m" * trial,
-                                  values=[KeyValue(key=f"k{i}", value=str(i)) for i in range(trial % 4)])
-        got = cdr.decode_diagnostic_array(serialize_message(DiagnosticArray(status=[status])))
-        assert got.status[0].level == trial % 4 and got.status[0].message == "m" * trial
-        assert got.status[0].values == tuple((f"k{i}", str(i)) for i in range(trial % 4))
-
-        clock = Clock()
-        clock.clock.sec, clock.clock.nanosec = trial, 999_999_999
-        assert cdr.decode_clock(serialize_message(clock)) == trial * 1_000_000_000 + 999_999_999
-
-
-def test_encoder_is_read_by_rclpy():
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
-    from trajectory_msgs.msg import JointTrajectory
-
-    msg = deserialize_message(cdr.encode_joint_state(1_500_000_000, ("hip_vertical", "thigh", "knee"),
-                                                     [1, 2, 3], [4, 5, 6], [7, 8, 9]), JointState)
-    assert msg.header.stamp.sec == 1 and msg.header.stamp.nanosec == 500_000_000
-    assert list(msg.velocity) == [4, 5, 6]
-    msg = deserialize_message(cdr.encode_joint_trajectory(5, ("a",), [([1], [2], [3], [], 0)]),
-                              JointTrajectory)
-    assert list(msg.points[0].accelerations) == [3]
-
-
-@pytest.mark.parametrize("payload, match", [
-    (b"\x00\x01", "shorter than the CDR header"),
-    (b"\x01\x00\x00\x00" + bytes(40), "encapsulation"),
-    (cdr.encode_joint_state(0, ("a", "b"), [1, 2], [3, 4], [])[:-9], "payload ends"),
-    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00" + bytes(4) + b"\xff\xff\xff\x7f", "does not fit"),
-    (b"\x00\x01\x00\x00" + bytes(4) + b"\xff\xff\xff\x7f", "nanosec"),
-])
-def test_decoder_rejects_bad_payloads(payload, match):
-    with pytest.raises(cdr.CdrError, match=match):
-        cdr.decode_joint_state(payload)
-
-
-def test_wrong_type_payload_is_rejected():
-    # A Clock is not a JointState: too short for the sequences that must follow.
-    with pytest.raises(cdr.CdrError):
-        cdr.decode_joint_state(cdr.encode_clock(5))
-
-
-def test_state_label_matches_the_stack_contract():
-    from stack_common.contract import CONTROLLER_STATE_LABEL, CONTROLLER_STATE_SLICES
-
-    assert STATE_LABEL == CONTROLLER_STATE_LABEL
-    layout = state_layout(CONTROLLER_STATE_LABEL)
-    assert layout["t"] == CONTROLLER_STATE_SLICES["t_s"]
-    for name in ("qr", "dqr", "s", "s_delta", "p_hat", "u", "te_hat"):
-        assert layout[name] == CONTROLLER_STATE_SLICES[name], name
-
-
-def test_state_layout_rejects_bad_labels():
-    with pytest.raises(ValueError, match="t_s"):
-        state_layout("qr_a,qr_b")
-    with pytest.raises(ValueError, match="u_"):
-        state_layout(STATE_LABEL.replace("u_knee,", ""))
 
 
 # --- Table II from a bag equals the offline closed loop --------------------------------
@@ -289,7 +178,6 @@ def _with_rows(result, **changes):
 
 @pytest.mark.parametrize("change, t_div, counted, reason", [
     ({"u": (500, [0.0, 0.0, 2.0e4])}, 0.5, 500, "effort u3"),
-    ({"x": (300, [np.nan, 1.2, 0.2, 0.0, 0.0, 0.0])}, 0.3, 300, "x1 (q1 hip) is not finite"),
     ({"x": (250, [0.6, 1.2, 0.2, 0.0, 0.0, 0.0])}, 0.25, 250, "hip travel"),
 ])
 def test_divergence_reported_like_the_closed_loop(nominal, tmp_path, change, t_div, counted, reason):
@@ -305,6 +193,15 @@ def test_divergence_reported_like_the_closed_loop(nominal, tmp_path, change, t_d
     from prosthesis_core.cost import TableII
     want = TableII.from_arrays(nominal.x[:counted], nominal.reference[:counted], nominal.u[:counted])
     np.testing.assert_allclose(result.table.rmse, want.rmse, rtol=1e-12)
+
+
+def test_a_non_finite_state_is_rejected_as_the_nodes_reject_it(nominal, tmp_path):
+    """Not a divergence: no valid message holds one (the controller refuses it too)."""
+    bag = write_trial_bag(tmp_path / "nan", _with_rows(nominal, x=(300, [np.nan, 1.2, 0.2, 0.0, 0.0, 0.0])))
+    result = analyse(open_bag(bag))
+    assert result.divergence is None and result.samples == 999 and result.incomplete == 1
+    assert result.rejections.counts == {"/joint_states: non_finite": 1}
+    assert any("/joint_states: non_finite ×1" in w for w in result.warnings)
 
 
 def test_divergence_of_the_paper_gains_at_minus_30_percent_names_a_state(tmp_path):
@@ -427,7 +324,7 @@ def test_malformed_messages_are_counted_not_used(nominal, tmp_path):
         if topic == "/joint_states" and t == 10_000_000:
             payload = payload[:30]  # cut
         if topic == "/joint_states" and t == 20_000_000:
-            payload = cdr.encode_joint_state(t, ("hip", "thigh", "knee"), [0, 0, 0], [0, 0, 0], [])
+            payload = cdr.joint_state_writer(t, ("hip", "thigh", "knee"), [0, 0, 0], [0, 0, 0], []).bytes()
         broken.append((topic, t, payload))
     result = analyse(open_bag(_write_messages(tmp_path / "broken", broken)))
     assert result.rejections.total == 2 and result.incomplete == 2
@@ -445,7 +342,7 @@ def test_bad_flags_exit_2(nominal_bag):
 # --- streaming: memory does not grow with the bag --------------------------------------
 
 def test_decimated_copy_is_bounded_and_evenly_spaced():
-    keep = _Decimated(100)
+    keep = Decimated(100)
     rows = np.zeros((1037, ROW))
     rows[:, 0] = np.arange(1037)
     for start in range(0, 1037, 64):
@@ -455,10 +352,8 @@ def test_decimated_copy_is_bounded_and_evenly_spaced():
     np.testing.assert_array_equal(t, np.arange(0, 1037, 16))
 
 
-def test_memory_does_not_grow_with_bag_length(tmp_path, monkeypatch):
+def test_memory_does_not_grow_with_bag_length(tmp_path):
     """A 7.2 s bag needs no more memory than a 1.2 s one (streaming, decimated figure data)."""
-    monkeypatch.setattr(trial_module, "PLOT_POINTS", 400)
-    monkeypatch.setattr(trial_module, "BLOCK", 512)  # both bags fill whole blocks
     piece = simulate(settings=ClosedLoopSettings(duration_s=0.3))
     # small chunks, so that one decompressed chunk is not what the peak measures
     short = write_trial_mcap(tmp_path / "short.mcap", piece, repeat=4)
@@ -466,7 +361,7 @@ def test_memory_does_not_grow_with_bag_length(tmp_path, monkeypatch):
     peaks = []
     for bag in (short, long):
         tracemalloc.start()
-        result = analyse(open_bag(bag))
+        result = analyse(open_bag(bag), plot_points=400)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         assert result.series["t"].shape[0] <= 400

@@ -1,0 +1,117 @@
+"""A bag chunk's messages decoded topic by topic with the contract's batch readers.
+
+Every message of a contract topic is judged by :mod:`stack_contract.samples`, the
+rules the nodes apply: a message the nodes would reject is counted here under the
+same reason and not used. Each topic's messages of a chunk are decoded in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from stack_contract import cdr, samples
+from stack_contract.names import (
+    CLOCK,
+    COMMANDS,
+    CONTROLLER_STATE,
+    DIAGNOSTICS,
+    GRF,
+    JOINT_STATES,
+    REFERENCE,
+)
+from stack_contract.topics import TOPIC_TYPES
+
+from .bag import BagError, ChunkMessages
+
+CONTRACT = TOPIC_TYPES  # topic -> message type
+BATCH_READERS = {
+    JOINT_STATES: samples.joint_states_from_cdr_many,
+    GRF: samples.grfs_from_cdr_many,
+    REFERENCE: samples.references_from_cdr_many,
+    CONTROLLER_STATE: samples.controller_states_from_cdr_many,
+    COMMANDS: samples.commands_from_cdr_many,
+    CLOCK: samples.clocks_from_cdr_many,
+}
+
+
+class TrialError(BagError):
+    """The bag is readable but is not a trial this analysis understands."""
+
+
+@dataclass
+class Rejections:
+    """Messages that could not be used, counted by topic and reason (the first detail kept)."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    first_detail: dict[str, str] = field(default_factory=dict)
+
+    def add(self, topic: str, reason: str, detail: str = "", n: int = 1) -> None:
+        key = f"{topic}: {reason}"
+        self.counts[key] = self.counts.get(key, 0) + n
+        if detail:
+            self.first_detail.setdefault(key, detail)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def describe(self) -> str:
+        return "; ".join(f"{key} ×{n}" + (f" (first: {self.first_detail[key]})" if key in self.first_detail
+                                           else "")
+                         for key, n in sorted(self.counts.items()))
+
+
+class TopicDecoder:
+    """Turns chunks into (topic, batch) pairs of valid samples; counts every message.
+
+    A contract topic recorded with another message type or encoding is a
+    :class:`TrialError` (the bag is not this stack's); other topics are counted only.
+    """
+
+    def __init__(self, path) -> None:
+        self.path = path
+        self.topic_counts: dict[str, int] = {}
+        self.rejections = Rejections()
+        self.diagnostics: dict[str, dict] = {}  # node -> {level, message, key: value} of its last status
+        self._checked: set[str] = set()
+
+    def decode(self, chunk: ChunkMessages) -> list[tuple[str, samples.Batch]]:
+        out = []
+        for channel in chunk.channels:
+            name = channel.topic.name
+            self.topic_counts[name] = self.topic_counts.get(name, 0) + len(channel.offsets)
+            if name not in CONTRACT:
+                continue
+            self._check_type(channel.topic)
+            if name == DIAGNOSTICS:
+                self._diagnostics(chunk, channel)
+                continue
+            batch = BATCH_READERS[name](chunk.buffer, channel.offsets, channel.lengths)
+            for _, exc in batch.rejected:
+                self.rejections.add(name, exc.reason, exc.detail)
+            if name not in (CLOCK, COMMANDS):  # validated and counted; nothing more of them is used
+                out.append((name, batch))
+        return out
+
+    def _check_type(self, topic) -> None:
+        if topic.name in self._checked:
+            return
+        expected = CONTRACT[topic.name]
+        if topic.msgtype != expected:
+            raise TrialError(f"{self.path}: topic {topic.name} has message type '{topic.msgtype}', "
+                             f"the contract (INTERFACES.md) says {expected}")
+        if topic.encoding != "cdr":
+            raise TrialError(f"{self.path}: topic {topic.name} is encoded as '{topic.encoding}', "
+                             "only ROS 2 'cdr' is supported")
+        self._checked.add(topic.name)
+
+    def _diagnostics(self, chunk: ChunkMessages, channel) -> None:
+        for i in range(len(channel.offsets)):
+            try:
+                msg = cdr.read_diagnostic_array(chunk.payload(channel, i))
+            except cdr.CdrError as exc:
+                self.rejections.add(DIAGNOSTICS, samples.MALFORMED, str(exc))
+                continue
+            for status in msg.status:
+                self.diagnostics[status.name] = {"level": status.level, "message": status.message,
+                                                 **dict(status.values)}
