@@ -9,10 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from analysis.bag import open_bag
+from analysis.trial import analyse
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from recorder.summary import read_bag
 from stack_common import contract as c
 from stack_common.compose import build_stack, spin_stack
+from stack_contract.samples import command_from_cdr
 from tests.ros_helpers import executor_for, ros_context
 
 DURATION_S = 0.5
@@ -36,33 +38,39 @@ def offline():
     return simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
 
 
-def test_lockstep_runs_every_sample_once(lockstep_bag):
-    bag, sim, controller_steps = lockstep_bag
+@pytest.fixture(scope="module")
+def analysed(lockstep_bag):
+    return analyse(open_bag(lockstep_bag[0]), plot_points=None)
+
+
+def test_lockstep_runs_every_sample_once(lockstep_bag, analysed):
+    _, sim, controller_steps = lockstep_bag
     n = int(DURATION_S * 1000)
     assert sim["steps"] == n and controller_steps == n
-    traj = read_bag(bag)
-    assert traj.missing == []
-    assert traj.k.tolist() == list(range(n))
+    done = analysed.completeness
+    assert (done.missing, done.incomplete, done.late, analysed.rejections.total) == (0, 0, 0, 0)
+    assert np.rint(analysed.series["t"][:, 0] * 1000).astype(int).tolist() == list(range(n))
     for topic in (c.JOINT_STATES, c.GRF, c.CLOCK, c.CONTROLLER_STATE, c.COMMANDS):
-        assert traj.counts[topic] == n, topic
-    assert traj.counts[c.REFERENCE] >= n
+        assert analysed.topic_counts[topic] == n, topic
+    assert analysed.topic_counts[c.REFERENCE] >= n
 
 
-def test_lockstep_trajectories_equal_the_offline_loop(lockstep_bag, offline):
-    traj = read_bag(lockstep_bag[0])
-    np.testing.assert_array_equal(traj.x, offline.x)
-    np.testing.assert_array_equal(traj.reference, offline.reference)
-    np.testing.assert_array_equal(traj.u, offline.u)
-    np.testing.assert_array_equal(traj.commands, offline.u)  # the commands, in arrival order
-    np.testing.assert_array_equal(traj.grf, offline.grf)
-    cs = traj.controller_state
+def test_lockstep_trajectories_equal_the_offline_loop(lockstep_bag, analysed, offline):
+    series = analysed.series
+    np.testing.assert_array_equal(series["x"], offline.x)
+    np.testing.assert_array_equal(series["ref"], offline.reference)
+    np.testing.assert_array_equal(series["u"], offline.u)
+    np.testing.assert_array_equal(series["grf"], offline.grf)
     for name in ("qr", "dqr", "s", "s_delta", "p_hat"):
-        np.testing.assert_array_equal(cs[:, c.CONTROLLER_STATE_SLICES[name]], getattr(offline, name), name)
-    np.testing.assert_array_equal(cs[:, 0], offline.t)
+        np.testing.assert_array_equal(series[name], getattr(offline, name), name)
+    np.testing.assert_array_equal(series["t"][:, 0], offline.t)
+    commands = [command_from_cdr(payload) for topic, _, payload in open_bag(lockstep_bag[0]).messages()
+                if topic.name == c.COMMANDS]
+    np.testing.assert_array_equal(commands, offline.u)  # the commands, in arrival order
 
 
-def test_bag_table_ii_equals_tuner_evaluate(lockstep_bag, offline):
-    table = read_bag(lockstep_bag[0]).table()
+def test_bag_table_ii_equals_tuner_evaluate(analysed, offline):
+    table = analysed.table
     ours = np.array([*table.rmse, *table.rmsu, table.cost_e, table.cost_u, table.cost])
     ref = offline.table
     theirs = np.array([*ref.rmse, *ref.rmsu, ref.cost_e, ref.cost_u, ref.cost])
