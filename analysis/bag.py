@@ -244,14 +244,18 @@ class _FileReader:
             if opcode in (SCHEMA, CHANNEL, METADATA):
                 self._take_record(int(opcode), buffer[start:start + length].tobytes())
         messages = messages[:n_messages]
-        channels = []
         ids = messages[:, 0]
-        for channel_id in np.unique(ids):
+        order = np.argsort(ids, kind="stable")  # by channel, file order within each
+        counts = np.bincount(ids)
+        channels = []
+        end = 0
+        for channel_id in np.flatnonzero(counts):
             topic = self.channels.get(int(channel_id))
             if topic is None:
                 raise BagError(f"{self.path}: message on channel {channel_id} that was never declared "
                                "(corrupt file)")
-            rows = messages[ids == channel_id]
+            rows = messages[order[end:end + counts[channel_id]]]
+            end += counts[channel_id]
             channels.append(ChannelMessages(topic, rows[:, 2], rows[:, 3], rows[:, 1]))
         return ChunkMessages(buffer, channels)
 

@@ -29,11 +29,9 @@ PAIRING_WINDOW = 5000  # samples: a sample still incomplete this far behind the 
 
 # The parts of a sample (bits of its flags).
 X, REF, STATE, GRF, APPLIED = 1, 2, 4, 8, 16
-# Where each /controller/state quantity goes in the row.
-_STATE_COLUMNS = [(CONTROLLER_STATE_SLICES[g], COLUMNS[g])
-                  for g in ("qr", "dqr", "s", "s_delta", "p_hat", "u", "te_hat")]
-_STATE_SOURCE = np.concatenate([np.arange(s.start, s.stop) for s, _ in _STATE_COLUMNS])
-_STATE_TARGET = np.concatenate([np.arange(c.start, c.stop) for _, c in _STATE_COLUMNS])
+# Where the /controller/state quantities go in the row: qr..p̂ and T̂e keep their order.
+_STATE_RUN = CONTROLLER_STATE_SLICES["qr"].start, CONTROLLER_STATE_SLICES["p_hat"].stop
+assert COLUMNS["p_hat"].stop - COLUMNS["qr"].start == _STATE_RUN[1] - _STATE_RUN[0]
 
 
 @dataclass
@@ -122,7 +120,10 @@ class SamplePairer:
         last = _last_of_each(ks)
         ks, values = ks[last], values[last]
         at = self._slots(ks)
-        self._rows[at[:, None], _STATE_TARGET] = values[:, _STATE_SOURCE]
+        rows = self._rows
+        rows[at, COLUMNS["qr"].start:COLUMNS["p_hat"].stop] = values[:, _STATE_RUN[0]:_STATE_RUN[1]]
+        rows[at, COLUMNS["u"]] = values[:, CONTROLLER_STATE_SLICES["u"]]
+        rows[at, COLUMNS["te_hat"]] = values[:, CONTROLLER_STATE_SLICES["te_hat"]]
         self._flags[at] |= STATE
 
     def add_grfs(self, ks: np.ndarray, values: np.ndarray) -> None:
@@ -146,20 +147,27 @@ class SamplePairer:
         return (ks[open_], *(a[open_] for a in arrays))
 
     def _slots(self, ks: np.ndarray) -> np.ndarray:
-        """Indices of the pending samples ``ks``, created where missing."""
+        """Indices of the pending samples ``ks`` (distinct), created where missing."""
         if len(ks) == 0:
             return np.empty(0, dtype=np.int64)
-        new = np.setdiff1d(ks, self._ks, assume_unique=False)
-        if len(new):
+        at = np.searchsorted(self._ks, ks)
+        known = at < len(self._ks)
+        known[known] = self._ks[at[known]] == ks[known]
+        if known.all():
+            return at
+        new = np.sort(ks[~known])
+        if len(self._ks) == 0 or new[0] > self._ks[-1]:  # the usual case: samples after all pending
+            merged = np.concatenate([self._ks, new])
+        else:
             merged = np.union1d(self._ks, new)
-            old_at = np.searchsorted(merged, self._ks)
-            rows = np.full((len(merged), ROW), np.nan)
-            rows[old_at] = self._rows
-            flags = np.zeros(len(merged), dtype=np.uint8)
-            flags[old_at] = self._flags
-            self._ks, self._rows, self._flags = merged, rows, flags
-            high = int(new[-1])
-            self.max_k = high if self.max_k is None else max(self.max_k, high)
+        old_at = np.searchsorted(merged, self._ks)
+        rows = np.full((len(merged), ROW), np.nan)
+        rows[old_at] = self._rows
+        flags = np.zeros(len(merged), dtype=np.uint8)
+        flags[old_at] = self._flags
+        self._ks, self._rows, self._flags = merged, rows, flags
+        high = int(new[-1])
+        self.max_k = high if self.max_k is None else max(self.max_k, high)
         return np.searchsorted(self._ks, ks)
 
     # --- samples out -----------------------------------------------------------------------
@@ -274,11 +282,15 @@ class _Missing:
 
 def _first_of_each(ks: np.ndarray) -> np.ndarray:
     """Indices of the first occurrence of each k, in input order."""
+    if len(ks) < 2 or np.all(ks[1:] > ks[:-1]):  # increasing: every k once (the usual case)
+        return np.arange(len(ks))
     _, first = np.unique(ks, return_index=True)
     return np.sort(first)
 
 
 def _last_of_each(ks: np.ndarray) -> np.ndarray:
     """Indices of the last occurrence of each k, in input order."""
+    if len(ks) < 2 or np.all(ks[1:] > ks[:-1]):
+        return np.arange(len(ks))
     _, last_reversed = np.unique(ks[::-1], return_index=True)
     return np.sort(len(ks) - 1 - last_reversed)

@@ -236,11 +236,11 @@ class FixedLayout:
         n = len(offsets)
         ok = np.empty(n, dtype=np.bool_)
         stamps = np.zeros(n, dtype=np.int64)
-        raw = np.empty((n, 8 * self.n_values), dtype=np.uint8)
+        bits = np.zeros((n, self.n_values), dtype=np.uint64)
         _read_fixed(buffer, np.asarray(offsets, dtype=np.int64), np.asarray(lengths, dtype=np.int64),
                     self._template_array, self._constant_ranges, self._value_offsets, self._stamped,
-                    ok, stamps, raw)
-        return ok, stamps, raw.view("<f8").astype(np.float64, copy=False)
+                    ok, stamps, bits)
+        return ok, stamps, bits.view(np.float64)
 
     def write(self, stamp_ns: int | None, values) -> bytes:
         """The message with this stamp (ignored if unstamped) and ``n_values`` floats."""
@@ -259,18 +259,22 @@ class FixedLayout:
 
 @njit(cache=True, nogil=True)
 def _read_fixed(buffer, offsets, lengths, template, constant_ranges, value_offsets, stamped,
-                ok, stamps, raw):  # pragma: no cover (compiled; tested through read_many)
+                ok, stamps, bits):  # pragma: no cover (compiled; tested through read_many)
     size = template.size
     for i in range(offsets.size):
         start = offsets[i]
-        good = lengths[i] >= size
-        r = 0
-        while good and r < constant_ranges.shape[0]:
-            for j in range(constant_ranges[r, 0], constant_ranges[r, 1]):
-                if buffer[start + j] != template[j]:
-                    good = False
-                    break
-            r += 1
+        if lengths[i] < size:
+            ok[i] = False
+            continue
+        # The OR of every constant byte's XOR, without a branch (the loop vectorises: 3x
+        # faster than stopping at the first difference, measured on /controller/state).
+        differ = 0
+        for r in range(constant_ranges.shape[0]):
+            begin, end = constant_ranges[r, 0], constant_ranges[r, 1]
+            got, want = buffer[start + begin:start + end], template[begin:end]
+            for j in range(got.size):
+                differ |= got[j] ^ want[j]
+        good = differ == 0
         if good and stamped:
             sec = np.int64(0)
             nanosec = np.int64(0)
@@ -285,10 +289,12 @@ def _read_fixed(buffer, offsets, lengths, template, constant_ranges, value_offse
                 stamps[i] = sec * 1_000_000_000 + nanosec
         ok[i] = good
         if good:
-            for v in range(value_offsets.size):
+            for v in range(value_offsets.size):  # each float64's bits, little endian
                 at = start + value_offsets[v]
+                word = np.uint64(0)
                 for b in range(8):
-                    raw[i, 8 * v + b] = buffer[at + b]
+                    word |= np.uint64(buffer[at + b]) << np.uint64(8 * b)
+                bits[i, v] = word
 
 
 # --- the contract's messages -------------------------------------------------------------

@@ -140,12 +140,16 @@ def _many(layout: cdr.FixedLayout, rule, fast_rows: Callable, one_row: Callable,
     or MessageRejected is the one-message path for every other message.
     """
     ok, stamps, raw = layout.read_many(buffer, offsets, lengths)
-    rejected: list[tuple[int, MessageRejected]] = []
     bad_values = np.zeros(len(ok), dtype=bool)
-    if ok.any():
+    all_ok = bool(ok.all())
+    if all_ok:
+        bad_values = rule.violations(raw)
+        if not bad_values.any():  # the contract's own messages, all valid: the common case
+            stamps, values = fast_rows(stamps, raw)
+            return Batch(np.arange(len(ok)), stamps, values, np.ones(len(ok), dtype=bool))
+    elif ok.any():
         bad_values[ok] = rule.violations(raw[ok])
-    for i in np.flatnonzero(bad_values):
-        rejected.append((int(i), rule.violation(raw[i].tolist())))
+    rejected = [(int(i), rule.violation(raw[i].tolist())) for i in np.flatnonzero(bad_values)]
     fast = ok & ~bad_values
     out_stamps = np.zeros(len(ok), dtype=np.int64)
     out_values = np.full((len(ok), width), np.nan)
