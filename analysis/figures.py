@@ -68,7 +68,9 @@ def _finish(fig, axes, path: Path, title: str, legend: bool) -> None:
             fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=8,
                        frameon=False)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.05 if legend else 0, 1, 0.96))
+    # Fixed margins: tight_layout measured every tick label and took half of the figures' time.
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.1 if legend else 0.07, top=0.92, hspace=0.25,
+                        wspace=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -139,9 +141,10 @@ def write_figures(trials: list[TrialAnalysis], out_dir, labels=None) -> list[Pat
         t = trial.series["t"][:, 0]
         for a, (col, name) in enumerate(((0, "horizontal $F_x$"), (1, "vertical $F_z$"))):
             axes[a].plot(t, trial.series["grf"][:, col], label=labels[n], **st)
-            for k, strike in enumerate(trial.heel_strikes):
-                axes[a].axvline(strike, color=st["color"], lw=0.7, ls="--",
-                                label="heel strike" if (k == 0 and a == 0 and n == 0) else None)
+            if len(trial.heel_strikes):  # one collection, however many strides
+                axes[a].vlines(trial.heel_strikes, 0, 1, transform=axes[a].get_xaxis_transform(),
+                               color=st["color"], lw=0.7, ls="--",
+                               label="heel strike" if (a == 0 and n == 0) else None)
             axes[a].set_ylabel(f"{name} (N)")
     _finish(fig, axes, out / "fig7_grf.png", FIGURES["fig7_grf.png"], legend=True)
     written.append(out / "fig7_grf.png")

@@ -6,19 +6,23 @@ the end-to-end test against bags of the running stack is in test_analysis_stack.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import shutil
 import subprocess
 import sys
 import tracemalloc
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from analysis import trial as trial_module
+from analysis.__main__ import main as analysis_main
 from analysis.bag import open_bag
 from analysis.figures import FIGURES, write_figures
 from analysis.report import write_markdown
@@ -226,10 +230,15 @@ def test_divergence_of_the_paper_gains_at_minus_30_percent_names_a_state(tmp_pat
 # --- bad input: clear message, non-zero exit, never a traceback ------------------------
 
 def run_cli(*args):
-    proc = subprocess.run([sys.executable, "-m", "analysis", *map(str, args)], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
-    assert "Traceback" not in proc.stderr, proc.stderr
-    return proc
+    """``python -m analysis ARGS`` in this process (an exception would fail the test as a
+    traceback would); test_cli_json_equals_tuner_evaluate_json runs the real command."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = analysis_main([str(a) for a in args])
+        except SystemExit as exc:
+            code = exc.code
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def test_missing_path(tmp_path):
