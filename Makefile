@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench reproduce clean
+.PHONY: demo test test-fast lint bench reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,12 +22,22 @@ demo: $(STAMP)
 reproduce: $(STAMP)
 	for k in 1.0 0.7 1.3; do for r in 1000 10000; do $(PY) -m tuner evaluate --scale $$k --rate $$r; done; done
 
+# The whole suite; test-fast leaves out the tests that start the stack's processes
+# (pytest marker `processes`). Both start ROS nodes: on a shared machine, run them
+# under the `isolated` wrapper.
 test: $(STAMP)
 	$(PY) -m pytest
 
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not processes"
+
+SCRIPTS := ros2_ws/launch.sh ros2_ws/robustness.sh .ci/run
+
+# ruff on the Python, shellcheck on the shell scripts
 lint: $(STAMP)
-	$(PY) -m ruff check prosthesis_core tuner analysis stack_common sim_node controller_node \
+	$(PY) -m ruff check prosthesis_core tuner analysis stack_common stack_contract sim_node controller_node \
 		reference_node recorder hardware_bridge rig_emulator benchmarks tests
+	$(VENV)/bin/shellcheck $(SCRIPTS)
 
 # Speed figures (printed, never asserted); run on a quiet machine. See docs/*.md.
 bench: $(STAMP)

@@ -70,11 +70,11 @@ done
 is_positive_number "$DURATION" || die_usage "--duration must be a number of seconds > 0, got '$DURATION'"
 is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SCALE'"
 [[ "$MODE" == lockstep || "$MODE" == realtime ]] || die_usage "--mode must be lockstep or realtime, got '$MODE'"
-[[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )) || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
-[[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )) || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
-[[ "$CLOCK_EVERY" =~ ^[0-9]+$ ]] && (( CLOCK_EVERY >= 1 )) || die_usage "--clock-every must be an integer >= 1, got '$CLOCK_EVERY'"
-[[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )) || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
-[[ -z "$CPU_LATENCY" || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] && (( ${CPU_LATENCY:-0} <= 2000000000 )) \
+{ [[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )); } || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
+{ [[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )); } || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
+{ [[ "$CLOCK_EVERY" =~ ^[0-9]+$ ]] && (( CLOCK_EVERY >= 1 )); } || die_usage "--clock-every must be an integer >= 1, got '$CLOCK_EVERY'"
+{ [[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )); } || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
+{ [[ -z "$CPU_LATENCY" || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] && (( ${CPU_LATENCY:-0} <= 2000000000 )); } \
     || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
@@ -95,7 +95,7 @@ if [[ "$PLANT" == hardware ]]; then
     [[ "$MODE" == realtime ]] || die_usage "--plant hardware is realtime only (a rig has wall time), got --mode $MODE"
     [[ -n "$RIG" ]] || RIG=emulator
     if [[ "$RIG" != emulator ]]; then
-        [[ "$RIG" =~ ^([A-Za-z0-9._-]+):([0-9]+)$ ]] && (( BASH_REMATCH[2] >= 1 && BASH_REMATCH[2] <= 65535 )) \
+        { [[ "$RIG" =~ ^([A-Za-z0-9._-]+):([0-9]+)$ ]] && (( BASH_REMATCH[2] >= 1 && BASH_REMATCH[2] <= 65535 )); } \
             || die_usage "--rig must be HOST:PORT (port 1..65535) or 'emulator', got '$RIG'"
         RIG_HOST="${BASH_REMATCH[1]}"
         RIG_PORT="${BASH_REMATCH[2]}"

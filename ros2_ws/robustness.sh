@@ -50,9 +50,9 @@ try:
 except ParameterFileError as exc:
     sys.exit(str(exc))' "$gains" || die "--gains: not a usable parameter file"
 fi
-[[ "$duration" =~ ^[0-9]*\.?[0-9]+$ ]] && awk -v d="$duration" 'BEGIN{exit !(d > 0)}' \
+{ [[ "$duration" =~ ^[0-9]*\.?[0-9]+$ ]] && awk -v d="$duration" 'BEGIN{exit !(d > 0)}'; } \
     || die "--duration '$duration' must be a number > 0"
-[[ "$domain" =~ ^[0-9]+$ ]] && (( domain <= 232 )) || die "--domain-id '$domain' must be 0..232"
+{ [[ "$domain" =~ ^[0-9]+$ ]] && (( domain <= 232 )); } || die "--domain-id '$domain' must be 0..232"
 [[ -e "$out" && ! -d "$out" ]] && die "--out $out exists and is not a directory"
 [[ -x "$here/launch.sh" ]] || { echo "robustness.sh: $here/launch.sh is missing" >&2; exit 1; }
 

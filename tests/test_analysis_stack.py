@@ -20,7 +20,8 @@ ROBUSTNESS = REPO / "ros2_ws" / "robustness.sh"
 PAPER_GAINS = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
 ROBUST_GAINS = REPO / "ros2_ws" / "config" / "pso_robust_gains.yaml"
 
-pytestmark = pytest.mark.skipif(not LAUNCH.exists(), reason="ros2_ws/launch.sh not present")
+pytestmark = [pytest.mark.skipif(not LAUNCH.exists(), reason="ros2_ws/launch.sh not present"),
+              pytest.mark.processes]
 
 
 def run(cmd, timeout):

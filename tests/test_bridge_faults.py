@@ -42,6 +42,8 @@ from hardware_bridge.safety import SafetyConfig
 from rig_emulator.process import REPO, EmulatorProcess
 from stack_common.contract import COMMAND_QOS, COMMANDS
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 LIMITS = np.array(SafetyConfig().effort_limit)
 WATCHDOG_S = SafetyConfig().watchdog_s
 PAPER_GAINS_FILE = REPO / "ros2_ws" / "config" / "paper_gains.yaml"

@@ -12,6 +12,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from rig_emulator.process import REPO
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 LAUNCH = REPO / "ros2_ws" / "launch.sh"
 
 

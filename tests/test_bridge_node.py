@@ -28,6 +28,8 @@ from rig_emulator.process import REPO
 from stack_common import contract as c
 from stack_common.conversions import command_msg
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 INSIDE = (0.0, 1.2, 0.3)
 OUTSIDE = (0.0, 2.6, 0.3)  # thigh beyond 2.4 rad
 

@@ -83,6 +83,7 @@ def custom_data(bag: Path) -> dict:
 
 
 @writable
+@pytest.mark.processes
 def test_launch_holds_the_latency_for_the_run_and_releases_it(tmp_path):
     before = cpu_latency.current()
     out = launch(tmp_path, 40)
@@ -95,6 +96,7 @@ def test_launch_holds_the_latency_for_the_run_and_releases_it(tmp_path):
     assert cpu_latency.current() == before
 
 
+@pytest.mark.processes
 def test_launch_warns_and_runs_on_when_the_request_is_refused(tmp_path):
     out = launch(tmp_path, 41, CPU_LATENCY_DEVICE=str(tmp_path / "nope"))
     assert out.returncode == 0, out.stdout + out.stderr

@@ -4,6 +4,7 @@ hardware bridge in front of the rig emulator (a separate process, loopback UDP).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from plant_contract import PlantContract, PlantHandle, ProcessPlant
 from rclpy.parameter import Parameter
 
@@ -12,6 +13,8 @@ from hardware_bridge.safety import SafetyConfig
 from rig_emulator.process import EmulatorProcess
 from sim_node.node import SimNode
 from stack_common import contract as c
+
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
 class _NodePlant(PlantHandle):

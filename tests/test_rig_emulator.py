@@ -17,6 +17,8 @@ from hardware_bridge import protocol as P
 from rig_emulator.emulator import Impairment
 from rig_emulator.process import REPO, EmulatorProcess
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 
 class Client:
     """Plays the bridge: a loopback socket that answers each state with a command."""

@@ -28,6 +28,8 @@ from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.cost import TableII
 from stack_common import contract as c
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 ENV = {**os.environ, "PYTHON": sys.executable}
