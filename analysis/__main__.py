@@ -4,7 +4,8 @@
     python -m analysis robustness NOMINAL MINUS30 PLUS30 --out DIR
 
 Exit status: 0 done, 1 a bag that cannot be analysed (message on stderr), 2 a bad
-command line. Warnings (a truncated file, skipped samples) go to stderr.
+command line. Warnings (a truncated file, skipped samples) go to stderr, and so does a
+progress line per bag when stderr is a terminal (not with --json).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 from pathlib import Path
 
 from stack_common.cli_args import positive_float
+from stack_common.progress import progress_line
 
 from .bag import BagError, open_bag
 
@@ -46,14 +48,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None, effort="command"):
+def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None, effort="command",
+             show_progress=True):
+    """Each bag analysed, its warnings on stderr; a progress line per bag on a terminal."""
     from .trial import analyse
 
     trials = []
     for n, path in enumerate(paths):
         bag = open_bag(path)
         assumed = {"scale": assumed_scales[n]} if assumed_scales else None
-        trial = analyse(bag, scale=scale, scale_geometry=scale_geometry, assumed=assumed, effort=effort)
+        label = f"analysis [{n + 1}/{len(paths)}] {Path(path).name}" if len(paths) > 1 else \
+            f"analysis {Path(path).name}"
+        line = progress_line(sys.stderr, bag.size_bytes, label, enabled=show_progress)
+        try:
+            trial = analyse(bag, scale=scale, scale_geometry=scale_geometry, assumed=assumed, effort=effort,
+                            progress=line)
+        except BaseException:
+            if line is not None:
+                line.close()  # the error message on a line of its own
+            raise
+        if line is not None:
+            line.finish()
         for warning in trial.warnings:
             print(f"warning: {path}: {warning}", file=sys.stderr)
         trials.append(trial)
@@ -69,7 +84,7 @@ def run_report(args, parser) -> int:
     for path in paths:
         if not path.exists():
             parser.error(f"{path}: no such file or directory")
-    trials = _analyse(paths, args.scale, args.scale_geometry, effort=args.effort)
+    trials = _analyse(paths, args.scale, args.scale_geometry, effort=args.effort, show_progress=not args.json)
     if args.plots is not None:
         from .figures import write_figures
         from .report import write_markdown
