@@ -56,10 +56,28 @@ fi
 [[ -e "$out" && ! -d "$out" ]] && die "--out $out exists and is not a directory"
 [[ -x "$here/launch.sh" ]] || { echo "robustness.sh: $here/launch.sh is missing" >&2; exit 1; }
 
+# On a terminal, a progress line while each run goes (its log holds the run's output).
+progress_pid=""
+start_progress() {  # start_progress TEXT: "TEXT, N s" redrawn every second until stop_progress
+    [[ -t 2 ]] || return 0
+    local text="$1" start=$SECONDS
+    ( while :; do printf '\r%s, %d s\033[K' "$text" $((SECONDS - start)) >&2; sleep 1; done ) &
+    progress_pid=$!
+}
+stop_progress() {
+    [[ -n "$progress_pid" ]] || return 0
+    kill "$progress_pid" 2>/dev/null; wait "$progress_pid" 2>/dev/null || true
+    progress_pid=""
+    printf '\r\033[K' >&2
+}
+trap stop_progress EXIT
+
 mkdir -p "$out/bags" "$out/logs"
 out="$(cd "$out" && pwd)"
 bags=()
+run=0
 for scale in 1.0 0.7 1.3; do
+    run=$((run + 1))
     bag="$out/bags/scale_$scale"
     log="$out/logs/scale_$scale.log"
     rm -rf "$bag"
@@ -68,7 +86,10 @@ for scale in 1.0 0.7 1.3; do
     [[ -n "$gains" ]] && cmd+=(--params "$gains")
     echo "robustness.sh: scale $scale: ${cmd[*]}" >&2
     status=0
+    bar="###---"
+    start_progress "robustness.sh [${bar:3-run:3}] run $run/3, scale $scale, ${duration} s trial"
     "${cmd[@]}" >"$log" 2>&1 || status=$?
+    stop_progress
     if [[ ! -e "$bag" ]]; then
         echo "robustness.sh: the run at scale $scale left no bag (launch.sh exit $status); see $log" >&2
         tail -n 20 "$log" >&2 || true

@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import pty
+import select
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -72,10 +76,43 @@ def test_lockstep_bag_figures(lockstep_bag, tmp_path):
     assert len(list(tmp_path.glob("fig*.png"))) == 6 and (tmp_path / "report.md").exists()
 
 
+def run_on_a_terminal(cmd, timeout):
+    """``cmd`` with its stderr on a pseudo-terminal (stdout captured): what a user at a shell sees."""
+    main, terminal = pty.openpty()
+    try:
+        proc = subprocess.Popen([str(c) for c in cmd], cwd=REPO, stdout=subprocess.PIPE, stderr=terminal,
+                                stdin=subprocess.DEVNULL, text=True)
+        os.close(terminal)
+        seen = bytearray()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not select.select([main], [], [], min(1.0, deadline - time.monotonic()))[0]:
+                if proc.poll() is not None:
+                    break
+                continue
+            try:
+                chunk = os.read(main, 4096)
+            except OSError:  # the terminal closed: nothing holds it any more
+                break
+            if not chunk:
+                break
+            seen += chunk
+        stdout, _ = proc.communicate(timeout=max(deadline - time.monotonic(), 1.0))
+    finally:
+        os.close(main)
+    return proc.returncode, stdout, seen.decode(errors="replace")
+
+
 def test_robustness_study_reports_the_diverging_paper_gains(tmp_path):
-    """The paper's gains at 1 kHz: the −30 % plant runs away within ~15 ms (a pinned finding)."""
-    proc = run([ROBUSTNESS, "--out", tmp_path, "--duration", "0.2", "--domain-id", "71"], timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    """The paper's gains at 1 kHz: the −30 % plant runs away within ~15 ms (a pinned finding).
+    On a terminal the runs and the analysis show their progress."""
+    code, _, terminal = run_on_a_terminal([ROBUSTNESS, "--out", tmp_path, "--duration", "0.2",
+                                           "--domain-id", "71"], timeout=900)
+    assert code == 0, terminal[-3000:]
+    assert "Traceback" not in terminal
+    for run in ("[#--] run 1/3, scale 1.0", "[##-] run 2/3, scale 0.7", "[###] run 3/3, scale 1.3"):
+        assert run in terminal, run
+    assert "analysis [3/3] scale_1.3 [" in terminal and "100 %" in terminal
     text = (tmp_path / "robustness.md").read_text()
     assert "| Cost" in text and "paper Δ −30 %" in text
     assert "diverged at 0.01" in text  # the −30 % column
@@ -87,6 +124,7 @@ def test_robustness_study_with_robust_gains(tmp_path):
     proc = run([ROBUSTNESS, "--gains", ROBUST_GAINS, "--out", tmp_path, "--duration", "0.2",
                 "--domain-id", "72"], timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "\r" not in proc.stderr  # no progress line in a log
     text = (tmp_path / "robustness.md").read_text()
     assert "diverged at" not in text.split("## Runs")[0]
 
