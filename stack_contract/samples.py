@@ -228,9 +228,11 @@ def joint_sample(ns: int, names, position, velocity, effort, rate_hz: float) -> 
 
 def joint_state_from_cdr(data: bytes, rate_hz: float) -> JointSample:
     fixed = JOINT_STATE_LAYOUT.read(data)
-    if fixed is not None:  # the contract's own shape
+    if fixed is not None:  # the contract's own shape: the values in order, the value rule only
         ns, values = fixed
-        return joint_sample(ns, JOINT_NAMES, values[0:3], values[3:6], values[6:9], rate_hz)
+        _checked(_JOINT_STATE_RULE, values)
+        values = np.array(values, dtype=np.float64)
+        return JointSample(sample_from_ns(ns, rate_hz), ns, values[0:3], values[3:6], values[6:9])
     m = _decoded(cdr.read_joint_state, data, "/joint_states")
     return joint_sample(m.stamp_ns, m.name, m.position, m.velocity, m.effort, rate_hz)
 
@@ -277,9 +279,10 @@ def grf_sample(ns: int, frame_id: str, force, torque, rate_hz: float) -> GrfSamp
 
 def grf_from_cdr(data: bytes, rate_hz: float) -> GrfSample:
     fixed = GRF_LAYOUT.read(data)
-    if fixed is not None:  # the contract's own shape
+    if fixed is not None:  # the contract's own shape: the frame is the template's
         ns, values = fixed
-        return grf_sample(ns, GRF_FRAME, values[0:3], values[3:6], rate_hz)
+        _checked(_GRF_RULE, values)
+        return GrfSample(sample_from_ns(ns, rate_hz), ns, -values[0], values[2])  # as grf_values
     m = _decoded(cdr.read_wrench_stamped, data, "/grf")
     return grf_sample(m.stamp_ns, m.frame_id, m.force, m.torque, rate_hz)
 
@@ -329,7 +332,8 @@ def command_effort(label: str, data) -> np.ndarray:
 def command_from_cdr(data: bytes) -> np.ndarray:
     fixed = COMMAND_LAYOUT.read(data)
     if fixed is not None:  # the contract's own shape
-        return command_effort(COMMAND_LABEL, fixed[1])
+        _checked(_COMMAND_RULE, fixed[1])
+        return np.array(fixed[1], dtype=np.float64)
     m = _decoded(cdr.read_float64_multi_array, data, "command")
     return command_effort(m.dim[0].label if m.dim else "", m.data)
 
