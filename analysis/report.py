@@ -10,7 +10,7 @@ from prosthesis_core.cost import EFFORT_UNITS, STATE_UNITS
 from .figures import FIGURES, run_label
 from .trial import EFFORT_SOURCES, TrialAnalysis
 
-# Paper Table II (EQUATIONS.md): nominal, −30 %, +30 %.
+# Paper Table II (docs/equations.md): nominal, −30 %, +30 %.
 PAPER_TABLE = {
     "RMSE1": (0.0014, 0.0015, 0.0050), "RMSE2": (0.0078, 0.0090, 0.0070),
     "RMSE3": (0.0049, 0.0053, 0.0049), "RMSE4": (0.0089, 0.0101, 0.0148),

@@ -40,7 +40,7 @@ def write_study(trials: list[TrialAnalysis], out_dir, command: str = "") -> Path
             warnings.append(f"`{trial.path}` ran at scale {scale:g}, the study expects {expected:g}")
     write_figures(trials, out, labels)
     intro = ("The plant's uncertain parameters (m1, m2, m3, c2, c3, I2z, I3z, f, b) scaled by 0.7, 1.0 "
-             "and 1.3 (EQUATIONS.md reading), the controller unchanged, each run through the ROS stack "
+             "and 1.3 (docs/equations.md reading), the controller unchanged, each run through the ROS stack "
              "in lockstep and recorded. Δ columns: change against the nominal run. The paper reports "
              "+7.7 % (−30 %) and +10 % (+30 %) in Cost. The column of a run that diverged holds "
              "its samples before the divergence only.")

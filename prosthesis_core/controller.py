@@ -149,7 +149,7 @@ class ControllerConfig:
     """Everything the controller is built from.
 
     ``model`` is the controller's (nominal) knowledge of the leg: it sets p̂(0)
-    (Eq. 14 at nominal values, EQUATIONS.md reading) and the geometry used for T̂e.
+    (Eq. 14 at nominal values, docs/equations.md reading) and the geometry used for T̂e.
     """
 
     gains: ControllerGains = PAPER_GAINS

@@ -165,7 +165,7 @@ def solve_spd3_entries(a00, a10, a20, a11, a21, a22, b0, b1, b2):
 
 @njit(cache=True)
 def mass_matrix(q, p, out):
-    """M(q) consistent with Eq. 15 (see EQUATIONS.md), written into out (3, 3)."""
+    """M(q) consistent with Eq. 15 (see docs/equations.md), written into out (3, 3)."""
     c2, _, c3, _, c23, _ = joint_trig(q)
     m00, m01, m02, m11, m12, m22 = mass_entries(p, c2, c3, c23)
     out[0, 0] = m00

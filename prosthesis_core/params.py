@@ -17,7 +17,7 @@ import numpy as np
 LEG_FIELDS = ("m1", "m2", "m3", "l2", "l3", "c2", "c3", "f", "b", "I2z", "I3z", "g")
 M1, M2, M3, L2, L3, C2, C3, FRICTION, DAMPING, I2Z, I3Z, GRAVITY = range(len(LEG_FIELDS))
 
-# Parameters the controller does not know, scaled in the robustness study (EQUATIONS.md).
+# Parameters the controller does not know, scaled in the robustness study (docs/equations.md).
 UNCERTAIN_FIELDS = ("m1", "m2", "m3", "c2", "c3", "I2z", "I3z", "f", "b")
 GEOMETRY_FIELDS = ("l2", "l3")
 FACTOR_FIELDS = UNCERTAIN_FIELDS + GEOMETRY_FIELDS  # what LegParams.with_factors may scale
@@ -56,7 +56,7 @@ class LegParams:
     m3: float = 2.29  # kg, shank and foot
     l2: float = 0.425  # m, thigh length
     l3: float = 0.527  # m, knee to sole
-    c2: float = 0.09  # m, thigh centre of mass beyond l2 (EQUATIONS.md reading)
+    c2: float = 0.09  # m, thigh centre of mass beyond l2 (docs/equations.md reading)
     c3: float = 0.32  # m, shank centre of mass from the knee
     f: float = 83.33  # N, sliding friction on link 1
     b: float = 9.75  # N·m·s, rotary damping at the thigh
@@ -72,7 +72,7 @@ class LegParams:
     def scaled(self, factor: float, *, geometry: bool = False) -> LegParams:
         """The robustness study's plant: uncertain parameters times ``factor``.
 
-        Geometry (l2, l3) is scaled only when asked (EQUATIONS.md reading).
+        Geometry (l2, l3) is scaled only when asked (docs/equations.md reading).
         """
         _require_finite("scale", "factor", factor, positive=True)
         names = UNCERTAIN_FIELDS + (GEOMETRY_FIELDS if geometry else ())

@@ -22,7 +22,7 @@ from prosthesis_core.plant import PlantConfig, PlantSimulator
 SHORT = 0.3  # s; enough for a heel strike and adaptation, cheap
 
 
-# --- the sampled-data finding (EQUATIONS.md, "What the paper does not cover") -----------
+# --- the sampled-data finding (docs/equations.md, "What the paper does not cover") -----------
 
 def test_minus_30_percent_at_1khz_with_paper_gains_diverges(csu_gait):
     result = simulate(PAPER_GAINS, ClosedLoopSettings(scale=0.7, rate_hz=1000.0), csu_gait)

@@ -23,7 +23,7 @@ L2, L3 = 0.425, 0.527
 
 
 def independent_terms(q, dq, v, dv, p):
-    """M v̇ + C v + g + R written from EQUATIONS.md in terms of p (no core kernels)."""
+    """M v̇ + C v + g + R written from docs/equations.md in terms of p (no core kernels)."""
     c2, s2, c3, s3 = math.cos(q[1]), math.sin(q[1]), math.cos(q[2]), math.sin(q[2])
     c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
     m = np.array([[p[0], p[1] * c2 + p[2] * c23, p[2] * c23],

@@ -168,7 +168,7 @@ def test_regressor_identity(leg, q, dq, v, dv):
 
 
 def test_regressor_matches_the_equations_table():
-    """Eq. 15 entry by entry (EQUATIONS.md table), typed here independently."""
+    """Eq. 15 entry by entry (docs/equations.md table), typed here independently."""
     rng = np.random.default_rng(RNG_SEED)
     gravity = 9.81
     for _ in range(20):
@@ -193,7 +193,7 @@ def test_regressor_matches_the_equations_table():
 # --- M(q) from the geometry ------------------------------------------------------
 
 def com_positions(q, leg: LegParams) -> np.ndarray:
-    """(x forward, z down) of the three centres of mass (EQUATIONS.md reading:
+    """(x forward, z down) of the three centres of mass (docs/equations.md reading:
     the thigh's at l2 + c2 from the hip axis, the shank's at c3 beyond the knee)."""
     q1, q2, q3 = q
     knee = np.array([leg.l2 * math.cos(q2), q1 + leg.l2 * math.sin(q2)])

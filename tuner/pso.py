@@ -7,7 +7,7 @@ positions (n_particles, dims) to costs (n_particles,); randomness comes only
 from the ``numpy.random.Generator`` passed in, so a seed fixes the result.
 
 The update is the constriction form of Clerc and Kennedy with the paper's
-settings (EQUATIONS.md reading): φ = φ1 + φ2 = 4.1, χ = 2 / (φ − 2 + √(φ² − 4φ))
+settings (docs/equations.md reading): φ = φ1 + φ2 = 4.1, χ = 2 / (φ − 2 + √(φ² − 4φ))
 ≈ 0.7298; inertia w starts at χ and is multiplied by the damping (0.9) after
 every generation; c1 = χ φ1, c2 = χ φ2;
 
