@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
-import subprocess
-import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -14,16 +15,22 @@ from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gains_file import ControllerParameters, dump_parameters, load_parameters
 from prosthesis_core.impedance import ImpedanceModel
+from tuner.__main__ import main as tuner_main
 
-REPO = Path(__file__).resolve().parent.parent
-TIMEOUT_S = 120
 KEYS = {"RMSE", "RMSU", "CostE", "CostU", "Cost", "diverged", "diverged_at", "rate_hz", "scale",
         "duration_s"}
 
 
-def evaluate(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tuner", "evaluate", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=TIMEOUT_S, check=False)
+def evaluate(*args: str) -> types.SimpleNamespace:
+    """``python -m tuner evaluate ARGS`` in this process (an exception would fail the test as a
+    traceback would; tests/test_analysis.py runs the real command)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = tuner_main(["evaluate", *map(str, args)])
+        except SystemExit as exc:
+            code = exc.code
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def evaluate_json(*args: str) -> dict:
