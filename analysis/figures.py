@@ -69,8 +69,9 @@ def _finish(fig, axes, path: Path, title: str, legend: bool) -> None:
                        frameon=False)
     fig.suptitle(title)
     # Fixed margins: tight_layout measured every tick label and took half of the figures' time.
-    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.1 if legend else 0.07, top=0.92, hspace=0.25,
-                        wspace=0.3)
+    height = fig.get_figheight()  # inches: the margins below hold the x label and the legend
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=(0.95 if legend else 0.55) / height,
+                        top=1 - 0.6 / height, hspace=0.25, wspace=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
