@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_pso.py
 	$(PY) benchmarks/bench_study.py
 	$(PY) benchmarks/bench_analysis.py
+	$(PY) benchmarks/bench_contract.py
 	$(PY) benchmarks/bench_ros.py
 	$(PY) benchmarks/bench_bridge.py
 

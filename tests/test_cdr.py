@@ -1,4 +1,4 @@
-"""stack_common.cdr against rclpy's own serializer, both ways, for any content a sender
+"""stack_contract.cdr against rclpy's own serializer, both ways, for any content a sender
 may put in the contract's messages; and every truncated or garbled message is a CdrError,
 never a wrong value. The conversions' ``*_from_cdr`` readers agree with ``*_from_msg``."""
 
