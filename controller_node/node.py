@@ -96,7 +96,7 @@ class ControllerNode(Node):
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
-        # Serialized in and out (stack_common.cdr): rclpy's message conversion was a fifth of
+        # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth of
         # this node's time on the lockstep critical path.
         self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
         # References are published far ahead (the reference node's look-ahead): taken in

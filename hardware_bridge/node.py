@@ -182,7 +182,7 @@ class HardwareBridge(Node):
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         # History 1: a bridge that fell behind forwards the newest command, never a backlog
         # of old ones (which would look fresh to the watchdog).
-        # Serialized in and out (stack_common.cdr), as the sim.
+        # Serialized in and out (stack_contract.cdr), as the sim.
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
                                                 c.CONTROLLER_INPUT_QOS, raw=True)
         # The command has no stamp; /controller/state (t_s) says which sample it answered.

@@ -80,7 +80,7 @@ class ReferenceNode(Node):
         self.published = RateMeter()
         self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
-        # Serialized in and out (stack_common.cdr), off rclpy's message conversion.
+        # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
         if self.config.follow_topic == c.CLOCK:
             self.create_subscription(Clock, c.CLOCK, lambda data: self._follow(data, read_clock),
                                      c.CLOCK_QOS, raw=True)

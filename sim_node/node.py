@@ -163,7 +163,7 @@ class SimNode(Node):
         self._matched_at = None
 
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
-        # Serialized in and out (stack_common.cdr), off rclpy's message conversion.
+        # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
         self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
                                                 c.COMMAND_QOS, raw=True)
         if cfg.mode == "realtime":
