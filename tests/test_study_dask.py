@@ -18,6 +18,8 @@ from tuner.study_backend import DaskBackend, InProcess, RolloutResults, WorkerCo
 from tuner.study_spec import load_spec
 from tuner.study_worker import KernelWarmUp
 
+pytestmark = pytest.mark.processes  # a Dask cluster's worker processes (make test-fast skips it)
+
 REPO = Path(__file__).resolve().parent.parent
 ROBUST = str(REPO / "ros2_ws" / "config" / "pso_robust_gains.yaml")
 FIELDS = ("rmse", "rmsu", "cost_e", "cost_u", "cost", "diverged_at", "completed_fraction", "max_g")
