@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from .bounds import SCALE, bounded, check_fields
 from .controller import (
     MONITOR_SIZE,
     MONITOR_SLICES,
@@ -53,7 +54,7 @@ class ClosedLoopSettings:
     rate_hz: float = 1000.0
     duration_s: float = 4.0
     substeps: int = 4
-    scale: float = 1.0
+    scale: float = bounded(1.0, bound=SCALE)
     scale_geometry: bool = False
     x0: str = "desired"
     effort_bound: tuple[float, float, float] = (1.0e4, 1.0e4, 1.0e4)
@@ -61,14 +62,13 @@ class ClosedLoopSettings:
     command_delay: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("rate_hz", "duration_s", "scale", "hip_travel_bound_m"):
+        check_fields(self, {"scale": "scale"})
+        for name in ("rate_hz", "duration_s", "hip_travel_bound_m"):
             object.__setattr__(self, name, float(getattr(self, name)))
         object.__setattr__(self, "effort_bound", tuple(float(b) for b in self.effort_bound))
         PlantConfig(self.rate_hz, self.substeps)  # validates rate and sub-steps
         if not (np.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
-        if not (np.isfinite(self.scale) and self.scale > 0):
-            raise ValueError(f"scale must be > 0, got {self.scale!r}")
         if self.x0 not in X0_CHOICES:
             raise ValueError(f"x0 must be one of {X0_CHOICES}, got {self.x0!r}")
         if not (isinstance(self.command_delay, int) and not isinstance(self.command_delay, bool)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .bounds import bounded, check_fields
 from .impedance import ImpedanceModel
 from .model import N_PARAMS, grf_joint_torque, parameter_vector, regressor
 from .params import GRAVITY, L2, L3, LegParams
@@ -93,33 +94,35 @@ def controller_step(q, dq, grf_x, grf_z, qd, dqd, ddqd,
         deviation[3 + i] = ref_phi[i, 1, 0] * eps + ref_phi[i, 1, 1] * deps + ref_gamma[i, 1] * te_hat[i]
 
 
-def _positive_vector(name: str, values, length: int) -> tuple[float, ...]:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.shape != (length,):
-        raise ValueError(f"{name} must have {length} entries, got {len(np.atleast_1d(arr))}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be finite and > 0, got {arr.tolist()}")
-    return tuple(float(v) for v in arr)
-
-
 @dataclass(frozen=True)
 class ControllerGains:
     """The 14 tuned design parameters plus the boundary layer φ.
 
     Kd robust gain (N | N·m), lam sliding-surface slope λ (1/s), mu adaptation
-    weights μ (Eq. 27 uses μ⁻¹), phi boundary-layer width (units of s).
+    weights μ (Eq. 27 uses μ⁻¹), phi boundary-layer width (m/s | rad/s, the units of s).
+    The ranges (prosthesis_core.bounds) are physical, not the PSO's search box.
     """
 
-    Kd: tuple[float, ...]
-    lam: tuple[float, ...]
-    mu: tuple[float, ...]
-    phi: tuple[float, ...] = (0.5, 0.5, 0.5)
+    Kd: tuple[float, ...] = bounded(
+        no_default=True, low=0, low_open=True, high=1e4, unit="N | N·m", length=3,
+        why="the robust term Kd sat(s/φ) alone may not exceed the 1e4 N, N·m beyond which a "
+            "closed loop counts as diverged (ClosedLoopSettings.effort_bound)")
+    lam: tuple[float, ...] = bounded(
+        no_default=True, low=0, low_open=True, high=1e4, unit="1/s", length=3,
+        why="the sliding surface s = ė + λe; a slope beyond 1e4 1/s is faster than the fastest "
+            "sampled loop (10 kHz)")
+    mu: tuple[float, ...] = bounded(
+        no_default=True, low=1e-6, high=1e6, unit="", length=N_PARAMS,
+        why="μ⁻¹ is Eq. 27's adaptation rate, one per entry of p̂ (units differ per entry, Eq. 14); "
+            "the paper's μ are about 0.01 and its search box 0.001-0.01: six orders of magnitude "
+            "either side leaves room for any tuning, not for a typo")
+    phi: tuple[float, ...] = bounded(
+        (0.5, 0.5, 0.5), low=0, low_open=True, high=10, unit="m/s | rad/s", length=3,
+        why="the boundary layer of s (a velocity): wider than 10 m/s, 10 rad/s and the robust "
+            "term never saturates within the leg's motion")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "Kd", _positive_vector("Kd", self.Kd, 3))
-        object.__setattr__(self, "lam", _positive_vector("lambda", self.lam, 3))
-        object.__setattr__(self, "mu", _positive_vector("mu", self.mu, N_PARAMS))
-        object.__setattr__(self, "phi", _positive_vector("phi", self.phi, 3))
+        check_fields(self, {"Kd": "Kd", "lam": "lambda", "mu": "mu", "phi": "phi"})
 
     def as_vector(self) -> np.ndarray:
         """The PSO's 14-vector order: μ1..8, Kd1..3, λ1..3."""

@@ -6,29 +6,68 @@ and the files ``tuner pso`` writes. Unknown keys are an error.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import yaml
 
+from .bounds import RATE_HZ, Bound, bound_of, bounded, check_fields
 from .controller import PAPER_GAINS, ControllerGains
 from .impedance import ImpedanceModel
 
 NODE_KEYS = ("controller_node", "/**")
 
-# Parameters the controller node adds to the core's gains and impedance model.
-NODE_PARAMETER_DEFAULTS = {
-    "rate_hz": 1000.0,
-    "effort_limit": [10000.0, 10000.0, 10000.0],  # N, N·m, N·m; clamps and is reported
-    "state_timeout_s": 0.05,  # no valid state this long: zero effort
-    "max_state_age_s": 0.05,  # a state older than this (vs. the newest) is stale
-    "reference_timeout_s": 0.05,
-    "use_sim_time": False,
-}
+_WATCHDOG = ("10 s: a watchdog slower than that protects nothing (a released leg falls its "
+             "0.5 m hip travel in 0.3 s)")
+
+
+@dataclass(frozen=True)
+class ControllerNodeSettings:
+    """What the controller node adds to the core's gains and impedance model."""
+
+    rate_hz: float = bounded(1000.0, bound=RATE_HZ)
+    effort_limit: tuple[float, float, float] = bounded(
+        (10000.0, 10000.0, 10000.0), low=0, low_open=True, high=1e4, unit="N | N·m", length=3,
+        why="clamps every command (and is reported); above 1e4 N, N·m a closed loop counts as "
+            "diverged (ClosedLoopSettings.effort_bound), so a higher limit would never clamp")
+    state_timeout_s: float = bounded(0.05, low=0, low_open=True, high=10, unit="s",
+                                     why=f"no valid state this long: zero effort; at most {_WATCHDOG}")
+    max_state_age_s: float = bounded(0.05, low=0, low_open=True, high=10, unit="s",
+                                     why=f"a state older than this (vs. the newest) is stale; at most "
+                                         f"{_WATCHDOG}")
+    reference_timeout_s: float = bounded(0.05, low=0, low_open=True, high=10, unit="s",
+                                         why=f"a state waiting this long for its GRF or reference gets "
+                                             f"zero effort; at most {_WATCHDOG}")
+    use_sim_time: bool = False
+
+    def __post_init__(self) -> None:
+        check_fields(self, {f: f for f in NODE_PARAMETER_BOUNDS})
+        if not isinstance(self.use_sim_time, bool):
+            raise ValueError(f"use_sim_time must be true or false, got {self.use_sim_time!r}")
+
+    def as_dict(self) -> dict:
+        values = asdict(self)
+        values["effort_limit"] = list(self.effort_limit)
+        return values
+
+
+NODE_PARAMETER_BOUNDS = ("rate_hz", "effort_limit", "state_timeout_s", "max_state_age_s",
+                         "reference_timeout_s")
+NODE_PARAMETER_DEFAULTS = ControllerNodeSettings().as_dict()
 GAIN_KEYS = ("Kd", "lambda", "mu", "phi")
 IMPEDANCE_KEYS = ("impedance_mass", "impedance_damping", "impedance_stiffness")
 ALL_KEYS = GAIN_KEYS + IMPEDANCE_KEYS + tuple(NODE_PARAMETER_DEFAULTS)
+
+# Every numeric key of a gains file / the controller node, with its range (one rule: the
+# dataclasses' own bounds).
+PARAMETER_BOUNDS: dict[str, Bound] = {
+    "Kd": bound_of(ControllerGains, "Kd"), "lambda": bound_of(ControllerGains, "lam"),
+    "mu": bound_of(ControllerGains, "mu"), "phi": bound_of(ControllerGains, "phi"),
+    "impedance_mass": bound_of(ImpedanceModel, "mass"),
+    "impedance_damping": bound_of(ImpedanceModel, "damping"),
+    "impedance_stiffness": bound_of(ImpedanceModel, "stiffness"),
+    **{key: bound_of(ControllerNodeSettings, key) for key in NODE_PARAMETER_BOUNDS},
+}
 
 
 class ParameterFileError(ValueError):
@@ -39,7 +78,7 @@ class ParameterFileError(ValueError):
 class ControllerParameters:
     gains: ControllerGains = PAPER_GAINS
     impedance: ImpedanceModel = field(default_factory=ImpedanceModel)
-    node: dict = field(default_factory=lambda: dict(NODE_PARAMETER_DEFAULTS))
+    node: dict = field(default_factory=lambda: ControllerNodeSettings().as_dict())
 
     def to_ros_parameters(self) -> dict:
         imp = self.impedance
@@ -49,45 +88,24 @@ class ControllerParameters:
 
 
 def parameters_from_mapping(values: dict, origin: str = "parameters") -> ControllerParameters:
-    """Validate a flat ``{name: value}`` mapping (as in ros__parameters)."""
+    """Validate a flat ``{name: value}`` mapping (as in ros__parameters): every key known,
+    every value of its type and in its range (prosthesis_core.bounds), named when not."""
     unknown = sorted(set(values) - set(ALL_KEYS))
     if unknown:
         raise ParameterFileError(f"{origin}: unknown parameter(s) {unknown}; known: {', '.join(ALL_KEYS)}")
     defaults = ControllerParameters().to_ros_parameters()
     merged = {**defaults, **values}
     try:
+        for key, value in values.items():  # each key by its own name, before the dataclasses
+            if key in PARAMETER_BOUNDS:
+                PARAMETER_BOUNDS[key].check(key, value)
         gains = ControllerGains(Kd=merged["Kd"], lam=merged["lambda"], mu=merged["mu"], phi=merged["phi"])
         impedance = ImpedanceModel(merged["impedance_mass"], merged["impedance_damping"],
                                    merged["impedance_stiffness"])
+        node = ControllerNodeSettings(**{k: merged[k] for k in NODE_PARAMETER_DEFAULTS})
     except (TypeError, ValueError) as exc:
         raise ParameterFileError(f"{origin}: {exc}") from None
-    node = _validated_node_values({k: merged[k] for k in NODE_PARAMETER_DEFAULTS}, origin)
-    return ControllerParameters(gains, impedance, node)
-
-
-def _validated_node_values(node: dict, origin: str) -> dict:
-    """The controller node's own parameters: rates and timeouts > 0, three effort limits > 0."""
-    out = dict(node)
-    for key in ("rate_hz", "state_timeout_s", "max_state_age_s", "reference_timeout_s"):
-        value = node[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value) or value <= 0:
-            raise ParameterFileError(f"{origin}: {key} must be a finite number > 0, got {value!r}")
-        out[key] = float(value)
-    limit = node["effort_limit"]
-    try:
-        values = [float(v) for v in limit]
-    except (TypeError, ValueError):
-        values = []
-    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values) \
-            or any(isinstance(v, bool) for v in limit):
-        raise ParameterFileError(f"{origin}: effort_limit must be 3 finite numbers > 0 "
-                                 f"(N, N·m, N·m), got {limit!r}")
-    out["effort_limit"] = values
-    if not isinstance(node["use_sim_time"], bool):
-        raise ParameterFileError(f"{origin}: use_sim_time must be true or false, "
-                                 f"got {node['use_sim_time']!r}")
-    return out
+    return ControllerParameters(gains, impedance, node.as_dict())
 
 
 def load_parameters(path) -> ControllerParameters:

@@ -13,27 +13,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .bounds import bounded, check_fields
 
-def _vector3(owner: str, name: str, values) -> tuple[float, float, float]:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.shape != (3,):
-        raise ValueError(f"{owner}.{name} must have 3 entries (hip, thigh, knee), got {values!r}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{owner}.{name} must be finite and > 0, got {values!r}")
-    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+_TYPO = "the paper's Eq. 8 value x 1000 fits, a typo in the exponent does not"
 
 
 @dataclass(frozen=True)
 class ImpedanceModel:
     """Diagonal Mr (kg | kg·m²), Br (N·s/m | N·m·s/rad), Kr (N/m | N·m/rad), paper values."""
 
-    mass: tuple[float, float, float] = (10.0, 10.0, 10.0)
-    damping: tuple[float, float, float] = (10000.0, 1000.0, 1000.0)
-    stiffness: tuple[float, float, float] = (500000.0, 20000.0, 20000.0)
+    mass: tuple[float, float, float] = bounded(
+        (10.0, 10.0, 10.0), low=0, low_open=True, high=1e4, unit="kg | kg·m²", length=3,
+        why=f"target inertia Mr > 0 (Eq. 8 divides by it); paper 10; {_TYPO}")
+    damping: tuple[float, float, float] = bounded(
+        (10000.0, 1000.0, 1000.0), low=0, low_open=True, high=1e7, unit="N·s/m | N·m·s/rad", length=3,
+        why=f"target damping Br > 0 (a passive target impedance); paper 1e4, 1e3; {_TYPO}")
+    stiffness: tuple[float, float, float] = bounded(
+        (500000.0, 20000.0, 20000.0), low=0, low_open=True, high=1e9, unit="N/m | N·m/rad", length=3,
+        why=f"target stiffness Kr > 0 (ε returns to 0); paper 5e5, 2e4; {_TYPO}")
 
     def __post_init__(self) -> None:
-        for name in ("mass", "damping", "stiffness"):
-            object.__setattr__(self, name, _vector3("ImpedanceModel", name, getattr(self, name)))
+        check_fields(self, {n: f"ImpedanceModel.{n}" for n in ("mass", "damping", "stiffness")})
 
     def poles(self) -> np.ndarray:
         """Roots of Mr s² + Br s + Kr per joint, shape (3, 2)."""

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .bounds import RATE_HZ, SUBSTEPS, bounded, check_fields
 from .model import (
     N_PARAMS,
     coriolis_entries,
@@ -90,14 +91,11 @@ def plant_step(x, u, p, leg, treadmill, period, substeps, x_next, work):
 class PlantConfig:
     """How the plant is integrated: control period s, RK4 sub-steps per period."""
 
-    rate_hz: float = 1000.0
-    substeps: int = 4
+    rate_hz: float = bounded(1000.0, bound=RATE_HZ)
+    substeps: int = bounded(4, bound=SUBSTEPS)
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"PlantConfig.rate_hz must be > 0, got {self.rate_hz!r}")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise ValueError(f"PlantConfig.substeps must be an integer >= 1, got {self.substeps!r}")
+        check_fields(self, {"rate_hz": "rate_hz", "substeps": "substeps"})
 
     @property
     def period_s(self) -> float:
