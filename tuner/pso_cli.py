@@ -294,7 +294,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale_geometry=args.scale_geometry,
                                       x0=args.x0, command_delay=args.command_delay[0])
-        ControllerGains.from_vector(np.array(options.lower), phi=phi)  # validates phi
+        # The search box inside the gains' physical ranges (and phi valid), before any work.
+        ControllerGains.from_vector(np.array(options.lower), phi=phi)
+        ControllerGains.from_vector(np.array(options.upper), phi=phi)
         scales = tuple(args.robust_scales) if args.robust else (1.0,)
         if spec is None:
             RolloutObjective(settings, gait, scales, args.aggregate, phi, command_delays=args.command_delay)
