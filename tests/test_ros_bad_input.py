@@ -273,5 +273,5 @@ def test_sim_rejects_a_bad_command_and_applies_zero_effort():
             assert list(ctl.states[3].effort) == [0.0, 0.0, 0.0]
             assert list(ctl.states[4].effort) == [5.0, 6.0, 7.0]
             result = sim.set_parameters([Parameter("scale", value=1.3)])[0]
-            assert not result.successful and "fixed at startup" in result.reason
+            assert not result.successful and "read-only" in result.reason
             assert sim.get_parameter("scale").value == 1.0
