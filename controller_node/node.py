@@ -5,8 +5,10 @@ messages are validated and converted to arrays (joints by name, stack_common),
 :class:`controller_node.session.ControllerSession` pairs state, GRF and reference of
 one sample and steps the core, and the node publishes the effort and the
 controller's internals. Every gain, φ, impedance matrix, rate, limit and timeout
-is a ROS parameter (``--params-file ros2_ws/config/paper_gains.yaml``), validated on
-set by the core's :func:`prosthesis_core.gains_file.parameters_from_mapping`.
+is a ROS parameter (``--params-file ros2_ws/config/paper_gains.yaml``) with a typed
+descriptor and the core's range (:mod:`prosthesis_core.bounds`); a runtime set is validated by
+:func:`prosthesis_core.gains_file.parameters_from_mapping` and applied after it is accepted
+(``stack_common.parameters``). The rate and the start-up settings are read-only.
 """
 
 from __future__ import annotations
@@ -21,8 +23,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
+from prosthesis_core.bounds import Bound
 from prosthesis_core.gains_file import (
     ALL_KEYS,
+    PARAMETER_BOUNDS,
     ControllerParameters,
     ParameterFileError,
     parameters_from_mapping,
@@ -39,11 +43,12 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import (
-    declare_mapping,
-    install_validation,
-    integer_at_least,
-    positive_number,
-    read_mapping,
+    FIFO_PRIORITY,
+    WAIT_FOR_SUBSCRIBERS,
+    WAIT_TIMEOUT_S,
+    Spec,
+    declare,
+    install_callbacks,
 )
 from stack_common.polled import PolledSubscriptions
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
@@ -51,15 +56,36 @@ from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority
 from .session import DUPLICATE, STARTUP_TIMEOUT_S, ControllerSession
 
 GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
-NODE_ONLY_DEFAULTS = {
-    # Matched readers of /effort_controller/commands before the first answer (the plant,
-    # plus the recorder when one runs), so no answer is lost to discovery.
-    "wait_for_subscribers": 1,
-    "watchdog_period_s": 0.005,
-    "fifo_priority": 0,  # > 0: SCHED_FIFO for the whole process (realtime runs on a rig)
-    # The first sample's wait for its GRF and reference (session.py): discovery can be slow.
-    "startup_timeout_s": STARTUP_TIMEOUT_S,
+_DESCRIPTIONS = {
+    "Kd": "robust gain Kd per joint, hip_vertical, thigh, knee (Eq. 21)",
+    "lambda": "sliding-surface slope λ per joint (Eq. 9)",
+    "mu": "adaptation weights μ1..μ8 (Eq. 27 adapts p̂ at the rate μ⁻¹)",
+    "phi": "boundary-layer width φ per joint (Eqs. 21, 24)",
+    "impedance_mass": "target impedance Mr per joint (Eq. 8)",
+    "impedance_damping": "target impedance Br per joint (Eq. 8)",
+    "impedance_stiffness": "target impedance Kr per joint (Eq. 8)",
+    "rate_hz": "control rate: sample k is at t_k = k / rate_hz",
+    "effort_limit": "every command clamped to ± this per joint (counted on /diagnostics)",
+    "state_timeout_s": "no valid state this long (wall time): zero effort",
+    "max_state_age_s": "a state older than the newest stamp by more than this is stale",
+    "reference_timeout_s": "a state waiting this long for its GRF or reference: zero effort",
 }
+_DEFAULTS = ControllerParameters().to_ros_parameters()
+# Settable while running, except the rate (every stamp depends on it).
+GAIN_SPECS = tuple(Spec(k, _DEFAULTS[k], _DESCRIPTIONS[k], PARAMETER_BOUNDS[k], read_only=k == "rate_hz")
+                   for k in GAIN_PARAMETERS)
+NODE_SPECS = (
+    Spec("wait_for_subscribers", 1, "matched readers of /effort_controller/commands before the first "
+         "answer (the plant, plus the recorder when one runs), so no answer is lost to discovery",
+         WAIT_FOR_SUBSCRIBERS, read_only=True),
+    Spec("watchdog_period_s", 0.005, "how often the watchdog checks for missing states and references",
+         Bound(0.0, 1.0, "s", "the check period bounds how late state_timeout_s is enforced",
+               low_open=True), read_only=True),
+    Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority for the whole process (a rig's "
+         "real-time run)", FIFO_PRIORITY, read_only=True),
+    Spec("startup_timeout_s", STARTUP_TIMEOUT_S, "sample 0's wait for its GRF and reference "
+         "(session.py): discovery can be slow", WAIT_TIMEOUT_S, read_only=True),
+)
 
 
 def validate_gains(values: dict) -> ControllerParameters:
@@ -72,18 +98,13 @@ def validate_gains(values: dict) -> ControllerParameters:
 class ControllerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(c.CONTROLLER_NODE, **kwargs)
-        defaults = {k: v for k, v in ControllerParameters().to_ros_parameters().items()
-                    if k in GAIN_PARAMETERS}
-        declare_mapping(self, defaults)
-        declare_mapping(self, NODE_ONLY_DEFAULTS)
-        names = GAIN_PARAMETERS + ("use_sim_time",)
-        params = validate_gains(read_mapping(self, names))
+        values = {**declare(self, GAIN_SPECS), **declare(self, NODE_SPECS)}
+        params = self._validate({k: values[k] for k in GAIN_PARAMETERS})
         self.session = ControllerSession(params)
-        install_validation(self, names, validate_gains, self.session.update_parameters)
-        wait = integer_at_least("wait_for_subscribers", self.get_parameter("wait_for_subscribers").value, 0)
+        install_callbacks(self, GAIN_SPECS, self._validate, self.session.update_parameters)
+        wait = values["wait_for_subscribers"]
         self.wait_for_subscribers = wait
-        self.session.startup_timeout_s = positive_number("startup_timeout_s",
-                                                         self.get_parameter("startup_timeout_s").value)
+        self.session.startup_timeout_s = values["startup_timeout_s"]
         self.ready = wait == 0
         self._matched_at = None
         self.rejects = RejectCounter(self.get_logger().warning)
@@ -107,14 +128,16 @@ class ControllerNode(Node):
         self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
                                  raw=True)
         clock = steady_clock()
-        period = self.get_parameter("watchdog_period_s").value
-        self.create_timer(float(period), self._on_watchdog, clock=clock)
+        self.create_timer(values["watchdog_period_s"], self._on_watchdog, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
-        set_fifo_priority(int(self.get_parameter("fifo_priority").value), self.get_logger().warning,
+        set_fifo_priority(values["fifo_priority"], self.get_logger().warning,
                           whole_process=True)
         g = params.gains
         self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
                                f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")
+
+    def _validate(self, values: dict) -> ControllerParameters:
+        return validate_gains({**values, "use_sim_time": self.get_parameter("use_sim_time").value})
 
     # --- inputs ------------------------------------------------------------------------
     def _on_state(self, data: bytes) -> None:
