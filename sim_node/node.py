@@ -28,7 +28,8 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 
-from prosthesis_core.closed_loop import ClosedLoopSettings, plant_for
+from prosthesis_core.bounds import RATE_HZ, SCALE, SUBSTEPS, Bound, bound_of
+from prosthesis_core.closed_loop import X0_CHOICES, ClosedLoopSettings, plant_for
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
@@ -52,30 +53,56 @@ from stack_common.diagnostics import (
     SentStates,
     diagnostic_array,
 )
-from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
+from stack_common.parameters import (
+    CLOCK_EVERY,
+    FIFO_PRIORITY,
+    WAIT_FOR_SUBSCRIBERS,
+    WAIT_TIMEOUT_S,
+    Spec,
+    declare,
+    integer_at_least,
+)
 from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
 MODES = ("lockstep", "realtime")
 
 
-SIM_DEFAULTS = {
-    "mode": "lockstep",
-    "rate_hz": c.DEFAULT_RATE_HZ,
-    "substeps": 4,
-    "duration_s": 4.0,  # 0: run until stopped
-    "scale": 1.0,
-    "scale_geometry": False,
-    "x0": "desired",  # or "paper"; ``initial_state`` (6 numbers) overrides both
-    "initial_state": [0.0],  # [0.0] (one entry) means "not given"
-    "gait_csv": "",  # "" = the bundled CSU gait (x0 = desired needs qd(0))
-    "wait_for_subscribers": 1,  # matched readers of /joint_states and /grf before sample 0
-    "wait_timeout_s": 30.0,
-    "fifo_priority": 0,  # > 0: the plant's threads run SCHED_FIFO (the rig's control loop)
-    "clock_every": CLOCK_EVERY_DEFAULT,  # /clock carries every n-th sample (stack_common.plant_endpoints)
-    **{f"leg.{f.name}": float(f.default) for f in fields(LegParams)},
-    **{f"treadmill.{f.name}": float(f.default) for f in fields(TreadmillParams)},
-}
+_READ_ONLY = {"read_only": True}  # a run's plant is fixed: restart the node to change it
+SIM_SPECS = (
+    Spec("mode", "lockstep", "lockstep: sample k+1 waits for the answer to sample k (equals tuner "
+         "evaluate); realtime: a wall-clock loop applies the newest command", choices=MODES, **_READ_ONLY),
+    Spec("rate_hz", c.DEFAULT_RATE_HZ, "sample rate: sample k is at t_k = k / rate_hz", RATE_HZ,
+         **_READ_ONLY),
+    Spec("substeps", 4, "RK4 sub-steps per period", SUBSTEPS, **_READ_ONLY),
+    Spec("duration_s", 4.0, "trial length (0: run until stopped)",
+         Bound(0.0, 86400.0, "s", "0 runs until stopped; a trial longer than a day is a typo"),
+         **_READ_ONLY),
+    Spec("scale", 1.0, "factor on the leg's uncertain parameters (the robustness study, EQUATIONS.md)",
+         SCALE, **_READ_ONLY),
+    Spec("scale_geometry", False, "scale the link lengths l2, l3 too", **_READ_ONLY),
+    Spec("x0", "desired", "initial state: the desired gait's at t = 0, or the paper's",
+         choices=X0_CHOICES, **_READ_ONLY),
+    Spec("initial_state", [0.0], "initial state [q1 m, q2 rad, q3 rad, q̇1 m/s, q̇2 rad/s, q̇3 rad/s], "
+         "overrides x0", Bound(-100.0, 100.0, "m | rad | m/s | rad/s", "the hip travels ±0.5 m, an "
+                               "angle stays within a turn, no leg moves at 100 m/s or rad/s"),
+         constraints="[0.0] (one entry: not given) or 6 numbers", **_READ_ONLY),
+    Spec("gait_csv", "", "desired gait CSV (\"\": the bundled CSU gait; x0 = desired needs qd(0))",
+         **_READ_ONLY),
+    Spec("wait_for_subscribers", 1, "matched readers of /joint_states and /grf before sample 0",
+         WAIT_FOR_SUBSCRIBERS, **_READ_ONLY),
+    Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)",
+         WAIT_TIMEOUT_S, **_READ_ONLY),
+    Spec("fifo_priority", 0, "> 0: the plant's threads run SCHED_FIFO at this priority (the rig's "
+         "control loop)", FIFO_PRIORITY, **_READ_ONLY),
+    Spec("clock_every", CLOCK_EVERY_DEFAULT, "/clock carries every n-th sample "
+         "(stack_common.plant_endpoints)", CLOCK_EVERY, **_READ_ONLY),
+    *(Spec(f"leg.{f.name}", f.default, f"leg parameter {f.name} (paper Table I)",
+           bound_of(LegParams, f.name), **_READ_ONLY) for f in fields(LegParams)),
+    *(Spec(f"treadmill.{f.name}", f.default, f"treadmill parameter {f.name} (Eqs. 2-4)",
+           bound_of(TreadmillParams, f.name), **_READ_ONLY) for f in fields(TreadmillParams)),
+)
+SIM_DEFAULTS = {spec.name: spec.default for spec in SIM_SPECS}
 
 
 class SimConfig:
@@ -129,9 +156,7 @@ class SimConfig:
 class SimNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(c.SIM_NODE, **kwargs)
-        declare_mapping(self, SIM_DEFAULTS)
-        self.config = SimConfig(read_mapping(self, SIM_DEFAULTS))
-        install_validation(self, SIM_DEFAULTS, self._validate_set, lambda cfg: None)
+        self.config = SimConfig(declare(self, SIM_SPECS))
         cfg = self.config
         self.plant = PlantSimulator(cfg.plant_leg, cfg.treadmill,
                                     PlantConfig(cfg.rate_hz, cfg.settings.substeps), cfg.x0)
@@ -176,11 +201,6 @@ class SimNode(Node):
         self.get_logger().info(
             f"{cfg.mode}, {cfg.rate_hz:g} Hz, {cfg.settings.substeps} RK4 sub-steps, scale "
             f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
-
-    def _validate_set(self, values: dict):
-        if values != read_mapping(self, SIM_DEFAULTS):
-            raise ValueError("sim_node parameters are fixed at startup; restart the node to change them")
-        return None
 
     # --- start-up: wait until the readers are matched, so sample 0 is not lost ----------
     def _try_start(self) -> None:
