@@ -19,32 +19,44 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from prosthesis_core.bounds import RATE_HZ, Bound
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.plant import sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
-from stack_common.parameters import declare_mapping, install_validation, integer_at_least, read_mapping
+from stack_common.parameters import WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 from stack_contract.cdr import CdrError, read_clock, read_joint_state
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
 BURST_PERIOD_S = 0.002  # catching up on the look-ahead: max_burst samples this often
-REFERENCE_DEFAULTS = {
-    "gait_csv": "",  # "" = the bundled CSU gait
-    "rate_hz": c.DEFAULT_RATE_HZ,
-    "lookahead": 500,  # samples published ahead of the plant's newest sample (< REFERENCE_QOS depth)
-    "follow_topic": c.CLOCK,
+REFERENCE_SPECS = (  # all read-only: a run's reference is fixed (restart the node to change it)
+    Spec("gait_csv", "", "desired gait CSV (\"\": the bundled CSU gait)", read_only=True),
+    Spec("rate_hz", c.DEFAULT_RATE_HZ, "sample rate: reference k is for t_k = k / rate_hz", RATE_HZ,
+         read_only=True),
+    Spec("lookahead", 500, "samples published ahead of the plant's newest sample",
+         Bound(1, c.REFERENCE_QOS.depth - 1, "samples", "below the /reference history depth "
+               f"({c.REFERENCE_QOS.depth}), or a late reader loses references", integer=True),
+         read_only=True),
+    Spec("follow_topic", c.CLOCK, "the plant's topic that says its newest sample", choices=FOLLOW_TOPICS,
+         read_only=True),
     # At most this many samples per callback: the initial look-ahead goes out in paced
     # bursts. 500 at once overran the readers' shared-memory queues (the lost samples then
     # waited seconds for the reliability protocol's repair: sample 0 of the trial unanswered).
-    "max_burst": 25,
+    Spec("max_burst", 25, "at most this many references per burst (every 2 ms while catching up)",
+         Bound(1, 1000, "samples", "bursts of 500 overran the readers' shared-memory queues; 25 do not",
+               integer=True), read_only=True),
     # Matched readers of /reference before the first sample (controller, recorder), plus a
     # settle time: a transient-local late joiner gets the history only via the reliability
     # protocol's repair, seconds later, and may lose what the history no longer holds.
-    "wait_for_subscribers": 0,
-    "settle_s": DISCOVERY_SETTLE_S,
-}
+    Spec("wait_for_subscribers", 0, "matched readers of /reference before the first sample",
+         WAIT_FOR_SUBSCRIBERS, read_only=True),
+    Spec("settle_s", DISCOVERY_SETTLE_S, "after the readers matched, wait this long before sample 0",
+         Bound(0.0, 60.0, "s", "discovery's other side settles within tenths of a second"),
+         read_only=True),
+)
+REFERENCE_DEFAULTS = {spec.name: spec.default for spec in REFERENCE_SPECS}
 
 
 class ReferenceConfig:
@@ -71,9 +83,8 @@ class ReferenceConfig:
 class ReferenceNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(c.REFERENCE_NODE, **kwargs)
-        declare_mapping(self, REFERENCE_DEFAULTS)
-        self.config = ReferenceConfig(read_mapping(self, REFERENCE_DEFAULTS))
-        install_validation(self, REFERENCE_DEFAULTS, self._validate_set, lambda cfg: None)
+        values = declare(self, REFERENCE_SPECS)
+        self.config = ReferenceConfig(values)
         self.next_k = 0
         self.target_k = -1  # publish up to this sample, max_burst at a time
         self.newest_plant_k = -1
@@ -89,18 +100,13 @@ class ReferenceNode(Node):
                                      lambda data: self._follow(data, lambda d: read_joint_state(d).stamp_ns),
                                      c.STATE_QOS, raw=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
-        self._need = int(self.get_parameter("wait_for_subscribers").value)
-        self._settle_s = float(self.get_parameter("settle_s").value)
+        self._need = values["wait_for_subscribers"]
+        self._settle_s = values["settle_s"]
         self._matched_at = None
         self.started = False
         self._start_timer = self.create_timer(0.005, self._try_start, clock=steady_clock())
         self.get_logger().info(f"{self.config.gait.source}, stride {self.config.gait.period_s:.4f} s, "
                                f"{self.config.lookahead} samples ahead of {self.config.follow_topic}")
-
-    def _validate_set(self, values: dict):
-        if values != read_mapping(self, REFERENCE_DEFAULTS):
-            raise ValueError("reference_node parameters are fixed at startup; "
-                             "restart the node to change them")
 
     def _try_start(self) -> None:
         now = time.monotonic()
