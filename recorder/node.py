@@ -25,9 +25,10 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
+from prosthesis_core.bounds import Bound
 from stack_common import contract as c
 from stack_common.node_main import die_with_parent, make_executor
-from stack_common.parameters import declare_mapping, read_mapping
+from stack_common.parameters import FIFO_PRIORITY, Spec, declare
 from stack_common.polled import PolledSubscription, PolledSubscriptions
 from stack_common.ros_time import set_fifo_priority, steady_clock
 
@@ -37,13 +38,27 @@ RECORD_DEPTH = 10000  # the recorder's reader history: it may lag, it must not d
 DEFAULT_TOPICS = [topic for topic, _, _ in c.TOPICS]
 TOPIC_TYPES = {topic: msg_type for topic, msg_type, _ in c.TOPICS}
 TOPIC_QOS = {topic: qos for topic, _, qos in c.TOPICS}
-# custom_data: "key=value;key=value", the trial's settings written into metadata.yaml
-# (launch.sh passes scale, mode, plant, params, gait, so offline analysis knows the trial).
-RECORDER_DEFAULTS = {"bag": "", "topics": DEFAULT_TOPICS, "compression": "zstd", "custom_data": "",
-                     "drain_quiet_s": 0.3, "drain_max_s": 10.0,
-                     # taken every this often; << RECORD_DEPTH / rate (10 s at 1 kHz)
-                     "drain_period_s": 0.005,
-                     "fifo_priority": 0}  # > 0: SCHED_FIFO (below the plant's and controller's)
+RECORDER_SPECS = (  # all read-only: a bag's settings are fixed for the recording
+    Spec("bag", "", "the bag directory to create (required; it must not exist yet)", read_only=True),
+    Spec("topics", DEFAULT_TOPICS, "the stack topics to record", read_only=True,
+         constraints="each one of the stack's topics (INTERFACES.md)"),
+    Spec("compression", "zstd", "MCAP chunk compression", choices=("zstd", "lz4", "none"), read_only=True),
+    # custom_data: "key=value;key=value", the trial's settings written into metadata.yaml
+    # (launch.sh passes scale, mode, plant, params, gait, so offline analysis knows the trial).
+    Spec("custom_data", "", "the trial's settings for metadata.yaml custom_data, key=value;key=value",
+         read_only=True),
+    Spec("drain_quiet_s", 0.3, "at the stop: drain until no message came for this long",
+         Bound(0.0, 60.0, "s", "the stack's writers flush within tenths of a second", low_open=True),
+         read_only=True),
+    Spec("drain_max_s", 10.0, "at the stop: drain at most this long",
+         Bound(0.0, 3600.0, "s", "a bag is finalised even if messages keep coming", low_open=True),
+         read_only=True),
+    Spec("drain_period_s", 0.005, "the readers' histories are taken every this often",
+         Bound(0.0, 1.0, "s", f"far below the {RECORD_DEPTH}-deep history's 10 s at 1 kHz",
+               low_open=True), read_only=True),
+    Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority (below the plant's and controller's)",
+         FIFO_PRIORITY, read_only=True),
+)
 
 
 def parse_custom_data(text: str) -> dict[str, str]:
@@ -89,8 +104,7 @@ def recording_qos(topic: str) -> QoSProfile:
 class RecorderNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(c.RECORDER_NODE, **kwargs)
-        declare_mapping(self, RECORDER_DEFAULTS)
-        values = read_mapping(self, RECORDER_DEFAULTS)
+        values = declare(self, RECORDER_SPECS)
         if not values["bag"]:
             raise ValueError("parameter 'bag' (the bag directory) is required")
         unknown = [t for t in values["topics"] if t not in TOPIC_TYPES]
@@ -98,8 +112,8 @@ class RecorderNode(Node):
             raise ValueError(f"unknown topic(s) {unknown}; the stack's topics: {DEFAULT_TOPICS}")
         if values["compression"] not in ("zstd", "lz4", "none"):
             raise ValueError(f"compression must be zstd, lz4 or none, got {values['compression']!r}")
-        self.drain_quiet_s = float(values["drain_quiet_s"])
-        self.drain_max_s = float(values["drain_max_s"])
+        self.drain_quiet_s = values["drain_quiet_s"]
+        self.drain_max_s = values["drain_max_s"]
         self.bag = BagWriter(values["bag"], compression=values["compression"],
                              custom_data=parse_custom_data(values["custom_data"]))
         self.last_message_time = time.monotonic()
@@ -109,8 +123,8 @@ class RecorderNode(Node):
         self._sources = [_Source(topic, self._intake.create(message_class(TOPIC_TYPES[topic]), topic,
                                                             recording_qos(topic)))
                          for topic in values["topics"]]
-        self.create_timer(float(values["drain_period_s"]), self.drain, clock=steady_clock())
-        set_fifo_priority(int(values["fifo_priority"]), self.get_logger().warning, whole_process=True)
+        self.create_timer(values["drain_period_s"], self.drain, clock=steady_clock())
+        set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
 
     def drain(self) -> int:
