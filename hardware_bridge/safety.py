@@ -20,11 +20,12 @@ Every counter is in ``status()``, which the bridge publishes on /diagnostics.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+
+from prosthesis_core.bounds import bounded, check_fields
 
 from .protocol import StatePacket, seq_delta
 
@@ -33,17 +34,8 @@ EFFORT_MODES = ("clamp", "reject")
 WATCHDOG_MODES = ("zero", "damping")
 
 
-def _triple(owner: str, name: str, values, *, positive: bool) -> tuple[float, float, float]:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.shape != (3,):
-        raise ValueError(f"{owner}.{name} must have 3 entries (hip_vertical, thigh, knee), got {values!r}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{owner}.{name} must be finite, got {values!r}")
-    if positive and np.any(arr <= 0):
-        raise ValueError(f"{owner}.{name} must be > 0, got {values!r}")
-    if not positive and np.any(arr < 0):
-        raise ValueError(f"{owner}.{name} must be >= 0, got {values!r}")
-    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+_FALL = ("a released leg falls its 0.5 m hip travel in 0.32 s (free fall), so the link's checks "
+         "act within a tenth of a second")
 
 
 @dataclass(frozen=True)
@@ -52,42 +44,37 @@ class SafetyConfig:
 
     The defaults leave the paper's 4 s trial untouched (its peaks: 3752 N, 201 N·m,
     145 N·m; q1 ∈ ±0.02 m, q2 ∈ [1.13, 1.73], q3 ∈ [0.09, 1.14] rad) and stop a leg that
-    runs away from it.
+    runs away from it. The ranges: :mod:`prosthesis_core.bounds`.
     """
 
-    effort_limit: tuple[float, float, float] = (5000.0, 300.0, 250.0)
+    effort_limit: tuple[float, float, float] = bounded(
+        (5000.0, 300.0, 250.0), low=0, low_open=True, high=1e4, unit="N | N·m", length=3,
+        why="per joint |u| <= limit; above 1e4 N, N·m no rig of this class is built")
     effort_mode: str = "clamp"
-    position_lower: tuple[float, float, float] = (-0.15, 0.5, -0.2)
-    position_upper: tuple[float, float, float] = (0.15, 2.4, 2.0)
-    watchdog_s: float = 0.010
+    position_lower: tuple[float, float, float] = bounded(
+        (-0.15, 0.5, -0.2), low=-7, high=7, unit="m | rad", length=3,
+        why="joint positions: the hip travels ±0.5 m, an angle stays within a turn (2π) of 0")
+    position_upper: tuple[float, float, float] = bounded(
+        (0.15, 2.4, 2.0), low=-7, high=7, unit="m | rad", length=3,
+        why="joint positions: the hip travels ±0.5 m, an angle stays within a turn (2π) of 0")
+    watchdog_s: float = bounded(0.010, low=0, low_open=True, high=0.1, unit="s", why=_FALL)
     watchdog_mode: str = "zero"
-    damping: tuple[float, float, float] = (200.0, 5.0, 2.0)
-    stale_state_s: float = 0.010
+    damping: tuple[float, float, float] = bounded(
+        (200.0, 5.0, 2.0), low=0, high=1e4, unit="N·s/m | N·m·s/rad", length=3,
+        why="the watchdog's damping hold −D q̇; >= 0 takes energy out, 1e4 is 50x the default")
+    stale_state_s: float = bounded(0.010, low=0, low_open=True, high=0.1, unit="s", why=_FALL)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "effort_limit",
-                           _triple("SafetyConfig", "effort_limit", self.effort_limit, positive=True))
-        object.__setattr__(self, "damping", _triple("SafetyConfig", "damping", self.damping, positive=False))
-        lower = np.asarray(self.position_lower, dtype=np.float64)
-        upper = np.asarray(self.position_upper, dtype=np.float64)
-        for name, arr in (("position_lower", lower), ("position_upper", upper)):
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"SafetyConfig.{name} must be 3 finite numbers, got {arr.tolist()}")
-        if np.any(lower >= upper):
-            raise ValueError(f"SafetyConfig.position_lower {lower.tolist()} must be below "
-                             f"position_upper {upper.tolist()} for every joint")
-        object.__setattr__(self, "position_lower", tuple(float(v) for v in lower))
-        object.__setattr__(self, "position_upper", tuple(float(v) for v in upper))
+        check_fields(self)
+        if any(lo >= hi for lo, hi in zip(self.position_lower, self.position_upper, strict=True)):
+            raise ValueError(f"SafetyConfig.position_lower {list(self.position_lower)} must be below "
+                             f"position_upper {list(self.position_upper)} for every joint")
         if self.effort_mode not in EFFORT_MODES:
             raise ValueError(f"SafetyConfig.effort_mode must be one of {EFFORT_MODES}, "
                              f"got {self.effort_mode!r}")
         if self.watchdog_mode not in WATCHDOG_MODES:
             raise ValueError(f"SafetyConfig.watchdog_mode must be one of {WATCHDOG_MODES}, "
                              f"got {self.watchdog_mode!r}")
-        for name in ("watchdog_s", "stale_state_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"SafetyConfig.{name} must be a finite number > 0, got {value!r}")
 
 
 @dataclass(frozen=True)
