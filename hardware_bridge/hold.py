@@ -21,33 +21,31 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from prosthesis_core.bounds import RATE_HZ, Bound
 from prosthesis_core.model import N_PARAMS, gravity_vector, parameter_vector
 from prosthesis_core.params import GRAVITY, LegParams
 from stack_common import contract as c
 from stack_common.conversions import MessageRejected, command_msg, joint_state_from_msg
-from stack_common.parameters import declare_mapping, read_mapping
+from stack_common.parameters import Spec, declare
 
-HOLD_DEFAULTS = {
-    "kp": [20000.0, 300.0, 100.0],  # N/m, N·m/rad, N·m/rad
-    "kd": [500.0, 15.0, 5.0],  # N·s/m, N·m·s/rad, N·m·s/rad
-    "rate_hz": c.DEFAULT_RATE_HZ,
-}
-
-
-def _gains(name: str, values) -> np.ndarray:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-        raise ValueError(f"{name} must be 3 finite numbers >= 0 (hip_vertical, thigh, knee), got {values!r}")
-    return arr
+HOLD_SPECS = (  # read-only: the hold is fixed while it runs
+    Spec("kp", [20000.0, 300.0, 100.0], "PD stiffness about the held posture, hip_vertical, thigh, knee",
+         Bound(0.0, 1e6, "N/m | N·m/rad", "50x the default at most: a stiffer hold on a rig link's "
+               "delay oscillates", length=3), read_only=True),
+    Spec("kd", [500.0, 15.0, 5.0], "PD damping, hip_vertical, thigh, knee",
+         Bound(0.0, 1e5, "N·s/m | N·m·s/rad", "200x the default at most; >= 0 takes energy out",
+               length=3), read_only=True),
+    Spec("rate_hz", c.DEFAULT_RATE_HZ, "the plant's sample rate (stamps t_k = k / rate_hz)", RATE_HZ,
+         read_only=True),
+)
 
 
 class HoldPosture(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("hold_posture", **kwargs)
-        declare_mapping(self, HOLD_DEFAULTS)
-        values = read_mapping(self, HOLD_DEFAULTS)
-        self.kp, self.kd = _gains("kp", values["kp"]), _gains("kd", values["kd"])
-        self.rate_hz = float(values["rate_hz"])
+        values = declare(self, HOLD_SPECS)
+        self.kp, self.kd = np.array(values["kp"]), np.array(values["kd"])
+        self.rate_hz = values["rate_hz"]
         leg = LegParams().as_array()
         self._p = np.empty(N_PARAMS)
         parameter_vector(leg, self._p)

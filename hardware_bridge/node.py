@@ -33,6 +33,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from prosthesis_core.bounds import RATE_HZ, Bound, bound_of
 from stack_common import contract as c
 from stack_common.conversions import (
     MessageRejected,
@@ -45,44 +46,70 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, SentStates, diagnostic_array
 from stack_common.parameters import (
-    declare_mapping,
-    install_validation,
+    CLOCK_EVERY,
+    FIFO_PRIORITY,
+    WAIT_FOR_SUBSCRIBERS,
+    WAIT_TIMEOUT_S,
+    Spec,
+    declare,
     integer_at_least,
     positive_number,
-    read_mapping,
 )
 from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
 from .realtime import tune_process
-from .safety import SafeOutput, SafetyConfig, SafetyLayer, StateMonitor
+from .safety import EFFORT_MODES, WATCHDOG_MODES, SafeOutput, SafetyConfig, SafetyLayer, StateMonitor
 
 NODE_NAME = c.BRIDGE_NODE
 _SAFETY = SafetyConfig()
 
-BRIDGE_DEFAULTS = {
-    "rig_host": "127.0.0.1",
-    "rig_port": 0,  # required
-    "local_port": 0,  # 0: any free port
-    "mode": "realtime",  # the only mode: a rig has wall time (lockstep is refused, named)
-    "rate_hz": c.DEFAULT_RATE_HZ,  # the rig's period; stamps are k / rate_hz
-    "duration_s": 0.0,  # 0: run until stopped
-    "wait_for_subscribers": 1,
-    "wait_timeout_s": 30.0,
-    "hello_period_s": 0.01,  # SAFE zero commands while the rig is silent, so it knows its peer
-    "latch_on_rig_restart": True,
-    "fifo_priority": 0,  # > 0: the bridge SCHED_FIFO at this priority (as sim_node; set_fifo_priority)
-    "clock_every": CLOCK_EVERY_DEFAULT,  # /clock carries every n-th sample (as sim_node)
-    "safety.effort_limit": list(_SAFETY.effort_limit),
-    "safety.effort_mode": _SAFETY.effort_mode,
-    "safety.position_lower": list(_SAFETY.position_lower),
-    "safety.position_upper": list(_SAFETY.position_upper),
-    "safety.watchdog_s": _SAFETY.watchdog_s,
-    "safety.watchdog_mode": _SAFETY.watchdog_mode,
-    "safety.damping": list(_SAFETY.damping),
-    "safety.stale_state_s": _SAFETY.stale_state_s,
-}
+_PORT = Bound(0, 65535, "", "a UDP port", integer=True)
+_RO = {"read_only": True}  # the rig link and its safety limits are fixed while the bridge runs
+
+
+def _safety_spec(name: str, description: str, **kw) -> Spec:
+    default = getattr(_SAFETY, name)
+    bound = bound_of(SafetyConfig, name) if isinstance(default, (tuple, float)) else None
+    return Spec(f"safety.{name}", list(default) if isinstance(default, tuple) else default, description,
+                bound, **kw, **_RO)
+
+
+BRIDGE_SPECS = (
+    Spec("rig_host", "127.0.0.1", "the rig controller's host name or address", **_RO),
+    Spec("rig_port", 0, "the rig controller's UDP port (required)", _PORT, constraints="required: 1..65535",
+         **_RO),
+    Spec("local_port", 0, "the bridge's UDP port (0: any free port)", _PORT, **_RO),
+    Spec("mode", "realtime", "the only mode: a rig has wall time", constraints="realtime (lockstep is "
+         "refused: it exists only in simulation)", **_RO),
+    Spec("rate_hz", c.DEFAULT_RATE_HZ, "the rig's period: stamps are t_k = k / rate_hz", RATE_HZ, **_RO),
+    Spec("duration_s", 0.0, "trial length (0: run until stopped)",
+         Bound(0.0, 86400.0, "s", "0 runs until stopped; a trial longer than a day is a typo"), **_RO),
+    Spec("wait_for_subscribers", 1, "matched readers of /joint_states and /grf before sample 0",
+         WAIT_FOR_SUBSCRIBERS, **_RO),
+    Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)", WAIT_TIMEOUT_S,
+         **_RO),
+    Spec("hello_period_s", 0.01, "SAFE zero commands this often while the rig is silent, so it knows "
+         "its peer", Bound(0.0, 1.0, "s", "a restarted rig learns the bridge's address within this",
+                           low_open=True), **_RO),
+    Spec("latch_on_rig_restart", True, "a rig restart latches a fault (reset to resume)", **_RO),
+    Spec("fifo_priority", 0, "> 0: the bridge SCHED_FIFO at this priority (as sim_node)", FIFO_PRIORITY,
+         **_RO),
+    Spec("clock_every", CLOCK_EVERY_DEFAULT, "/clock carries every n-th sample (as sim_node)", CLOCK_EVERY,
+         **_RO),
+    _safety_spec("effort_limit", "per joint |u| <= limit, hip_vertical, thigh, knee"),
+    _safety_spec("effort_mode", "clamp: a command beyond the limit is clamped; reject: refused",
+                 choices=EFFORT_MODES),
+    _safety_spec("position_lower", "a joint below this latches a fault (zero effort until reset)"),
+    _safety_spec("position_upper", "a joint above this latches a fault (zero effort until reset)"),
+    _safety_spec("watchdog_s", "no valid command this long: the watchdog's safe effort"),
+    _safety_spec("watchdog_mode", "the watchdog's safe effort: zero, or damping −D q̇",
+                 choices=WATCHDOG_MODES),
+    _safety_spec("damping", "D of the watchdog's damping hold"),
+    _safety_spec("stale_state_s", "no rig state this long: the rig is silent (stale)"),
+)
+BRIDGE_DEFAULTS = {spec.name: spec.default for spec in BRIDGE_SPECS}
 
 
 class BridgeConfig:
@@ -133,9 +160,7 @@ class HardwareBridge(Node):
     RESEND_SAMPLE0_S = 0.2
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare_mapping(self, BRIDGE_DEFAULTS)
-        self.config = cfg = BridgeConfig(read_mapping(self, BRIDGE_DEFAULTS))
-        install_validation(self, BRIDGE_DEFAULTS, self._validate_set, lambda _: None)
+        self.config = cfg = BridgeConfig(declare(self, BRIDGE_SPECS))
         for problem in tune_process():
             self.get_logger().warning(f"realtime tuning: {problem}")
         self.safety = SafetyLayer(cfg.safety)
@@ -201,12 +226,6 @@ class HardwareBridge(Node):
             f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "
             f"effort {cfg.safety.effort_mode} at {list(cfg.safety.effort_limit)}, "
             + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
-
-    def _validate_set(self, values: dict):
-        if values != read_mapping(self, BRIDGE_DEFAULTS):
-            raise ValueError("hardware_bridge parameters (rig address, safety limits) are fixed at "
-                             "startup; restart the node to change them")
-        return None
 
     @property
     def local_port(self) -> int:
