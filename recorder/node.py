@@ -103,13 +103,17 @@ def recording_qos(topic: str) -> QoSProfile:
 
 class RecorderNode(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__(c.RECORDER_NODE, **kwargs)
+        super().__init__(c.RECORDER_NODE, **c.with_own_clock(kwargs))
         values = declare(self, RECORDER_SPECS)
         if not values["bag"]:
             raise ValueError("parameter 'bag' (the bag directory) is required")
-        unknown = [t for t in values["topics"] if t not in TOPIC_TYPES]
+        # Each entry as ROS resolves it here (relative: in this node's namespace), matched to
+        # the stack topic it is; the bag stores the resolved names, as ros2 bag record does.
+        stack = {self._resolve(t): t for t in TOPIC_TYPES}
+        chosen = [(entry, stack.get(self._resolve(entry))) for entry in values["topics"]]
+        unknown = [entry for entry, topic in chosen if topic is None]
         if unknown:
-            raise ValueError(f"unknown topic(s) {unknown}; the stack's topics: {DEFAULT_TOPICS}")
+            raise ValueError(f"unknown topic(s) {unknown}; the stack's topics here: {sorted(stack)}")
         if values["compression"] not in ("zstd", "lz4", "none"):
             raise ValueError(f"compression must be zstd, lz4 or none, got {values['compression']!r}")
         self.drain_quiet_s = values["drain_quiet_s"]
@@ -120,12 +124,19 @@ class RecorderNode(Node):
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
         # The subscriptions' node is never added to an executor: nothing runs per message.
         self._intake = PolledSubscriptions(self)
-        self._sources = [_Source(topic, self._intake.create(message_class(TOPIC_TYPES[topic]), topic,
-                                                            recording_qos(topic)))
-                         for topic in values["topics"]]
+        self._sources = [_Source(topic, self._resolve(topic),
+                                 self._intake.create(message_class(TOPIC_TYPES[topic]), topic,
+                                                     recording_qos(topic)))
+                         for _, topic in chosen]
         self.create_timer(values["drain_period_s"], self.drain, clock=steady_clock())
         set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
         self.get_logger().info(f"recording {len(values['topics'])} topics into {self.bag.directory}")
+
+    def _resolve(self, topic: str) -> str:
+        try:
+            return self.resolve_topic_name(topic)
+        except Exception as exc:  # noqa: BLE001 - rclpy's invalid-name errors: a bad parameter
+            raise ValueError(f"topics: {topic!r} is not a valid topic name ({exc})") from None
 
     def drain(self) -> int:
         """Write every message waiting in the readers' histories; returns how many."""
@@ -135,8 +146,8 @@ class RecorderNode(Node):
                 data, info = taken
                 if source.bag_topic is None:
                     offered = [qos_record(i.qos_profile)
-                               for i in self.get_publishers_info_by_topic(source.topic)]
-                    source.bag_topic = self.bag.add_topic(source.topic, TOPIC_TYPES[source.topic], offered)
+                               for i in self.get_publishers_info_by_topic(source.name)]
+                    source.bag_topic = self.bag.add_topic(source.name, TOPIC_TYPES[source.topic], offered)
                 # Wall time of the middleware's reception (as ros2 bag record: publish_time
                 # = log_time); with use_sim_time, the ROS clock at the drain.
                 received = (self.get_clock().now().nanoseconds if self._use_sim_time
@@ -160,10 +171,12 @@ class RecorderNode(Node):
 
 
 class _Source:
-    """One recorded topic: its subscription and, once the first message came, its bag channel."""
+    """One recorded topic (the contract's name and the resolved one the bag stores): its
+    subscription and, once the first message came, its bag channel."""
 
-    def __init__(self, topic: str, subscription: PolledSubscription) -> None:
+    def __init__(self, topic: str, name: str, subscription: PolledSubscription) -> None:
         self.topic = topic
+        self.name = name
         self.subscription = subscription
         self.bag_topic = None
 

@@ -43,12 +43,16 @@ def summary_of(trial: TrialAnalysis, bag) -> dict:
 
 
 def summary(bag_dir) -> dict:
-    return summary_of(analyse(open_bag(bag_dir)), bag_dir)
+    bag = open_bag(bag_dir)
+    # The namespace the stack ran in ('/' by default): the analysis reads the bag's topics
+    # under their root names.
+    return {**summary_of(analyse(bag), bag_dir), "namespace": bag.namespace or "/"}
 
 
 def format_summary(s: dict) -> str:
     sim, ctrl = s["sim"], s["controller"]
-    lines = [f"bag {s['bag']}: {sum(s['counts'].values())} messages",
+    lines = [f"bag {s['bag']}: {sum(s['counts'].values())} messages"
+             + (f" (namespace {s['namespace']})" if s.get("namespace", "/") != "/" else ""),
              "  " + ", ".join(f"{t} {n}" for t, n in sorted(s["counts"].items())),
              f"steps {sim.get('steps', '?')} ({sim.get('mode', '?')}), "
              f"sim time {sim.get('sim_time_s', '?')} s, "

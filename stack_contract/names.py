@@ -1,5 +1,12 @@
 """Names of the interface contract (ros2_ws/INTERFACES.md): joints, topics, nodes, the
 /controller/state layout, and stamp <-> sample index.
+
+The topics are named here as they are at the root namespace, where the stack runs by
+default and where a bag's reader finds them (``/joint_states`` ...). The nodes declare
+them relative (:func:`relative`, ``stack_common.contract``), so ROS resolves them against
+each node's namespace and a whole leg moves with ``--ros-args -r __ns:=/leg1``
+(``/leg1/joint_states`` ...); a bag's reader finds the namespace it was recorded in with
+:func:`bag_namespace` and reads its topics under the root names (:func:`root_name`).
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ DEFAULT_RATE_HZ = 1000.0
 
 GRF_FRAME = "treadmill"  # x forward, y left, z up (REP 103)
 
-# Topics (absolute names: the stack runs in the root namespace).
+# Topics, as named at the root namespace (the nodes declare them relative: relative()).
 JOINT_STATES = "/joint_states"
 GRF = "/grf"
 COMMANDS = "/effort_controller/commands"
@@ -24,6 +31,7 @@ REFERENCE = "/reference"
 CONTROLLER_STATE = "/controller/state"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
+STACK_TOPICS = (JOINT_STATES, GRF, COMMANDS, REFERENCE, CONTROLLER_STATE, DIAGNOSTICS, CLOCK)
 
 # Node names (the parameter files key on them).
 SIM_NODE = "sim_node"
@@ -31,6 +39,7 @@ CONTROLLER_NODE = "controller_node"
 REFERENCE_NODE = "reference_node"
 RECORDER_NODE = "recorder"
 BRIDGE_NODE = "hardware_bridge"  # the plant when the leg is a rig
+HOLD_NODE = "hold_posture"  # hardware_bridge.hold, for bringing a rig up
 PLANT_NODES = (SIM_NODE, BRIDGE_NODE)
 
 COMMAND_LABEL = ",".join(JOINT_NAMES)
@@ -58,6 +67,47 @@ CONTROLLER_STATE_SLICES = {
     "te_hat": slice(24, 27),
 }
 assert CONTROLLER_STATE_SIZE == 27 and MONITOR_SLICES["p_hat"].stop == 20
+
+
+def relative(topic: str) -> str:
+    """A root name as a node declares it, relative to its namespace ('/joint_states' -> 'joint_states')."""
+    return topic.lstrip("/")
+
+
+def resolve(name: str, namespace: str = "/") -> str:
+    """A topic name as ROS resolves it in ``namespace`` (before any remapping): a relative
+    one below the namespace, an absolute one as it is."""
+    if name.startswith("/"):
+        return name
+    return f"{namespace.rstrip('/')}/{name}"
+
+
+def namespace_of(topic: str) -> str | None:
+    """The namespace a resolved stack topic is in ('/leg1/joint_states' -> '/leg1', '/grf' -> '/');
+    None for a topic that is not one of the stack's."""
+    for root in STACK_TOPICS:
+        if topic == root:
+            return "/"
+        if topic.endswith(root) and topic.startswith("/") and len(topic) > len(root):
+            return topic[:-len(root)]
+    return None
+
+
+def bag_namespace(topics) -> str:
+    """The namespace whose stack topics a bag holds ('/' when it holds none); ValueError when
+    it holds those of more than one (two legs in one bag)."""
+    found = sorted({ns for ns in map(namespace_of, topics) if ns is not None})
+    if len(found) > 1:
+        raise ValueError(f"the bag holds the stack topics of several namespaces: {', '.join(found)}")
+    return found[0] if found else "/"
+
+
+def root_name(topic: str, namespace: str) -> str:
+    """A stack topic recorded in ``namespace`` under its root name ('/leg1/grf' -> '/grf');
+    any other topic unchanged."""
+    if namespace != "/" and namespace_of(topic) == namespace:
+        return topic[len(namespace):]
+    return topic
 
 
 def stamp_ns(k: int, rate_hz: float) -> int:

@@ -209,11 +209,11 @@ class PlantContract(abc.ABC):
     def test_topics_types_and_qos(self, run):
         plant, rec, graph = run
         pubs, subs, qos = graph["pubs"], graph["subs"], graph["qos"]
-        assert pubs[c.JOINT_STATES] == ["sensor_msgs/msg/JointState"]
-        assert pubs[c.GRF] == ["geometry_msgs/msg/WrenchStamped"]
-        assert pubs[c.DIAGNOSTICS] == ["diagnostic_msgs/msg/DiagnosticArray"]
-        assert pubs[c.CLOCK] == ["rosgraph_msgs/msg/Clock"]
-        assert subs[c.COMMANDS] == ["std_msgs/msg/Float64MultiArray"]
+        assert pubs[c.resolve(c.JOINT_STATES)] == ["sensor_msgs/msg/JointState"]
+        assert pubs[c.resolve(c.GRF)] == ["geometry_msgs/msg/WrenchStamped"]
+        assert pubs[c.resolve(c.DIAGNOSTICS)] == ["diagnostic_msgs/msg/DiagnosticArray"]
+        assert pubs[c.resolve(c.CLOCK)] == ["rosgraph_msgs/msg/Clock"]
+        assert subs[c.resolve(c.COMMANDS)] == ["std_msgs/msg/Float64MultiArray"]
         for topic in (c.JOINT_STATES, c.GRF):
             reliability, durability = qos[topic]
             assert reliability == ReliabilityPolicy.RELIABLE and durability == DurabilityPolicy.VOLATILE

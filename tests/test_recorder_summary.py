@@ -25,7 +25,7 @@ def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = No
               unanswered_last: bool = False, lose_state_of: int | None = None,
               nan_state_of: int | None = None) -> None:
     bag = BagWriter(path)
-    topics = {name: bag.add_topic(name, msg_type, []) for name, msg_type, _ in c.TOPICS}
+    topics = {name: bag.add_topic(c.resolve(name), msg_type, []) for name, msg_type, _ in c.TOPICS}
     for k in range(n):
         t = k * 1_000_000
         bag.write(topics[c.REFERENCE], reference_cdr(k, RATE, np.zeros(9)), t, t)

@@ -63,14 +63,14 @@ def test_metadata_yaml_is_rosbag2_version_9(bag):
     assert meta["version"] == 9 and meta["storage_identifier"] == "mcap" and meta["ros_distro"] == "jazzy"
     assert meta["relative_file_paths"] == ["trial_0.mcap"] and (path / "trial_0.mcap").is_file()
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
-    assert set(topics) == {t for t, _, _ in c.TOPICS}
-    js = topics[c.JOINT_STATES]
+    assert set(topics) == {c.resolve(t) for t, _, _ in c.TOPICS}
+    js = topics[c.resolve(c.JOINT_STATES)]
     assert js["message_count"] == 1000
     assert js["topic_metadata"]["type"] == "sensor_msgs/msg/JointState"
     assert js["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
     qos = js["topic_metadata"]["offered_qos_profiles"][0]
     assert qos["reliability"] == "reliable" and qos["durability"] == "volatile"
-    ref_qos = topics[c.REFERENCE]["topic_metadata"]["offered_qos_profiles"][0]
+    ref_qos = topics[c.resolve(c.REFERENCE)]["topic_metadata"]["offered_qos_profiles"][0]
     assert ref_qos["durability"] == "transient_local"
     assert meta["message_count"] == sum(t["message_count"] for t in topics.values())
 
@@ -116,25 +116,26 @@ def test_rosbags_reads_and_decodes_the_bag(bag):
     with AnyReader([path]) as reader:  # types from the bag's own definitions
         by_topic = {conn.topic: conn for conn in reader.connections}
         counts = {t: conn.msgcount for t, conn in by_topic.items()}
-        assert counts[c.JOINT_STATES] == counts[c.GRF] == 1000
-        assert counts[c.CLOCK] == 101  # launch.sh's --clock-every 10: samples 0, 10, ..., 990 and the last
-        assert counts[c.CONTROLLER_STATE] == 1000 and counts[c.COMMANDS] >= 1000
-        assert counts[c.REFERENCE] >= 1000 and counts[c.DIAGNOSTICS] >= 3
+        assert counts[c.resolve(c.JOINT_STATES)] == counts[c.resolve(c.GRF)] == 1000
+        # launch.sh's --clock-every 10: samples 0, 10, ..., 990 and the last
+        assert counts[c.resolve(c.CLOCK)] == 101
+        assert counts[c.resolve(c.CONTROLLER_STATE)] == 1000 and counts[c.resolve(c.COMMANDS)] >= 1000
+        assert counts[c.resolve(c.REFERENCE)] >= 1000 and counts[c.resolve(c.DIAGNOSTICS)] >= 3
         states, refs, ctrl, grf = {}, {}, {}, {}
         for conn, _, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == c.JOINT_STATES:
+            if conn.topic == c.resolve(c.JOINT_STATES):
                 assert list(msg.name) == list(c.JOINT_NAMES)
                 k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
                 states[k] = np.concatenate([msg.position, msg.velocity])
-            elif conn.topic == c.REFERENCE:
+            elif conn.topic == c.resolve(c.REFERENCE):
                 k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
                 p = msg.points[0]
                 refs[k] = np.concatenate([p.positions, p.velocities, p.accelerations])
-            elif conn.topic == c.CONTROLLER_STATE:
+            elif conn.topic == c.resolve(c.CONTROLLER_STATE):
                 assert msg.layout.dim[0].label == c.CONTROLLER_STATE_LABEL
                 ctrl[int(round(msg.data[0] * 1000))] = np.array(msg.data)
-            elif conn.topic == c.GRF:
+            elif conn.topic == c.resolve(c.GRF):
                 assert msg.header.frame_id == "treadmill" and msg.wrench.force.x <= 0 <= msg.wrench.force.z
                 k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
                 grf[k] = (-msg.wrench.force.x, msg.wrench.force.z)
@@ -209,8 +210,9 @@ def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
     assert "interrupted" in stderr
     with AnyReader([tmp_path / "bag"]) as reader:
         counts = {conn.topic: conn.msgcount for conn in reader.connections}
-    assert counts[c.JOINT_STATES] > 100
-    assert counts[c.COMMANDS] >= counts[c.JOINT_STATES] - 1  # lockstep: every state answered
+    assert counts[c.resolve(c.JOINT_STATES)] > 100
+    # lockstep: every state answered
+    assert counts[c.resolve(c.COMMANDS)] >= counts[c.resolve(c.JOINT_STATES)] - 1
 
 
 def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):

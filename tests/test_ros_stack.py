@@ -51,8 +51,8 @@ def test_lockstep_runs_every_sample_once(lockstep_bag, analysed):
     assert (done.missing, done.incomplete, done.late, analysed.rejections.total) == (0, 0, 0, 0)
     assert np.rint(analysed.series["t"][:, 0] * 1000).astype(int).tolist() == list(range(n))
     for topic in (c.JOINT_STATES, c.GRF, c.CLOCK, c.CONTROLLER_STATE, c.COMMANDS):
-        assert analysed.topic_counts[topic] == n, topic
-    assert analysed.topic_counts[c.REFERENCE] >= n
+        assert analysed.topic_counts[c.resolve(topic)] == n, topic
+    assert analysed.topic_counts[c.resolve(c.REFERENCE)] >= n
 
 
 def test_lockstep_trajectories_equal_the_offline_loop(lockstep_bag, analysed, offline):
@@ -65,7 +65,7 @@ def test_lockstep_trajectories_equal_the_offline_loop(lockstep_bag, analysed, of
         np.testing.assert_array_equal(series[name], getattr(offline, name), name)
     np.testing.assert_array_equal(series["t"][:, 0], offline.t)
     commands = [command_from_cdr(payload) for topic, _, payload in open_bag(lockstep_bag[0]).messages()
-                if topic.name == c.COMMANDS]
+                if topic.name == c.resolve(c.COMMANDS)]
     np.testing.assert_array_equal(commands, offline.u)  # the commands, in arrival order
 
 
