@@ -18,13 +18,27 @@ def _never_called(_data) -> None:
 
 
 class PolledSubscriptions:
-    """A helper node (``<owner>_intake``, never added to an executor) for raw subscriptions."""
+    """A helper node, never added to an executor, for raw subscriptions.
+
+    It is ``<owner>_intake`` in the owner's namespace, whatever the owner is called after
+    remapping (``__node:=x`` makes it ``x_intake``), and reads the topics the owner's names
+    resolve to, the owner's remaps included: the helper takes no command-line arguments of
+    its own, so a global ``__node:=x`` cannot give it the owner's name as well.
+    """
 
     def __init__(self, owner: Node) -> None:
-        self._node = Node(f"{owner.get_name()}_intake", context=owner.context)
+        self._owner = owner
+        self._node = Node(f"{owner.get_name()}_intake", namespace=owner.get_namespace(),
+                          context=owner.context, use_global_arguments=False,
+                          start_parameter_services=False)
+
+    @property
+    def node(self) -> Node:
+        return self._node
 
     def create(self, msg_type, topic: str, qos) -> PolledSubscription:
-        return PolledSubscription(self._node.create_subscription(msg_type, topic, _never_called, qos,
+        resolved = self._owner.resolve_topic_name(topic)
+        return PolledSubscription(self._node.create_subscription(msg_type, resolved, _never_called, qos,
                                                                  raw=True))
 
     def destroy(self) -> None:
