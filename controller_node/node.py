@@ -97,7 +97,7 @@ def validate_gains(values: dict) -> ControllerParameters:
 
 class ControllerNode(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__(c.CONTROLLER_NODE, **kwargs)
+        super().__init__(c.CONTROLLER_NODE, **c.with_own_clock(kwargs))
         values = {**declare(self, GAIN_SPECS), **declare(self, NODE_SPECS)}
         params = self._validate({k: values[k] for k in GAIN_PARAMETERS})
         self.session = ControllerSession(params)

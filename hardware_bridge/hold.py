@@ -42,7 +42,7 @@ HOLD_SPECS = (  # read-only: the hold is fixed while it runs
 
 class HoldPosture(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__("hold_posture", **kwargs)
+        super().__init__(c.HOLD_NODE, **c.with_own_clock(kwargs))
         values = declare(self, HOLD_SPECS)
         self.kp, self.kd = np.array(values["kp"]), np.array(values["kd"])
         self.rate_hz = values["rate_hz"]

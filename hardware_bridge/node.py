@@ -159,7 +159,7 @@ def _port(name: str, value, *, allow_zero: bool) -> int:
 class HardwareBridge(Node):
     RESEND_SAMPLE0_S = 0.2
     def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **c.with_own_clock(kwargs))
         self.config = cfg = BridgeConfig(declare(self, BRIDGE_SPECS))
         for problem in tune_process():
             self.get_logger().warning(f"realtime tuning: {problem}")

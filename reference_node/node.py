@@ -82,7 +82,7 @@ class ReferenceConfig:
 
 class ReferenceNode(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__(c.REFERENCE_NODE, **kwargs)
+        super().__init__(c.REFERENCE_NODE, **c.with_own_clock(kwargs))
         values = declare(self, REFERENCE_SPECS)
         self.config = ReferenceConfig(values)
         self.next_k = 0

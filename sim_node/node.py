@@ -155,7 +155,7 @@ class SimConfig:
 
 class SimNode(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__(c.SIM_NODE, **kwargs)
+        super().__init__(c.SIM_NODE, **c.with_own_clock(kwargs))
         self.config = SimConfig(declare(self, SIM_SPECS))
         cfg = self.config
         self.plant = PlantSimulator(cfg.plant_leg, cfg.treadmill,
