@@ -9,7 +9,9 @@ payload sits in the chunk (:class:`ChunkMessages`), for the contract's batch dec
 chunks of their own.
 
 A file cut short (a recorder killed mid-run) is read up to its last complete chunk;
-the cut is reported in :attr:`Bag.warnings`, not raised. The records (MCAP
+the cut is reported in :attr:`Bag.warnings`, not raised. A stack recorded in a namespace
+(``/leg1/joint_states`` ...) is read under the stack topics' root names (``/joint_states``),
+its namespace in :attr:`Bag.namespace`. The records (MCAP
 specification, version 0): an 8-byte magic, then records of ``opcode u8, length u64,
 content``; integers little endian, strings ``u32 length + UTF-8``.
 """
@@ -26,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 from numba import njit
+
+from stack_contract.names import bag_namespace, namespace_of, root_name
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 RECORD_SIZE_LIMIT = 1 << 30  # a larger record length is corruption, not data
@@ -90,6 +94,7 @@ class Bag:
     complete_chunks: int = 0
     truncated: bool = False
     bytes_read: int = 0  # of the files, so far (a reader's progress)
+    namespace: str | None = None  # the stack's namespace ('/' at the root); None: not seen yet
 
     @property
     def size_bytes(self) -> int:
@@ -223,6 +228,9 @@ class _FileReader:
                 channel_id, schema_id = struct.unpack_from("<HH", content, 0)
                 topic, at = _string(content, 4)
                 encoding, _ = _string(content, at)
+                if self.bag.namespace is None:
+                    self.bag.namespace = namespace_of(topic)
+                topic = root_name(topic, self.bag.namespace or "/")
                 found = Topic(topic, self.schemas.get(schema_id, ""), encoding)
                 self.channels[channel_id] = found
                 self.bag.topics.setdefault(topic, found)
@@ -413,7 +421,18 @@ def open_bag(path) -> Bag:
                         f"{', '.join(f.name for f in files)}")
     for f in files:
         _check_mcap(f)
-    return Bag(path, files, info, _custom_data(info), warnings)
+    namespace = None
+    declared = info.get("topics_with_message_count")
+    if isinstance(declared, list):
+        entries = [e.get("topic_metadata") for e in declared if isinstance(e, dict)]
+        entries = [m for m in entries if isinstance(m, dict) and isinstance(m.get("name"), str)]
+        try:
+            namespace = bag_namespace(m["name"] for m in entries)
+        except ValueError as exc:
+            raise BagError(f"{meta_path}: {exc}; analyse one leg's bag at a time") from None
+        for m in entries:
+            m["name"] = root_name(m["name"], namespace)
+    return Bag(path, files, info, _custom_data(info), warnings, namespace=namespace)
 
 
 def parse_custom_value(value):
