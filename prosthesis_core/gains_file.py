@@ -15,7 +15,8 @@ from .bounds import RATE_HZ, Bound, bound_of, bounded, check_fields
 from .controller import PAPER_GAINS, ControllerGains
 from .impedance import ImpedanceModel
 
-NODE_KEYS = ("controller_node", "/**")
+NODE_KEY = "controller_node"  # rcl matches it at the root namespace only
+ANY_NAMESPACE_KEY = "/**/controller_node"  # the controller in any namespace
 
 _WATCHDOG = ("10 s: a watchdog slower than that protects nothing (a released leg falls its "
              "0.5 m hip travel in 0.3 s)")
@@ -118,7 +119,10 @@ def load_parameters(path) -> ControllerParameters:
         raise ParameterFileError(f"{path}: not valid YAML ({exc})") from None
     if not isinstance(document, dict):
         raise ParameterFileError(f"{path}: expected a mapping with a 'controller_node' key")
-    node_key = next((k for k in NODE_KEYS if k in document), None)
+    # The controller's section: controller_node, /**/controller_node, /<namespace>/controller_node
+    # (rcl's fully qualified names and wildcards), or /** (every node).
+    node_key = next((k for k in document if isinstance(k, str) and (k == "/**" or k.rsplit("/", 1)[-1]
+                                                                   == NODE_KEY)), None)
     if node_key is None or not isinstance(document[node_key], dict) \
             or "ros__parameters" not in document[node_key]:
         raise ParameterFileError(f"{path}: expected controller_node: ros__parameters: {{...}}")
@@ -128,8 +132,10 @@ def load_parameters(path) -> ControllerParameters:
     return parameters_from_mapping(values, origin=str(path))
 
 
-def dump_parameters(parameters: ControllerParameters, path, comment: str = "") -> None:
-    text = yaml.safe_dump({"controller_node": {"ros__parameters": parameters.to_ros_parameters()}},
+def dump_parameters(parameters: ControllerParameters, path, comment: str = "",
+                    node_key: str = NODE_KEY) -> None:
+    """Write a parameter file; ``node_key`` ANY_NAMESPACE_KEY makes it apply in every namespace."""
+    text = yaml.safe_dump({node_key: {"ros__parameters": parameters.to_ros_parameters()}},
                           sort_keys=False, default_flow_style=None)
     header = "".join(f"# {line}\n" for line in comment.splitlines())
     Path(path).write_text(header + text)

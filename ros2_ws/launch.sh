@@ -5,7 +5,7 @@
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
 #                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
 #                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
-#                     [--clock-every N] [--background-nice N] [--cpu-latency US]
+#                     [--clock-every N] [--background-nice N] [--cpu-latency US] [--namespace NS]
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
 # nodes and still leaves a finalised bag. --compose runs all nodes in one process;
@@ -14,6 +14,8 @@
 # --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
 # --cpu-latency US: hold /dev/cpu_dma_latency at US for the run (0: idle CPUs poll, not
 # halt; real-time tuning, needs write access; refused = a warning, the run goes on).
+# --namespace NS: every node in ROS namespace NS (e.g. /leg1: /leg1/joint_states ...), so
+# several legs share one graph and domain; the bag holds its own leg's topics only.
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -38,9 +40,10 @@ RIG=""
 CLOCK_EVERY=10
 BACKGROUND_NICE=10
 CPU_LATENCY=""
+NAMESPACE=""
 
 usage() {
-    sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -62,6 +65,7 @@ while [[ $# -gt 0 ]]; do
         --clock-every) need_value "$@"; CLOCK_EVERY="$2"; shift 2 ;;
         --background-nice) need_value "$@"; BACKGROUND_NICE="$2"; shift 2 ;;
         --cpu-latency) need_value "$@"; CPU_LATENCY="$2"; shift 2 ;;
+        --namespace) need_value "$@"; NAMESPACE="$2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
     esac
@@ -76,6 +80,8 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
 { [[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )); } || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
 { [[ -z "$CPU_LATENCY" || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] && (( ${CPU_LATENCY:-0} <= 2000000000 )); } \
     || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
+[[ -z "$NAMESPACE" || "$NAMESPACE" =~ ^(/[A-Za-z_][A-Za-z0-9_]*)+$ ]] \
+    || die_usage "--namespace must be a ROS namespace such as /leg1 (/-separated names of letters, digits, _), got '$NAMESPACE'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
 PLANT_CMD=()
@@ -137,9 +143,15 @@ rig_report() {  # after the run: what the emulator saw (its counters are in its 
 case "$BAG" in /*) ;; *) BAG="$PWD/$BAG" ;; esac
 
 cd "$ROOT" || exit 2
+LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
 preflight=("$PY" -m stack_common.preflight --params "$PARAMS" --bag "$BAG")
 [[ -n "$GAIT" ]] && preflight+=(--gait "$GAIT")
-RATE="$("${preflight[@]}")" || exit 2
+# A parameter file keyed controller_node applies at the root only (rcl matches fully qualified
+# names): in a namespace the controller reads the same values from a copy keyed /**/controller_node.
+CONTROLLER_PARAMS="$PARAMS"
+[[ -n "$NAMESPACE" ]] && CONTROLLER_PARAMS="$LOGS/controller_params.yaml" \
+    && preflight+=(--write-params "$CONTROLLER_PARAMS")
+RATE="$("${preflight[@]}")" || { rm -rf "$LOGS"; exit 2; }
 
 export ROS_DOMAIN_ID="$DOMAIN_ID"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
@@ -151,11 +163,12 @@ export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/c
 # sending thread (rmw_fastrtps's default, ASYNCHRONOUS): one thread hop less on every
 # message of the lockstep critical path, 1.5x the lockstep rate here (docs/ros_stack.md).
 export RMW_FASTRTPS_PUBLICATION_MODE="${RMW_FASTRTPS_PUBLICATION_MODE:-SYNCHRONOUS}"
-LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
 
 # --- the command line of each node ------------------------------------------------------------
-# Shared: the rate from the parameter file, sim time from the plant's /clock.
-COMMON=(-p "rate_hz:=$RATE")
+# Shared: the rate from the parameter file, sim time from the plant's /clock; the namespace.
+NS_ARGS=()
+[[ -n "$NAMESPACE" ]] && NS_ARGS=(-r "__ns:=$NAMESPACE")
+COMMON=("${NS_ARGS[@]}" -p "rate_hz:=$RATE")
 GAIT_ARG=()
 [[ -n "$GAIT" ]] && GAIT_ARG=(-p "gait_csv:=$(cd "$(dirname "$GAIT")" && pwd)/$(basename "$GAIT")")
 # In lockstep the plant waits for the controller, so its watchdogs must not fire on a busy
@@ -166,7 +179,8 @@ WATCHDOG=()
 PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
             "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY"
             -p "clock_every:=$CLOCK_EVERY")
-CONTROLLER_ARGS=(--ros-args --params-file "$PARAMS" -p use_sim_time:=true -p wait_for_subscribers:=2
+CONTROLLER_ARGS=(--ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS" -p use_sim_time:=true
+                 -p wait_for_subscribers:=2
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
@@ -242,13 +256,14 @@ trap 'INTERRUPTED=1' INT TERM
 trap '' PIPE
 trap 'stop_all' EXIT
 
-echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID"
+echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 hold_cpu_latency
-RECORDER_ARGS=(--ros-args -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
+RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
-        --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"}
+        --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"} \
+        ${NAMESPACE:+--namespace "$NAMESPACE"}
     PLANT_NAME=composed
 else
     start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"

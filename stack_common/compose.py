@@ -32,8 +32,9 @@ def _overrides(values: dict) -> list[Parameter]:
 def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, scale: float = 1.0,
                 controller: ControllerParameters | None = None, gait_csv: str = "",
                 bag: str | None = None, sim_extra: dict | None = None,
-                controller_extra: dict | None = None) -> dict:
-    """Create the nodes in ``context``; returns {name: node}. The recorder only with ``bag``."""
+                controller_extra: dict | None = None, namespace: str = "") -> dict:
+    """Create the nodes in ``context`` (in ``namespace``, "" = the root); returns {name: node}.
+    The recorder only with ``bag``."""
     from controller_node.node import GAIN_PARAMETERS, ControllerNode
     from recorder.node import RecorderNode
     from reference_node.node import ReferenceNode
@@ -45,14 +46,15 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     gains = {k: v for k, v in controller.to_ros_parameters().items() if k in GAIN_PARAMETERS}
     watchdog = {"state_timeout_s": 2.0, "reference_timeout_s": 2.0} if mode == "lockstep" else {}
     nodes = {}
+    where = {"context": context, "namespace": namespace}
     if bag:
-        nodes["recorder"] = RecorderNode(context=context, parameter_overrides=_overrides({"bag": str(bag)}))
-    nodes["reference_node"] = ReferenceNode(context=context, parameter_overrides=_overrides(
+        nodes["recorder"] = RecorderNode(**where, parameter_overrides=_overrides({"bag": str(bag)}))
+    nodes["reference_node"] = ReferenceNode(**where, parameter_overrides=_overrides(
         {"rate_hz": rate, "gait_csv": gait_csv, "use_sim_time": True, "wait_for_subscribers": readers}))
-    nodes["controller_node"] = ControllerNode(context=context, parameter_overrides=_overrides(
+    nodes["controller_node"] = ControllerNode(**where, parameter_overrides=_overrides(
         {**gains, **watchdog, "use_sim_time": True, "wait_for_subscribers": readers,
          **(controller_extra or {})}))
-    nodes["sim_node"] = SimNode(context=context, parameter_overrides=_overrides(
+    nodes["sim_node"] = SimNode(**where, parameter_overrides=_overrides(
         {"mode": mode, "duration_s": float(duration_s), "scale": float(scale), "rate_hz": rate,
          "gait_csv": gait_csv, "wait_for_subscribers": readers, **(sim_extra or {})}))
     return nodes
@@ -86,6 +88,7 @@ def main(argv=None) -> int:
     parser.add_argument("--gait", default="")
     parser.add_argument("--bag", required=True)
     parser.add_argument("--clock-every", type=positive_int, default=1, help="/clock every n-th sample")
+    parser.add_argument("--namespace", default="", help="the ROS namespace of every node (e.g. /leg1)")
     args = parser.parse_args(argv)
     try:
         controller = load_parameters(args.params) if args.params else ControllerParameters()
@@ -102,7 +105,8 @@ def main(argv=None) -> int:
         nodes = build_stack(context, mode=args.mode, duration_s=args.duration, scale=args.scale,
                             controller=controller,
                             gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
-                            bag=args.bag, sim_extra={"clock_every": args.clock_every})
+                            bag=args.bag, sim_extra={"clock_every": args.clock_every},
+                            namespace=args.namespace)
         executor = make_executor(context)
         for node in nodes.values():
             executor.add_node(node)

@@ -1,8 +1,10 @@
 """Check launch inputs before any node starts: exit 2 with a message naming the problem.
 
-``python -m stack_common.preflight [--params FILE.yaml] [--gait FILE.csv] [--bag DIR]``
-prints the controller rate (Hz) from the parameter file on success, for the launch
-script to hand to the plant and the reference node.
+``python -m stack_common.preflight [--params FILE.yaml] [--gait FILE.csv] [--bag DIR]
+[--write-params OUT.yaml]`` prints the controller rate (Hz) from the parameter file on
+success, for the launch script to hand to the plant and the reference node.
+``--write-params``: the parameters, validated, in a file keyed ``/**/controller_node``,
+which applies in any namespace (a file keyed ``controller_node`` applies at the root only).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from prosthesis_core.gains_file import ParameterFileError, load_parameters
+from prosthesis_core.gains_file import ANY_NAMESPACE_KEY, ParameterFileError, dump_parameters, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
 
 
@@ -20,11 +22,16 @@ def main(argv=None) -> int:
     parser.add_argument("--params", type=Path)
     parser.add_argument("--gait", type=Path)
     parser.add_argument("--bag", type=Path)
+    parser.add_argument("--write-params", type=Path)
     args = parser.parse_args(argv)
     rate = 1000.0
     try:
         if args.params is not None:
-            rate = load_parameters(args.params).node["rate_hz"]
+            params = load_parameters(args.params)
+            rate = params.node["rate_hz"]
+            if args.write_params is not None:
+                dump_parameters(params, args.write_params, f"{args.params}, for any namespace",
+                                node_key=ANY_NAMESPACE_KEY)
         if args.gait is not None:
             load_gait(args.gait)
     except (ParameterFileError, GaitFileError) as exc:
