@@ -13,10 +13,12 @@ from stack_common.node_main import make_executor
 
 
 @contextlib.contextmanager
-def ros_context(domain_id: int):
-    """A private rclpy context on its own domain (ids 10–59 belong to the ROS stack tests)."""
+def ros_context(domain_id: int, args: list[str] | None = None):
+    """A private rclpy context on its own domain (ids 10–59 belong to the ROS stack tests);
+    ``args``: its command line (``--ros-args`` remaps apply to every node in it)."""
     context = Context()
-    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=args, context=context, domain_id=domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
     try:
         yield context
     finally:
