@@ -14,6 +14,8 @@
 # --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
 # --cpu-latency US: hold /dev/cpu_dma_latency at US for the run (0: idle CPUs poll, not
 # halt; real-time tuning, needs write access; refused = a warning, the run goes on).
+# On a terminal, one line of progress a second (sim time, missed periods, latency p99,
+# safety state, from /diagnostics); nothing of it when the output is not a terminal.
 # --namespace NS: every node in ROS namespace NS (e.g. /leg1: /leg1/joint_states ...), so
 # several legs share one graph and domain; the bag holds its own leg's topics only.
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
@@ -43,7 +45,7 @@ CPU_LATENCY=""
 NAMESPACE=""
 
 usage() {
-    sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,22p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -240,10 +242,24 @@ hold_cpu_latency() {  # --cpu-latency: the kernel's request lives as long as its
     unset 'NAMES[-1]' 'PIDS[-1]'
 }
 
+PROGRESS_PID=""
+start_progress() {  # the progress line (stack_common/launch_progress.py): on a terminal only, not a node of the run
+    [[ -t 1 ]] || return 0
+    "$PY" -m stack_common.launch_progress --ros-args "${NS_ARGS[@]}" 2>"$LOGS/progress.log" &
+    PROGRESS_PID=$!
+}
+stop_progress() {  # ends its line, so what follows starts on a fresh one
+    [[ -n "$PROGRESS_PID" ]] || return 0
+    kill -INT "$PROGRESS_PID" 2>/dev/null
+    wait "$PROGRESS_PID" 2>/dev/null
+    PROGRESS_PID=""
+}
+
 STOPPING=0
 stop_all() {  # the recorder last: it drains what the others sent, then finalises the bag
     (( STOPPING )) && return
     STOPPING=1
+    stop_progress
     local name
     for name in "${NAMES[@]}"; do [[ "$name" == recorder ]] || stop_node "$name" 5; done
     stop_node recorder 20
@@ -259,6 +275,7 @@ trap 'stop_all' EXIT
 echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 hold_cpu_latency
+start_progress
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
@@ -289,6 +306,7 @@ while (( ! INTERRUPTED )); do
                 break 2
             fi
             FAILED="${NAMES[$i]}"; STATUS=1
+            stop_progress
             echo "launch.sh: error: $FAILED exited with status $code before the run ended; its log:" >&2
             tail -n 25 "$LOGS/$FAILED.log" >&2
             break 2
@@ -296,6 +314,7 @@ while (( ! INTERRUPTED )); do
     done
     sleep 0.1
 done
+stop_progress
 (( INTERRUPTED )) && { echo "launch.sh: interrupted, stopping all nodes" >&2; STATUS=130; }
 stop_all
 trap - INT TERM
