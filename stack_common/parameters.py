@@ -212,3 +212,43 @@ def integer_at_least(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
+
+
+def markdown_table(specs_by_node: dict[str, Iterable[Spec]]) -> str:
+    """The parameters of every node as the Markdown table of ros2_ws/INTERFACES.md."""
+    rows = ["| node | parameter | type | unit | range | settable while running | why |",
+            "|---|---|---|---|---|---|---|"]
+    for node, specs in specs_by_node.items():
+        for s in specs:
+            b = s.bound
+            kind = s.type.name.lower()
+            if b is not None:
+                span = b.describe().removesuffix(f" {b.unit}" if b.unit else "")
+                why = b.why
+            else:
+                span = ("one of " + ", ".join(f"`{c}`" for c in s.choices)) if s.choices else s.constraints
+                why = s.description
+            cells = [f"`{node}`", f"`{s.name}`", kind, b.unit if b is not None else "", span,
+                     "no" if s.read_only else "yes", why]
+            rows.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
+    return "\n".join(rows)
+
+
+def stack_specs() -> dict[str, tuple[Spec, ...]]:
+    """Every node's parameter specs, by node name."""
+    from controller_node.node import GAIN_SPECS, NODE_SPECS
+    from hardware_bridge.hold import HOLD_SPECS
+    from hardware_bridge.node import BRIDGE_SPECS
+    from recorder.node import RECORDER_SPECS
+    from reference_node.node import REFERENCE_SPECS
+    from sim_node.node import SIM_SPECS
+
+    from . import names
+
+    return {names.CONTROLLER_NODE: GAIN_SPECS + NODE_SPECS, names.SIM_NODE: SIM_SPECS,
+            names.REFERENCE_NODE: REFERENCE_SPECS, names.RECORDER_NODE: RECORDER_SPECS,
+            names.BRIDGE_NODE: BRIDGE_SPECS, names.HOLD_NODE: HOLD_SPECS}
+
+
+if __name__ == "__main__":  # python -m stack_common.parameters: the table of INTERFACES.md
+    print(markdown_table(stack_specs()))

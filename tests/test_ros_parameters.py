@@ -208,3 +208,11 @@ def test_a_parameter_file_with_booleans_for_gains_exits_2_naming_the_key(tmp_pat
 def test_a_start_up_value_beyond_the_rules_is_refused_naming_it(override, words):
     with ros_context(82) as context, pytest.raises(ValueError, match=words.replace("(", r"\(")):
         SimNode(context=context, parameter_overrides=[override])
+
+
+def test_the_parameter_table_of_interfaces_md_is_the_codes():
+    from stack_common.parameters import markdown_table, stack_specs
+
+    text = (ROOT / "ros2_ws" / "INTERFACES.md").read_text()
+    block = text.split("<!-- parameters: python -m stack_common.parameters -->\n")[1]
+    assert block.split("\n<!-- end parameters -->")[0] == markdown_table(stack_specs())
