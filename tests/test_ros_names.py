@@ -198,3 +198,20 @@ def test_each_legs_bag_equals_its_own_offline_run(two_legs, ns):
     trial = analyse(open_bag(bag))  # the offline analysis reads it under the root names
     assert trial.samples == 500
     np.testing.assert_allclose(trial.table.cost, offline.table.cost, rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("namespace", ["leg1", "/leg 1", "/1leg", "/leg1/", "//leg1"])
+def test_a_namespace_that_is_not_a_ros_namespace_exits_2_before_starting(tmp_path, namespace):
+    out = subprocess.run(["bash", str(LAUNCH), "--namespace", namespace, "--bag", str(tmp_path / "never")],
+                         capture_output=True, text=True, timeout=60, env=ENV, cwd=ROOT)
+    assert out.returncode == 2 and "--namespace must be a ROS namespace" in out.stderr, out.stderr
+    assert not (tmp_path / "never").exists()
+
+
+def test_a_composed_stack_runs_in_a_namespace_too(tmp_path):
+    out = subprocess.run(["bash", str(LAUNCH), "--compose", "--namespace", "/leg3", "--duration", "0.2",
+                          "--domain-id", "91", "--bag", str(tmp_path / "bag")],
+                         capture_output=True, text=True, timeout=180, env=ENV, cwd=ROOT)
+    assert out.returncode == 0, out.stdout + out.stderr
+    report = summary(tmp_path / "bag")
+    assert report["namespace"] == "/leg3" and report["samples"] == 200 and report["missing_samples"] == 0
