@@ -275,7 +275,6 @@ trap 'stop_all' EXIT
 echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 hold_cpu_latency
-start_progress
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
@@ -295,6 +294,7 @@ else
     start_node "$PLANT_NAME" "${PLANT_CMD[@]}" "${PLANT_ARGS[@]}"
 fi
 
+start_progress  # after the last line the start-up prints, before the trial's first second
 # --- wait: the plant ends the run; any other node ending first is a failure ------------------------
 STATUS=0
 FAILED=""
