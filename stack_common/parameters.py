@@ -33,8 +33,8 @@ from prosthesis_core.bounds import Bound, NotANumber
 RCLPY_PARAMETERS = ("use_sim_time", "start_type_description_service")
 
 # Ranges of the node settings several nodes share (the physical ones are the core's).
-WAIT_FOR_SUBSCRIBERS = Bound(0, 64, "", "matched readers to wait for before the first message (the "
-                             "stack has at most four per topic)", integer=True)
+WAIT_FOR_SUBSCRIBERS = Bound(0, 64, "", "matched readers to wait for before the first message; a leg's "
+                             "topics have a handful (controller, recorder, a viewer)", integer=True)
 FIFO_PRIORITY = Bound(0, 99, "", "Linux SCHED_FIFO priorities are 1-99; 0 leaves the normal scheduler",
                       integer=True)
 CLOCK_EVERY = Bound(1, 1_000_000, "samples", "/clock carries every n-th sample's time; sim time "
@@ -47,8 +47,8 @@ WAIT_TIMEOUT_S = Bound(0.0, 3600.0, "s", "how long start-up waits for its peers 
 class Spec:
     """One ROS parameter of a node.
 
-    ``bound``: a number's (a vector's, or with a list default each entry's) unit and range; ``choices``: the
-    values a string may take; ``read_only``: set at start-up (YAML, ``-p``), fixed while the
+    ``bound``: a number's (a vector's, or with a list default each entry's) unit and range;
+    ``choices``: the values a string may take; ``read_only``: set at start-up (YAML, ``-p``), fixed while the
     node runs. The type follows from the bound, or else from the default.
     """
 
