@@ -33,7 +33,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from prosthesis_core.bounds import RATE_HZ, Bound, bound_of
+from prosthesis_core.bounds import RATE_HZ, TRIAL_DURATION_S, Bound, bound_of
 from stack_common import contract as c
 from stack_common.conversions import (
     MessageRejected,
@@ -85,7 +85,7 @@ BRIDGE_SPECS = (
          "refused: it exists only in simulation)", **_RO),
     Spec("rate_hz", c.DEFAULT_RATE_HZ, "the rig's period: stamps are t_k = k / rate_hz", RATE_HZ, **_RO),
     Spec("duration_s", 0.0, "trial length (0: run until stopped)",
-         Bound(0.0, 86400.0, "s", "0 runs until stopped; a trial longer than a day is a typo"), **_RO),
+         TRIAL_DURATION_S, **_RO),
     Spec("wait_for_subscribers", 1, "matched readers of /joint_states and /grf before sample 0",
          WAIT_FOR_SUBSCRIBERS, **_RO),
     Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)", WAIT_TIMEOUT_S,

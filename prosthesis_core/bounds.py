@@ -151,3 +151,5 @@ SUBSTEPS = Bound(1, 1000, "", "RK4 sub-steps per control period: 1000 cost ~0.3 
                  integer=True)
 SCALE = Bound(0.1, 10.0, "", "the robustness study's factor on the parameters the controller does not "
               "know (docs/equations.md); beyond 10x or below 0.1x the plant is no longer this leg")
+TRIAL_DURATION_S = Bound(0.0, 86400.0, "s", "a ROS trial's length, 0 running until stopped; a trial "
+                         "longer than a day is a typo")

@@ -146,7 +146,7 @@ case "$BAG" in /*) ;; *) BAG="$PWD/$BAG" ;; esac
 
 cd "$ROOT" || exit 2
 LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
-preflight=("$PY" -m stack_common.preflight --params "$PARAMS" --bag "$BAG")
+preflight=("$PY" -m stack_common.preflight --params "$PARAMS" --bag "$BAG" --duration "$DURATION" --scale "$SCALE")
 [[ -n "$GAIT" ]] && preflight+=(--gait "$GAIT")
 # A parameter file keyed controller_node applies at the root only (rcl matches fully qualified
 # names): in a namespace the controller reads the same values from a copy keyed /**/controller_node.

@@ -28,7 +28,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 
-from prosthesis_core.bounds import RATE_HZ, SCALE, SUBSTEPS, Bound, bound_of
+from prosthesis_core.bounds import RATE_HZ, SCALE, SUBSTEPS, TRIAL_DURATION_S, Bound, bound_of
 from prosthesis_core.closed_loop import X0_CHOICES, ClosedLoopSettings, plant_for
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
@@ -76,7 +76,7 @@ SIM_SPECS = (
          **_READ_ONLY),
     Spec("substeps", 4, "RK4 sub-steps per period", SUBSTEPS, **_READ_ONLY),
     Spec("duration_s", 4.0, "trial length (0: run until stopped)",
-         Bound(0.0, 86400.0, "s", "0 runs until stopped; a trial longer than a day is a typo"),
+         TRIAL_DURATION_S,
          **_READ_ONLY),
     Spec("scale", 1.0, "factor on the leg's uncertain parameters (the robustness study, EQUATIONS.md)",
          SCALE, **_READ_ONLY),

@@ -9,6 +9,7 @@ ROS domain ids 80–84 are this file's.
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -216,3 +217,16 @@ def test_the_parameter_table_of_interfaces_md_is_the_codes():
     text = (ROOT / "ros2_ws" / "INTERFACES.md").read_text()
     block = text.split("<!-- parameters: python -m stack_common.parameters -->\n")[1]
     assert block.split("\n<!-- end parameters -->")[0] == markdown_table(stack_specs())
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--scale", "1e6"], "--scale must satisfy 0.1 <= value <= 10"),
+    (["--duration", "1e9"], "--duration must satisfy 0 <= value <= 86400 s"),
+])
+def test_launch_checks_duration_and_scale_against_the_sims_ranges_before_starting(tmp_path, args, words):
+    launch = ROOT / "ros2_ws" / "launch.sh"
+    out = subprocess.run(["bash", str(launch), *args, "--bag", str(tmp_path / "never")],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT,
+                         env={**os.environ, "PYTHON": sys.executable})
+    assert out.returncode == 2 and words in out.stderr, out.stderr
+    assert not (tmp_path / "never").exists()
