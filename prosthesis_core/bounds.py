@@ -145,7 +145,7 @@ def check_fields(instance, display: dict[str, str] | None = None) -> None:
 # --- ranges shared by several dataclasses (one rule, one place) -----------------------------------
 RATE_HZ = Bound(1.0, 10000.0, "Hz", "the control loop's sample rate, t_k = k / rate_hz in every stamp; "
                 "up to 10 kHz, where the sampled loop behaves like the paper's continuous-time one "
-                "(EQUATIONS.md, docs/reproduction.md)")
+                "(docs/equations.md, docs/reproduction.md)")
 SUBSTEPS = Bound(1, 1000, "", "RK4 sub-steps per control period: 1000 cost ~0.3 ms of each 1 ms period "
                  "here (measured, PlantSimulator.step), a third of the real-time budget",
                  integer=True)

@@ -78,7 +78,7 @@ SIM_SPECS = (
     Spec("duration_s", 4.0, "trial length (0: run until stopped)",
          TRIAL_DURATION_S,
          **_READ_ONLY),
-    Spec("scale", 1.0, "factor on the leg's uncertain parameters (the robustness study, EQUATIONS.md)",
+    Spec("scale", 1.0, "factor on the leg's uncertain parameters (the robustness study, docs/equations.md)",
          SCALE, **_READ_ONLY),
     Spec("scale_geometry", False, "scale the link lengths l2, l3 too", **_READ_ONLY),
     Spec("x0", "desired", "initial state: the desired gait's at t = 0, or the paper's",

@@ -242,8 +242,7 @@ def stack_specs() -> dict[str, tuple[Spec, ...]]:
     from recorder.node import RECORDER_SPECS
     from reference_node.node import REFERENCE_SPECS
     from sim_node.node import SIM_SPECS
-
-    from . import names
+    from stack_contract import names
 
     return {names.CONTROLLER_NODE: GAIN_SPECS + NODE_SPECS, names.SIM_NODE: SIM_SPECS,
             names.REFERENCE_NODE: REFERENCE_SPECS, names.RECORDER_NODE: RECORDER_SPECS,

@@ -26,10 +26,10 @@ from controller_node.node import ControllerNode
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.gains_file import load_parameters
 from recorder.node import RecorderNode
-from recorder.summary import read_bag, summary
+from recorder.summary import summary
 from sim_node.node import SimNode
 from stack_common import contract as c
-from stack_common.names import bag_namespace, namespace_of, resolve, root_name
+from stack_contract.names import bag_namespace, namespace_of, relative, resolve, root_name
 from tests.ros_helpers import executor_for, ros_context, spin_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,6 +42,7 @@ def test_relative_names_resolve_in_the_namespace_and_at_the_root_by_default():
     assert resolve(c.CONTROLLER_STATE, "/leg1") == "/leg1/controller/state"
     assert resolve(c.CLOCK, "/lab/leg2/") == "/lab/leg2/clock"
     assert all(not name.startswith("/") for name in c.STACK_TOPICS)
+    assert relative("/effort_controller/commands") == c.COMMANDS
 
 
 def test_a_bags_namespace_is_found_from_its_stack_topics():
@@ -180,9 +181,9 @@ def test_each_leg_of_two_in_one_graph_records_only_its_own_topics(two_legs, ns):
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     topics = {t["topic_metadata"]["name"] for t in meta["topics_with_message_count"]}
     assert topics == {resolve(t, ns) for t in c.STACK_TOPICS}
-    report = summary(bag)
+    report = summary(bag)  # read under the root names
     assert report["namespace"] == ns and report["samples"] == 500 and report["missing_samples"] == 0
-    assert report["counts"][resolve(c.JOINT_STATES, ns)] == 500
+    assert report["counts"][resolve(c.JOINT_STATES)] == 500
 
 
 @pytest.mark.parametrize("ns", LEGS)
@@ -192,11 +193,10 @@ def test_each_legs_bag_equals_its_own_offline_run(two_legs, ns):
     gains = load_parameters(params).gains
     assert gains != load_parameters(LEGS["/leg1"][1]).gains or ns == "/leg1"
     offline = simulate(gains, ClosedLoopSettings(duration_s=DURATION_S, scale=scale))
-    traj = read_bag(bag)
-    np.testing.assert_array_equal(traj.x, offline.x)
-    np.testing.assert_array_equal(traj.u, offline.u)
-    trial = analyse(open_bag(bag))  # the offline analysis reads it under the root names
+    trial = analyse(open_bag(bag), plot_points=None)  # under the root names
     assert trial.samples == 500
+    np.testing.assert_array_equal(trial.series["x"], offline.x)
+    np.testing.assert_array_equal(trial.series["u"], offline.u)
     np.testing.assert_allclose(trial.table.cost, offline.table.cost, rtol=1e-9, atol=0)
 
 
