@@ -47,7 +47,7 @@ MC = {"draws": 4, "seed": 1, "axes": {"m1": {"uniform": [0.7, 1.3]}}}
     ({"axes": {"command_delay": [0, 1.5]}}, "axes.command_delay\\[1\\]: must be a whole number"),
     ({"axes": {"command_delay": [-1]}}, "axes.command_delay\\[0\\]: must be >= 0"),
     ({"axes": {"rate_hz": [0]}}, "axes.rate_hz\\[0\\]: must be > 0"),
-    ({"axes": {"rate_hz": [0.1]}}, "at least one sample"),
+    ({"axes": {"rate_hz": [1.0], "duration_s": [0.4]}}, "at least one sample"),
     ({"axes": {"gait": ["/nonexistent/gait.csv"]}}, "axes.gait\\[0\\]: .*no such file"),
     ({"axes": {"m1": {"uniform": [0.7, 1.3]}}, "seed": 0}, "draws: missing"),
     ({"axes": {"m1": {"uniform": [0.7, 1.3]}}, "draws": 3}, "seed: missing"),
