@@ -167,3 +167,15 @@ class PlantSimulator:
 def sample_time(step: int, rate_hz: float) -> float:
     """Time of control sample ``step``; every component uses this one formula."""
     return step / rate_hz
+
+
+def trial_samples(duration_s: float, rate_hz: float) -> int:
+    """Control samples in a trial of ``duration_s``: k = 0 … n − 1."""
+    return int(round(duration_s * rate_hz))
+
+
+def last_sample_time(duration_s: float, rate_hz: float) -> float:
+    """Time of a trial's last control sample; inf for a trial without end (duration 0)."""
+    if duration_s == 0:
+        return math.inf
+    return sample_time(trial_samples(duration_s, rate_hz) - 1, rate_hz)
