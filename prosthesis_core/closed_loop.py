@@ -32,11 +32,11 @@ from .controller import (
     controller_step,
 )
 from .cost import ACC_SIZE, TableII, accumulate_sample
-from .gait import GaitReference, load_gait
+from .gait import GaitProvenance, GaitReference, load_gait
 from .impedance import ImpedanceModel
 from .model import N_PARAMS, ground_reaction, parameter_vector
 from .params import PAPER_X0, LegParams, TreadmillParams
-from .plant import PLANT_WORK_ROWS, PlantConfig, plant_step, sample_time
+from .plant import PLANT_WORK_ROWS, PlantConfig, last_sample_time, plant_step, sample_time, trial_samples
 
 X0_CHOICES = ("desired", "paper")
 
@@ -79,7 +79,12 @@ class ClosedLoopSettings:
 
     @property
     def n_samples(self) -> int:
-        return int(round(self.duration_s * self.rate_hz))
+        return trial_samples(self.duration_s, self.rate_hz)
+
+    @property
+    def last_sample_s(self) -> float:
+        """The reference must reach this time (the trial's last control sample)."""
+        return last_sample_time(self.duration_s, self.rate_hz)
 
     @property
     def period_s(self) -> float:
@@ -180,11 +185,13 @@ class ClosedLoopResult:
     diverged: bool
     diverged_at: float | None
     settings: ClosedLoopSettings
+    gait: GaitProvenance | None = None  # where the reference came from
 
     def summary(self) -> dict:
         """The keys of ``tuner evaluate --json``."""
         return {**self.table.to_dict(), "diverged": self.diverged,
-                "diverged_at": self.diverged_at, **self.settings.to_dict()}
+                "diverged_at": self.diverged_at, **self.settings.to_dict(),
+                "gait": self.gait.to_dict() if self.gait is not None else None}
 
 
 @dataclass(frozen=True)
@@ -301,4 +308,4 @@ def simulate(gains: ControllerGains = PAPER_GAINS,
         grf=logs["grf"][0, :n],
         **{name: monitor[:, sl] for name, sl in MONITOR_SLICES.items()},
         p_true=p_true, table=batch.tables[0], diverged=step >= 0, diverged_at=diverged_at,
-        settings=settings)
+        settings=settings, gait=gait.provenance)
