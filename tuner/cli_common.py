@@ -12,7 +12,7 @@ from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
 from stack_common.cli_args import non_negative_int, positive_float, positive_int
 
-__all__ = ["add_trial_arguments", "given_options", "positive_float", "positive_int", "resolve_gait",
+__all__ = ["add_trial_arguments", "fail", "given_options", "positive_float", "positive_int", "resolve_gait",
            "resolve_gains"]
 
 
@@ -36,7 +36,10 @@ def add_trial_arguments(parser: argparse.ArgumentParser, *, several_delays: bool
     parser.add_argument("--substeps", type=positive_int, default=4, metavar="N",
                         help="RK4 sub-steps of the plant per control period (default 4)")
     parser.add_argument("--gait", type=Path, default=None, metavar="FILE.csv",
-                        help="desired gait CSV (t,q1,q2,q3[,dq…,ddq…]); default: bundled CSU data")
+                        help="desired gait CSV (t,q1,q2,q3[,dq…,ddq…]), followed as given when it "
+                             "covers the trial, else looped as one loop; default: bundled CSU data")
+    parser.add_argument("--gait-period", type=positive_float, default=None, metavar="S",
+                        help="loop the --gait file at this period (a recording of whole strides)")
     parser.add_argument("--x0", choices=X0_CHOICES, default="desired",
                         help="initial state: [qd(0), q̇d(0)] (default) or the paper's x0")
     delay_help = "apply each command N periods after its sample, as a rig behind a network link does"
@@ -63,11 +66,20 @@ def given_options(parser: argparse.ArgumentParser, argv, dests) -> set[str]:
     return {d for d in dests if getattr(namespace, d) is not marker}
 
 
-def resolve_gait(parser: argparse.ArgumentParser, path):
+def fail(parser: argparse.ArgumentParser, message: str):
+    """Exit 2 with one line (no usage block): for inputs whose message names the value."""
+    parser.exit(2, f"{parser.prog}: error: {message}\n")
+
+
+def resolve_gait(parser: argparse.ArgumentParser, args: argparse.Namespace, settings):
+    """The trial's gait from --gait and --gait-period, decided against the trial's last sample."""
+    if args.gait_period is not None and args.gait is None:
+        fail(parser, "--gait-period needs --gait FILE.csv (the bundled gait's stride comes from its "
+                     "own heel strikes)")
     try:
-        return load_gait(path)
+        return load_gait(args.gait, period_s=args.gait_period, last_sample_s=settings.last_sample_s)
     except GaitFileError as exc:
-        parser.error(str(exc))
+        fail(parser, f"--gait: {exc}")
 
 
 def resolve_gains(parser: argparse.ArgumentParser, value: str):

@@ -27,7 +27,6 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     gains, impedance = resolve_gains(parser, args.gains)
-    gait = resolve_gait(parser, args.gait)
     try:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale=args.scale,
@@ -35,20 +34,22 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                       command_delay=args.command_delay)
     except ValueError as exc:
         parser.error(str(exc))
+    gait = resolve_gait(parser, args, settings)
     result = simulate(gains, settings, gait, impedance=impedance or ImpedanceModel())
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))
     else:
-        print(format_table(summary, gait.source))
+        print(format_table(summary, gait.provenance.describe()))
     return 0
 
 
-def format_table(summary: dict, gait_source: str) -> str:
+def format_table(summary: dict, gait: str) -> str:
     lines = [f"Table II  rate {summary['rate_hz']:g} Hz, {summary['duration_s']:g} s, "
-             f"scale {summary['scale']:g}, gait: {gait_source}"
+             f"scale {summary['scale']:g}"
              + (f", commands applied {summary['command_delay']} period(s) late"
-                if summary["command_delay"] else "")]
+                if summary["command_delay"] else ""),
+             f"  gait: {gait}"]
     lines += table_ii_lines(summary)
     status = f"DIVERGED at t = {summary['diverged_at']:.3f} s" if summary["diverged"] else "stable"
     lines.append(f"  {status}")

@@ -122,8 +122,8 @@ def add_parser(subparsers) -> None:
 # What a study spec says for --scenarios: these flags would say it twice.
 SCENARIO_EXCLUSIVE = {"robust": "--robust", "robust_scales": "--robust-scales",
                       "command_delay": "--command-delay", "rate": "--rate", "duration": "--duration",
-                      "gait": "--gait", "substeps": "--substeps", "x0": "--x0",
-                      "scale_geometry": "--scale-geometry"}
+                      "gait": "--gait", "gait_period": "--gait-period", "substeps": "--substeps",
+                      "x0": "--x0", "scale_geometry": "--scale-geometry"}
 
 
 def quantile_arg(text: str) -> float:
@@ -249,6 +249,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append("--scale-geometry")
     if args.gait is not None:
         parts += ["--gait", str(args.gait)]
+    if args.gait_period is not None:
+        parts += ["--gait-period", f"{args.gait_period!r}"]
     if args.scenarios is not None:
         parts += ["--scenarios", str(args.scenarios)]
         if args.quantile is not None:
@@ -288,12 +290,15 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     options = build_options(parser, args)
     check_output(parser, args.out)
     spec = check_scenario_flags(parser, args)
-    gait = resolve_gait(parser, args.gait) if spec is None else None
     phi = (args.boundary_layer,) * 3
     try:
         settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
                                       substeps=args.substeps, scale_geometry=args.scale_geometry,
                                       x0=args.x0, command_delay=args.command_delay[0])
+    except ValueError as exc:
+        parser.error(str(exc))
+    gait = resolve_gait(parser, args, settings) if spec is None else None
+    try:
         # The search box inside the gains' physical ranges (and phi valid), before any work.
         ControllerGains.from_vector(np.array(options.lower), phi=phi)
         ControllerGains.from_vector(np.array(options.upper), phi=phi)
@@ -390,15 +395,16 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         "pso": options.to_dict(),
         **({k: v for k, v in settings.to_dict().items() if k != "scale"} if spec is None else {}),
         "out": str(args.out), "history_csv": str(history_path), "plot_png": str(plot_path),
+        "gait": gait.provenance.to_dict() if gait is not None else None,
     }
     if args.json:
         print(json.dumps(summary, allow_nan=False))
     else:
-        print(format_summary(summary))
+        print(format_summary(summary, gait.provenance.describe() if gait is not None else None))
     return 0
 
 
-def format_summary(summary: dict) -> str:
+def format_summary(summary: dict, gait: str | None) -> str:
     first, best = summary["initial_best_cost"], summary["best_cost"]
     gains = summary["gains"]
     kind = "scenarios" if summary["scenarios"] else "robust" if summary["robust"] else "nominal"
@@ -415,6 +421,8 @@ def format_summary(summary: dict) -> str:
              "  Kd     " + " ".join(f"{v:9.3f}" for v in gains["Kd"]),
              "  lambda " + " ".join(f"{v:9.3f}" for v in gains["lambda"]),
              "  mu     " + " ".join(f"{v:9.5f}" for v in gains["mu"])]
+    if gait is not None:
+        lines.append(f"  gait: {gait}")
     scenarios = summary["best_scenarios"]
     if scenarios is not None:
         worst = "inf" if scenarios["worst_cost"] is None else f"{scenarios['worst_cost']:.4f}"
