@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from .bounds import Bound
 from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part of this API)
     ACCELERATION_COLUMNS,
     POSITION_COLUMNS,
@@ -62,6 +63,9 @@ JUMP_TOLERANCE = (1e-3, 2e-3, 2e-3)
 VELOCITY_JUMP_TOLERANCE = (0.05, 0.1, 0.1)
 MAX_FIT_ELEMENTS = 25_000_000  # rows × columns of a loop's least-squares system (200 MB)
 TIME_SLACK_S = 1e-9  # a sample this close past a file's last row still lies on it
+GAIT_PERIOD_S = Bound(0.0, 3600.0, "s", "0: the gait file decides (followed as given, or one loop); else "
+                      f"loop the file at this stride period, from {MIN_LOOP_PERIOD_S:g} s (no stride is "
+                      "shorter) to the file's span")
 
 
 # --- the kernels: one evaluation for every consumer ---------------------------------------

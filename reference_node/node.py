@@ -1,15 +1,19 @@
-"""reference_node: the desired gait qd(t) (bundled CSU data or a user CSV), looped.
+"""reference_node: the desired gait qd(t), the bundled CSU data or a user CSV.
 
 Publishes one /reference message per control sample, stamped t_k, ``lookahead``
 samples ahead of the plant (it follows /clock, or /joint_states for a plant that
 publishes no clock), on a transient-local topic: the controller always has the
 reference for the sample it is about to answer, so the reference stays off the
 lockstep critical path. Values come from :meth:`GaitReference.sample` at t_k = k / rate,
-bit-identical to the offline loop's grid.
+bit-identical to the offline loop's grid. The gait is loaded by the core's rules
+(``prosthesis_core.gait``): a file covering the trial (``duration_s``) is followed as
+given and published up to its last row; a shorter one, or one with ``gait_period_s``,
+is looped. The log and /diagnostics say which.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 
@@ -19,9 +23,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from prosthesis_core.bounds import RATE_HZ, Bound
-from prosthesis_core.gait import GaitFileError, load_gait
-from prosthesis_core.plant import sample_time
+from prosthesis_core.bounds import RATE_HZ, TRIAL_DURATION_S, Bound
+from prosthesis_core.gait import GAIT_PERIOD_S, GaitFileError, load_gait
+from prosthesis_core.plant import last_sample_time, sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, RateMeter, diagnostic_array
@@ -33,6 +37,11 @@ FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
 BURST_PERIOD_S = 0.002  # catching up on the look-ahead: max_burst samples this often
 REFERENCE_SPECS = (  # all read-only: a run's reference is fixed (restart the node to change it)
     Spec("gait_csv", "", "desired gait CSV (\"\": the bundled CSU gait)", read_only=True),
+    Spec("gait_period_s", 0.0, "loop gait_csv at this period (a recording of whole strides)", GAIT_PERIOD_S,
+         read_only=True),
+    Spec("duration_s", 4.0, "the trial the reference must cover: a file reaching its last sample is "
+         "followed as given (and published up to its last row), a shorter one looped", TRIAL_DURATION_S,
+         read_only=True),
     Spec("rate_hz", c.DEFAULT_RATE_HZ, "sample rate: reference k is for t_k = k / rate_hz", RATE_HZ,
          read_only=True),
     Spec("lookahead", 500, "samples published ahead of the plant's newest sample",
@@ -71,11 +80,14 @@ class ReferenceConfig:
         self.max_burst = integer_at_least("max_burst", values["max_burst"], 1)
         if values["follow_topic"] not in FOLLOW_TOPICS:
             raise ValueError(f"follow_topic must be one of {FOLLOW_TOPICS}, got {values['follow_topic']!r}")
+        period = values["gait_period_s"]  # ranges checked by the parameters' specs
         try:
-            self.gait = load_gait(values["gait_csv"] or None)
+            self.gait = load_gait(values["gait_csv"] or None, period_s=float(period) if period else None,
+                                  last_sample_s=last_sample_time(float(values["duration_s"]), float(rate)))
         except GaitFileError as exc:
             raise ValueError(str(exc)) from None
         self.rate_hz = float(rate)
+        self.last_k = self.gait.last_sample(self.rate_hz)  # None: a loop, published without end
         self.lookahead = lookahead
         self.follow_topic = values["follow_topic"]
 
@@ -105,8 +117,8 @@ class ReferenceNode(Node):
         self._matched_at = None
         self.started = False
         self._start_timer = self.create_timer(0.005, self._try_start, clock=steady_clock())
-        self.get_logger().info(f"{self.config.gait.source}, stride {self.config.gait.period_s:.4f} s, "
-                               f"{self.config.lookahead} samples ahead of {self.config.follow_topic}")
+        self.get_logger().info(f"gait: {self.config.gait.provenance.describe()}")
+        self.get_logger().info(f"{self.config.lookahead} samples ahead of {self.config.follow_topic}")
 
     def _try_start(self) -> None:
         now = time.monotonic()
@@ -118,7 +130,7 @@ class ReferenceNode(Node):
             return
         self._start_timer.cancel()
         self.started = True
-        self.target_k = max(self.newest_plant_k, 0) + self.config.lookahead - 1
+        self._aim(max(self.newest_plant_k, 0) + self.config.lookahead - 1)
         self._catch_up = self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
         self._publish_burst()
 
@@ -130,9 +142,15 @@ class ReferenceNode(Node):
             return
         if k > self.newest_plant_k:
             self.newest_plant_k = k
-            self.target_k = max(self.target_k, k + self.config.lookahead)
+            self._aim(k + self.config.lookahead)
             if self.started:
                 self._publish_burst()
+
+    def _aim(self, k: int) -> None:
+        """Publish up to sample k; a file followed as given ends with its last row."""
+        if self.config.last_k is not None:
+            k = min(k, self.config.last_k)
+        self.target_k = max(self.target_k, k)
 
     def _publish_burst(self) -> None:
         """The next samples up to ``target_k``, at most ``max_burst`` of them; the catch-up
@@ -153,7 +171,8 @@ class ReferenceNode(Node):
     def _publish_diagnostics(self) -> None:
         values = {"rate_hz": f"{self.published.rate():.1f}", "published": self.published.count,
                   "next_sample": self.next_k, "plant_sample": self.newest_plant_k,
-                  "lookahead": self.config.lookahead, "gait": self.config.gait.source}
+                  "lookahead": self.config.lookahead,
+                  "gait": json.dumps(self.config.gait.provenance.to_dict())}
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.REFERENCE_NODE, OK,
                                                "publishing ahead", values))
 

@@ -11,6 +11,7 @@ import signal
 import sys
 
 from hardware_bridge.realtime import tune_process
+from prosthesis_core.gait import GaitFileError
 from stack_common.cli_args import non_negative_float, port, positive_float, positive_int, probability
 from stack_common.gc_policy import freeze_startup_heap
 
@@ -41,6 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x0", choices=("desired", "paper"), default="desired",
                    help="initial state: [qd(0), q̇d(0)] of the gait (default) or the paper's x0")
     p.add_argument("--gait", default=None, metavar="FILE.csv", help="gait for x0=desired (default: bundled)")
+    p.add_argument("--gait-period", type=positive_float, default=None, metavar="S",
+                   help="loop --gait at this period, as the reference node does (default: the file decides)")
+    p.add_argument("--trial-duration", type=non_negative_float, default=None, metavar="S",
+                   help="the trial the gait must cover, as the reference node's duration_s "
+                        "(default: --duration; 0: until stopped)")
     p.add_argument("--loss", type=probability, default=0.0, metavar="P",
                    help="drop each datagram, either direction, with probability P (default 0)")
     p.add_argument("--delay-ms", type=non_negative_float, default=0.0, metavar="D",
@@ -66,6 +72,7 @@ def main(argv=None) -> int:
         config = EmulatorConfig(
             port=args.port, host=args.host, peer=args.peer, rate_hz=args.rate, substeps=args.substeps,
             watchdog_s=args.watchdog_ms / 1e3, scale=args.scale, x0=args.x0, gait=args.gait,
+            gait_period_s=args.gait_period, trial_duration_s=args.trial_duration,
             loss=args.loss, delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, seed=args.seed,
             duration_s=args.duration, record=args.record, stats=args.stats)
     except (ValueError, TypeError) as exc:
@@ -74,13 +81,17 @@ def main(argv=None) -> int:
         rig = RigEmulator(config)
     except OSError as exc:
         parser.error(f"cannot bind {args.host}:{args.port}: {exc}")
-    except ValueError as exc:  # e.g. a bad gait file
+    except GaitFileError as exc:  # one line: the message names file, row and value
+        parser.exit(2, f"{parser.prog}: error: --gait: {exc}\n")
+    except ValueError as exc:
         parser.error(str(exc))
     for problem in tune_process(args.rt_priority):
         print(f"rig_emulator: warning: {problem}", file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, lambda *_: rig.stop())
     signal.signal(signal.SIGINT, lambda *_: rig.stop())
     print(f"rig_emulator: listening on {args.host}:{rig.port}, session {rig.session:#010x}", flush=True)
+    if args.x0 == "desired":  # after the line EmulatorProcess and launch.sh wait for
+        print(f"rig_emulator: x0 on the gait: {rig.gait.provenance.describe()}", flush=True)
     freeze_startup_heap()
     stats = rig.run()
     print(f"rig_emulator: stopped after {stats.steps} steps, {stats.missed_periods} missed periods, "

@@ -45,7 +45,7 @@ from hardware_bridge import protocol
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
-from prosthesis_core.plant import PlantConfig, PlantSimulator
+from prosthesis_core.plant import PlantConfig, PlantSimulator, last_sample_time
 
 END_STOPS = ((-0.5, 0.5), (0.0, 3.1), (-0.5, 2.8))  # m, rad, rad: hip, thigh, knee travel
 MAX_DRAIN_PER_WAKE = 256  # datagrams handled per wake-up, so a flood cannot starve the tick
@@ -65,6 +65,8 @@ class EmulatorConfig:
     scale: float = 1.0
     x0: str = "desired"
     gait: str | None = None
+    gait_period_s: float | None = None  # loop ``gait`` at this period (whole strides)
+    trial_duration_s: float | None = None  # the trial the gait must cover (None: duration_s)
     loss: float = 0.0
     delay_s: float = 0.0
     jitter_s: float = 0.0
@@ -78,9 +80,9 @@ class EmulatorConfig:
             raise ValueError(f"port must be 0..65535, got {self.port!r}")
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be a probability in [0, 1), got {self.loss!r}")
-        for name in ("delay_s", "jitter_s", "duration_s"):
+        for name in ("delay_s", "jitter_s", "duration_s", "trial_duration_s"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
+            if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s > 0):
             raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
@@ -157,7 +159,9 @@ class RigEmulator:
 
     def __init__(self, config: EmulatorConfig) -> None:
         self.config = config
-        gait = load_gait(config.gait)
+        trial_s = config.duration_s if config.trial_duration_s is None else config.trial_duration_s
+        self.gait = gait = load_gait(config.gait, period_s=config.gait_period_s,
+                                     last_sample_s=last_sample_time(trial_s, config.rate_hz))
         settings = ClosedLoopSettings(rate_hz=config.rate_hz, substeps=config.substeps,
                                       scale=config.scale, x0=config.x0)
         self.plant = PlantSimulator(LegParams().scaled(config.scale), TreadmillParams(),

@@ -30,9 +30,9 @@ from std_msgs.msg import Float64MultiArray
 
 from prosthesis_core.bounds import RATE_HZ, SCALE, SUBSTEPS, TRIAL_DURATION_S, Bound, bound_of
 from prosthesis_core.closed_loop import X0_CHOICES, ClosedLoopSettings, plant_for
-from prosthesis_core.gait import GaitFileError, load_gait
+from prosthesis_core.gait import GAIT_PERIOD_S, GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
-from prosthesis_core.plant import PlantConfig, PlantSimulator
+from prosthesis_core.plant import PlantConfig, PlantSimulator, last_sample_time
 from stack_common import contract as c
 from stack_common.conversions import (
     MessageRejected,
@@ -89,6 +89,8 @@ SIM_SPECS = (
          constraints="[0.0] (one entry: not given) or 6 numbers", **_READ_ONLY),
     Spec("gait_csv", "", "desired gait CSV (\"\": the bundled CSU gait; x0 = desired needs qd(0))",
          **_READ_ONLY),
+    Spec("gait_period_s", 0.0, "loop gait_csv at this period, as the reference node does (x0 = desired: "
+         "the same qd(0))", GAIT_PERIOD_S, **_READ_ONLY),
     Spec("wait_for_subscribers", 1, "matched readers of /joint_states and /grf before sample 0",
          WAIT_FOR_SUBSCRIBERS, **_READ_ONLY),
     Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)",
@@ -140,8 +142,10 @@ class SimConfig:
                 raise ValueError(f"initial_state must be 6 finite numbers, got {initial.tolist()}")
             self.x0 = initial
         elif initial.shape == (1,):
-            try:
-                gait = load_gait(values["gait_csv"] or None)
+            period = values["gait_period_s"]  # its range checked by the parameter's spec
+            try:  # the reference node's rules: the same qd(0)
+                gait = load_gait(values["gait_csv"] or None, period_s=float(period) if period else None,
+                                 last_sample_s=last_sample_time(duration, self.settings.rate_hz))
             except GaitFileError as exc:
                 raise ValueError(str(exc)) from None
             self.x0 = self.settings.initial_state(gait)

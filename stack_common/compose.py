@@ -31,7 +31,7 @@ def _overrides(values: dict) -> list[Parameter]:
 
 def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, scale: float = 1.0,
                 controller: ControllerParameters | None = None, gait_csv: str = "",
-                bag: str | None = None, sim_extra: dict | None = None,
+                gait_period_s: float = 0.0, bag: str | None = None, sim_extra: dict | None = None,
                 controller_extra: dict | None = None, namespace: str = "") -> dict:
     """Create the nodes in ``context`` (in ``namespace``, "" = the root); returns {name: node}.
     The recorder only with ``bag``."""
@@ -50,13 +50,15 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     if bag:
         nodes["recorder"] = RecorderNode(**where, parameter_overrides=_overrides({"bag": str(bag)}))
     nodes["reference_node"] = ReferenceNode(**where, parameter_overrides=_overrides(
-        {"rate_hz": rate, "gait_csv": gait_csv, "use_sim_time": True, "wait_for_subscribers": readers}))
+        {"rate_hz": rate, "gait_csv": gait_csv, "gait_period_s": float(gait_period_s),
+         "duration_s": float(duration_s), "use_sim_time": True, "wait_for_subscribers": readers}))
     nodes["controller_node"] = ControllerNode(**where, parameter_overrides=_overrides(
         {**gains, **watchdog, "use_sim_time": True, "wait_for_subscribers": readers,
          **(controller_extra or {})}))
     nodes["sim_node"] = SimNode(**where, parameter_overrides=_overrides(
         {"mode": mode, "duration_s": float(duration_s), "scale": float(scale), "rate_hz": rate,
-         "gait_csv": gait_csv, "wait_for_subscribers": readers, **(sim_extra or {})}))
+         "gait_csv": gait_csv, "gait_period_s": float(gait_period_s), "wait_for_subscribers": readers,
+         **(sim_extra or {})}))
     return nodes
 
 
@@ -86,6 +88,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--params", type=Path)
     parser.add_argument("--gait", default="")
+    parser.add_argument("--gait-period", type=float, default=0.0, help="0: the gait file decides")
     parser.add_argument("--bag", required=True)
     parser.add_argument("--clock-every", type=positive_int, default=1, help="/clock every n-th sample")
     parser.add_argument("--namespace", default="", help="the ROS namespace of every node (e.g. /leg1)")
@@ -105,6 +108,7 @@ def main(argv=None) -> int:
         nodes = build_stack(context, mode=args.mode, duration_s=args.duration, scale=args.scale,
                             controller=controller,
                             gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
+                            gait_period_s=args.gait_period,
                             bag=args.bag, sim_extra={"clock_every": args.clock_every},
                             namespace=args.namespace)
         executor = make_executor(context)
