@@ -3,7 +3,7 @@
 # process; wait for the trial; stop everything; finalise the bag; print a summary.
 #
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
-#                     [--params FILE] [--scale K] [--gait FILE.csv] [--bag DIR] [--domain-id N]
+#                     [--params FILE] [--scale K] [--gait FILE.csv [--gait-period S]] [--bag DIR] [--domain-id N]
 #                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
 #                     [--clock-every N] [--background-nice N] [--cpu-latency US] [--namespace NS]
 #
@@ -18,6 +18,8 @@
 # safety state, from /diagnostics); nothing of it when the output is not a terminal.
 # --namespace NS: every node in ROS namespace NS (e.g. /leg1: /leg1/joint_states ...), so
 # several legs share one graph and domain; the bag holds its own leg's topics only.
+# --gait FILE.csv: followed as given when it covers the trial, else looped as one loop;
+# --gait-period S loops it at S (whole strides). The launch prints where the reference came from.
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -33,6 +35,7 @@ PLANT=sim
 PARAMS="$HERE/config/paper_gains.yaml"
 SCALE=1.0
 GAIT=""
+GAIT_PERIOD=""
 BAG=""
 DOMAIN_ID=0
 COMPOSE=0
@@ -45,7 +48,7 @@ CPU_LATENCY=""
 NAMESPACE=""
 
 usage() {
-    sed -n '2,22p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,24p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -59,6 +62,7 @@ while [[ $# -gt 0 ]]; do
         --params) need_value "$@"; PARAMS="$2"; shift 2 ;;
         --scale) need_value "$@"; SCALE="$2"; shift 2 ;;
         --gait) need_value "$@"; GAIT="$2"; shift 2 ;;
+        --gait-period) need_value "$@"; GAIT_PERIOD="$2"; shift 2 ;;
         --bag) need_value "$@"; BAG="$2"; shift 2 ;;
         --domain-id) need_value "$@"; DOMAIN_ID="$2"; shift 2 ;;
         --compose) COMPOSE=1; shift ;;
@@ -86,6 +90,9 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
     || die_usage "--namespace must be a ROS namespace such as /leg1 (/-separated names of letters, digits, _), got '$NAMESPACE'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
+[[ -z "$GAIT_PERIOD" ]] || is_positive_number "$GAIT_PERIOD" \
+    || die_usage "--gait-period must be a number of seconds > 0, got '$GAIT_PERIOD'"
+[[ -z "$GAIT_PERIOD" || -n "$GAIT" ]] || die_usage "--gait-period needs --gait FILE.csv"
 PLANT_CMD=()
 case "$PLANT" in
     sim) PLANT_CMD=("$PY" -m sim_node) ;;
@@ -114,7 +121,7 @@ fi
 start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags, e.g. fault injection)
     if [[ "$RIG" == emulator ]]; then
         local gait=() line="" t=0
-        [[ ${#GAIT_ARG[@]} -gt 0 ]] && gait=(--gait "${GAIT_ARG[1]#gait_csv:=}")
+        [[ -n "$GAIT" ]] && gait=(--gait "$GAIT_PATH" --trial-duration "$DURATION" ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"})
         # shellcheck disable=SC2086  # RIG_EMULATOR_ARGS is split into flags on purpose
         start_node rig_emulator "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
             --rt-priority "$RT_PRIORITY" --stats "$LOGS/rig_emulator_stats.json" ${RIG_EMULATOR_ARGS:-}
@@ -148,12 +155,15 @@ cd "$ROOT" || exit 2
 LOGS="$(mktemp -d "${TMPDIR:-/tmp}/prosthesis_launch.XXXXXX")"
 preflight=("$PY" -m stack_common.preflight --params "$PARAMS" --bag "$BAG" --duration "$DURATION" --scale "$SCALE")
 [[ -n "$GAIT" ]] && preflight+=(--gait "$GAIT")
+[[ -n "$GAIT_PERIOD" ]] && preflight+=(--gait-period "$GAIT_PERIOD")
 # A parameter file keyed controller_node applies at the root only (rcl matches fully qualified
 # names): in a namespace the controller reads the same values from a copy keyed /**/controller_node.
 CONTROLLER_PARAMS="$PARAMS"
 [[ -n "$NAMESPACE" ]] && CONTROLLER_PARAMS="$LOGS/controller_params.yaml" \
     && preflight+=(--write-params "$CONTROLLER_PARAMS")
-RATE="$("${preflight[@]}")" || { rm -rf "$LOGS"; exit 2; }
+PREFLIGHT="$("${preflight[@]}")" || { rm -rf "$LOGS"; exit 2; }
+RATE="${PREFLIGHT%%$'\n'*}"
+GAIT_INFO="${PREFLIGHT#*$'\n'}"
 
 export ROS_DOMAIN_ID="$DOMAIN_ID"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
@@ -172,7 +182,10 @@ NS_ARGS=()
 [[ -n "$NAMESPACE" ]] && NS_ARGS=(-r "__ns:=$NAMESPACE")
 COMMON=("${NS_ARGS[@]}" -p "rate_hz:=$RATE")
 GAIT_ARG=()
-[[ -n "$GAIT" ]] && GAIT_ARG=(-p "gait_csv:=$(cd "$(dirname "$GAIT")" && pwd)/$(basename "$GAIT")")
+GAIT_PATH=""
+[[ -n "$GAIT" ]] && GAIT_PATH="$(cd "$(dirname "$GAIT")" && pwd)/$(basename "$GAIT")"
+[[ -n "$GAIT" ]] && GAIT_ARG=(-p "gait_csv:=$GAIT_PATH")
+[[ -n "$GAIT_PERIOD" ]] && GAIT_ARG+=(-p "gait_period_s:=$GAIT_PERIOD")
 # In lockstep the plant waits for the controller, so its watchdogs must not fire on a busy
 # machine (they would inject zero effort and break the equality with tuner evaluate).
 WATCHDOG=()
@@ -184,11 +197,13 @@ PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION
 CONTROLLER_ARGS=(--ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS" -p use_sim_time:=true
                  -p wait_for_subscribers:=2
                  "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
-REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p wait_for_subscribers:=2)
+REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p "duration_s:=$DURATION"
+                -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
 # The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis.
 TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS;clock_every=$CLOCK_EVERY"
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
+[[ -n "$GAIT_PERIOD" ]] && TRIAL_DATA+=";gait_period_s=$GAIT_PERIOD"
 # The lockstep sim applies each command over its own sample's period, by construction.
 [[ "$PLANT" == sim && "$MODE" == lockstep ]] && TRIAL_DATA+=";command_delay=0"
 
@@ -274,12 +289,13 @@ trap 'stop_all' EXIT
 
 echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
+echo "launch.sh: gait: $GAIT_INFO"
 hold_cpu_latency
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
         --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"} \
-        ${NAMESPACE:+--namespace "$NAMESPACE"}
+        ${NAMESPACE:+--namespace "$NAMESPACE"} ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"}
     PLANT_NAME=composed
 else
     start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
