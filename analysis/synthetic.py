@@ -33,6 +33,9 @@ def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead:
     geometry = ControllerConfig().geometry()
     te = np.empty(3)
     n = len(result.t)
+    # The reference node's report of where the reference came from (a stack bag has it).
+    gait_status = [] if result.gait is None else [
+        (0, "reference_node", "ok", "", [("gait", json.dumps(result.gait.to_dict()))])]
     for rep in range(repeat):
         for i in range(n):
             k = rep * n + i
@@ -55,7 +58,8 @@ def trial_messages(result: ClosedLoopResult, *, repeat: int = 1, reference_lead:
             yield "/controller/state", t_ns + 2000, cdr.float64_multi_array_writer(STATE_LABEL, state).bytes()
             if i % 100 == 0:
                 yield "/diagnostics", t_ns + 3000, cdr.diagnostic_array_writer(
-                    t_ns, [(0, "controller_node", "ok", "", [("rate_hz", f"{rate:g}")])]).bytes()
+                    t_ns, [(0, "controller_node", "ok", "", [("rate_hz", f"{rate:g}")])]
+                    + (gait_status if k == 0 else [])).bytes()
 
 
 def write_trial_bag(path, result: ClosedLoopResult, *, repeat: int = 1, custom_data: dict | None = None,

@@ -34,11 +34,12 @@ from stack_contract.names import (
     JOINT_NAMES,
     JOINT_STATES,
     REFERENCE,
+    REFERENCE_NODE,
     samples_from_ns,
     samples_from_seconds,
 )
 
-from .bag import Bag
+from .bag import Bag, parse_custom_value
 from .decode import CONTRACT, Rejections, TopicDecoder, TrialError
 from .pairing import COLUMNS, PAIRING_WINDOW, ROW, Completeness, SamplePairer
 from .settings import SETTING_KEYS, SettingsReader, rate_from_stamps, usable_rate
@@ -189,10 +190,13 @@ class TrialAnalysis:
     completeness: Completeness | None = None  # every sample's fate (the launch summary's counts)
 
     def summary(self) -> dict:
-        """The keys and meaning of ``tuner evaluate --json``."""
+        """The keys and meaning of ``tuner evaluate --json`` (``gait``: what the bag's reference
+        node reported of where its reference came from, None if it did not)."""
         div = self.divergence
+        gait = parse_custom_value(self.diagnostics.get(REFERENCE_NODE, {}).get("gait"))
         return {**self.table.to_dict(), "diverged": div is not None,
-                "diverged_at": None if div is None else div.t, **self.settings}
+                "diverged_at": None if div is None else div.t, **self.settings,
+                "gait": gait if isinstance(gait, dict) else None}
 
 
 class TrialAnalyser:
