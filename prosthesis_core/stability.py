@@ -72,6 +72,8 @@ def worst_sampled_loop_gain(gains: ControllerGains, plant: LegParams, model: Leg
 
 
 def gait_positions(gait: GaitReference, step_s: float = POSITION_STEP_S) -> np.ndarray:
-    """Joint positions qd along one stride of the gait, every ``step_s``: (n, 3)."""
+    """Joint positions qd along one loop of the gait (the whole of a file followed as given),
+    every ``step_s``: (n, 3)."""
     rate = 1.0 / step_s
-    return gait.grid(max(1, int(gait.period_s * rate)), rate)[:, :3]
+    span = gait.period_s if gait.period_s is not None else gait.end_s
+    return gait.grid(max(1, int(span * rate)), rate)[:, :3]
