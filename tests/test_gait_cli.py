@@ -245,3 +245,23 @@ def test_the_worked_example_commands(default_run):
     looped = evaluate_json("--gait", EXAMPLE, "--duration", "10", "--gait-period", "1.1962")
     assert looped["gait"]["looped"] is True and looped["gait"]["harmonics"] == 23
     assert max(looped["gait"]["residual_rms"]) < 1e-5
+
+
+# --- study specs take their gaits by the same rules -------------------------------------------
+
+def test_a_study_spec_follows_a_gait_covering_its_longest_trial(walk, tmp_path):
+    """4.5 s of walking serves trials of 1 and 4 s as given; a 10 s trial would need it looped."""
+    import yaml
+
+    from prosthesis_core.gait import SampledGait
+    from prosthesis_core.stability import gait_positions
+    from tuner.study_spec import StudySpecError, load_spec
+
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text(yaml.safe_dump({"axes": {"gait": [str(walk), "default"], "duration_s": [1.0, 4.0]}}))
+    spec = load_spec(spec_file)
+    assert isinstance(spec.gaits[0], SampledGait) and spec.gaits[1].provenance.looped
+    assert gait_positions(spec.gaits[0]).shape == (1125, 3)  # the whole file, every 4 ms
+    spec_file.write_text(yaml.safe_dump({"axes": {"gait": [str(walk)], "duration_s": [10.0]}}))
+    with pytest.raises(StudySpecError, match=r"axes.gait\[0\]: .*does not close on itself"):
+        load_spec(spec_file)

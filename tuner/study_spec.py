@@ -52,6 +52,7 @@ from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, GaitReference, load_gait
 from prosthesis_core.impedance import ImpedanceModel
 from prosthesis_core.params import UNCERTAIN_FIELDS
+from prosthesis_core.plant import last_sample_time
 
 FACTOR_AXES = UNCERTAIN_FIELDS  # m1 m2 m3 c2 c3 I2z I3z f b
 AXES = FACTOR_AXES + ("scale", "command_delay", "rate_hz", "duration_s", "gait")
@@ -435,9 +436,13 @@ def spec_from_mapping(document, path: Path) -> StudySpec:
 
     gains = _parse_gains(check, document.get("gains", "paper"), base)
     gaits = []
+    # Each gait serves every trial: a file reaching the longest one's last sample is followed
+    # as given, a shorter one looped (prosthesis_core.gait's rules, as tuner evaluate --gait).
+    longest = max((last_sample_time(float(d), float(r))
+                   for r in axes["rate_hz"].values for d in axes["duration_s"].values), default=math.inf)
     for i, name in enumerate(axes["gait"].values):
         try:
-            gaits.append(load_gait(None if name == DEFAULT_GAIT else base / name))
+            gaits.append(load_gait(None if name == DEFAULT_GAIT else base / name, last_sample_s=longest))
         except GaitFileError as exc:
             check.fail(f"axes.gait[{i}]", str(exc))
 
