@@ -85,6 +85,7 @@ def test_bad_gait_file_exits_2_through_tuner_pso(bad, case, capsys, no_rollouts,
     assert not out_file.exists()
 
 
+@pytest.mark.processes  # launch.sh / the rig emulator (make test-fast skips it)
 @pytest.mark.parametrize("case", BAD_FILE_CASES)
 def test_bad_gait_file_exits_2_through_the_launch_preflight(bad, case, tmp_path):
     path, words = bad[case]
@@ -96,6 +97,7 @@ def test_bad_gait_file_exits_2_through_the_launch_preflight(bad, case, tmp_path)
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.processes  # launch.sh / the rig emulator (make test-fast skips it)
 @pytest.mark.parametrize("case", ["binary", "degrees", "10 s gap"])
 def test_bad_gait_file_exits_2_through_the_rig_emulator(bad, case):
     path, words = bad[case]
@@ -133,6 +135,7 @@ def test_bad_gait_period_and_runs_the_file_cannot_serve_exit_2(args, words, walk
         assert word in err, (word, err)
 
 
+@pytest.mark.processes  # launch.sh / the rig emulator (make test-fast skips it)
 def test_launch_refuses_a_gait_period_without_a_gait_or_a_number(tmp_path):
     env = {**os.environ, "PYTHON": sys.executable}
     for args, words in ((["--gait-period", "1.2"], "needs --gait"),

@@ -25,6 +25,7 @@ from tests.gait_files import STRIDE_HZ, write_function
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 ENV = {**os.environ, "PYTHON": sys.executable}
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
 def launch(*args, timeout=300):
