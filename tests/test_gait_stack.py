@@ -19,7 +19,7 @@ from rosbags.highlevel import AnyReader
 
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.gait import load_gait
-from stack_common import contract as c
+from stack_contract.names import JOINT_STATES, REFERENCE  # the bag's (root) names
 from tests.gait_files import STRIDE_HZ, write_function
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,10 +42,11 @@ def stamp_k(stamp) -> int:
 def read_states_and_references(bag: Path):
     states, refs = {}, {}
     with AnyReader([bag]) as reader:
-        wanted = [x for x in reader.connections if x.topic in (c.JOINT_STATES, c.REFERENCE)]
+        wanted = [x for x in reader.connections if x.topic in (JOINT_STATES, REFERENCE)]
+        assert len(wanted) == 2, [x.topic for x in reader.connections]
         for conn, _, raw in reader.messages(connections=wanted):
             msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == c.JOINT_STATES:
+            if conn.topic == JOINT_STATES:
                 states[stamp_k(msg.header.stamp)] = np.concatenate([msg.position, msg.velocity])
             else:
                 p = msg.points[0]
