@@ -3,6 +3,8 @@
 A thin skin: the rig's UDP state packets become /joint_states, /grf and /clock (stamped
 with the rig's sample time t_k), and each /effort_controller/commands message goes
 through the safety layer (:mod:`hardware_bridge.safety`) before it is sent to the rig.
+The link to the rig (keys, handshake, authentication, sequence windows, counters) is
+:class:`hardware_bridge.link.RigLink`; this node only moves its datagrams.
 
 Time: a rig has wall time only, so the bridge is realtime only (no lockstep). It
 publishes /clock = t_k of the rig sample, like sim_node in realtime mode, so the rest
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import select
 import socket
 import sys
@@ -27,7 +30,6 @@ import threading
 import time
 from collections import Counter
 
-import numpy as np
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
@@ -59,8 +61,9 @@ from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publi
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
+from .link import Refusal, RigLink, Session, resolve_key, source_address
 from .realtime import tune_process
-from .safety import EFFORT_MODES, WATCHDOG_MODES, SafeOutput, SafetyConfig, SafetyLayer, StateMonitor
+from .safety import EFFORT_MODES, WATCHDOG_MODES, SafeOutput, SafetyConfig, SafetyLayer
 
 NODE_NAME = c.BRIDGE_NODE
 _SAFETY = SafetyConfig()
@@ -80,6 +83,9 @@ BRIDGE_SPECS = (
     Spec("rig_host", "127.0.0.1", "the rig controller's host name or address", **_RO),
     Spec("rig_port", 0, "the rig controller's UDP port (required)", _PORT, constraints="required: 1..65535",
          **_RO),
+    # The path only, never the key (docs/hardware.md, Rig keys).
+    Spec("rig_key_file", "", "the rig's key file (hex, mode 0600); empty: $PROSTHESIS_RIG_KEY_FILE, else "
+         "$PROSTHESIS_RIG_KEY; required for a rig that is not on loopback", **_RO),
     Spec("local_port", 0, "the bridge's UDP port (0: any free port)", _PORT, **_RO),
     Spec("mode", "realtime", "the only mode: a rig has wall time", constraints="realtime (lockstep is "
          "refused: it exists only in simulation)", **_RO),
@@ -90,9 +96,9 @@ BRIDGE_SPECS = (
          WAIT_FOR_SUBSCRIBERS, **_RO),
     Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)", WAIT_TIMEOUT_S,
          **_RO),
-    Spec("hello_period_s", 0.01, "SAFE zero commands this often while the rig is silent, so it knows "
-         "its peer", Bound(0.0, 1.0, "s", "a restarted rig learns the bridge's address within this",
-                           low_open=True), **_RO),
+    Spec("hello_period_s", 0.01, "hellos (and SAFE holds) this often while there is no session or the "
+         "rig is silent", Bound(0.0, 1.0, "s", "a restarted rig is offered a session within this",
+                                low_open=True), **_RO),
     Spec("latch_on_rig_restart", True, "a rig restart latches a fault (reset to resume)", **_RO),
     Spec("fifo_priority", 0, "> 0: the bridge SCHED_FIFO at this priority (as sim_node)", FIFO_PRIORITY,
          **_RO),
@@ -124,6 +130,10 @@ class BridgeConfig:
             self.rig_addr = (address, _port("rig_port", values["rig_port"], allow_zero=False))
         except socket.gaierror as exc:
             raise ValueError(f"rig_host {host!r} does not resolve: {exc}") from None
+        key_file = values["rig_key_file"]
+        if not isinstance(key_file, str):
+            raise ValueError(f"rig_key_file must be a path, got {key_file!r}")
+        self.key = resolve_key(key_file or None, os.environ, self.rig_addr[0])
         if values["mode"] != "realtime":
             raise ValueError(f"mode {values['mode']!r}: the hardware bridge is realtime only "
                              "(a rig has wall time; lockstep exists only in simulation)")
@@ -164,16 +174,18 @@ class HardwareBridge(Node):
         for problem in tune_process():
             self.get_logger().warning(f"realtime tuning: {problem}")
         self.safety = SafetyLayer(cfg.safety)
-        self.link = StateMonitor(cfg.safety.stale_state_s)
+        self.link = RigLink(cfg.key, cfg.rig_addr, rate_hz=cfg.rate_hz, stale_s=cfg.safety.stale_state_s,
+                            hello_period_s=cfg.hello_period_s)
         self.done = Future()
         self.exit_code = 0
+        self.end_reason: str | None = None
         self.started = False
         self.finished = False
+        self._ending = False  # _finish is on its way (from the UDP thread)
         self._lock = threading.RLock()  # _event publishes diagnostics from under the lock
-        self._session = protocol.seq_next(int.from_bytes(np.random.default_rng().bytes(4), "little"))
-        self._seq = 0
         self.k = -1  # the newest published sample
         self._k_offset: int | None = None  # k = rig step + offset, once the trial clock runs
+        self._rebase = False  # a restarted rig: the next state re-bases the offset
         self._sample0: protocol.StatePacket | None = None
         self._sample0_s = 0.0
         self._first_command_seq: int | None = None
@@ -183,7 +195,6 @@ class HardwareBridge(Node):
         self._last_command_time = -math.inf
         self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
         self.rig_faults: Counter[str] = Counter()
-        self.rejected_packets: Counter[str] = Counter()
         self.latency = LatencyStats()  # bridge: /joint_states published -> command received
         self.round_trip = LatencyStats()  # rig clock: state sent -> command received
         self.rate = RateMeter()
@@ -192,9 +203,10 @@ class HardwareBridge(Node):
         self.missed_periods = 0
         self.late_commands = 0
         self.held_samples = 0
-        self._last_hello = 0.0
+        self._last_hold_hello = 0.0
         self._trips_seen = 0
-        self._held_for = 0
+        self._held_for: protocol.StatePacket | None = None
+        self._refusal_seen: str | None = None
         self._was_stale = True
         self._events: list[str] = []
         self._t_start = 0.0
@@ -202,7 +214,8 @@ class HardwareBridge(Node):
         self._wait_started = time.monotonic()
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0" if cfg.rig_addr[0] != "127.0.0.1" else "127.0.0.1", cfg.local_port))
+        # On the interface that routes to the rig only, never all of them.
+        self.sock.bind((source_address(cfg.rig_addr), cfg.local_port))
         self.sock.setblocking(False)
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         # History 1: a bridge that fell behind forwards the newest command, never a backlog
@@ -221,8 +234,13 @@ class HardwareBridge(Node):
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
         self._io.start()
         set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, whole_process=True)
+        if not cfg.key.authenticated:
+            self.get_logger().warning(f"rig link: {cfg.key.describe()}; any local process can open a "
+                                      "session while the leg is held (docs/hardware.md, Rig keys)")
+        local = self.sock.getsockname()
         self.get_logger().info(
-            f"rig {cfg.rig_addr[0]}:{cfg.rig_addr[1]} from local port {self.sock.getsockname()[1]}, "
+            f"rig {cfg.rig_addr[0]}:{cfg.rig_addr[1]} from {local[0]} local port {local[1]}, "
+            f"{cfg.key.describe()}, "
             f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "
             f"effort {cfg.safety.effort_mode} at {list(cfg.safety.effort_limit)}, "
             + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
@@ -242,8 +260,7 @@ class HardwareBridge(Node):
             and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
-                self.get_logger().error(f"no controller after {self.config.wait_timeout_s:g} s")
-                self._finish(1)
+                self._finish(1, f"no controller after {self.config.wait_timeout_s:g} s")
             return
         self._start_timer.cancel()
         self._t_start = time.perf_counter()
@@ -254,9 +271,7 @@ class HardwareBridge(Node):
         try:
             self._io_periods()
         except Exception as exc:  # noqa: BLE001 - the bridge must not go on without its UDP thread
-            self.get_logger().error(f"UDP thread failed, stopping (the rig's watchdog holds it safe): "
-                                    f"{exc!r}")
-            self._finish(1)
+            self._finish(1, f"UDP thread failed, stopping (the rig's watchdog holds it safe): {exc!r}")
             raise
 
     def _io_periods(self) -> None:
@@ -279,34 +294,46 @@ class HardwareBridge(Node):
             self._guard(now)
 
     def _on_datagram(self, data: bytes, addr, now: float) -> None:
-        if addr != self.config.rig_addr:
-            self.rejected_packets["wrong_source"] += 1
-            return
-        try:
-            packet = protocol.decode(data)
-        except protocol.PacketError as exc:
-            self.rejected_packets[exc.reason] += 1
-            return
-        if not isinstance(packet, protocol.StatePacket):
-            self.rejected_packets["not_a_state"] += 1
-            return
         with self._lock:
-            verdict = self.link.accept(packet, now)
-            if verdict in ("duplicate", "out_of_order"):
-                return
-            if verdict == "restart":
-                self._on_rig_restart(packet)
-            self._on_state(packet, now)
+            event = self.link.receive(data, addr, now)
+            if event is None:
+                return  # rejected (counted by reason in the link) or a repeat
+            if isinstance(event, protocol.StatePacket):
+                self._on_state(event, now)
+            elif isinstance(event, Session):
+                self._on_session(event, now)
+            elif isinstance(event, Refusal):
+                self._on_refusal(event)
 
-    def _on_rig_restart(self, packet: protocol.StatePacket) -> None:
-        if self._newest is not None and self._k_offset is not None:
-            self._k_offset = self._newest_k + 1 - packet.step  # the trial clock runs on
-        self._answers.clear()
-        if self.config.latch_on_rig_restart:
-            self.safety.latch(f"rig restarted (session {packet.session:#010x}); reset to resume")
-        self._event(f"rig restarted (session {packet.session:#010x})")
+    def _on_session(self, s: Session, now: float) -> None:
+        if s.restart:
+            self._rebase = True  # the trial clock runs on from the new rig's first state
+            if self.config.latch_on_rig_restart:
+                self.safety.latch(f"rig restarted (run {s.rig_run:#010x}); reset to resume")
+            self._event(f"rig restarted (run {s.rig_run:#010x}), new session {s.session:#010x}")
+        else:
+            self.get_logger().info(f"session {s.session:#010x} with rig run {s.rig_run:#010x}"
+                                   + (" (leg held)" if s.held else ""))
+        self._refusal_seen = None
+        self._answers.clear()  # command numbers start over in every session
+        if self._k_offset is None:  # not started yet: start-up begins again in this session
+            self._sample0, self._first_command_seq = None, None
+        # The first command of the session confirms it to the rig (which then sends its states).
+        out = self.safety.output(now)
+        self._send(out.effort if out.safe_hold and not self.finished else (0.0, 0.0, 0.0), safe=True)
+
+    def _on_refusal(self, r: Refusal) -> None:
+        if r.reason != self._refusal_seen:
+            self._refusal_seen = r.reason
+            self._event(f"the rig refused a session: {r.reason}"
+                        + (" (bound to another bridge that is live or drives the leg)" if r.reason == "busy"
+                           else ""))
 
     def _on_state(self, p: protocol.StatePacket, now: float) -> None:
+        if self._rebase:
+            self._rebase = False
+            if self._newest is not None and self._k_offset is not None:
+                self._k_offset = self._newest_k + 1 - p.step
         prev = self._newest
         latched_before = self.safety.latched
         self.safety.on_state(p.q, p.dq)
@@ -319,7 +346,7 @@ class HardwareBridge(Node):
         self._newest = p
         if not self.started or self.finished:
             return
-        if self._k_offset is None and not self._start_handshake(p, now, prev.step if prev else None):
+        if self._k_offset is None and not self._start_trial_clock(p, now, prev):
             return
         k = p.step + self._k_offset
         if k <= self.k:  # cannot happen for one session; guards the contract's monotonic stamps
@@ -336,15 +363,16 @@ class HardwareBridge(Node):
                 self.late_commands += 1
         self._publish(k, p)
         if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
-            threading.Thread(target=self._finish, args=(0,), daemon=True).start()
+            self._end(0, None)
 
-    def _start_handshake(self, p: protocol.StatePacket, now: float, prev_step: int | None) -> bool:
+    def _start_trial_clock(self, p: protocol.StatePacket, now: float,
+                           prev: protocol.StatePacket | None) -> bool:
         """The trial clock starts when the controller answers sample 0.
 
-        Sample 0 is the rig's state when the bridge starts (re-sent every ``resend_s`` until
-        answered, as lockstep does for every sample); the first rig state with that answer
-        (or a later command) applied is sample 1. States in between, with the leg on its
-        stand, are not samples of the trial. True once the clock runs.
+        Sample 0 is the rig's state when the bridge starts (re-sent every ``RESEND_SAMPLE0_S``
+        until answered, as lockstep does for every sample); the first rig state with that
+        answer (or a later command) applied is sample 1. States in between, with the leg on
+        its stand, are not samples of the trial. True once the clock runs.
         """
         if self._sample0 is None:
             self._sample0, self._sample0_s = p, now
@@ -357,7 +385,7 @@ class HardwareBridge(Node):
                 self._publish(0, self._sample0)
             return False
         # Sample 1, or later if the rig caught up missed periods while applying the answer.
-        jump = p.step - prev_step if prev_step is not None and p.session == self._sample0.session else 1
+        jump = p.step - prev.step if prev is not None and prev.session == p.session else 1
         self._k_offset = max(1, jump) - p.step
         return True
 
@@ -373,12 +401,21 @@ class HardwareBridge(Node):
         self.rate.tick()
 
     def _guard(self, now: float) -> None:
-        """Every rig period: a safe hold goes to the rig at once; a silent rig gets hellos."""
+        """Every rig period: a safe hold goes to the rig at once; a silent rig gets hellos;
+        a run that cannot start ends with its reason."""
         with self._lock:
             stale = self.link.stale(now)
             out = self.safety.output(now)
             if self.finished:  # the run is over: the rig is held at zero until the bridge exits
                 out = SafeOutput((0.0, 0.0, 0.0), "finished")
+            elif self._k_offset is None and self.safety.latched:
+                self._end(1, f"the safety layer latched before the trial started: {self.safety.latched}")
+            elif self.link.session is None and now - self._wait_started > self.config.wait_timeout_s:
+                why = (f"refused: {self.link.last_refusal}" if self.link.last_refusal
+                       else "no answer (is it running, at this address, with the same key?)")
+                host, port = self.config.rig_addr
+                self._end(1, f"no session with the rig at {host}:{port} after "
+                             f"{self.config.wait_timeout_s:g} s: {why}")
             if out.reason == "watchdog" and self.safety.watchdog_trips > self._trips_seen:
                 self._trips_seen = self.safety.watchdog_trips
                 self._event(f"watchdog: no valid command for {self.config.safety.watchdog_s * 1e3:g} ms, "
@@ -386,35 +423,41 @@ class HardwareBridge(Node):
             if stale and self.started and not self._was_stale:
                 self._event(f"rig silent for {self.config.safety.stale_state_s * 1e3:g} ms")
             self._was_stale = stale
+            if not self.finished:
+                hello = self.link.hello(now)
+                if hello is not None:
+                    self._sendto(hello)
             if stale:
                 # The controller is blind too, so its commands stop and the watchdog holds the
-                # rig safe; a safe hold is repeated as a hello so a (restarted) rig learns our address.
-                if out.safe_hold and now - self._last_hello >= self.config.hello_period_s:
-                    self._last_hello = now
+                # rig safe; the hold is repeated every hello period in case only states are lost.
+                if out.safe_hold and now - self._last_hold_hello >= self.config.hello_period_s:
+                    self._last_hold_hello = now
                     self._send(out.effort, safe=True)
-            elif out.safe_hold and self._newest is not None and self._newest.seq != self._held_for:
-                self._held_for = self._newest.seq  # one safe command per rig state
+            elif out.safe_hold and self._newest is not None and self._newest is not self._held_for:
+                self._held_for = self._newest  # one safe command per rig state
                 self._send(out.effort, safe=True)
 
-    def _send(self, effort, *, safe: bool) -> None:
-        """Caller holds the lock."""
-        self._seq = protocol.seq_next(self._seq)
-        answers = self._newest.seq if self._newest is not None else 0
-        stamp = protocol.CommandPacket(
-            session=self._session, seq=self._seq,
-            stamp_ns=int(round(max(self._newest_k, 0) * 1e9 / self.config.rate_hz)), answers_seq=answers,
-            effort=tuple(float(v) for v in effort), flags=protocol.COMMAND_SAFE if safe else 0)
+    def _sendto(self, data: bytes) -> bool:
         try:
-            self.sock.sendto(protocol.encode_command(stamp), self.config.rig_addr)
+            self.sock.sendto(data, self.config.rig_addr)
         except OSError:
-            return  # the rig is unreachable: its own watchdog holds it safe
+            return False  # the rig is unreachable: its own watchdog holds it safe
+        return True
+
+    def _send(self, effort, *, safe: bool, close: bool = False) -> None:
+        """A command in the session, if there is one. Caller holds the lock."""
+        stamp_ns = int(round(max(self._newest_k, 0) * 1e9 / self.config.rate_hz))
+        data = self.link.command(effort, safe=safe, stamp_ns=stamp_ns, close=close)
+        if data is None or not self._sendto(data):
+            return
         if safe:
             self.safe_commands_sent += 1
         else:
             self.commands_sent += 1
+            seq = self.link.command_seq
             if self._first_command_seq is None:
-                self._first_command_seq = self._seq
-            self._answers[self._seq] = self._newest_k
+                self._first_command_seq = seq
+            self._answers[seq] = self._newest_k
             if len(self._answers) > 4096:
                 for key in list(self._answers)[:2048]:
                     del self._answers[key]
@@ -476,9 +519,10 @@ class HardwareBridge(Node):
                 "wall_time_s": wall, "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
                 "states_received": self.link.received, "states_lost": self.link.lost,
-                "rig_restarts": self.link.restarts,
+                "rig_restarts": self.link.restarts, "rig_sessions": self.link.handshakes,
                 "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
-                "rejected_packets": dict(self.rejected_packets),
+                "end_reason": self.end_reason,
+                "rejected_packets": dict(self.link.rejected),
                 "rejected_commands": dict(self.safety.rejected),
                 **self.latency.percentiles_us(),
                 **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}}
@@ -492,13 +536,15 @@ class HardwareBridge(Node):
             link = self.link.status()
             out = self.safety.output(time.monotonic())
         level = OK
-        if (out.reason == "watchdog" or self.rejected_packets or self.safety.rejected or self.link.lost
+        if (out.reason == "watchdog" or self.link.rejected or self.safety.rejected or self.link.lost
                 or self.missed_periods or self.late_commands):
             level = WARN
         if self.safety.latched or (self.started and link["rig_stale"] == "true") or self.exit_code:
             level = ERROR
         if self.finished:
-            state = "finished"
+            state = "finished" + (f": {self.end_reason}" if self.end_reason else "")
+        elif self.link.session is None:
+            state = f"no session with the rig ({link['link']})"
         elif not self.started:
             state = "waiting for the controller"
         elif self.safety.latched:
@@ -508,7 +554,9 @@ class HardwareBridge(Node):
         else:
             state = {"ok": "running", "no_command": "running, zero effort until the first command",
                      "watchdog": "WATCHDOG: no valid command, safe effort"}[out.reason]
+        local = self.sock.getsockname() if self.sock.fileno() >= 0 else ("closed", 0)
         values = {"mode": "realtime", "rig": f"{self.config.rig_addr[0]}:{self.config.rig_addr[1]}",
+                  "local": f"{local[0]}:{local[1]}",
                   "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
                   "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.rate.rate():.1f}",
                   "real_time_factor": f"{s['real_time_factor']:.4f}", "output": out.reason,
@@ -517,20 +565,30 @@ class HardwareBridge(Node):
                   "safe_commands_sent": self.safe_commands_sent,
                   **self.latency.values("state_to_command_latency"),
                   **self.round_trip.values("rig_round_trip"), **safety, **link,
-                  "rejected_packets_total": sum(self.rejected_packets.values()),
-                  **{f"rejected_packets.{k}": v for k, v in sorted(self.rejected_packets.items())},
+                  "rejected_packets_total": sum(self.link.rejected.values()),
+                  **{f"rejected_packets.{k}": v for k, v in sorted(self.link.rejected.items())},
                   **{f"rig_flags.{k}": v for k, v in sorted(self.rig_faults.items())},
                   "last_events": " | ".join(self._events) or "none", "final": str(final).lower()}
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(max(self.k, 0), self.config.rate_hz),
                                                NODE_NAME, level, state, values))
 
-    def _finish(self, code: int) -> None:
+    def _end(self, code: int, reason: str | None) -> None:
+        """End the run from the UDP thread (_finish blocks on acknowledgements)."""
+        if not self._ending:
+            self._ending = True
+            threading.Thread(target=self._finish, args=(code, reason), daemon=True).start()
+
+    def _finish(self, code: int, reason: str | None = None) -> None:
         with self._lock:
             if self.finished:
                 return
             self.finished = True
             self.exit_code = code
+            self.end_reason = reason
             self._t_end = time.perf_counter()
+        if reason:
+            self.get_logger().error(reason)
+            print(f"hardware_bridge: error: {reason}", file=sys.stderr, flush=True)
         # Leave the rig safe: zero effort now (its own watchdog would do it within its timeout).
         with self._lock:
             self._send((0.0, 0.0, 0.0), safe=True)
@@ -550,9 +608,10 @@ class HardwareBridge(Node):
         self._stop_io.set()
         if self._io.is_alive():
             self._io.join(timeout=1.0)
+        with self._lock:  # end the session: the rig holds the leg and may take the next one
+            self._send((0.0, 0.0, 0.0), safe=True, close=True)
         if not self.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
             with self._lock:
-                self._send((0.0, 0.0, 0.0), safe=True)
                 summary = self.summary()
             print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
             # The last word in the bag is the state at the stop, not a periodic report up

@@ -13,9 +13,9 @@ per rig period what effort may go to the rig. Its rules, in order of precedence:
 4. **Effort limits**: per joint |u| ≤ limit; ``effort_mode="clamp"`` clamps the command
    (and counts it), ``"reject"`` refuses the whole command (rule 3 applies).
 
-``StateMonitor`` checks the rig's packets: sequence gaps, duplicates and out-of-order
-packets, rig restarts (a new session id), and a rig that went silent (stale).
-Every counter is in ``status()``, which the bridge publishes on /diagnostics.
+The rig's packets (sessions, sequence windows, a silent rig) are checked by the link
+(:mod:`hardware_bridge.link`). Every counter is in ``status()``, which the bridge
+publishes on /diagnostics.
 """
 
 from __future__ import annotations
@@ -26,8 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from prosthesis_core.bounds import bounded, check_fields
-
-from .protocol import StatePacket, seq_delta
 
 JOINTS = ("hip_vertical", "thigh", "knee")
 EFFORT_MODES = ("clamp", "reject")
@@ -223,69 +221,3 @@ def _is_numeric(values) -> bool:
     except (TypeError, ValueError):
         return False
     return True
-
-
-class StateMonitor:
-    """Sequence and freshness checks on the rig's state packets.
-
-    ``accept(packet, now_s)`` returns "ok", "restart" (a new rig session: counters of
-    the old one are kept, sequence tracking starts over), "duplicate" or "out_of_order"
-    (not to be used); gaps in the sequence are counted as lost packets.
-    """
-
-    def __init__(self, stale_s: float = 0.010) -> None:
-        self.stale_s = stale_s
-        self.session: int | None = None
-        self.last_seq: int | None = None
-        self.last_step: int | None = None
-        self.last_rx_s: float | None = None
-        self.received = 0
-        self.lost = 0
-        self.gaps = 0
-        self.duplicates = 0
-        self.out_of_order = 0
-        self.restarts = 0
-        self.stale_events = 0
-        self._stale = True
-
-    def accept(self, packet: StatePacket, now_s: float) -> str:
-        if self.session is not None and packet.session != self.session:
-            self.restarts += 1
-            verdict = "restart"
-        elif self.last_seq is None:
-            verdict = "ok"
-        else:
-            d = seq_delta(packet.seq, self.last_seq)
-            if d == 0:
-                self.duplicates += 1
-                return "duplicate"
-            if d < 0 or packet.step <= (self.last_step or 0):
-                self.out_of_order += 1
-                return "out_of_order"
-            if d > 1:
-                self.gaps += 1
-                self.lost += d - 1
-            verdict = "ok"
-        self.session = packet.session
-        self.last_seq = packet.seq
-        self.last_step = packet.step
-        self.last_rx_s = now_s
-        self.received += 1
-        self._stale = False
-        return verdict
-
-    def stale(self, now_s: float) -> bool:
-        """True when no good state arrived within ``stale_s``; counts each onset once."""
-        fresh = self.last_rx_s is not None and now_s - self.last_rx_s <= self.stale_s
-        if not fresh and not self._stale:
-            self.stale_events += 1
-        self._stale = not fresh
-        return self._stale
-
-    def status(self) -> dict[str, str]:
-        return {"rig_session": f"{self.session:#010x}" if self.session is not None else "none",
-                "states_received": str(self.received), "states_lost": str(self.lost),
-                "sequence_gaps": str(self.gaps), "states_duplicate": str(self.duplicates),
-                "states_out_of_order": str(self.out_of_order), "rig_restarts": str(self.restarts),
-                "rig_stale_events": str(self.stale_events),
-                "rig_stale": str(self._stale).lower()}

@@ -2,6 +2,9 @@
 
 Every flag is checked before the rig starts; a bad one exits 2 with a message.
 SIGINT and SIGTERM stop it cleanly (the ``--stats`` and ``--record`` files are written).
+The rig's key comes from ``--key-file`` or the environment ($PROSTHESIS_RIG_KEY_FILE,
+$PROSTHESIS_RIG_KEY), never from the command line; binding an address other than
+loopback without one is refused.
 """
 
 from __future__ import annotations
@@ -30,7 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=port, required=True, help="UDP port to listen on (0: any free port)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--peer", type=_address, default=None, metavar="HOST:PORT",
-                   help="send states here (default: to the sender of the newest valid command)")
+                   help="take sessions from this address only (default: from any bridge with the key)")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="the rig's key (hex, mode 0600); default $PROSTHESIS_RIG_KEY_FILE, "
+                        "then $PROSTHESIS_RIG_KEY; none: the public key, loopback only")
     p.add_argument("--rate", type=positive_float, default=1000.0, metavar="HZ",
                    help="rig rate (default 1000)")
     p.add_argument("--substeps", type=positive_int, default=4, metavar="N",
@@ -74,7 +80,7 @@ def main(argv=None) -> int:
             watchdog_s=args.watchdog_ms / 1e3, scale=args.scale, x0=args.x0, gait=args.gait,
             gait_period_s=args.gait_period, trial_duration_s=args.trial_duration,
             loss=args.loss, delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, seed=args.seed,
-            duration_s=args.duration, record=args.record, stats=args.stats)
+            duration_s=args.duration, record=args.record, stats=args.stats, key_file=args.key_file)
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     try:
@@ -89,13 +95,16 @@ def main(argv=None) -> int:
         print(f"rig_emulator: warning: {problem}", file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, lambda *_: rig.stop())
     signal.signal(signal.SIGINT, lambda *_: rig.stop())
-    print(f"rig_emulator: listening on {args.host}:{rig.port}, session {rig.session:#010x}", flush=True)
+    print(f"rig_emulator: listening on {args.host}:{rig.port}, run {rig.run_id:#010x}, "
+          f"{rig.stats.auth}", flush=True)
     if args.x0 == "desired":  # after the line EmulatorProcess and launch.sh wait for
         print(f"rig_emulator: x0 on the gait: {rig.gait.provenance.describe()}", flush=True)
     freeze_startup_heap()
     stats = rig.run()
+    rejected = sum(stats.commands_rejected.values())
     print(f"rig_emulator: stopped after {stats.steps} steps, {stats.missed_periods} missed periods, "
-          f"{stats.watchdog_trips} watchdog trips", flush=True)
+          f"{stats.watchdog_trips} watchdog trips, {stats.sessions} sessions, {rejected} packets rejected, "
+          f"{sum(stats.handshakes_refused.values())} hellos refused", flush=True)
     return 0
 
 

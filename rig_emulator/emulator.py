@@ -1,16 +1,20 @@
 """A rig controller in software: the leg model in real time at 1 kHz behind the UDP protocol.
 
 It stands in for the test robot's real-time target so the hardware bridge runs against
-something real here. Each period it integrates the plant (``prosthesis_core.plant``,
-Eq. 1 with RK4) over the period that just ended with the newest valid command, then sends
-the state of the new sample to its peer (the sender of the newest valid command, or a
-fixed address). Like the sim's realtime mode, a command that arrives within a period is
-applied over that whole period (the sub-period latency is not modelled); a later one is
-applied from the next period on.
+something real here, and it is the reference implementation of the rig's side of the
+link (:class:`hardware_bridge.link.RigSideLink`): it takes a session only through the
+handshake, only while the leg is held (or from the bridge it is bound to), applies
+commands only from its bound session's peer and sends its states only to it. Each period
+it integrates the plant (``prosthesis_core.plant``, Eq. 1 with RK4) over the period that
+just ended with the newest valid command, then sends the state of the new sample to the
+peer. Like the sim's realtime mode, a command that arrives within a period is applied
+over that whole period (the sub-period latency is not modelled); a later one is applied
+from the next period on.
 
 Until the first command that is not flagged SAFE arrives, the leg is held on its stand
 at x0 (states are sent, flagged RIG_HELD, the plant is not integrated): a trial starts
-from x0 whenever the bridge starts, as the lockstep sim does.
+from x0 whenever the bridge starts, as the lockstep sim does. A bridge that closes its
+session (COMMAND_CLOSE) puts the leg back on its stand where it is, at rest.
 
 The emulated leg has end stops (``END_STOPS``: q1 within ±0.5 m, the offline loop's
 divergence bound; thigh and knee within a physical range): a state beyond them, or a
@@ -42,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware_bridge import protocol
+from hardware_bridge.link import RigSideLink, resolve_key
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
@@ -74,6 +79,7 @@ class EmulatorConfig:
     duration_s: float = 0.0
     record: str | None = None
     stats: str | None = None
+    key_file: str | None = None  # else $PROSTHESIS_RIG_KEY_FILE / $PROSTHESIS_RIG_KEY (hardware_bridge.link)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.port, int) and 0 <= self.port < 65536):
@@ -100,11 +106,14 @@ class EmulatorStats:
     missed_periods: int = 0
     overruns: int = 0
     states_sent: int = 0
+    replies_sent: int = 0
     datagrams_received: int = 0
     commands_applied: int = 0
-    commands_rejected: dict = field(default_factory=dict)
-    commands_stale: int = 0
-    peers: int = 0
+    commands_rejected: dict = field(default_factory=dict)  # by reason (hardware_bridge.link)
+    sessions: int = 0
+    closes: int = 0
+    handshakes_refused: dict = field(default_factory=dict)  # by reason: busy, not_peer
+    auth: str = ""
     watchdog_trips: int = 0
     end_stops: int = 0
     watchdog_periods: int = 0
@@ -112,7 +121,7 @@ class EmulatorStats:
     dropped_out: int = 0
     max_abs_effort: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     latency_ns: dict = field(default_factory=dict)
-    session: int = 0
+    run: int = 0  # the rig's run id (a new one at every start)
 
 
 _MASK64 = (1 << 64) - 1
@@ -173,10 +182,13 @@ class RigEmulator:
         self._in = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=0)
         self._out = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=1)
         self._unparsed_in = 0  # key of inbound datagrams without a readable sequence number
-        # The session id tells the bridge that the rig restarted; it must differ across
-        # restarts even with the same seed, so it does not come from the seeded stream.
-        self.session = int.from_bytes(os.urandom(4), "little") or 1
-        self.stats = EmulatorStats(session=self.session)
+        # The run id tells the bridge that the rig restarted and the nonces make each session
+        # new: they must differ across restarts even with the same seed, so they come from
+        # os.urandom, not from the seeded stream.
+        key = resolve_key(config.key_file, os.environ, config.host)
+        self.link = RigSideLink(key, watchdog_s=config.watchdog_s, peer=config.peer)
+        self.run_id = self.link.run_id
+        self.stats = EmulatorStats(run=self.run_id, auth=key.describe())
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.sock.bind((config.host, config.port))
@@ -184,8 +196,7 @@ class RigEmulator:
         self._stop = False
         self._queue: list = []  # (due_ns, n, direction, payload, addr)
         self._n = 0
-        self._peer = config.peer
-        self._peer_session: int | None = None
+        self._rejected_seen = 0
         self._last_cmd_seq = 0
         self._effort = np.zeros(3)
         self._cmd_seq_applied = 0
@@ -200,7 +211,6 @@ class RigEmulator:
         self._end_stop = False
         self._stops_lo = np.array([lo for lo, _ in END_STOPS])
         self._stops_hi = np.array([hi for _, hi in END_STOPS])
-        self._seq = 0
         self._step = 0  # rig tick index (time), not the plant's step count
         self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
                                       "cmd_seq": [], "cmd_rx_ns": [], "faults": []}
@@ -211,24 +221,16 @@ class RigEmulator:
     # --- receiving ------------------------------------------------------------------------
     def _handle(self, data: bytes, addr, now_ns: int) -> None:
         self.stats.datagrams_received += 1
-        try:
-            packet = protocol.decode(data)
-        except protocol.PacketError as exc:
-            self._reject(exc.reason)
-            return
-        if not isinstance(packet, protocol.CommandPacket):
-            self._reject("not_a_command")
-            return
-        if packet.session != self._peer_session:
-            self._peer_session = packet.session  # a new (or restarted) bridge
-            self._last_cmd_seq = 0
-            self.stats.peers += 1
-        elif protocol.seq_delta(packet.seq, self._last_cmd_seq) <= 0:
-            self.stats.commands_stale += 1
+        packet, reply = self.link.receive(data, addr, now_ns * 1e-9, held=self._held)
+        if reply is not None:
+            self._send_out(reply, addr, now_ns, key=protocol.HEADER.unpack_from(reply)[5], state=False)
+        rejected = sum(self.link.rejected.values())
+        if rejected != self._rejected_seen:
+            self._rejected_seen = rejected
+            self._bad_since_state = True
+        if packet is None:
             return
         self._last_cmd_seq = packet.seq
-        if self.config.peer is None:
-            self._peer = addr
         self._effort = np.array(packet.effort)
         self._cmd_rx_ns = now_ns
         if not packet.flags & protocol.COMMAND_SAFE:
@@ -239,10 +241,20 @@ class RigEmulator:
         if not safe and packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
             self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
             self._latencies.append(self._cmd_latency_ns)
+        if packet.flags & protocol.COMMAND_CLOSE:
+            self._put_on_stand()
 
-    def _reject(self, reason: str) -> None:
-        self.stats.commands_rejected[reason] = self.stats.commands_rejected.get(reason, 0) + 1
-        self._bad_since_state = True
+    def _put_on_stand(self) -> None:
+        """The session ended: the leg is caught where it is, at rest, until the next session."""
+        self._held = True
+        self._cmd_rx_ns = None
+        self._tripped = False
+        if not self._end_stop:
+            x = self.plant.state.copy()
+            x[3:] = 0.0
+            steps = self.plant.steps
+            self.plant.reset(x)
+            self.plant.steps = steps
 
     def _receive(self, now_ns: int) -> None:
         for _ in range(MAX_DRAIN_PER_WAKE):
@@ -278,14 +290,28 @@ class RigEmulator:
             if direction == "in":
                 self._handle(data, addr, now_ns)
             else:
-                self._sendto(data, addr)
+                self._sendto(data, addr, direction == "out")
 
-    def _sendto(self, data: bytes, addr) -> None:
+    def _sendto(self, data: bytes, addr, state: bool = True) -> None:
         try:
             self.sock.sendto(data, addr)
-            self.stats.states_sent += 1
         except OSError:
-            pass  # a peer that went away; the watchdog covers it
+            return  # a peer that went away; the watchdog covers it
+        if state:
+            self.stats.states_sent += 1
+        else:
+            self.stats.replies_sent += 1
+
+    def _send_out(self, data: bytes, addr, now_ns: int, *, key: int, state: bool) -> None:
+        """Send now, or through the outbound impairment (``key``: the packet's sequence number)."""
+        if not self._out.active:
+            self._sendto(data, addr, state)
+            return
+        due = self._out.due(now_ns, key)
+        if due is None:
+            self.stats.dropped_out += 1
+        else:
+            self._push(due, "out" if state else "reply", data, addr)
 
     # --- the period -----------------------------------------------------------------------
     def _tick(self, now_ns: int, periods: int) -> None:
@@ -341,18 +367,14 @@ class RigEmulator:
         self._send_state(now_ns, effort, faults, applied_seq)
 
     def _send_state(self, now_ns: int, effort, faults: int, applied_seq: int) -> None:
-        self._seq = protocol.seq_next(self._seq)
         x = self.plant.state
         packet = protocol.StatePacket(
-            session=self.session, seq=self._seq, step=self._step, rig_time_ns=now_ns,
+            session=0, seq=0, step=self._step, rig_time_ns=now_ns,  # the link numbers it
             q=(float(x[0]), float(x[1]), float(x[2])), dq=(float(x[3]), float(x[4]), float(x[5])),
             effort=(float(effort[0]), float(effort[1]), float(effort[2])),
             grf=(float(self.plant.grf[0]), float(self.plant.grf[1])), faults=faults,
             cmd_seq=applied_seq,
             cmd_latency_ns=self._cmd_latency_ns if applied_seq else protocol.LATENCY_UNKNOWN)
-        slot = self._seq % LATENCY_RING
-        self._sent_ns[slot] = now_ns
-        self._sent_seq[slot] = self._seq
         if self.config.record:
             log = self._log
             log["step"].append(self._step)
@@ -362,17 +384,14 @@ class RigEmulator:
             log["cmd_seq"].append(applied_seq)
             log["cmd_rx_ns"].append(self._cmd_rx_ns if applied_seq and self._cmd_rx_ns else 0)
             log["faults"].append(faults)
-        if self._peer is None:
-            return
-        data = protocol.encode_state(packet)
-        if self._out.active:
-            due = self._out.due(now_ns, packet.seq)
-            if due is None:
-                self.stats.dropped_out += 1
-            else:
-                self._push(due, "out", data, self._peer)
-        else:
-            self._sendto(data, self._peer)
+        sealed = self.link.seal_state(packet)
+        if sealed is None:
+            return  # no session: states go to nobody
+        data, seq = sealed
+        slot = seq % LATENCY_RING
+        self._sent_ns[slot] = now_ns
+        self._sent_seq[slot] = seq
+        self._send_out(data, self.link.peer, now_ns, key=seq, state=True)
 
     def run(self) -> EmulatorStats:
         period = self.period_ns
@@ -402,6 +421,10 @@ class RigEmulator:
 
     def _finish(self) -> None:
         self.sock.close()
+        link = self.link.status()
+        self.stats.commands_rejected = dict(self.link.rejected)
+        self.stats.sessions, self.stats.closes = link["sessions"], link["closes"]
+        self.stats.handshakes_refused = link["handshakes_refused"]
         if self._latencies:
             lat = np.array(self._latencies, dtype=np.float64)
             self.stats.latency_ns = {"count": int(lat.size), "p50": float(np.percentile(lat, 50)),

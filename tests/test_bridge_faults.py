@@ -2,7 +2,10 @@
 packet loss and delay, a rig restart mid-run (latched, reset by the service), the
 controller killed mid-run (the rig sees zero effort within the watchdog time), malformed
 and random packets, and a flood. Nothing crashes, nothing unsafe reaches the rig (checked
-on the emulator's own record), and the bag stays readable by an independent reader.
+on the emulator's own record), and the bag stays readable by an independent reader. Each
+stack has its own rig key (a fresh 0600 file, handed over in the environment). Every step
+waits on what the processes report (/diagnostics, the commands on the wire), never on a
+fixed sleep.
 
 The controller is the real controller_node where the loop's stability does not matter
 (loss and delay), and the PD posture hold (``hardware_bridge.hold``) where the test needs
@@ -19,6 +22,7 @@ import os
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -38,6 +42,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from hardware_bridge import protocol as P
+from hardware_bridge.link import KEY_FILE_ENV, RigSideLink, read_key_file, write_new_key
 from hardware_bridge.safety import SafetyConfig
 from rig_emulator.process import REPO, EmulatorProcess
 from stack_common.contract import COMMAND_QOS, COMMANDS
@@ -76,11 +81,14 @@ class Stack:
         self.bag = tmp_path / "bag"
         self.record = tmp_path / "rig.npz"
         self.stats = tmp_path / "rig.json"
-        self.env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
+        self.key = tmp_path / "rig.key"
+        write_new_key(self.key)
+        self.env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1",
+                        **{KEY_FILE_ENV: str(self.key)})
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs = {}
         self.emulator_args = ["--record", str(self.record), "--stats", str(self.stats), *emulator_args]
-        self.rig = EmulatorProcess(*self.emulator_args, port=rig_port or 0)
+        self.rig = EmulatorProcess(*self.emulator_args, port=rig_port or 0, key_file=self.key)
         self.bridge_params = list(bridge_params)
         self.controller = controller
         self.params_file = delay_tolerant_params(tmp_path)
@@ -266,19 +274,23 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
         stack.rig.stop()
         watch.wait_for(lambda d: d["rig_stale"] == "true", 10.0, "the rig silent")
         rig2 = tmp_path / "rig2.npz"
-        stack.rig = EmulatorProcess("--record", str(rig2), port=port).start()  # ... and reboots
+        # ... and reboots
+        stack.rig = EmulatorProcess("--record", str(rig2), port=port, key_file=stack.key).start()
         latched = watch.wait_for(lambda d: d["rig_restarts"] == "1", 10.0, "the rig restart")
         # Latched (by the restart, or by a position fault the runaway leg caused before it).
         assert latched["latched_fault"] != "none" and latched["output"] == "position_limit"
-        time.sleep(0.5)  # latched: the rig stays on its stand
+        # 300 states of the restarted rig while latched: it stays on its stand.
+        watch.wait_for(lambda d: int(d["states_received"]) >= int(latched["states_received"]) + 300, 10.0,
+                       "300 states of the restarted rig")
         before_reset = time.monotonic_ns()
         assert client.wait_for_service(timeout_sec=10.0)
         response = watch.spin_until(client.call_async(Trigger.Request()), 10.0)
         assert response is not None and response.success, response
         sent_before = int(watch.latest["commands_sent"])
-        watch.wait_for(lambda d: int(d["commands_sent"]) > sent_before + 50, 20.0,
-                       "commands flowing to the restarted rig")
-        time.sleep(0.3)
+        flowing = watch.wait_for(lambda d: int(d["commands_sent"]) > sent_before + 50, 20.0,
+                                 "commands flowing to the restarted rig")
+        watch.wait_for(lambda d: int(d["states_received"]) > int(flowing["states_received"]), 10.0,
+                       "a report after that")
         assert stack.alive("hardware_bridge"), stack.log("hardware_bridge")[-3000:]
     finally:
         watch.close()
@@ -303,12 +315,15 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
         # a limit latches the bridge (0.45 s at the earliest seen, in a full-suite run), and
         # a latched bridge sends zero already, so its watchdog would have nothing to do.
         watch.wait_for_commands(50, 40.0)
+        killed_at = time.monotonic_ns()
+        stack.procs["controller_node"].kill()
+        stack.procs["controller_node"].wait(10)
+        # The bridge reports the trip, then 100 more rig states: the rig's record covers the hold.
+        tripped = watch.wait_for(lambda d: int(d["watchdog_trips"]) >= 1, 20.0, "a watchdog trip")
+        watch.wait_for(lambda d: int(d["states_received"]) >= int(tripped["states_received"]) + 100, 10.0,
+                       "100 rig states after the trip")
     finally:
         watch.close()
-    killed_at = time.monotonic_ns()
-    stack.procs["controller_node"].kill()
-    stack.procs["controller_node"].wait(10)
-    time.sleep(0.5)
     assert stack.alive("hardware_bridge"), stack.log("hardware_bridge")[-3000:]
     stack.stop()
     rec = rig_record(stack)
@@ -338,53 +353,69 @@ def _rig_socket() -> socket.socket:
     return s
 
 
-def test_random_and_malformed_packets_to_the_bridge(stack_factory, tmp_path):
-    """The test plays the rig: valid states interleaved with seeded garbage (bounded count)."""
+def test_random_and_malformed_packets_to_the_bridge(tmp_path):
+    """The test plays the rig through the rig's own link (RigSideLink, the key in a file):
+    1500 valid states, each followed by 2 seeded bad datagrams (3000 in all), counted."""
+    key = tmp_path / "rig.key"
+    write_new_key(key)
     rig = _rig_socket()
-    rig_port = rig.getsockname()[1]
+    link = RigSideLink(read_key_file(key), watchdog_s=0.010)
     bridge_log = open(tmp_path / "bridge.log", "w")  # noqa: SIM115
-    env = dict(os.environ, ROS_DOMAIN_ID="133", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, ROS_DOMAIN_ID="133", PYTHONUNBUFFERED="1", **{KEY_FILE_ENV: str(key)})
     proc = subprocess.Popen([sys.executable, "-m", "hardware_bridge", "--ros-args",
-                             "-p", f"rig_port:={rig_port}", "-p", "wait_for_subscribers:=0"],
+                             "-p", f"rig_port:={rig.getsockname()[1]}", "-p", "wait_for_subscribers:=0"],
                             cwd=REPO, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
     rng = np.random.default_rng(1234)
-    commands, bridge_addr, sent_garbage, seq = [], None, 0, 0
-    valid = P.StatePacket(session=7, seq=0, step=0, rig_time_ns=0, q=(0.0, 1.2, 0.3), dq=(0.0, 0.0, 0.0),
+    commands, sent_states, sent_garbage = [], 0, 0
+    valid = P.StatePacket(session=0, seq=0, step=0, rig_time_ns=0, q=(0.0, 1.2, 0.3), dq=(0.0, 0.0, 0.0),
                           effort=(0.0, 0.0, 0.0), grf=(0.0, 0.0))
-    end = time.monotonic() + 2.0
+    deadline = time.monotonic() + 60.0  # a bound for a stuck run, not the test's clock
     try:
-        while proc.poll() is None and time.monotonic() < end:
+        while proc.poll() is None and sent_states < 1500:
+            assert time.monotonic() < deadline, "the bridge never took the states"
             if select.select([rig], [], [], 0.001)[0]:
-                data, bridge_addr = rig.recvfrom(2048)
-                commands.append(P.decode(data))  # every command the bridge sends must decode
-            if bridge_addr is None:
+                data, addr = rig.recvfrom(2048)
+                cmd, reply = link.receive(data, addr, time.monotonic(), held=True)
+                if reply is not None:
+                    rig.sendto(reply, addr)
+                if cmd is not None:
+                    commands.append(cmd)  # every command the bridge sends is valid in the session
+            if link.peer is None:
                 continue
-            seq += 1
-            state = P.encode_state(dataclasses.replace(valid, seq=seq, step=seq))
-            rig.sendto(state, bridge_addr)
-            if sent_garbage < 3000:
-                for _ in range(3):
-                    rig.sendto(_garbage(rng, state), bridge_addr)
-                    sent_garbage += 1
+            state, _ = link.seal_state(dataclasses.replace(valid, step=sent_states + 1))
+            rig.sendto(state, link.peer)
+            sent_states += 1
+            for _ in range(2):
+                rig.sendto(_garbage(rng, state, link), link.peer)
+                sent_garbage += 1
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         code = proc.wait(20)
         bridge_log.close()
+        while select.select([rig], [], [], 0)[0]:  # what the bridge sent as it stopped
+            data, addr = rig.recvfrom(2048)
+            cmd, _ = link.receive(data, addr, time.monotonic(), held=True)
+            commands += [cmd] if cmd is not None else []
         rig.close()
     log = (tmp_path / "bridge.log").read_text()
     assert code == 0, log[-3000:]
-    assert sent_garbage > 300 and commands
+    assert sent_garbage == 3000 and commands and not link.rejected
+    assert commands[-1].flags & P.COMMAND_CLOSE  # the bridge ended its session when stopped
     for cmd in commands:
         assert all(math.isfinite(v) for v in cmd.effort) and np.all(np.abs(cmd.effort) <= LIMITS)
     summary = json.loads(log.split("BRIDGE_SUMMARY ", 1)[1].splitlines()[0])
     assert sum(summary["rejected_packets"].values()) >= 0.8 * sent_garbage  # the rest: lost in the kernel
-    assert summary["states_received"] > 100
+    assert summary["states_received"] >= 0.8 * sent_states
+    assert set(summary["rejected_packets"]) <= {"truncated", "bad_magic", "bad_version", "bad_kind",
+                                                "bad_length", "bad_mac", "non_finite", "replay",
+                                                "wrong_session"}
 
 
-def _garbage(rng: np.random.Generator, valid: bytes) -> bytes:
-    """Random bytes, truncations, single bit flips, valid-CRC non-finite payloads."""
-    kind = int(rng.integers(0, 4))
+def _garbage(rng: np.random.Generator, valid: bytes, link: RigSideLink) -> bytes:
+    """Random bytes, truncations, single bit flips, a replay, payloads with a valid tag but
+    NaN/Inf, a version-1 packet (CRC32), and states tagged with another key."""
+    kind = int(rng.integers(0, 7))
     if kind == 0:
         return rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
     if kind == 1:
@@ -394,18 +425,32 @@ def _garbage(rng: np.random.Generator, valid: bytes) -> bytes:
         i = int(rng.integers(0, len(data)))
         data[i] ^= 1 << int(rng.integers(0, 8))
         return bytes(data)
-    head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_STATE, P.STATE_SIZE, 7, 1)
-    body = bytearray(P.STATE_BODY.pack(1, 0, *([0.0] * 11), 0, 0, 0))
-    body[16:24] = np.float64(rng.choice([np.nan, np.inf, -np.inf])).tobytes()
-    return head + bytes(body) + P.CRC.pack(zlib.crc32(head + bytes(body)))
+    if kind == 3:
+        return valid  # the same state again
+    if kind == 4:
+        head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_STATE, P.STATE_SIZE, link.session, 1 << 20)
+        body = bytearray(P.STATE_BODY.pack(1, 0, *([0.0] * 11), 0, 0, 0))
+        body[16:24] = np.float64(rng.choice([np.nan, np.inf, -np.inf])).tobytes()
+        return link._mac.seal(head + bytes(body))  # a rig with the key, sending NaN
+    if kind == 5:
+        head = struct.pack("<4sBBHII", P.MAGIC, 1, P.KIND_STATE, 136, link.session, 2)
+        body = P.STATE_BODY.pack(1, 0, *([0.0] * 11), 0, 0, 0)
+        return head + body + struct.pack("<I", zlib.crc32(head + body))
+    forged = P.StatePacket(link.session, 1 << 20, 1, 0, (0.0, 1.2, 0.3), (0, 0, 0), (0, 0, 0), (0, 0))
+    return P.encode_state(forged, P.Mac(rng.bytes(32)))
 
 
 def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
     stack = stack_factory(134, 3.0, controller="hold")
-    time.sleep(1.5)
+    watch = DiagnosticsWatch(134)
+    try:
+        running = watch.wait_for(driving, 40.0, "commands flowing to the rig")
+    finally:
+        watch.close()
     flooder = _rig_socket()
-    valid_state = P.encode_state(P.StatePacket(9, 1, 1, 0, (0.0, 1.2, 0.3), (0, 0, 0), (0, 0, 0), (0, 0)))
-    bridge_port = _bridge_port(stack)
+    valid_state = P.encode_state(P.StatePacket(9, 1, 1, 0, (0.0, 1.2, 0.3), (0, 0, 0), (0, 0, 0), (0, 0)),
+                                 P.Mac(bytes(32)))
+    bridge_port = int(running["local"].rsplit(":", 1)[1])
     n, end = 0, time.monotonic() + 1.0
     while n < 200_000 and time.monotonic() < end:  # bounded in count and time, loopback only
         flooder.sendto(valid_state, ("127.0.0.1", bridge_port))  # from the wrong source
@@ -421,13 +466,3 @@ def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
     bag = read_bag(stack.bag)
     assert int(bag["bridge"]["rejected_packets.wrong_source"]) > 0
     assert bag["counts"]["/joint_states"] > 1000
-
-
-def _bridge_port(stack: Stack) -> int:
-    deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline:
-        for line in stack.log("hardware_bridge").splitlines():
-            if "from local port" in line:
-                return int(line.split("from local port ")[1].split(",")[0])
-        time.sleep(0.1)
-    pytest.fail("the bridge never said its port")

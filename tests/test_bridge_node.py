@@ -5,11 +5,8 @@ latched position fault and its reset service, and bad parameters refused before 
 from __future__ import annotations
 
 import math
-import select
-import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -19,6 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rig_helpers import INSIDE, FakeRig
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
@@ -30,45 +28,7 @@ from stack_common.conversions import command_msg
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
-INSIDE = (0.0, 1.2, 0.3)
 OUTSIDE = (0.0, 2.6, 0.3)  # thigh beyond 2.4 rad
-
-
-class FakeRig:
-    """A loopback socket sending states at ~1 kHz and recording every command it gets."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.q = INSIDE
-        self.commands: list[tuple[float, P.CommandPacket]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        peer, seq, next_t = None, 0, time.monotonic()
-        while not self._stop.is_set():
-            if select.select([self.sock], [], [], 0.0005)[0]:
-                data, peer = self.sock.recvfrom(2048)
-                self.commands.append((time.monotonic(), P.decode(data)))
-            if peer is not None and time.monotonic() >= next_t:
-                seq += 1
-                last = self.commands[-1][1] if self.commands else None
-                state = P.StatePacket(5, seq, seq, time.monotonic_ns(), self.q, (0.0, 0.0, 0.0),
-                                      last.effort if last else (0.0, 0.0, 0.0), (0.0, 0.0),
-                                      cmd_seq=last.seq if last else 0)
-                self.sock.sendto(P.encode_state(state), peer)
-                next_t += 0.001
-
-    def since(self, t: float) -> list[P.CommandPacket]:
-        return [cmd for when, cmd in list(self.commands) if when >= t]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
 
 
 @pytest.fixture
@@ -161,11 +121,20 @@ def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
     assert any(cmd.effort == (7.0, 0.0, 0.0) and not cmd.flags & P.COMMAND_SAFE for cmd in rig.since(t2))
 
 
+def spin_until(spin, predicate, timeout_s: float = 10.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < end, "timed out"
+        spin(0.005)
+
+
 def test_position_limit_latches_and_the_reset_service(bridge):
     node, rig, pub, test, spin, diags = bridge
     client = test.create_client(Trigger, "/hardware_bridge/reset_fault")
+    pub.publish(command_msg([30.0, 1.0, 1.0]))  # the trial starts (a latch before it ends the run)
+    spin_until(spin, lambda: node.k >= 1)
     rig.q = OUTSIDE
-    spin(0.05)
+    spin_until(spin, lambda: node.safety.latched is not None)
     t0 = time.monotonic()
     for _ in range(10):
         pub.publish(command_msg([30.0, 1.0, 1.0]))
@@ -206,3 +175,17 @@ def test_bad_parameters_exit_2_naming_them(param):
     name = param.split(":=")[0].split(".")[-1]
     assert name in r.stderr or name.replace("_", " ") in r.stderr, r.stderr
 
+
+def test_a_latch_before_the_trial_starts_ends_the_run_with_its_reason(bridge):
+    """The leg outside its limits before sample 1: nothing will ever be driven, so the run
+    ends at once, exit 1, naming the joint (it used to wait for sample 1 for ever)."""
+    node, rig, pub, _, spin, diags = bridge
+    rig.q = OUTSIDE
+    spin_until(spin, node.done.done)
+    assert node.done.result() == 1 and node.exit_code == 1
+    assert "before the trial started" in node.end_reason and "thigh" in node.end_reason
+    assert node.summary()["end_reason"] == node.end_reason
+    spin(0.1)
+    final = [msg for msg in diags for st in msg.status if st.name == "hardware_bridge"
+             and st.message.startswith("finished: the safety layer latched")]
+    assert final, "the final /diagnostics status does not say why the run ended"

@@ -1,19 +1,20 @@
-"""The rig emulator as its own process, over loopback UDP only (127.0.0.1)."""
+"""The rig emulator as its own process, over loopback UDP only (127.0.0.1). The rig's
+strictness against forgery, replay and other bridges: tests/test_rig_attacks.py."""
 
 import json
 import math
+import os
 import select
 import socket
-import struct
 import subprocess
 import sys
 import time
-import zlib
 
 import numpy as np
 import pytest
 
 from hardware_bridge import protocol as P
+from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, RigLink, Session, resolve_key
 from rig_emulator.emulator import Impairment
 from rig_emulator.process import REPO, EmulatorProcess
 
@@ -21,21 +22,45 @@ pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fa
 
 
 class Client:
-    """Plays the bridge: a loopback socket that answers each state with a command."""
+    """Plays the bridge through the bridge's own link object: a loopback socket that opens
+    a session (``connect``) and answers each state with a command."""
 
-    def __init__(self, rig: EmulatorProcess, session: int = 99) -> None:
+    def __init__(self, rig: EmulatorProcess, key=None) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.addr = (rig.host, rig.port)
-        self.session = session
-        self.seq = 0
+        self.link = RigLink(key or resolve_key(None, {}, rig.host), self.addr, rate_hz=1000.0)
         self.sent = {}  # seq -> effort
+        self.pending: list[P.StatePacket] = []  # states that arrived while connecting
 
-    def send(self, effort, answers=0, flags=0, seq=None):
-        self.seq = P.seq_next(self.seq) if seq is None else seq
-        self.sent[self.seq] = tuple(float(v) for v in effort)
-        self.sock.sendto(P.encode_command(P.CommandPacket(self.session, self.seq, 0, answers,
-                                                          tuple(effort), flags)), self.addr)
+    def connect(self, timeout_s: float = 10.0) -> Session:
+        """Hellos until welcomed, then SAFE zero commands until the first state: the
+        session is bound (any of these may be lost on an impaired link)."""
+        end = time.monotonic() + timeout_s
+        session = None
+        while time.monotonic() < end:
+            now = time.monotonic()
+            hello = self.link.hello(now)
+            if hello is not None:
+                self.sock.sendto(hello, self.addr)
+            if session is not None and now - self.sent_at >= 0.005:
+                self.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+            if select.select([self.sock], [], [], 0.005)[0]:
+                data, addr = self.sock.recvfrom(2048)
+                event = self.link.receive(data, addr, time.monotonic())
+                if isinstance(event, Session):
+                    session = event
+                    self.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+                elif isinstance(event, P.StatePacket):
+                    return session
+        pytest.fail(f"no session with the emulator: {self.link.status()}, "
+                    f"rejected {dict(self.link.rejected)}")
+
+    def send(self, effort, flags=0):
+        data = self.link.command(effort, safe=bool(flags & P.COMMAND_SAFE), stamp_ns=0)
+        self.sent[self.link.command_seq] = tuple(float(v) for v in effort)
+        self.sock.sendto(data, self.addr)
+        self.sent_at = time.monotonic()
 
     def states(self, duration_s, answer=None):
         """Receive states for ``duration_s``; ``answer(state)`` gives an effort to send back."""
@@ -43,10 +68,13 @@ class Client:
         end = time.monotonic() + duration_s
         while time.monotonic() < end:
             if select.select([self.sock], [], [], 0.02)[0]:
-                state = P.decode(self.sock.recv(2048))
+                data, addr = self.sock.recvfrom(2048)
+                state = self.link.receive(data, addr, time.monotonic())
+                if not isinstance(state, P.StatePacket):
+                    continue
                 out.append(state)
                 if answer is not None:
-                    self.send(answer(state), answers=state.seq)
+                    self.send(answer(state))
         return out
 
     def close(self):
@@ -65,19 +93,21 @@ def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
     stats = tmp_path / "stats.json"
     with EmulatorProcess("--stats", str(stats)) as rig:
         c = Client(rig)
-        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)  # hello: registers us as the peer
+        session = c.connect()
         states = c.states(0.5, answer=hold)
         c.close()
+    assert session.held and session.rig_run == rig.run_id
     assert len(states) > 100
     steps = [s.step for s in states]
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
-    assert all(s.session == rig.session for s in states)
+    assert all(s.session == session.session for s in states)
     assert states[0].faults & P.RIG_HELD  # on its stand until the first real command
     answered = [s for s in states if s.cmd_seq and not s.faults & P.RIG_HELD]
     assert len(answered) > 100 and not any(s.faults & P.FAULT_END_STOP for s in states)
     assert all(s.effort == c.sent[s.cmd_seq] for s in answered)  # the effort applied is echoed
     assert any(s.cmd_latency_ns != P.LATENCY_UNKNOWN for s in answered)
     summary = json.loads(stats.read_text())
+    assert summary["sessions"] == 1 and summary["run"] == rig.run_id and not summary["commands_rejected"]
     assert summary["latency_ns"]["count"] > 50
     peak = np.max(np.abs([c.sent[s.cmd_seq] for s in answered]), axis=0)
     assert np.all(np.array(summary["max_abs_effort"]) >= peak)
@@ -87,7 +117,7 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
     rec = tmp_path / "rec.npz"
     with EmulatorProcess("--watchdog-ms", "10", "--record", str(rec)) as rig:
         c = Client(rig)
-        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+        c.connect()
         c.states(0.2, answer=hold)
         silent_from = time.monotonic_ns()
         quiet = c.states(0.1)  # no answers
@@ -108,24 +138,27 @@ def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
     rng = np.random.default_rng(3)
     with EmulatorProcess("--stats", str(stats)) as rig:
         c = Client(rig)
+        c.connect()
+        c.send((1.0, 1.0, 1.0))
+        old = c.link.command((1e6, 1e6, 1e6), safe=False, stamp_ns=0)  # sent below, after a newer one
         c.send((1.0, 1.0, 1.0))
         c.states(0.05)
-        # NaN effort with a valid checksum, random bytes, a state packet, an old sequence number.
-        head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_COMMAND, P.COMMAND_SIZE, c.session, 1000)
-        body = P.COMMAND_BODY.pack(0, 0, math.nan, 0.0, 0.0, 0)
-        c.sock.sendto(head + body + struct.pack("<I", zlib.crc32(head + body)), c.addr)
+        # In the session, with a valid tag: NaN effort, a state packet; an old sequence number;
+        # random bytes.
+        mac, session = c.link._mac, c.link.session
+        head = P.HEADER.pack(P.MAGIC, P.VERSION, P.KIND_COMMAND, P.COMMAND_SIZE, session, 1000)
+        c.sock.sendto(mac.seal(head + P.COMMAND_BODY.pack(0, 0, math.nan, 0.0, 0.0, 0)), c.addr)
+        state = P.StatePacket(session, 1001, 1, 0, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0))
+        c.sock.sendto(P.encode_state(state, mac), c.addr)
+        c.sock.sendto(old, c.addr)
         for _ in range(200):
             c.sock.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(), c.addr)
-        state = P.StatePacket(1, 1, 1, 0, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0))
-        c.sock.sendto(P.encode_state(state), c.addr)
-        c.send((1e6, 1e6, 1e6), seq=1)  # older than the newest: ignored
         states = c.states(0.05)
         c.close()
     summary = json.loads(stats.read_text())
-    assert sum(summary["commands_rejected"].values()) == 202
-    assert summary["commands_rejected"]["non_finite"] == 1
-    assert summary["commands_rejected"]["not_a_command"] == 1
-    assert summary["commands_stale"] == 1
+    rejected = summary["commands_rejected"]
+    assert sum(rejected.values()) == 203, rejected
+    assert rejected["non_finite"] == 1 and rejected["wrong_kind"] == 1 and rejected["late"] == 1
     assert summary["max_abs_effort"] == [1.0, 1.0, 1.0]
     assert any(s.faults & P.FAULT_BAD_PACKET for s in states)
 
@@ -133,7 +166,7 @@ def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
 def test_emulator_loss_and_delay_are_seeded_and_take_effect():
     with EmulatorProcess("--loss", "0.3", "--delay-ms", "3", "--seed", "1") as rig:
         c = Client(rig)
-        c.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
+        c.connect()  # hellos and welcomes are lost too: retried
         states = c.states(1.0, answer=lambda s: (1.0, 0.0, 0.0))
         c.close()
     # Each state's fate follows from the seed and its sequence number: the states received
@@ -163,11 +196,16 @@ def test_impairment_decisions_depend_on_seed_and_packet_only():
     assert [other_stream.due(0, k) for k in keys] != first
 
 
-@pytest.mark.parametrize("args", [["--port", "70000"], ["--port", "0", "--loss", "1.5"],
-                                  ["--port", "0", "--delay-ms", "-1"], ["--port", "0", "--rate", "0"],
-                                  ["--port", "0", "--x0", "sideways"], ["--port", "0", "--peer", "nohost"],
-                                  ["--port", "0", "--substeps", "0"], []])
-def test_bad_flags_exit_2_with_a_message(args):
-    r = subprocess.run([sys.executable, "-m", "rig_emulator", *args], cwd=REPO, capture_output=True,
+@pytest.mark.parametrize("args,message", [
+    (["--port", "70000"], "port"), (["--port", "0", "--loss", "1.5"], "probability"),
+    (["--port", "0", "--delay-ms", "-1"], ">= 0"), (["--port", "0", "--rate", "0"], "> 0"),
+    (["--port", "0", "--x0", "sideways"], "x0"), (["--port", "0", "--peer", "nohost"], "HOST:PORT"),
+    (["--port", "0", "--substeps", "0"], ">= 1"), ([], "--port"),
+    (["--port", "0", "--host", "0.0.0.0"], "no rig key"),  # every interface, without a key
+    (["--port", "0", "--key-file", "/no/such/rig.key"], "No such file"),
+])
+def test_bad_flags_exit_2_with_a_message(args, message):
+    env = {k: v for k, v in os.environ.items() if k not in (KEY_FILE_ENV, KEY_ENV)}
+    r = subprocess.run([sys.executable, "-m", "rig_emulator", *args], cwd=REPO, env=env, capture_output=True,
                        text=True, timeout=60)
-    assert r.returncode == 2 and "error" in r.stderr
+    assert r.returncode == 2 and "error" in r.stderr and message in r.stderr, r.stderr

@@ -4,8 +4,7 @@ import math
 
 import pytest
 
-from hardware_bridge.protocol import StatePacket
-from hardware_bridge.safety import SafetyConfig, SafetyLayer, StateMonitor
+from hardware_bridge.safety import SafetyConfig, SafetyLayer
 
 INSIDE = (0.0, 1.2, 0.5)
 
@@ -122,25 +121,3 @@ def test_position_limit_beats_watchdog_damping():
 def test_invalid_config_refused_with_reason(kw):
     with pytest.raises(ValueError, match="SafetyConfig"):
         SafetyConfig(**kw)
-
-
-def _state(seq, step, session=1):
-    return StatePacket(session, seq, step, 0, INSIDE, (0, 0, 0), (0, 0, 0), (0, 0))
-
-
-def test_state_monitor_gaps_duplicates_order_restart_and_stale():
-    m = StateMonitor(stale_s=0.010)
-    assert m.stale(0.0)
-    assert m.accept(_state(1, 0), 0.000) == "ok"
-    assert m.accept(_state(2, 1), 0.001) == "ok"
-    assert m.accept(_state(5, 4), 0.002) == "ok"  # two lost
-    assert m.accept(_state(5, 4), 0.003) == "duplicate"
-    assert m.accept(_state(4, 3), 0.003) == "out_of_order"
-    assert not m.stale(0.012)
-    assert m.stale(0.0121)
-    assert m.stale(0.02)  # counted once per onset
-    assert m.accept(_state(1, 0, session=2), 0.03) == "restart"
-    assert m.accept(_state(2, 1, session=2), 0.031) == "ok"
-    st = m.status()
-    assert (st["states_lost"], st["sequence_gaps"], st["states_duplicate"], st["states_out_of_order"],
-            st["rig_restarts"], st["rig_stale_events"]) == ("2", "1", "1", "1", "1", "1")
