@@ -20,6 +20,8 @@
 # several legs share one graph and domain; the bag holds its own leg's topics only.
 # --gait FILE.csv: followed as given when it covers the trial, else looped as one loop;
 # --gait-period S loops it at S (whole strides). The launch prints where the reference came from.
+# --rig HOST:PORT needs the rig's key in $PROSTHESIS_RIG_KEY_FILE (or $PROSTHESIS_RIG_KEY)
+# unless HOST is loopback; --rig emulator gets a fresh key for each run (docs/hardware.md).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -48,7 +50,7 @@ CPU_LATENCY=""
 NAMESPACE=""
 
 usage() {
-    sed -n '2,24p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,26p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -121,6 +123,10 @@ fi
 start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags, e.g. fault injection)
     if [[ "$RIG" == emulator ]]; then
         local gait=() line="" t=0
+        # A fresh key for this run only, in the run's private directory: the emulator and
+        # the bridge read it from the environment (never the command line).
+        "$PY" -m hardware_bridge.link keygen "$LOGS/rig.key" >/dev/null || return 1
+        export PROSTHESIS_RIG_KEY_FILE="$LOGS/rig.key"
         [[ -n "$GAIT" ]] && gait=(--gait "$GAIT_PATH" --trial-duration "$DURATION" ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"})
         # shellcheck disable=SC2086  # RIG_EMULATOR_ARGS is split into flags on purpose
         start_node rig_emulator "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
@@ -148,6 +154,10 @@ rig_report() {  # after the run: what the emulator saw (its counters are in its 
 # --- end of --plant hardware ---------------------------------------------------------------------
 (( COMPOSE == 0 )) || [[ "$PLANT" == sim ]] || die_usage "--compose runs the sim in-process; it cannot be combined with --plant EXECUTABLE"
 [[ -x "$PY" ]] || die_usage "no Python at $PY (run 'make test' once, or set PYTHON)"
+if [[ "$PLANT" == hardware && "$RIG" != emulator ]]; then  # the rig's key, before anything starts
+    key_check="$("$PY" -m hardware_bridge.link check "$RIG_HOST" 2>&1)" \
+        || die_usage "--rig $RIG: ${key_check##*error: }"
+fi
 [[ -n "$BAG" ]] || BAG="$ROOT/bags/run_$(date +%Y%m%d_%H%M%S)"
 case "$BAG" in /*) ;; *) BAG="$PWD/$BAG" ;; esac
 
@@ -325,6 +335,9 @@ while (( ! INTERRUPTED )); do
             stop_progress
             echo "launch.sh: error: $FAILED exited with status $code before the run ended; its log:" >&2
             tail -n 25 "$LOGS/$FAILED.log" >&2
+            # A plant that ended the run itself says why in one line (e.g. a latch before sample 1).
+            reason="$(grep -m1 -h "^$FAILED: error: " "$LOGS/$FAILED.log" 2>/dev/null)"
+            [[ -n "$reason" ]] && echo "launch.sh: the run ended: ${reason#"$FAILED: error: "}" >&2
             break 2
         fi
     done

@@ -1,32 +1,45 @@
 """``ros2_ws/launch.sh --plant hardware``: the whole stack against the rig emulator, which the
-script starts and stops; the bag read back with rosbags; bad options exit 2 before any start."""
+script starts and stops with a fresh key; the bag read back with rosbags; a latch before
+sample 1 ends the run with its reason; bad options and missing keys exit 2 before any start."""
 
 from __future__ import annotations
 
+import json
 import os
+import re
+import stat
 import subprocess
+from pathlib import Path
 
 import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
+from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, write_new_key
 from rig_emulator.process import REPO
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 LAUNCH = REPO / "ros2_ws" / "launch.sh"
+NO_KEY_ENV = {k: v for k, v in os.environ.items() if k not in (KEY_FILE_ENV, KEY_ENV)}
 
 
 def test_launch_plant_hardware_with_the_emulator(tmp_path):
     bag = tmp_path / "bag"
     stats = tmp_path / "rig.json"
-    env = dict(os.environ, RIG_EMULATOR_ARGS=f"--stats {stats}")
+    env = dict(NO_KEY_ENV, RIG_EMULATOR_ARGS=f"--stats {stats}")
     r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--duration", "1", "--domain-id", "135",
                         "--bag", str(bag)], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "realtime, plant hardware" in r.stdout and "(emulator)" in r.stdout
     assert "rig_emulator: stopped after" in r.stdout  # stopped by the script, its stats written
-    assert stats.exists()
+    # A fresh key for the run: a 0600 file in the run's own directory, found by both ends.
+    logs = Path(re.search(r"logs (\S+)", r.stdout)[1])
+    key = logs / "rig.key"
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600 and stat.S_IMODE(logs.stat().st_mode) == 0o700
+    rig = json.loads(stats.read_text())
+    assert rig["auth"] == f"HMAC-SHA256-128, key from file {key}"
+    assert rig["sessions"] == 1 and rig["closes"] == 1 and not rig["commands_rejected"]
     typestore = get_typestore(Stores.ROS2_JAZZY)
     with Reader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
@@ -40,12 +53,41 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
     assert {"hardware_bridge", "controller_node"} <= names
 
 
+def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path):
+    """The leg on its stand outside the bridge's limits (hip at 0.2 m, limit 0.15 m): the
+    safety layer latches before sample 1. The run ends at once, exit 1, saying why (it used to
+    wait for sample 1 until SIGINT)."""
+    gait = tmp_path / "low_hip.csv"
+    rows = ["t,q1,q2,q3"] + [f"{k * 0.01:.2f},{0.2 + 0.01 * (k % 2):.3f},1.3,0.5" for k in range(100)]
+    gait.write_text("\n".join(rows) + "\n")
+    env = dict(NO_KEY_ENV, RIG_EMULATOR_ARGS=f"--gait {gait}")
+    r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--duration", "5", "--domain-id", "136",
+                        "--bag", str(tmp_path / "bag")], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=180)
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    assert ("launch.sh: the run ended: the safety layer latched before the trial started: "
+            "hip_vertical at 0.2") in r.stderr, r.stderr[-3000:]
+
+
 @pytest.mark.parametrize("args,message", [
     (["--plant", "hardware", "--mode", "lockstep"], "realtime only"),
     (["--plant", "hardware", "--rig", "nohost"], "HOST:PORT"),
     (["--plant", "hardware", "--rig", "h:0"], "HOST:PORT"),
     (["--rig", "emulator"], "--rig needs --plant hardware"),
+    (["--plant", "hardware", "--rig", "192.0.2.5:5005"], f"no rig key for 192.0.2.5, which is not a loopback "
+                                                        f"address: set ${KEY_FILE_ENV}"),
 ])
 def test_bad_hardware_options_exit_2(args, message):
-    r = subprocess.run(["bash", str(LAUNCH), *args], cwd=REPO, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(["bash", str(LAUNCH), *args], cwd=REPO, env=NO_KEY_ENV, capture_output=True, text=True,
+                       timeout=60)
     assert r.returncode == 2 and message in r.stderr, r.stderr
+
+
+def test_a_rig_key_open_to_others_is_refused_before_anything_starts(tmp_path):
+    key = tmp_path / "rig.key"
+    write_new_key(key)
+    key.chmod(0o644)
+    r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--rig", "192.0.2.5:5005"], cwd=REPO,
+                       env=dict(NO_KEY_ENV, **{KEY_FILE_ENV: str(key)}), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "chmod 600" in r.stderr and "launch.sh: bag" not in r.stdout, r.stderr
