@@ -53,6 +53,7 @@ SEQ_WINDOW = 1 << 16  # 65 s of states at 1 kHz: a jump beyond it is rejected (s
 REPLAY_BITMAP = 64  # packets behind the newest told apart as replayed or late
 STALL_WINDOW_S = 1.0  # a state's step may run ahead of its seq by this many seconds of periods
 REHANDSHAKE_S = 0.1  # the bridge opens a new session after this long without a valid state
+MAX_PENDING = 16  # welcomed, unconfirmed sessions the rig keeps (one per source address)
 
 
 # --- keys ---------------------------------------------------------------------------------------
@@ -407,7 +408,9 @@ class RigSideLink:
         self._mac: P.Mac | None = None
         self._bridge_run: int | None = None
         self._bound_nonce: bytes | None = None
-        self._pending: _Pending | None = None
+        # Welcomes not yet confirmed, one per source address: a hello replayed from elsewhere
+        # cannot displace the real bridge's before its first command arrives.
+        self._pending: dict[tuple, _Pending] = {}
         self._commands = SequenceWindow()
         self._last_command_s: float | None = None
         self._reply_seq = 0
@@ -443,8 +446,8 @@ class RigSideLink:
 
     def _on_hello(self, data: bytes, header: P.Header, addr, now_s: float, held: bool) -> bytes | None:
         p = P.open_packet(data, header, self._hs)
-        pending = self._pending
-        if pending is not None and pending.addr == addr and pending.bridge_nonce == p.nonce:
+        pending = self._pending.get(addr)
+        if pending is not None and pending.bridge_nonce == p.nonce:
             return self._welcome(pending.bridge_nonce, pending.rig_nonce, held)  # it was lost: again
         if addr == self.peer and p.nonce == self._bound_nonce:
             return None  # a repeat of the hello that opened the bound session (sent before the welcome)
@@ -454,7 +457,10 @@ class RigSideLink:
             return self._refuse(p, P.REFUSE_BUSY)
         rig_nonce = self._nonce(P.NONCE_SIZE)
         session, mac = P.session_keys(self._key, p.nonce, rig_nonce, p.run, self.run_id)
-        self._pending = _Pending(addr, p.run, p.nonce, rig_nonce, session, mac)
+        self._pending.pop(addr, None)
+        if len(self._pending) >= MAX_PENDING:
+            del self._pending[next(iter(self._pending))]  # the oldest
+        self._pending[addr] = _Pending(addr, p.run, p.nonce, rig_nonce, session, mac)
         return self._welcome(p.nonce, rig_nonce, held)
 
     def _welcome(self, bridge_nonce: bytes, rig_nonce: bytes, held: bool) -> bytes:
@@ -469,13 +475,13 @@ class RigSideLink:
 
     def _on_command(self, data: bytes, header: P.Header, addr, now_s: float,
                     held: bool) -> P.CommandPacket | None:
-        pending = self._pending
-        if pending is not None and header.session == pending.session:
+        pending = next((q for q in self._pending.values() if q.session == header.session), None)
+        if pending is not None:
             if addr != pending.addr:
                 return self._reject("wrong_source")
             p = P.open_packet(data, header, pending.mac)
             if not self._may_open(addr, pending.bridge_run, now_s, held):
-                self._pending = None
+                del self._pending[addr]
                 return self._reject("busy")  # another session took the leg in between
             window = SequenceWindow()
             reason = window.check(p.seq)
@@ -483,7 +489,8 @@ class RigSideLink:
                 return self._reject(reason)
             self.peer, self.session, self._mac = pending.addr, pending.session, pending.mac
             self._bridge_run, self._bound_nonce = pending.bridge_run, pending.bridge_nonce
-            self._pending, self._commands, self._state_seq = None, window, 0
+            self._commands, self._state_seq = window, 0
+            self._pending.clear()
             self.sessions += 1
         elif self.session is not None and header.session == self.session:
             if addr != self.peer:
@@ -493,7 +500,8 @@ class RigSideLink:
             if reason is not None:
                 return self._reject(reason)
         else:
-            return self._reject("wrong_session" if self.session is not None or pending else "no_session")
+            known = self.session is not None or self._pending
+            return self._reject("wrong_session" if known else "no_session")
         self._commands.accept(p.seq)
         self._last_command_s = now_s
         if p.flags & P.COMMAND_CLOSE:

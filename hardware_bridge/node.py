@@ -344,8 +344,8 @@ class HardwareBridge(Node):
         if p.cmd_seq and p.cmd_latency_ns != protocol.LATENCY_UNKNOWN:
             self.round_trip.add(p.cmd_latency_ns * 1e-9)
         self._newest = p
-        if not self.started or self.finished:
-            return
+        if not self.started or self.finished or self._ending:
+            return  # (ending: the trial's last sample is out, nothing after it)
         if self._k_offset is None and not self._start_trial_clock(p, now, prev):
             return
         k = p.step + self._k_offset
@@ -520,6 +520,7 @@ class HardwareBridge(Node):
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
                 "states_received": self.link.received, "states_lost": self.link.lost,
                 "rig_restarts": self.link.restarts, "rig_sessions": self.link.handshakes,
+                "rig_refusals": dict(self.link.refusals),
                 "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
                 "end_reason": self.end_reason,
                 "rejected_packets": dict(self.link.rejected),

@@ -265,6 +265,32 @@ def test_the_rig_takes_a_new_session_only_while_held_and_its_session_silent():
     assert cmd is None and pair.rig.rejected["wrong_session"] == 1
 
 
+def test_a_replayed_hello_from_elsewhere_cannot_displace_the_bridge_being_welcomed():
+    pair = Pair()
+    hello = pair.bridge.hello(0.0)
+    _, welcome = pair.rig.receive(hello, BRIDGE, 0.0, held=True)
+    for i in range(40):  # an old hello of the same key, replayed from other ports meanwhile
+        pair.rig.receive(hello, ("127.0.0.1", 50000 + i % 3), 0.0, held=True)
+    assert isinstance(pair.bridge.receive(welcome, RIG, 0.0), Session)
+    assert pair.rig.receive(pair.command((0.0, 0.0, 0.0), safe=True), BRIDGE, 0.0, held=True)[0] is not None
+    assert pair.rig.peer == BRIDGE
+    # ... but the replayer itself is answered again (its welcome is useless without the key).
+    assert pair.rig.receive(hello, ("127.0.0.1", 50000), 0.0, held=True)[1] is not None
+
+
+def test_the_link_goes_stale_once_per_silence():
+    pair = Pair()
+    assert pair.bridge.stale(0.0)
+    pair.handshake()
+    pair.state()
+    assert not pair.bridge.stale(0.010)
+    assert pair.bridge.stale(0.0101) and pair.bridge.stale(0.05)
+    pair.t = 0.06
+    pair.state()
+    assert not pair.bridge.stale(0.06) and pair.bridge.stale(0.08)
+    assert pair.bridge.status()["rig_stale_events"] == "2" and pair.bridge.status()["link"] == "stale"
+
+
 def test_close_ends_the_session_and_frees_the_rig():
     pair = Pair()
     pair.handshake()

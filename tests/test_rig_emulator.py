@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from rig_helpers import hold
 
 from hardware_bridge import protocol as P
 from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, RigLink, Session, resolve_key
@@ -79,14 +80,6 @@ class Client:
 
     def close(self):
         self.sock.close()
-
-
-def hold(state):
-    """A stiff PD about the initial posture with the leg's weight carried: keeps it in travel."""
-    q0 = (0.0147, 1.17, 0.12)
-    return (-505.0 - 20000.0 * (state.q[0] - q0[0]) - 500.0 * state.dq[0],
-            -200.0 * (state.q[1] - q0[1]) - 10.0 * state.dq[1],
-            -100.0 * (state.q[2] - q0[2]) - 5.0 * state.dq[2])
 
 
 def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
