@@ -26,6 +26,7 @@ these packets (handshake, windows, counters) are in :mod:`hardware_bridge.link`.
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import math
 import struct
@@ -100,21 +101,31 @@ class PacketError(ValueError):
 
 
 class Mac:
-    """HMAC-SHA256 under one key, truncated to ``TAG_SIZE`` bytes.
+    """HMAC-SHA256 (RFC 2104) under one key, truncated to ``TAG_SIZE`` bytes.
 
-    The keyed state is built once; each tag copies it (measured: a copy and an update
-    cost about half of ``hmac.digest``'s one-shot call, benchmarks/bench_link.py).
+    As RFC 2104 section 4 suggests, the two keyed SHA-256 states (key XOR ipad, key XOR opad,
+    padded with Python's :mod:`hmac` tables) are computed once; each tag copies them. The tag
+    equals ``hmac.digest(key, data, "sha256")[:16]`` (tests/test_protocol.py checks it) and
+    costs 0.8 µs on a state packet against 1.2 µs for a copy of an ``hmac.new`` object
+    (benchmarks/bench_link.py).
     """
 
     def __init__(self, key: bytes) -> None:
         if not isinstance(key, bytes) or len(key) < 16:
             raise ValueError("a MAC key must be at least 16 bytes")
-        self._keyed = hmac.new(key, digestmod="sha256")
+        block = hashlib.sha256().block_size
+        if len(key) > block:
+            key = hashlib.sha256(key).digest()
+        key = key.ljust(block, b"\0")
+        self._inner = hashlib.sha256(key.translate(hmac.trans_36))
+        self._outer = hashlib.sha256(key.translate(hmac.trans_5C))
 
     def tag(self, data: bytes) -> bytes:
-        h = self._keyed.copy()
-        h.update(data)
-        return h.digest()[:TAG_SIZE]
+        inner = self._inner.copy()
+        inner.update(data)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_SIZE]
 
     def seal(self, data: bytes) -> bytes:
         return data + self.tag(data)

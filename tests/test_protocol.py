@@ -174,3 +174,12 @@ def test_sizes_match_the_documented_layout():
     text = (Path(P.__file__).resolve().parent.parent / "ros2_ws" / "INTERFACES.md").read_text()
     assert "148 (state), 72 (command), 52 (hello), 68 (welcome), 52 (refuse)" in text
     assert "| 132 | 16 bytes | `tag` | HMAC-SHA256 of bytes 0–131, first 16 bytes |" in text
+
+
+@pytest.mark.parametrize("size", [16, 32, 47, 64, 65, 200])
+def test_the_tag_is_hmac_sha256_for_any_key_length(size):
+    key = bytes(range(size % 256)) + bytes(max(0, size - 256))
+    key = (key * 2)[:size]
+    for n in (0, 1, 55, 56, 63, 64, 132, 1000):
+        data = bytes(range(256))[:n] if n <= 256 else bytes(n)
+        assert P.Mac(key).tag(data) == hmac.new(key, data, hashlib.sha256).digest()[:16]
