@@ -24,6 +24,7 @@ in the same minute.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import hmac
@@ -85,23 +86,49 @@ def per_packet(number: int = 20_000) -> dict:
         "zlib.crc32 (protocol version 1)": lambda: zlib.crc32(state_bytes),
     }
     out = {"tag_of_a_state_us": {name: _median_us(f, number) for name, f in tags.items()}}
-    # Each end's whole work per packet, in a session (windows and counters included).
+    # Each end's whole work per packet, in a session (windows and counters included), with the
+    # HMAC and with the CRC32 in its place; repeats interleaved, so drift hits both alike.
+    samples = {variant: {} for variant in VARIANTS}
+    for _ in range(7):
+        for variant in VARIANTS:
+            for name, seconds in _link_work(variant, number).items():
+                samples[variant].setdefault(name, []).append(seconds / number * 1e6)
+    out["per_packet_us"] = {v: {name: float(np.median(t)) for name, t in ops.items()}
+                            for v, ops in samples.items()}
+    out["link_work_per_round_trip_us"] = {v: sum(ops.values()) for v, ops in out["per_packet_us"].items()}
+    return out
+
+
+VARIANTS = ("hmac", "crc32")
+
+
+def _session(variant: str) -> tuple[RigLink, RigSideLink]:
     bridge = RigLink(KEY, ("127.0.0.1", 1), rate_hz=1000.0)
     rig = RigSideLink(KEY, watchdog_s=1e9)
     _, welcome = rig.receive(bridge.hello(0.0), ("127.0.0.1", 2), 0.0, held=True)
     assert isinstance(bridge.receive(welcome, ("127.0.0.1", 1), 0.0), Session)
     rig.receive(bridge.command((0.0, 0.0, 0.0), safe=True, stamp_ns=0), ("127.0.0.1", 2), 0.0, held=True)
-    states = [rig.seal_state(dataclasses.replace(STATE, step=k))[0] for k in range(1, 7 * number + 2)]
-    commands = [bridge.command(EFFORT, safe=False, stamp_ns=0) for _ in range(7 * number + 1)]
+    if variant == "crc32":
+        bridge._mac = rig._mac = Crc32Tag()
+    return bridge, rig
+
+
+def _link_work(variant: str, number: int) -> dict[str, float]:
+    """Seconds for ``number`` of each of the four packet operations of one round trip."""
+    bridge, rig = _session(variant)
+    states = [rig.seal_state(dataclasses.replace(STATE, step=k))[0] for k in range(1, number + 1)]
+    commands = [bridge.command(EFFORT, safe=False, stamp_ns=0) for _ in range(number)]
     si, ci = iter(states), iter(commands)
-    out["per_packet_us"] = {
-        "rig: seal a state (RigSideLink.seal_state)": _median_us(lambda: rig.seal_state(STATE), number),
-        "bridge: check a state (RigLink.receive)": _median_us(
-            lambda: bridge.receive(next(si), ("127.0.0.1", 1), 0.0), number),
-        "bridge: seal a command (RigLink.command)": _median_us(
-            lambda: bridge.command(EFFORT, safe=False, stamp_ns=0), number),
-        "rig: check a command (RigSideLink.receive)": _median_us(
-            lambda: rig.receive(next(ci), ("127.0.0.1", 2), 0.0, held=False), number),
+    rig_addr, bridge_addr = ("127.0.0.1", 1), ("127.0.0.1", 2)
+    out = {
+        "rig: seal a state (RigSideLink.seal_state)": timeit.timeit(
+            lambda: rig.seal_state(STATE), number=number),
+        "bridge: check a state (RigLink.receive)": timeit.timeit(
+            lambda: bridge.receive(next(si), rig_addr, 0.0), number=number),
+        "bridge: seal a command (RigLink.command)": timeit.timeit(
+            lambda: bridge.command(EFFORT, safe=False, stamp_ns=0), number=number),
+        "rig: check a command (RigSideLink.receive)": timeit.timeit(
+            lambda: rig.receive(next(ci), bridge_addr, 0.0, held=False), number=number),
     }
     assert not bridge.rejected and not rig.rejected, (bridge.rejected, rig.rejected)
     return out
@@ -109,7 +136,16 @@ def per_packet(number: int = 20_000) -> dict:
 
 # --- the round trip ---------------------------------------------------------------------------
 
-def serve_bridge(ports: list[int], baseline_port: int) -> int:
+def _ready(socks: list[socket.socket], spin: bool) -> list[socket.socket]:
+    if not spin:
+        return select.select(socks, [], [], 0.05)[0]
+    while True:  # poll without sleeping: no wake-up in the path
+        ready = select.select(socks, [], [], 0)[0]
+        if ready:
+            return ready
+
+
+def serve_bridge(ports: list[int], baseline_port: int, spin: bool) -> int:
     """The child: a RigLink per rig socket, answering every state with a command at once."""
     socks, links = [], {}
     for port in ports:
@@ -119,10 +155,12 @@ def serve_bridge(ports: list[int], baseline_port: int) -> int:
         socks.append(s)
     while True:
         for s, link in links.items():
-            hello = link.hello(time.monotonic())
-            if hello is not None:
-                s.sendto(hello, link.rig_addr)
-        for s in select.select(socks, [], [], 0.05)[0]:
+            if link.session is None:
+                hello = link.hello(time.monotonic())
+                if hello is not None:
+                    s.sendto(hello, link.rig_addr)
+        for s in (_ready(socks, spin) if all(link.session for link in links.values())
+                  else select.select(socks, [], [], 0.05)[0]):
             data, addr = s.recvfrom(2048)
             if data == b"stop":
                 return 0
@@ -136,14 +174,14 @@ def serve_bridge(ports: list[int], baseline_port: int) -> int:
                 s.sendto(link.command(EFFORT, safe=False, stamp_ns=0), addr)
 
 
-def round_trips(blocks: int, block: int) -> dict:
+def round_trips(blocks: int, block: int, spin: bool) -> dict:
     socks = {name: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for name in ("hmac", "crc32")}
     for s in socks.values():
         s.bind(("127.0.0.1", 0))
         s.settimeout(10.0)  # a lost datagram on loopback fails the run instead of hanging it
     ports = {name: s.getsockname()[1] for name, s in socks.items()}
     child = subprocess.Popen([sys.executable, __file__, "--serve-bridge", str(ports["hmac"]),
-                              str(ports["crc32"])], cwd=REPO)
+                              str(ports["crc32"])] + (["--spin"] if spin else []), cwd=REPO)
     links = {name: RigSideLink(KEY, watchdog_s=1e9) for name in socks}
     peers = {}
     try:
@@ -171,6 +209,7 @@ def round_trips(blocks: int, block: int) -> dict:
                 data, _ = link.seal_state(dataclasses.replace(STATE, step=step))
                 s.sendto(data, peer)
                 while True:
+                    _ready([s], spin)
                     reply, addr = s.recvfrom(2048)
                     cmd, _ = link.receive(reply, addr, 0.0, held=False)
                     if cmd is not None and cmd.effort == EFFORT:
@@ -201,21 +240,48 @@ def round_trips(blocks: int, block: int) -> dict:
     return out
 
 
+def _print_round_trip(title: str, rt: dict) -> None:
+    print(title)
+    for name in VARIANTS:
+        r = rt[name]
+        print(f"  {name:6s} p50 {r['p50_us']:7.2f} us  p99 {r['p99_us']:7.2f} us  "
+              f"mean {r['mean_us']:7.2f} us")
+    d = rt["hmac_minus_crc32_p50_us"]
+    print(f"  HMAC - CRC32 at p50: {d['median_of_block_pairs']:.2f} us (median of block pairs; "
+          f"range {d['min']:.2f} .. {d['max']:.2f}), {d['overall']:.2f} us overall")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--blocks", type=int, default=20, help="blocks per variant (default 20)")
     p.add_argument("--block", type=int, default=500, help="round trips per block (default 500)")
     p.add_argument("--number", type=int, default=20_000, help="calls per timeit repeat (default 20000)")
+    p.add_argument("--wait", choices=("spin", "select", "both"), default="both",
+                   help="how both ends wait for a datagram: polling (no wake-up in the path: the "
+                        "link's own work), select() as the bridge and the emulator do, or both (default)")
+    p.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                   help="hold /dev/cpu_dma_latency at US during the round trips (as launch.sh --cpu-latency)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--serve-bridge", nargs=2, type=int, metavar=("HMAC_PORT", "CRC32_PORT"),
                    help=argparse.SUPPRESS)
+    p.add_argument("--spin", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.serve_bridge:
-        return serve_bridge(list(args.serve_bridge), args.serve_bridge[1])
+        return serve_bridge(list(args.serve_bridge), args.serve_bridge[1], args.spin)
     if args.blocks < 1 or args.block < 1 or args.number < 1:
         p.error("--blocks, --block and --number must be >= 1")
-    results = {"load_average": os.getloadavg(), **per_packet(args.number),
-               "round_trip": round_trips(args.blocks, args.block)}
+    from stack_common import cpu_latency
+
+    if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
+        p.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
+    results = {"load_average": os.getloadavg(), **per_packet(args.number), "cpu_latency_us": args.cpu_latency}
+    waits = ("spin", "select") if args.wait == "both" else (args.wait,)
+    try:
+        with cpu_latency.held(args.cpu_latency) if args.cpu_latency is not None else contextlib.nullcontext():
+            for wait in waits:
+                results[f"round_trip_{wait}"] = round_trips(args.blocks, args.block, wait == "spin")
+    except cpu_latency.CpuLatencyRefused as exc:
+        p.error(f"--cpu-latency: {exc}")
     if args.json:
         print(json.dumps(results))
         return 0
@@ -223,18 +289,19 @@ def main() -> int:
     print("tag of one state packet (132 bytes), median of 7 repeats:")
     for name, us in results["tag_of_a_state_us"].items():
         print(f"  {name:52s} {us:6.2f} us")
-    print("each end's work per packet, in a session:")
-    for name, us in results["per_packet_us"].items():
-        print(f"  {name:52s} {us:6.2f} us")
-    rt = results["round_trip"]
-    print(f"link round trip over loopback, {args.blocks} x {args.block} per variant, alternating blocks:")
-    for name in ("hmac", "crc32"):
-        r = rt[name]
-        print(f"  {name:6s} p50 {r['p50_us']:7.2f} us  p99 {r['p99_us']:7.2f} us  "
-              f"mean {r['mean_us']:7.2f} us")
-    d = rt["hmac_minus_crc32_p50_us"]
-    print(f"  HMAC - CRC32 at p50: {d['median_of_block_pairs']:.2f} us (median of block pairs; "
-          f"range {d['min']:.2f} .. {d['max']:.2f}), {d['overall']:.2f} us overall")
+    print("each end's work per packet, in a session, median of 7 interleaved repeats:")
+    print(f"  {'':52s} {'HMAC':>8s} {'CRC32':>8s}")
+    for name in results["per_packet_us"]["hmac"]:
+        h, c = (results["per_packet_us"][v][name] for v in VARIANTS)
+        print(f"  {name:52s} {h:6.2f} us {c:6.2f} us")
+    work = results["link_work_per_round_trip_us"]
+    print(f"  {'the four, one round trip':52s} {work['hmac']:6.2f} us {work['crc32']:6.2f} us"
+          f"   (HMAC - CRC32: {work['hmac'] - work['crc32']:.2f} us)")
+    held_text = "" if args.cpu_latency is None else f", CPU latency held at {args.cpu_latency} us"
+    for wait in waits:
+        how = "polling" if wait == "spin" else "in select()"
+        _print_round_trip(f"link round trip over loopback, {args.blocks} x {args.block} per variant, "
+                          f"alternating blocks, both ends {how}{held_text}:", results[f"round_trip_{wait}"])
     return 0
 
 
