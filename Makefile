@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_contract.py
 	$(PY) benchmarks/bench_ros.py
 	$(PY) benchmarks/bench_bridge.py
+	$(PY) benchmarks/bench_link.py
 
 clean:
 	rm -rf $(VENV) bags/demo

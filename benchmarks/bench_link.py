@@ -96,6 +96,10 @@ def per_packet(number: int = 20_000) -> dict:
     out["per_packet_us"] = {v: {name: float(np.median(t)) for name, t in ops.items()}
                             for v, ops in samples.items()}
     out["link_work_per_round_trip_us"] = {v: sum(ops.values()) for v, ops in out["per_packet_us"].items()}
+    # The emulator stamps a state before sealing it and a command on arrival, before checking
+    # it: three of the four are inside its cmd_latency_ns (docs/hardware.md, the rig round trip).
+    hmac_us, crc_us = out["per_packet_us"]["hmac"], out["per_packet_us"]["crc32"]
+    out["hmac_in_the_rigs_round_trip_us"] = sum(hmac_us[k] - crc_us[k] for k in list(hmac_us)[:3])
     return out
 
 
@@ -297,6 +301,9 @@ def main() -> int:
     work = results["link_work_per_round_trip_us"]
     print(f"  {'the four, one round trip':52s} {work['hmac']:6.2f} us {work['crc32']:6.2f} us"
           f"   (HMAC - CRC32: {work['hmac'] - work['crc32']:.2f} us)")
+    rig = results["hmac_in_the_rigs_round_trip_us"]
+    print(f"  HMAC - CRC32 inside the rig's round-trip figure (its seal, the bridge's check and seal): "
+          f"{rig:.2f} us")
     held_text = "" if args.cpu_latency is None else f", CPU latency held at {args.cpu_latency} us"
     for wait in waits:
         how = "polling" if wait == "spin" else "in select()"

@@ -5,6 +5,7 @@ latched position fault and its reset service, and bad parameters refused before 
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 import time
@@ -21,6 +22,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
 from hardware_bridge import protocol as P
+from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV
 from hardware_bridge.node import HardwareBridge
 from rig_emulator.process import REPO
 from stack_common import contract as c
@@ -189,3 +191,17 @@ def test_a_latch_before_the_trial_starts_ends_the_run_with_its_reason(bridge):
     final = [msg for msg in diags for st in msg.status if st.name == "hardware_bridge"
              and st.message.startswith("finished: the safety layer latched")]
     assert final, "the final /diagnostics status does not say why the run ended"
+
+
+@pytest.mark.parametrize("params,message", [
+    (["rig_host:=192.0.2.7"], "no rig key for 192.0.2.7, which is not a loopback address"),
+    (["rig_key_file:=/no/such/rig.key"], "No such file"),
+])
+def test_a_missing_rig_key_exits_2_before_any_work(params, message):
+    env = {k: v for k, v in os.environ.items() if k not in (KEY_FILE_ENV, KEY_ENV)}
+    args = [sys.executable, "-m", "hardware_bridge", "--ros-args", "-p", "rig_port:=5005"]
+    for p in params:
+        args += ["-p", p]
+    r = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert "BRIDGE_SUMMARY" not in r.stdout  # it never started
