@@ -530,9 +530,14 @@ class RigSideLink:
 # --- the command line: keys -----------------------------------------------------------------------
 
 def source_address(rig_addr: tuple[str, int]) -> str:
-    """The local address of the interface that routes to ``rig_addr`` (no packet is sent)."""
+    """The local address of the interface that routes to ``rig_addr`` (no packet is sent);
+    ValueError if none does."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.connect(rig_addr)
+        try:
+            probe.connect(rig_addr)
+        except OSError as exc:
+            raise ValueError(f"no route to the rig at {rig_addr[0]}:{rig_addr[1]}: "
+                             f"{exc.strerror or exc}") from None
         return probe.getsockname()[0]
 
 

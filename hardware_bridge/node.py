@@ -213,9 +213,14 @@ class HardwareBridge(Node):
         self._t_end: float | None = None
         self._wait_started = time.monotonic()
 
+        local = source_address(cfg.rig_addr)  # on the interface that routes to the rig only
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        # On the interface that routes to the rig only, never all of them.
-        self.sock.bind((source_address(cfg.rig_addr), cfg.local_port))
+        try:
+            self.sock.bind((local, cfg.local_port))
+        except OSError as exc:
+            self.sock.close()
+            raise ValueError(f"cannot bind {local}:{cfg.local_port} (local_port): "
+                             f"{exc.strerror or exc}") from None
         self.sock.setblocking(False)
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         # History 1: a bridge that fell behind forwards the newest command, never a backlog

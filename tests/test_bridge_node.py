@@ -73,6 +73,7 @@ def _status(diags) -> dict:
 
 def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
     node, rig, pub, _, spin, diags = bridge
+    assert node.sock.getsockname()[0] == "127.0.0.1"  # the interface that routes to the rig, not 0.0.0.0
     t0 = time.monotonic()
     pub.publish(command_msg([50.0, -5.0, 2.0]))
     spin(0.05)

@@ -30,6 +30,7 @@ from hardware_bridge.link import (
     parse_key,
     read_key_file,
     resolve_key,
+    source_address,
     write_new_key,
 )
 from rig_emulator.process import REPO
@@ -158,6 +159,11 @@ def test_key_commands(tmp_path):
     assert r.returncode == 0 and "HMAC-SHA256" in r.stdout
     r = subprocess.run([*run, "check", "127.0.0.1"], cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 0 and "public loopback key" in r.stdout
+
+
+def test_the_bridge_binds_the_interface_that_routes_to_the_rig():
+    assert source_address(("127.0.0.1", 5005)) == "127.0.0.1"
+    assert source_address(("127.3.4.5", 5005)) == "127.0.0.1"  # loopback, not 0.0.0.0
 
 
 # --- the sequence window ------------------------------------------------------------------------
