@@ -106,8 +106,8 @@ class Mac:
     As RFC 2104 section 4 suggests, the two keyed SHA-256 states (key XOR ipad, key XOR opad,
     padded with Python's :mod:`hmac` tables) are computed once; each tag copies them. The tag
     equals ``hmac.digest(key, data, "sha256")[:16]`` (tests/test_protocol.py checks it) and
-    costs 0.8 µs on a state packet against 1.2 µs for a copy of an ``hmac.new`` object
-    (benchmarks/bench_link.py).
+    costs 0.8–1.1 µs on a state packet against 1.4–1.6 µs for a copy of a keyed ``hmac.new``
+    object (benchmarks/bench_link.py, docs/hardware.md).
     """
 
     def __init__(self, key: bytes) -> None:
