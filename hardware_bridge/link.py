@@ -247,7 +247,7 @@ class RigLink:
 
     # --- outgoing -----------------------------------------------------------------------------
     def hello(self, now_s: float) -> bytes | None:
-        """A hello when one is due: no session yet, or none valid state for ``rehandshake_s``
+        """A hello when one is due: no session yet, or no valid state for ``rehandshake_s``
         (the rig restarted or the link broke), at most every ``hello_period_s``."""
         if self.closed or now_s - self._last_hello_s < self.hello_period_s:
             return None

@@ -125,13 +125,15 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
 
 
 def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
-    stack = stack_factory(132, 30.0, controller="hold")
+    # The bridge's position limits just inside the emulator's end stops: on a loaded machine
+    # the posture hold lets the leg drift (a latch 0.45 s in, at the earliest seen, with the
+    # default limits, and at 50 commands with a 38 ms round trip), and a latched bridge sends
+    # zero already, so its watchdog would have nothing to do.
+    stack = stack_factory(132, 30.0, controller="hold", bridge_params=(
+        "safety.position_lower:=[-0.49, 0.01, -0.49]", "safety.position_upper:=[0.49, 3.09, 2.79]"))
     watch = DiagnosticsWatch(132)
     try:
-        # Killed 50 commands in: the posture hold lets the leg drift on the treadmill until
-        # a limit latches the bridge (0.45 s at the earliest seen, in a full-suite run), and
-        # a latched bridge sends zero already, so its watchdog would have nothing to do.
-        watch.wait_for_commands(50, 40.0)
+        watch.wait_for_commands(50, 40.0)  # killed 50 commands in
         killed_at = time.monotonic_ns()
         stack.procs["controller_node"].kill()
         stack.procs["controller_node"].wait(10)

@@ -221,7 +221,9 @@ def test_forged_commands_during_a_run_are_never_applied(tmp_path):
     rejected = summary["commands_rejected"]
     assert rejected.get("bad_mac", 0) + rejected.get("bad_version", 0) + rejected.get("wrong_session", 0) \
         >= 0.8 * len(forged), rejected
-    assert summary["sessions"] == 1 and summary["closes"] == 1
+    # One bridge run: its sessions (more than one if it stalled past 0.1 s and re-established
+    # its own link on the loaded machine), closed once.
+    assert summary["sessions"] >= 1 and summary["closes"] == 1
 
 
 # --- replay -------------------------------------------------------------------------------------

@@ -78,6 +78,23 @@ class Client:
                     self.send(answer(state))
         return out
 
+    def until(self, predicate, answer=None, timeout_s: float = 30.0):
+        """States until one satisfies ``predicate`` (answered with ``answer(state)`` if given)."""
+        out = []
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if select.select([self.sock], [], [], 0.02)[0]:
+                data, addr = self.sock.recvfrom(2048)
+                state = self.link.receive(data, addr, time.monotonic())
+                if not isinstance(state, P.StatePacket):
+                    continue
+                out.append(state)
+                if predicate(state):
+                    return out
+                if answer is not None:
+                    self.send(answer(state))
+        pytest.fail(f"no such state in {timeout_s:g} s; the last: {out[-1:]}")
+
     def close(self):
         self.sock.close()
 
@@ -112,18 +129,33 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
         c = Client(rig)
         c.connect()
         c.states(0.2, answer=hold)
-        silent_from = time.monotonic_ns()
-        quiet = c.states(0.1)  # no answers
-        resumed = c.states(0.1, answer=hold)
+        # Silent until the rig has said for 30 states that its watchdog holds (however late the
+        # states come in) ...
+        tripped = []
+
+        def thirty_tripped(state) -> bool:
+            if state.faults & P.FAULT_WATCHDOG:
+                tripped.append(state)
+            return len(tripped) >= 30
+
+        quiet = c.until(thirty_tripped)
+        # ... then answering again until a state shows a fresh command applied.
+        resumed = c.until(lambda s: s.cmd_seq == c.link.command_seq and not s.faults & P.FAULT_WATCHDOG,
+                          answer=hold)
         c.close()
-    assert quiet[-1].faults & P.FAULT_WATCHDOG and quiet[-1].effort == (0.0, 0.0, 0.0)
+    assert quiet[-1].effort == (0.0, 0.0, 0.0) and quiet[-1].cmd_seq == 0
     last = resumed[-1]
-    assert last.cmd_seq and last.effort == c.sent[last.cmd_seq] and not last.faults & P.FAULT_WATCHDOG
+    assert last.effort == c.sent[last.cmd_seq]
     log = np.load(rec)
-    t = log["rig_time_ns"]
-    # Rig side: once the watchdog time (plus one period) has passed, effort is exactly zero.
-    late = (t > silent_from + 11_000_000) & (t < silent_from + 90_000_000)
-    assert late.sum() > 50 and np.all(log["effort"][late] == 0.0)
+    t, rx = log["rig_time_ns"], log["cmd_rx_ns"]
+    # The rig's own record: once its watchdog time (+ one period) has passed since the newest
+    # command it received, the effort is exactly zero; before that, the command's.
+    newest_rx = np.maximum.accumulate(rx)
+    expired = (newest_rx > 0) & (t - newest_rx > 11_000_000)
+    assert expired.sum() >= 25 and np.all(log["effort"][expired] == 0.0)
+    assert np.all(log["faults"][expired] & P.FAULT_WATCHDOG)
+    fresh = (rx > 0) & ((log["faults"] & (P.RIG_HELD | P.FAULT_END_STOP)) == 0)
+    assert fresh.sum() > 100 and np.all(np.any(log["effort"][fresh] != 0.0, axis=1))
 
 
 def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
