@@ -54,6 +54,8 @@ from rig_emulator.process import REPO, EmulatorProcess
 from stack_common import contract as c
 from stack_common.conversions import command_msg
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 FORGED_EFFORT = (10000.0, 600.0, 500.0)  # twice the bridge's clamp
 
 
