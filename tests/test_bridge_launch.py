@@ -55,8 +55,8 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
 
 def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path):
     """The leg on its stand outside the bridge's limits (hip at 0.2 m, limit 0.15 m): the
-    safety layer latches before sample 1. The run ends at once, exit 1, saying why (it used to
-    wait for sample 1 until SIGINT)."""
+    safety layer latches before sample 1. The run ends at once, exit 1, saying why (instead
+    of waiting for sample 1 until SIGINT)."""
     gait = tmp_path / "low_hip.csv"
     rows = ["t,q1,q2,q3"] + [f"{k * 0.01:.2f},{0.2 + 0.01 * (k % 2):.3f},1.3,0.5" for k in range(100)]
     gait.write_text("\n".join(rows) + "\n")

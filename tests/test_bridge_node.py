@@ -131,11 +131,20 @@ def spin_until(spin, predicate, timeout_s: float = 10.0) -> None:
         spin(0.005)
 
 
+def start_trial(node, pub, spin, timeout_s: float = 30.0) -> None:
+    """Commands until the trial clock runs: the first may go before the bridge's reader has
+    matched, or into a session the bridge re-established (start-up then begins again)."""
+    end = time.monotonic() + timeout_s
+    while node.k < 1:
+        assert time.monotonic() < end, "the trial never started"
+        pub.publish(command_msg([30.0, 1.0, 1.0]))
+        spin(0.01)
+
+
 def test_position_limit_latches_and_the_reset_service(bridge):
     node, rig, pub, test, spin, diags = bridge
     client = test.create_client(Trigger, "/hardware_bridge/reset_fault")
-    pub.publish(command_msg([30.0, 1.0, 1.0]))  # the trial starts (a latch before it ends the run)
-    spin_until(spin, lambda: node.k >= 1)
+    start_trial(node, pub, spin)  # (a latch before the trial starts ends the run)
     rig.q = OUTSIDE
     spin_until(spin, lambda: node.safety.latched is not None)
     t0 = time.monotonic()
@@ -181,7 +190,7 @@ def test_bad_parameters_exit_2_naming_them(param):
 
 def test_a_latch_before_the_trial_starts_ends_the_run_with_its_reason(bridge):
     """The leg outside its limits before sample 1: nothing will ever be driven, so the run
-    ends at once, exit 1, naming the joint (it used to wait for sample 1 for ever)."""
+    ends at once, exit 1, naming the joint (it must not wait for sample 1 for ever)."""
     node, rig, pub, _, spin, diags = bridge
     rig.q = OUTSIDE
     spin_until(spin, node.done.done)

@@ -320,8 +320,8 @@ def test_a_rig_with_a_fixed_peer_refuses_every_other_address():
 # --- the probes ---------------------------------------------------------------------------------
 
 def test_forged_commands_never_reach_the_rig():
-    """Another socket on the same host: the v1 attacks (a zero command to release a held
-    leg, 2x-limit efforts) with every key and session it could know or guess."""
+    """Another socket on the same host: a zero command to release a held leg, efforts at 2x
+    the clamp, with every key and session it could know or guess."""
     pair = Pair()
     pair.handshake()
     forger_link = RigLink(OTHER_KEY, RIG, rate_hz=1000.0, nonce=counter_nonce(99))

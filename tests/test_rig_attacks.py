@@ -1,6 +1,6 @@
-"""The rig protocol probed as an attacker on loopback and as a careless user: every probe
-that took the leg from the safety layer with protocol version 1, against the real
-processes (the emulator, the bridge) over loopback UDP, each with its outcome asserted.
+"""The rig protocol probed as an attacker on loopback and as a careless user, against the
+real processes (the emulator, the bridge) over loopback UDP, each probe with its outcome
+asserted.
 
 - forged commands from another socket: at a held leg, and during a run;
 - an old run's commands replayed at a rig that was started again;
@@ -165,7 +165,7 @@ def _new_key(path):
 # --- forged commands --------------------------------------------------------------------------------
 
 def test_forged_commands_from_another_socket_never_release_a_held_leg(tmp_path):
-    """v1: one forged zero command released a held leg off its stand. Here the leg is held
+    """One forged zero command would release a held leg off its stand. Here the leg is held
     with a bridge waiting for its controller (only SAFE commands), the forger sending two
     datagrams per rig state (so the count is exact), from another socket."""
     key = _new_key(tmp_path / "rig.key")
@@ -196,8 +196,8 @@ def test_forged_commands_from_another_socket_never_release_a_held_leg(tmp_path):
 
 
 def test_forged_commands_during_a_run_are_never_applied(tmp_path):
-    """v1: 432 forged commands during a run made the rig apply twice the clamp on 43 ticks and
-    sent 262 rig states to the forger."""
+    """432 forged commands during a run, twice the clamp or zero: none applied, no state to
+    the forger."""
     stack = Stack(tmp_path, 160, 4.0, controller="hold").start()
     watch = DiagnosticsWatch(160)
     try:
@@ -231,8 +231,8 @@ def test_forged_commands_during_a_run_are_never_applied(tmp_path):
 # --- replay -------------------------------------------------------------------------------------
 
 def test_an_old_runs_commands_replayed_at_a_restarted_rig_release_nothing(tmp_path):
-    """v1: an old run's replayed command released a held leg with [5000, -300, -250];
-    0 of 71 replayed commands were rejected."""
+    """An old run's 71 commands ([5000, -300, -250]) replayed at the rig started again with the
+    same key: all rejected, the leg stays held."""
     key = _new_key(tmp_path / "rig.key")
     with EmulatorProcess(key_file=key) as rig:
         old = Bridge(rig, key)
@@ -433,7 +433,15 @@ def trial():
             assert time.monotonic() < end, "timed out"
             executor.spin_once(timeout_sec=0.005)
 
-    yield node, rig, pub, spin_until, stamps, positions
+    def start_trial(node, pub) -> None:
+        """The controller answers sample 0 (again, until it is matched and heard): the clock runs."""
+        end = time.monotonic() + 30.0
+        while node.k < 1:
+            assert time.monotonic() < end, "the trial never started"
+            pub.publish(command_msg([1.0, 0.0, 0.0]))
+            executor.spin_once(timeout_sec=0.01)
+
+    yield node, rig, pub, spin_until, start_trial, stamps, positions
     executor.shutdown()
     node.destroy_node()
     test.destroy_node()
@@ -442,11 +450,11 @@ def trial():
 
 
 def test_spoofed_states_with_huge_seq_or_step_neither_deafen_nor_end_nor_crash_the_bridge(trial):
-    """v1: one state with seq + 2^31 made the bridge reject every real state after it and the
-    run never ended; step + 10 000 ended the trial after 36 samples with exit 0; step 2^42
-    crashed the UDP thread (struct.error). Here a rig with the key sends each, mid-trial."""
-    node, rig, pub, spin_until, stamps, _ = trial
-    pub.publish(command_msg([1.0, 0.0, 0.0]))  # the controller answers sample 0: the trial clock runs
+    """A rig with the key sends, mid-trial, one state each with seq + 2^31 (must not deafen the
+    bridge), step + 10 000 (must not end the trial), step 2^42 (must not crash the UDP thread)
+    and more."""
+    node, rig, pub, spin_until, start_trial, stamps, _ = trial
+    start_trial(node, pub)
     spin_until(lambda: node.k >= 100)
     spoofs = [{"seq_ahead": 1 << 31}, {"seq_ahead": (1 << 31) - 1}, {"seq_ahead": (1 << 16) + 1},
               {"step_ahead": 10_000}, {"step": 1 << 42}, {"step_ahead": 0}]
@@ -458,9 +466,13 @@ def test_spoofed_states_with_huge_seq_or_step_neither_deafen_nor_end_nor_crash_t
     assert node.done.result() == 0 and node.end_reason is None
     assert node._io.is_alive()  # the UDP thread survived every one
     summary = node.summary()
-    assert summary["steps"] == 1000 and summary["rig_sessions"] == 1
+    assert summary["steps"] == 1000 and summary["rig_restarts"] == 0
     rejected = summary["rejected_packets"]
-    assert rejected == {"too_old": 1, "seq_jump": 2, "step_jump": 2, "step_back": 1}, rejected
+    # (A bridge starved past 0.1 s on a loaded machine re-establishes its session: the old
+    # session's states still on their way are then wrong_session, counted apart.)
+    expected = {"too_old": 1, "seq_jump": 2, "step_jump": 2, "step_back": 1}
+    assert {reason: rejected.get(reason, 0) for reason in expected} == expected, rejected
+    assert set(rejected) <= set(expected) | {"wrong_session"}, rejected
     # The published trial: 1000 samples, t_k = k / 1000 s, no jump (each sample once, re-sent
     # sample 0 aside; the last ones may still be on their way to the test's reader).
     spin_until(lambda: stamps and max(stamps) >= 0.999, 10.0)
@@ -469,8 +481,8 @@ def test_spoofed_states_with_huge_seq_or_step_neither_deafen_nor_end_nor_crash_t
 
 
 def test_forged_states_from_another_socket_are_never_published(trial):
-    node, rig, pub, spin_until, _, positions = trial
-    pub.publish(command_msg([1.0, 0.0, 0.0]))
+    node, rig, pub, spin_until, start_trial, _, positions = trial
+    start_trial(node, pub)
     spin_until(lambda: node.k >= 50)
     bridge_port = node.local_port
     attacker = _socket()
