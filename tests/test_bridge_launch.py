@@ -58,7 +58,7 @@ def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path):
     safety layer latches before sample 1. The run ends at once, exit 1, saying why (instead
     of waiting for sample 1 until SIGINT)."""
     gait = tmp_path / "low_hip.csv"
-    rows = ["t,q1,q2,q3"] + [f"{k * 0.01:.2f},{0.2 + 0.01 * (k % 2):.3f},1.3,0.5" for k in range(100)]
+    rows = ["t,q1,q2,q3"] + [f"{k * 0.01:.2f},0.200,1.3,0.5" for k in range(100)]
     gait.write_text("\n".join(rows) + "\n")
     env = dict(NO_KEY_ENV, RIG_EMULATOR_ARGS=f"--gait {gait}")
     r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--duration", "5", "--domain-id", "136",

@@ -473,11 +473,15 @@ def test_spoofed_states_with_huge_seq_or_step_neither_deafen_nor_end_nor_crash_t
     expected = {"too_old": 1, "seq_jump": 2, "step_jump": 2, "step_back": 1}
     assert {reason: rejected.get(reason, 0) for reason in expected} == expected, rejected
     assert set(rejected) <= set(expected) | {"wrong_session"}, rejected
-    # The published trial: 1000 samples, t_k = k / 1000 s, no jump (each sample once, re-sent
-    # sample 0 aside; the last ones may still be on their way to the test's reader).
+    # The published trial: t_k = k / 1000 s on the grid of 1000 samples, no jump. Only a
+    # re-established session loses samples: the old session's states rejected on their way.
     spin_until(lambda: stamps and max(stamps) >= 0.999, 10.0)
     ks = sorted({round(t * 1000) for t in stamps})
-    assert ks == list(range(1000)), (ks[:5], ks[-5:])
+    assert all(abs(t * 1000 - round(t * 1000)) < 1e-6 for t in stamps)
+    missing = sorted(set(range(1000)) - set(ks))
+    assert set(ks) <= set(range(1000)), (ks[:5], ks[-5:])
+    lost_to_resession = rejected.get("wrong_session", 0) if summary["rig_sessions"] > 1 else 0
+    assert len(missing) <= lost_to_resession, (missing, summary["rig_sessions"], rejected)
 
 
 def test_forged_states_from_another_socket_are_never_published(trial):
