@@ -178,7 +178,11 @@ def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
         c.sock.sendto(old, c.addr)
         for _ in range(200):
             c.sock.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(), c.addr)
-        states = c.states(0.05)
+        # The emulator reads its socket in order: once a state says it applied a command sent
+        # after all of the above, every one of them has been judged.
+        c.send((1.0, 1.0, 1.0))
+        marker = c.link.command_seq
+        states = c.until(lambda s: s.cmd_seq >= marker, answer=lambda s: (1.0, 1.0, 1.0))
         c.close()
     summary = json.loads(stats.read_text())
     rejected = summary["commands_rejected"]
