@@ -96,7 +96,7 @@ def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
     assert st["effort_clamped.hip_vertical"] == "1"
 
 
-def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
+def test_watchdog_holds_the_rig_at_zero_until_a_fresh_command(bridge):
     node, rig, pub, _, spin, diags = bridge
     for _ in range(20):
         pub.publish(command_msg([30.0, 1.0, 1.0]))
@@ -107,14 +107,12 @@ def test_watchdog_zero_within_a_period_of_the_timeout(bridge):
     after = [(t, cmd) for t, cmd in commands if t > last]
     zeros = [t for t, cmd in after if cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)]
     assert zeros, "no safe hold reached the rig"
-    # Every command after the watchdog time (+ one rig period, + scheduling slack: this test
-    # shares its process and the GIL with the bridge, on a loaded machine) is a safe zero.
-    # The timing itself is measured on the rig's side in test_bridge_faults.py.
-    bound = last + 0.010 + 0.001 + 0.040
+    # Once the watchdog has zeroed the rig, nothing but safe zeros follows until a fresh command.
+    # (How soon after the timeout it acts is measured on the rig's own clock in
+    # test_bridge_faults.py; here the test shares its process and the GIL with the bridge.)
     for t, cmd in after:
-        if t > bound:
-            assert cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0)
-    assert min(zeros) <= bound
+        if t >= min(zeros):
+            assert cmd.flags & P.COMMAND_SAFE and cmd.effort == (0.0, 0.0, 0.0), cmd
     spin(0.6)
     st = _status(diags)
     assert int(st["watchdog_trips"]) >= 1 and st["output"] == "watchdog"
