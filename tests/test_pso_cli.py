@@ -13,7 +13,7 @@ import tuner.objective
 from prosthesis_core.gains_file import load_parameters
 from tuner.__main__ import main
 from tuner.pso import PSOOptions
-from tuner.pso_cli import ProgressBar
+from tuner.pso_cli import generation_progress
 
 SMALL = ["--population", "4", "--iterations", "2", "--duration", "0.2"]
 
@@ -169,10 +169,18 @@ def test_progress_bar_only_on_a_terminal_and_not_with_json(tmp_path, capsys, mon
 def test_progress_bar_shows_the_best_cost():
     from tuner.pso import Generation
 
-    stream = io.StringIO()
-    bar = ProgressBar(stream, total=4, width=8)
-    bar(Generation(2, 3.14159, 4.0, 0.7, 20))
-    assert stream.getvalue().startswith("\rpso [####----] 2/4  best 3.1416  rollouts 20")
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    stream = Terminal()
+    show = generation_progress(stream, total=4)
+    show(Generation(2, 3.14159, 4.0, 0.7, 20))
+    bar = "#" * 15 + "-" * 15
+    assert stream.getvalue().startswith(f"\rpso [{bar}]  50 % 2/4 generations  best 3.1416  rollouts 20")
+    show(Generation(4, 3.1, 4.0, 0.7, 40))
+    assert stream.getvalue().endswith("\n") and stream.getvalue().count("\n") == 1
+    assert generation_progress(io.StringIO(), total=4) is None  # a log or a pipe: no line
 
 
 def test_interrupt_writes_nothing(tmp_path, capsys, monkeypatch):

@@ -36,6 +36,7 @@ from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gains_file import NODE_PARAMETER_DEFAULTS, ControllerParameters, dump_parameters
 from stack_common.cli_args import positive_float, whole_number
+from stack_common.progress import progress_line
 
 from .cli_common import add_trial_arguments, given_options, positive_int, resolve_gait
 from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
@@ -175,22 +176,19 @@ def set_workers(parser: argparse.ArgumentParser, workers: int | None) -> int:
     return workers
 
 
-class ProgressBar:
-    """One line on a terminal, redrawn after every generation: best cost so far."""
+def generation_progress(stream, total: int):
+    """A progress line redrawn after every generation (best cost so far), or None when
+    ``stream`` is not a terminal."""
+    line = progress_line(stream, total, "pso", unit="generations", scale=1, digits=0)
+    if line is None:
+        return None
 
-    def __init__(self, stream, total: int, width: int = 30) -> None:
-        self.stream, self.total, self.width = stream, total, width
-        self.start = time.perf_counter()
-
-    def __call__(self, generation: Generation) -> None:
-        done = round(self.width * generation.index / self.total)
-        bar = "#" * done + "-" * (self.width - done)
-        elapsed = time.perf_counter() - self.start
-        self.stream.write(f"\rpso [{bar}] {generation.index}/{self.total}  best {generation.best_cost:.4f}"
-                          f"  rollouts {generation.evaluations}  {elapsed:5.1f} s")
-        if generation.index == self.total:
-            self.stream.write("\n")
-        self.stream.flush()
+    def show(generation: Generation) -> None:
+        line.update(generation.index, force=True,
+                    detail=f"best {generation.best_cost:.4f}  rollouts {generation.evaluations}")
+        if generation.index == total:
+            line.close()
+    return show
 
 
 def write_history(path: Path, history: list[Generation], rollouts_per_particle: int) -> None:
@@ -321,8 +319,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         objective = objective_for()
         rng = np.random.default_rng(args.seed)
-        show_bar = not args.json and sys.stderr.isatty()
-        callback = ProgressBar(sys.stderr, options.iterations) if show_bar else None
+        callback = None if args.json else generation_progress(sys.stderr, options.iterations)
+        show_bar = callback is not None
         start = time.perf_counter()
         try:
             result = optimise(objective, options, rng, callback)
