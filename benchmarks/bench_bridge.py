@@ -18,7 +18,8 @@ emulator as separate processes). Figures:
   verdict;
 * the lockstep reference: ``tuner evaluate --duration D`` (equal to the lockstep sim's bag).
 
-Timings depend on the machine's load: the coordinator re-runs this on a quiet machine.
+Timings depend on the machine's load: run it on a quiet machine; the machine's own floor
+(benchmarks/timer_floor.py at the same settings) is measured right before the runs.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Speed of the numerical core (issue 2): controller step, plant step, 4 s closed loop.
+"""Speed of the numerical core: controller step, plant step, 4 s closed loop.
 
     .venv/bin/python benchmarks/bench_core.py
 

@@ -1,4 +1,4 @@
-"""Speed of the PSO tuner (issue 4): rollouts per second one at a time vs batched,
+"""Speed of the PSO tuner: rollouts per second one at a time vs batched,
 and the wall time of the paper's full run (72 particles x 20 generations).
 
     .venv/bin/python benchmarks/bench_pso.py [--skip-robust]

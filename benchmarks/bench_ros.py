@@ -22,7 +22,7 @@
    state→command latency p50/p99/max; each right after the machine's own floor at the
    same priority (``*_timer_floor``: benchmarks/timer_floor.py, a bare 1 kHz loop).
 
-Targets (issue 3): lockstep ≥ 2× real time and ≥ half the ping-pong rate;
+Targets: lockstep ≥ 2× real time and ≥ half the ping-pong rate;
 realtime ≤ 0.1 % missed periods and p99 latency ≤ 0.5 ms.
 """
 
