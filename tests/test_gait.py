@@ -262,13 +262,13 @@ def test_a_file_shorter_than_the_run_is_looped_as_one_loop(tmp_path, csu_gait, r
     np.testing.assert_allclose(gait.at(ts), csu_gait.at(ts), rtol=0, atol=1e-9)
 
 
-def issue_walk(tmp_path, csu_gait, columns="q,dq,ddq"):
+def lab_walk(tmp_path, csu_gait, columns="q,dq,ddq"):
     """4.5 s of the bundled gait at 1 kHz (3.76 strides), as a lab recording would be."""
     return write_gait(tmp_path / "walk.csv", csu_gait, np.arange(4501) / 1000.0, columns)
 
 
 def test_a_short_file_that_does_not_close_is_refused_naming_the_jump(tmp_path, csu_gait):
-    path = issue_walk(tmp_path, csu_gait)
+    path = lab_walk(tmp_path, csu_gait)
     with pytest.raises(GaitFileError) as info:
         load_gait(path, last_sample_s=9.999)
     message = str(info.value)
@@ -280,7 +280,7 @@ def test_a_short_file_that_does_not_close_is_refused_naming_the_jump(tmp_path, c
 
 
 def test_the_same_file_with_its_stride_period_is_looped(tmp_path, csu_gait):
-    path = issue_walk(tmp_path, csu_gait)
+    path = lab_walk(tmp_path, csu_gait)
     gait = load_gait(path, period_s=csu_gait.period_s, last_sample_s=9.999)
     assert gait.provenance.looped and gait.provenance.why == "the gait period given"
     assert gait.period_s == csu_gait.period_s and max(gait.provenance.residual_rms) < 1e-9
@@ -296,7 +296,7 @@ def test_the_same_file_with_its_stride_period_is_looped(tmp_path, csu_gait):
 ])
 def test_a_gait_period_the_file_cannot_hold_is_refused(tmp_path, csu_gait, period, words):
     with pytest.raises(GaitFileError, match=words):
-        load_gait(issue_walk(tmp_path, csu_gait, "q"), period_s=period)
+        load_gait(lab_walk(tmp_path, csu_gait, "q"), period_s=period)
 
 
 def test_a_gait_period_needs_a_file():
@@ -356,7 +356,7 @@ def test_a_file_without_end_of_run_is_looped(tmp_path, csu_gait):
     t = one_loop(csu_gait, 1000)
     assert load_gait(write_gait(tmp_path / "loop.csv", csu_gait, t)).provenance.looped
     with pytest.raises(GaitFileError, match="a run without end"):
-        load_gait(issue_walk(tmp_path, csu_gait))
+        load_gait(lab_walk(tmp_path, csu_gait))
 
 
 # --- files refused ----------------------------------------------------------------------------
