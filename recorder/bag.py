@@ -11,14 +11,26 @@ On-disk conventions followed (those of rosbag2_storage_mcap):
 * ``<dir>/metadata.yaml``: ``rosbag2_bagfile_information`` version 9, key order and
   block style as rosbag2 (yaml-cpp) emits it.
 
+What survives the recorder's death (kill -9, a crash, a power cut): a chunk is closed,
+written and fsync'ed once its oldest message has waited ``flush_period_s`` (0.2 s by
+default; also at 768 KiB, rosbag2's chunk size), and ``metadata.yaml`` is written when
+the bag opens and rewritten after every flush, so the messages on disk and the metadata
+agree. At most the last ``flush_period_s`` of messages is lost; what is on disk lacks
+only the MCAP summary, which ``python -m recorder repair BAG`` (:mod:`recorder.repair`)
+writes. While it records, the writer holds an exclusive ``flock`` on the MCAP file.
+
 Messages are written as received (serialized CDR bytes); nothing is decoded.
 No rclpy here.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +41,50 @@ from .msgdefs import full_definition, type_hash
 METADATA_VERSION = 9
 ROS_DISTRO = "jazzy"
 INFINITE_SEC, INFINITE_NSEC = 9223372036, 854775807  # RMW_DURATION_INFINITE
+NO_MESSAGES_START_NS = 9223372036854775807  # rosbag2's starting_time of a bag with no message
 CHUNK_SIZE = 768 * 1024  # rosbag2_storage_mcap's default chunk size
+# A received message reaches the disk within this (plus one drain period of the node):
+# the bound on what a dying recorder loses. 5 flushes a second cost ~1 % of the
+# recorder's CPU (docs/ros_stack.md, benchmarks/bench_recorder.py).
+FLUSH_PERIOD_S = 0.2
+LIBRARY = "prosthesis_stack recorder (rosbag2 conventions)"
+
+
+class BagDirectoryError(Exception):
+    """The bag directory cannot be used; the message names it and says why."""
+
+
+def bag_directory_problem(path) -> str | None:
+    """Why ``path`` cannot become a new bag directory, or None if it can.
+
+    It must not exist, or be an empty directory; its nearest existing ancestor must be
+    a directory this process can create entries in (tried with a temporary file, so a
+    read-only file system, a permission or a root-squashed mount is found, not guessed).
+    """
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            return f"{path} exists and is not a directory"
+        if any(path.iterdir()):
+            return f"{path} exists and is not empty (a bag is written into a new directory)"
+        probe_in = path
+    elif os.path.lexists(path):
+        return f"{path} is a broken symbolic link"
+    else:
+        probe_in = path.parent
+        while not probe_in.exists():
+            if os.path.lexists(probe_in):
+                return f"cannot create {path}: {probe_in} is a broken symbolic link"
+            probe_in = probe_in.parent
+        if not probe_in.is_dir():
+            return f"cannot create {path}: {probe_in} is not a directory"
+    try:
+        fd, probe = tempfile.mkstemp(dir=probe_in, prefix=".bag-write-test-")
+    except OSError as exc:
+        return f"cannot create {path}: {probe_in} is not writable ({exc.strerror})"
+    os.close(fd)
+    os.unlink(probe)
+    return None
 
 
 @dataclass
@@ -47,10 +102,11 @@ class QosRecord:
     avoid_ros_namespace_conventions: bool = False
 
 
-def _qos_lines(profiles: list[QosRecord], indent: str) -> list[str]:
-    """The block sequence yaml-cpp emits for a list of QoS profiles."""
+def qos_yaml(profiles: list[QosRecord]) -> str:
+    """The channel metadata string ``offered_qos_profiles``: the block sequence
+    yaml-cpp emits for a list of QoS profiles (``[]`` when empty)."""
     if not profiles:
-        return [indent + "[]"]
+        return "[]"
     lines = []
     for q in profiles:
         body = [f"history: {q.history}", f"depth: {q.depth}", f"reliability: {q.reliability}",
@@ -62,50 +118,129 @@ def _qos_lines(profiles: list[QosRecord], indent: str) -> list[str]:
         body += [f"liveliness: {q.liveliness}", "liveliness_lease_duration:", f"  sec: {sec}",
                  f"  nsec: {nsec}",
                  f"avoid_ros_namespace_conventions: {str(q.avoid_ros_namespace_conventions).lower()}"]
-        lines.append(indent + "- " + body[0])
-        lines += [indent + "  " + line for line in body[1:]]
-    return lines
-
-
-def qos_yaml(profiles: list[QosRecord]) -> str:
-    """The channel metadata string ``offered_qos_profiles``."""
-    return "\n".join(_qos_lines(profiles, ""))
+        lines.append("- " + body[0])
+        lines += ["  " + line for line in body[1:]]
+    return "\n".join(lines)
 
 
 @dataclass
 class Topic:
     name: str
     type: str
-    qos: list[QosRecord]
+    qos_yaml: str  # offered_qos_profiles, as in the channel metadata
     channel_id: int
     count: int = 0
     type_hash: str = ""
 
 
+@dataclass(frozen=True)
+class BagContents:
+    """What metadata.yaml describes: one MCAP file, its topics and message times."""
+
+    file_name: str
+    topics: tuple[Topic, ...]
+    start_ns: int | None  # log time of the first message; None when there is none
+    end_ns: int | None
+    custom_data: Mapping[str, str]
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.count for t in self.topics)
+
+
+def metadata_yaml(bag: BagContents, top_level: bool = True) -> str:
+    """metadata.yaml's text (``top_level``) or the MCAP ``serialized_metadata`` (not nested)."""
+    start = bag.start_ns if bag.start_ns is not None else NO_MESSAGES_START_NS
+    duration = (bag.end_ns - bag.start_ns) if bag.start_ns is not None and bag.end_ns is not None else 0
+    i = "  " if top_level else ""
+    lines = [f"{i}version: {METADATA_VERSION}", f"{i}storage_identifier: mcap",
+             f"{i}duration:", f"{i}  nanoseconds: {duration}",
+             f"{i}starting_time:", f"{i}  nanoseconds_since_epoch: {start}",
+             f"{i}message_count: {bag.message_count}"]
+    if bag.topics:
+        lines.append(f"{i}topics_with_message_count:")
+        for t in bag.topics:
+            lines += [f"{i}  - topic_metadata:", f"{i}      name: {t.name}", f"{i}      type: {t.type}",
+                      f"{i}      serialization_format: cdr", f"{i}      offered_qos_profiles:"]
+            lines += [f"{i}        {line}" for line in (t.qos_yaml or "[]").splitlines()]
+            lines += [f"{i}      type_description_hash: {t.type_hash}",
+                      f"{i}    message_count: {t.count}"]
+    else:
+        lines.append(f"{i}topics_with_message_count: []")
+    lines += [f'{i}compression_format: ""', f'{i}compression_mode: ""',
+              f"{i}relative_file_paths:", f"{i}  - {bag.file_name}",
+              f"{i}files:", f"{i}  - path: {bag.file_name}", f"{i}    starting_time:",
+              f"{i}      nanoseconds_since_epoch: {start}", f"{i}    duration:",
+              f"{i}      nanoseconds: {duration}", f"{i}    message_count: {bag.message_count}",
+              *_custom_data_lines(bag.custom_data, i), f"{i}ros_distro: {ROS_DISTRO}"]
+    text = "\n".join(lines)
+    return ("rosbag2_bagfile_information:\n" + text) if top_level else text
+
+
+def _custom_data_lines(custom_data: Mapping[str, str], indent: str) -> list[str]:
+    if not custom_data:
+        return [f"{indent}custom_data: ~"]
+    return [f"{indent}custom_data:"] + [f"{indent}  {json.dumps(str(k))}: {json.dumps(str(v))}"
+                                        for k, v in custom_data.items()]
+
+
+def write_metadata_file(directory: Path, bag: BagContents) -> None:
+    """metadata.yaml, replaced atomically (a reader sees the old or the new file, whole)."""
+    tmp = directory / "metadata.yaml.tmp"
+    with tmp.open("w") as handle:
+        handle.write(metadata_yaml(bag) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+    tmp.replace(directory / "metadata.yaml")
+
+
+def rosbag2_metadata_record(bag: BagContents) -> dict[str, str]:
+    """The MCAP metadata record ``rosbag2`` rosbag2_storage_mcap writes at close."""
+    return {"serialized_metadata": metadata_yaml(bag, top_level=False), "ROS_DISTRO": ROS_DISTRO}
+
+
 @dataclass
 class BagWriter:
-    """Write one bag directory; ``close()`` finalises the MCAP file and metadata.yaml."""
+    """Write one bag directory; ``close()`` finalises the MCAP file and metadata.yaml.
+
+    ``flush_if_due()`` (the recorder calls it on every drain) closes the open chunk once
+    its oldest message is ``flush_period_s`` old, by ``clock`` (monotonic seconds).
+    """
 
     directory: Path
     compression: str = "zstd"
     topics: dict[str, Topic] = field(default_factory=dict)
     custom_data: dict[str, str] = field(default_factory=dict)  # rosbag2's map<string, string>
+    flush_period_s: float = FLUSH_PERIOD_S
+    clock: Callable[[], float] = time.monotonic
 
     def __post_init__(self) -> None:
         self.directory = Path(self.directory)
-        if self.directory.exists() and any(self.directory.iterdir()):
-            raise FileExistsError(f"bag directory {self.directory} exists and is not empty")
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.file_name = f"{self.directory.resolve().name}_0.mcap"
-        self._stream = open(self.directory / self.file_name, "wb")  # noqa: SIM115 (closed in close())
+        problem = bag_directory_problem(self.directory)
+        if problem is not None:
+            raise BagDirectoryError(problem)
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ValueError(f"compression must be zstd, lz4 or none, got {self.compression!r}")
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self.file_name = f"{self.directory.resolve().name}_0.mcap"
+            self._stream = open(self.directory / self.file_name, "xb")  # noqa: SIM115 (closed in close())
+        except OSError as exc:
+            raise BagDirectoryError(f"cannot create the bag {self.directory}: {exc.strerror}") from None
+        # Released by the kernel when this process ends, however it ends: `recorder repair`
+        # refuses a file whose lock is held (its recorder is still writing it).
+        fcntl.flock(self._stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[self.compression]
         self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=compression)
-        self._writer.start(profile="ros2", library="prosthesis_stack recorder (rosbag2 conventions)")
+        self._writer.start(profile="ros2", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self.start_ns: int | None = None
         self.end_ns: int | None = None
         self.closed = False
+        self.flushes = 0
+        self._unflushed_since: float | None = None
+        self._sync()  # header and metadata.yaml on disk before the first message
 
     def add_topic(self, name: str, msg_type: str, qos: list[QosRecord]) -> Topic:
         if name in self.topics:
@@ -116,10 +251,11 @@ class BagWriter:
                 name=msg_type, encoding="ros2msg", data=full_definition(msg_type).encode())
             self._schemas[msg_type] = schema_id
         digest = type_hash(msg_type)
+        offered = qos_yaml(qos)
         channel_id = self._writer.register_channel(
             topic=name, message_encoding="cdr", schema_id=schema_id,
-            metadata={"offered_qos_profiles": qos_yaml(qos), "topic_type_hash": digest})
-        topic = Topic(name, msg_type, qos, channel_id, type_hash=digest)
+            metadata={"offered_qos_profiles": offered, "topic_type_hash": digest})
+        topic = Topic(name, msg_type, offered, channel_id, type_hash=digest)
         self.topics[name] = topic
         return topic
 
@@ -131,55 +267,50 @@ class BagWriter:
             self.start_ns = log_time_ns
         if self.end_ns is None or log_time_ns > self.end_ns:
             self.end_ns = log_time_ns
+        if self._unflushed_since is None:
+            self._unflushed_since = self.clock()
 
     @property
     def message_count(self) -> int:
         return sum(t.count for t in self.topics.values())
 
-    def metadata_yaml(self, top_level: bool = True) -> str:
-        start = self.start_ns or 0
-        duration = (self.end_ns - self.start_ns) if self.start_ns is not None else 0
-        i = "  " if top_level else ""
-        lines = [f"{i}version: {METADATA_VERSION}", f"{i}storage_identifier: mcap",
-                 f"{i}duration:", f"{i}  nanoseconds: {duration}",
-                 f"{i}starting_time:", f"{i}  nanoseconds_since_epoch: {start}",
-                 f"{i}message_count: {self.message_count}"]
-        if self.topics:
-            lines.append(f"{i}topics_with_message_count:")
-            for t in self.topics.values():
-                lines += [f"{i}  - topic_metadata:", f"{i}      name: {t.name}", f"{i}      type: {t.type}",
-                          f"{i}      serialization_format: cdr", f"{i}      offered_qos_profiles:"]
-                lines += _qos_lines(t.qos, f"{i}        ")
-                lines += [f"{i}      type_description_hash: {t.type_hash}",
-                          f"{i}    message_count: {t.count}"]
-        else:
-            lines.append(f"{i}topics_with_message_count: []")
-        lines += [f'{i}compression_format: ""', f'{i}compression_mode: ""',
-                  f"{i}relative_file_paths:", f"{i}  - {self.file_name}",
-                  f"{i}files:", f"{i}  - path: {self.file_name}", f"{i}    starting_time:",
-                  f"{i}      nanoseconds_since_epoch: {start}", f"{i}    duration:",
-                  f"{i}      nanoseconds: {duration}", f"{i}    message_count: {self.message_count}",
-                  *self._custom_data_lines(i), f"{i}ros_distro: {ROS_DISTRO}"]
-        text = "\n".join(lines)
-        return ("rosbag2_bagfile_information:\n" + text) if top_level else text
+    def contents(self) -> BagContents:
+        return BagContents(self.file_name, tuple(self.topics.values()), self.start_ns, self.end_ns,
+                           dict(self.custom_data))
 
-    def _custom_data_lines(self, indent: str) -> list[str]:
-        if not self.custom_data:
-            return [f"{indent}custom_data: ~"]
-        return [f"{indent}custom_data:"] + [f"{indent}  {json.dumps(str(k))}: {json.dumps(str(v))}"
-                                            for k, v in self.custom_data.items()]
+    def metadata_yaml(self, top_level: bool = True) -> str:
+        return metadata_yaml(self.contents(), top_level)
+
+    def flush_if_due(self) -> bool:
+        """Flush when the oldest message not on disk has waited ``flush_period_s``."""
+        if self._unflushed_since is None or self.clock() - self._unflushed_since < self.flush_period_s:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """Close the open chunk, write it (with its message indexes) and fsync; then
+        rewrite metadata.yaml to describe exactly what the file now holds."""
+        if self.closed:
+            return
+        self._writer.flush()
+        self._sync()
+        self.flushes += 1
+        self._unflushed_since = None
+
+    def _sync(self) -> None:
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+        write_metadata_file(self.directory, self.contents())
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes) and write metadata.yaml, atomically."""
         if self.closed:
             return
         self.closed = True
-        self._writer.add_metadata("rosbag2", {"serialized_metadata": self.metadata_yaml(top_level=False),
-                                              "ROS_DISTRO": ROS_DISTRO})
+        self._writer.add_metadata("rosbag2", rosbag2_metadata_record(self.contents()))
         self._writer.finish()
         self._stream.flush()
         os.fsync(self._stream.fileno())
         self._stream.close()
-        tmp = self.directory / "metadata.yaml.tmp"
-        tmp.write_text(self.metadata_yaml() + "\n")
-        tmp.replace(self.directory / "metadata.yaml")
+        write_metadata_file(self.directory, self.contents())

@@ -6,16 +6,21 @@ executor spins, so a message costs the middleware's delivery into the reader's
 history and nothing in Python until a timer (``drain_period_s``) takes everything
 waiting. A callback per message woke this process ~10 000 times a second at the
 lockstep rate, on the two cores the plant and controller need. Each channel carries
-the QoS its publishers offer, as ``ros2 bag record`` stores it. SIGINT or SIGTERM:
-stop taking new work, drain what the middleware already holds (until quiet), then
-finalise the MCAP summary and metadata.yaml; a second signal finalises at once.
+the QoS its publishers offer, as ``ros2 bag record`` stores it. Every drain also
+closes the open chunk once it is ``flush_period_s`` old (:class:`recorder.bag.BagWriter`),
+so a recorder killed mid-run loses at most that much (``python -m recorder repair BAG``
+finishes what it left). SIGINT or SIGTERM: stop taking new work, drain what the
+middleware already holds (until quiet), then finalise the MCAP summary and
+metadata.yaml; a second signal finalises at once.
 
 ``python -m recorder --ros-args -p bag:=bags/demo``
+``python -m recorder repair BAG`` (:mod:`recorder.repair`)
 """
 
 from __future__ import annotations
 
 import importlib
+import resource
 import signal
 import sys
 import time
@@ -32,7 +37,7 @@ from stack_common.parameters import FIFO_PRIORITY, Spec, declare
 from stack_common.polled import PolledSubscription, PolledSubscriptions
 from stack_common.ros_time import set_fifo_priority, steady_clock
 
-from .bag import INFINITE_NSEC, INFINITE_SEC, BagWriter, QosRecord
+from .bag import FLUSH_PERIOD_S, INFINITE_NSEC, INFINITE_SEC, BagDirectoryError, BagWriter, QosRecord
 
 RECORD_DEPTH = 10000  # the recorder's reader history: it may lag, it must not drop
 DEFAULT_TOPICS = [topic for topic, _, _ in c.TOPICS]
@@ -55,6 +60,10 @@ RECORDER_SPECS = (  # all read-only: a bag's settings are fixed for the recordin
          read_only=True),
     Spec("drain_period_s", 0.005, "the readers' histories are taken every this often",
          Bound(0.0, 1.0, "s", f"far below the {RECORD_DEPTH}-deep history's 10 s at 1 kHz",
+               low_open=True), read_only=True),
+    Spec("flush_period_s", FLUSH_PERIOD_S, "a chunk is written and fsync'ed once its oldest message "
+         "is this old: the most a killed recorder loses, plus a drain period",
+         Bound(0.0, 60.0, "s", "at 1 kHz a chunk reaches rosbag2's 768 KiB in 0.4-1.8 s anyway",
                low_open=True), read_only=True),
     Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority (below the plant's and controller's)",
          FIFO_PRIORITY, read_only=True),
@@ -114,12 +123,11 @@ class RecorderNode(Node):
         unknown = [entry for entry, topic in chosen if topic is None]
         if unknown:
             raise ValueError(f"unknown topic(s) {unknown}; the stack's topics here: {sorted(stack)}")
-        if values["compression"] not in ("zstd", "lz4", "none"):
-            raise ValueError(f"compression must be zstd, lz4 or none, got {values['compression']!r}")
         self.drain_quiet_s = values["drain_quiet_s"]
         self.drain_max_s = values["drain_max_s"]
         self.bag = BagWriter(values["bag"], compression=values["compression"],
-                             custom_data=parse_custom_data(values["custom_data"]))
+                             custom_data=parse_custom_data(values["custom_data"]),
+                             flush_period_s=values["flush_period_s"])
         self.last_message_time = time.monotonic()
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
         # The subscriptions' node is never added to an executor: nothing runs per message.
@@ -156,6 +164,7 @@ class RecorderNode(Node):
                 written += 1
                 if source.topic != c.DIAGNOSTICS:  # periodic reports never go quiet
                     self.last_message_time = time.monotonic()
+        self.bag.flush_if_due()
         return written
 
     def destroy_node(self) -> None:
@@ -166,8 +175,10 @@ class RecorderNode(Node):
         self.drain()
         self.bag.close()
         counts = {t.name: t.count for t in self.bag.topics.values()}
+        usage = resource.getrusage(resource.RUSAGE_SELF)
         self.get_logger().info(f"bag finalised: {self.bag.directory} "
-                               f"({self.bag.message_count} messages: {counts})")
+                               f"({self.bag.message_count} messages: {counts}; {self.bag.flushes} "
+                               f"flushes; recorder CPU {usage.ru_utime + usage.ru_stime:.2f} s)")
 
 
 class _Source:
@@ -196,7 +207,7 @@ def main(args=None) -> int:
     try:
         try:
             node = RecorderNode()
-        except (ValueError, FileExistsError) as exc:
+        except (ValueError, BagDirectoryError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         executor = make_executor()

@@ -349,7 +349,13 @@ stop_all
 trap - INT TERM
 rig_report
 
-if [[ -f "$BAG/metadata.yaml" ]]; then
+RECORDER_LOG="$LOGS/recorder.log"
+(( COMPOSE )) && RECORDER_LOG="$LOGS/composed.log"
+if [[ -f "$BAG/metadata.yaml" ]] && ! grep -q "bag finalised" "$RECORDER_LOG" 2>/dev/null; then
+    echo "launch.sh: error: the recorder did not finish the bag $BAG;" \
+         "'$PY -m recorder repair $BAG' keeps every message it flushed" >&2
+    STATUS=1
+elif [[ -f "$BAG/metadata.yaml" ]]; then
     "$PY" -m recorder.summary "$BAG"; SUMMARY_STATUS=$?
     if (( SUMMARY_STATUS == 3 )); then
         echo "launch.sh: error: the lockstep bag is incomplete (above): it does not equal the offline run" >&2

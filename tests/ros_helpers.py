@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from pathlib import Path
 
 import rclpy
 from rclpy.context import Context
@@ -50,3 +51,17 @@ def spin_for(executor, seconds: float) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.01)
+
+
+def processes_on_domain(domain_id: int, module: str) -> list[int]:
+    """PIDs of ``python -m module`` processes running with ROS_DOMAIN_ID=domain_id."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if module.encode() in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
+            found.append(int(entry.name))
+    return found

@@ -27,6 +27,7 @@ from rosbags.rosbag2 import Reader
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.cost import TableII
 from stack_common import contract as c
+from tests.ros_helpers import processes_on_domain
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
@@ -222,20 +223,6 @@ def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
     out = launch("--plant", plant, "--duration", "0.3", "--domain-id", 33, "--bag", tmp_path / "bag")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "steps 300 (lockstep)" in out.stdout and "(300 samples, 0 missing)" in out.stdout
-
-
-def processes_on_domain(domain_id: int, module: str) -> list[int]:
-    """PIDs of ``python -m module`` processes running with ROS_DOMAIN_ID=domain_id."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        try:
-            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
-            environ = (entry / "environ").read_bytes().split(b"\0")
-        except (OSError, ValueError):
-            continue
-        if module.encode() in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
-            found.append(int(entry.name))
-    return found
 
 
 def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path):
