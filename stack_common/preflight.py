@@ -20,6 +20,7 @@ from prosthesis_core.bounds import SCALE, TRIAL_DURATION_S
 from prosthesis_core.gains_file import ANY_NAMESPACE_KEY, ParameterFileError, dump_parameters, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
 from prosthesis_core.plant import last_sample_time
+from recorder.bag import bag_directory_problem
 
 from .cli_args import positive_float
 
@@ -60,8 +61,9 @@ def main(argv=None) -> int:
     except (ParameterFileError, ValueError) as exc:
         print(f"launch.sh: {exc}", file=sys.stderr)
         return 2
-    if args.bag is not None and args.bag.exists() and (not args.bag.is_dir() or any(args.bag.iterdir())):
-        print(f"launch.sh: --bag {args.bag} exists and is not an empty directory", file=sys.stderr)
+    problem = bag_directory_problem(args.bag) if args.bag is not None else None
+    if problem is not None:
+        print(f"launch.sh: --bag: {problem}", file=sys.stderr)
         return 2
     print(f"{rate:g}")
     print(gait.provenance.describe())

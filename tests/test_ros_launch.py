@@ -175,6 +175,24 @@ def test_bad_options_exit_2_before_starting(tmp_path, args, words):
     assert not (tmp_path / "never").exists()
 
 
+def unusable_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "old_0.mcap").write_bytes(b"")
+    (tmp_path / "a_file").write_text("")
+    return {"not empty": (tmp_path / "old", "exists and is not empty"),
+            "parent is a file": (tmp_path / "a_file" / "bag", "a_file is not a directory"),
+            "not writable": (Path("/sys/prosthesis_bag"), "/sys is not writable")}
+
+
+@pytest.mark.parametrize("case", ["not empty", "parent is a file", "not writable"])
+def test_an_unusable_bag_directory_exits_2_before_any_node_starts(tmp_path, case):
+    bag, words = unusable_bags(tmp_path)[case]
+    out = launch("--duration", "1", "--domain-id", 37, "--bag", bag, timeout=60)
+    assert out.returncode == 2 and out.stdout == "", out.stdout + out.stderr
+    assert out.stderr.count("\n") == 1 and out.stderr.startswith("launch.sh: --bag: ")
+    assert str(bag) in out.stderr and words in out.stderr, out.stderr
+
+
 def test_invalid_parameter_file_exits_2(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("controller_node:\n  ros__parameters:\n    Kd: [-1.0, 117.0, 103.0]\n")
