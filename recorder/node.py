@@ -6,12 +6,14 @@ executor spins, so a message costs the middleware's delivery into the reader's
 history and nothing in Python until a timer (``drain_period_s``) takes everything
 waiting. A callback per message woke this process ~10 000 times a second at the
 lockstep rate, on the two cores the plant and controller need. Each channel carries
-the QoS its publishers offer, as ``ros2 bag record`` stores it. Every drain also
-closes the open chunk once it is ``flush_period_s`` old (:class:`recorder.bag.BagWriter`),
-so a recorder killed mid-run loses at most that much (``python -m recorder repair BAG``
-finishes what it left). SIGINT or SIGTERM: stop taking new work, drain what the
-middleware already holds (until quiet), then finalise the MCAP summary and
-metadata.yaml; a second signal finalises at once.
+the QoS its publishers offer, as ``ros2 bag record`` stores it; each message its
+reception time as log time and the sender's source timestamp as publish time, as
+rosbag2 (Jazzy) records them. Every drain also closes the open chunk once it is
+``flush_period_s`` old (:class:`recorder.bag.BagWriter`), so a recorder killed mid-run
+loses at most that much (``python -m recorder repair BAG`` finishes what it left).
+SIGINT or SIGTERM: stop taking new work, drain what the middleware already holds
+(until quiet), then finalise the MCAP summary and metadata.yaml; a second signal
+finalises at once.
 
 ``python -m recorder --ros-args -p bag:=bags/demo``
 ``python -m recorder repair BAG`` (:mod:`recorder.repair`)
@@ -156,11 +158,12 @@ class RecorderNode(Node):
                     offered = [qos_record(i.qos_profile)
                                for i in self.get_publishers_info_by_topic(source.name)]
                     source.bag_topic = self.bag.add_topic(source.name, TOPIC_TYPES[source.topic], offered)
-                # Wall time of the middleware's reception (as ros2 bag record: publish_time
-                # = log_time); with use_sim_time, the ROS clock at the drain.
+                # As rosbag2 (Jazzy) records: log time = the middleware's reception (wall
+                # clock; with use_sim_time, the ROS clock at the drain), publish time = the
+                # sender's source timestamp.
                 received = (self.get_clock().now().nanoseconds if self._use_sim_time
                             else info["received_timestamp"])
-                self.bag.write(source.bag_topic, data, received, received)
+                self.bag.write(source.bag_topic, data, received, info["source_timestamp"])
                 written += 1
                 if source.topic != c.DIAGNOSTICS:  # periodic reports never go quiet
                     self.last_message_time = time.monotonic()

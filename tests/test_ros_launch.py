@@ -110,6 +110,23 @@ def test_log_times_are_reception_times_in_order_per_topic(bag):
     assert len(newest) == len(c.TOPICS)
 
 
+def test_times_are_rosbag2s_reception_as_log_time_source_as_publish_time(bag):
+    """As rosbag2 (Jazzy) records: log time = reception (what rosbags reads as each message's
+    timestamp), publish time = the sender's source timestamp, a little earlier, both wall clock."""
+    path, _ = bag
+    first, last = WALL_WINDOW_NS
+    with open(path / "trial_0.mcap", "rb") as f:
+        by_mcap = {(ch.topic, m.log_time, m.data): m.publish_time
+                   for _, ch, m in make_reader(f).iter_messages(log_time_order=False)}
+    with AnyReader([path]) as reader:
+        by_rosbags = [(conn.topic, t, bytes(raw)) for conn, t, raw in reader.messages()]
+    assert len(by_rosbags) == len(by_mcap) and all(key in by_mcap for key in by_rosbags)
+    delays = np.array([log - by_mcap[(topic, log, data)] for topic, log, data in by_rosbags])
+    assert all(first <= publish <= last for publish in by_mcap.values())
+    assert delays.min() > 0 and np.median(delays) < 10_000_000  # sent before received, by < 10 ms typically
+    assert min(t for _, t, _ in by_rosbags) >= first  # wall time, not the headers' sim time
+
+
 def test_rosbags_reads_and_decodes_the_bag(bag):
     path, _ = bag
     with Reader(path) as plain:
