@@ -210,9 +210,13 @@ CONTROLLER_ARGS=(--ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS" -
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p "duration_s:=$DURATION"
                 -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
-# The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis.
-TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;plant=$PLANT;params=$PARAMS;clock_every=$CLOCK_EVERY"
-[[ -n "$GAIT" ]] && TRIAL_DATA+=";gait=$GAIT"
+# The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis;
+# a file as its name and content hash (key_sha256), never this machine's path.
+file_data() { echo "$1=$(basename "$2");$1_sha256=$(sha256sum < "$2" | cut -d' ' -f1)"; }
+TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;$(file_data params "$PARAMS");clock_every=$CLOCK_EVERY"
+if [[ "$PLANT" == sim || "$PLANT" == hardware ]]; then TRIAL_DATA+=";plant=$PLANT"
+else TRIAL_DATA+=";$(file_data plant "${PLANT_CMD[0]}")"; fi
+[[ -n "$GAIT" ]] && TRIAL_DATA+=";$(file_data gait "$GAIT")"
 [[ -n "$GAIT_PERIOD" ]] && TRIAL_DATA+=";gait_period_s=$GAIT_PERIOD"
 # The lockstep sim applies each command over its own sample's period, by construction.
 [[ "$PLANT" == sim && "$MODE" == lockstep ]] && TRIAL_DATA+=";command_delay=0"

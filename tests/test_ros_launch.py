@@ -9,6 +9,7 @@ ROS domain ids 30–39 are this file's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -125,6 +126,17 @@ def test_times_are_rosbag2s_reception_as_log_time_source_as_publish_time(bag):
     assert all(first <= publish <= last for publish in by_mcap.values())
     assert delays.min() > 0 and np.median(delays) < 10_000_000  # sent before received, by < 10 ms typically
     assert min(t for _, t, _ in by_rosbags) >= first  # wall time, not the headers' sim time
+
+
+def test_custom_data_names_files_by_name_and_hash_not_this_machines_paths(bag):
+    path, _ = bag
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    data = meta["custom_data"]
+    params = ROOT / "ros2_ws" / "config" / "paper_gains.yaml"
+    assert data["params"] == "paper_gains.yaml"
+    assert data["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
+    assert data["plant"] == "sim" and data["mode"] == "lockstep" and data["rate_hz"] == "1000"
+    assert not [v for v in data.values() if "/" in v or str(ROOT) in v]
 
 
 def test_rosbags_reads_and_decodes_the_bag(bag):
