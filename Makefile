@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_study.py
 	$(PY) benchmarks/bench_analysis.py
 	$(PY) benchmarks/bench_contract.py
+	$(PY) benchmarks/bench_recorder.py
 	$(PY) benchmarks/bench_ros.py
 	$(PY) benchmarks/bench_bridge.py
 	$(PY) benchmarks/bench_link.py

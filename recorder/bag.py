@@ -44,8 +44,8 @@ INFINITE_SEC, INFINITE_NSEC = 9223372036, 854775807  # RMW_DURATION_INFINITE
 NO_MESSAGES_START_NS = 9223372036854775807  # rosbag2's starting_time of a bag with no message
 CHUNK_SIZE = 768 * 1024  # rosbag2_storage_mcap's default chunk size
 # A received message reaches the disk within this (plus one drain period of the node):
-# the bound on what a dying recorder loses. 5 flushes a second cost ~1 % of the
-# recorder's CPU (docs/ros_stack.md, benchmarks/bench_recorder.py).
+# the bound on what a dying recorder loses. 5 flushes a second cost 3-4 ms of CPU per
+# second of a 1 kHz trial, ~2 % of the recorder's (docs/ros_stack.md).
 FLUSH_PERIOD_S = 0.2
 LIBRARY = "prosthesis_stack recorder (rosbag2 conventions)"
 
@@ -184,13 +184,15 @@ def _custom_data_lines(custom_data: Mapping[str, str], indent: str) -> list[str]
                                         for k, v in custom_data.items()]
 
 
-def write_metadata_file(directory: Path, bag: BagContents) -> None:
-    """metadata.yaml, replaced atomically (a reader sees the old or the new file, whole)."""
+def write_metadata_file(directory: Path, bag: BagContents, durable: bool = True) -> None:
+    """metadata.yaml, replaced atomically (a reader sees the old or the new file, whole);
+    ``durable``: fsync'ed before the rename, so a power cut cannot leave it empty."""
     tmp = directory / "metadata.yaml.tmp"
     with tmp.open("w") as handle:
         handle.write(metadata_yaml(bag) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
+        if durable:
+            handle.flush()
+            os.fsync(handle.fileno())
     tmp.replace(directory / "metadata.yaml")
 
 
@@ -240,7 +242,7 @@ class BagWriter:
         self.closed = False
         self.flushes = 0
         self._unflushed_since: float | None = None
-        self._sync()  # header and metadata.yaml on disk before the first message
+        self._sync(durable=True)  # header and metadata.yaml (custom_data) on disk at once
 
     def add_topic(self, name: str, msg_type: str, qos: list[QosRecord]) -> Topic:
         if name in self.topics:
@@ -294,14 +296,16 @@ class BagWriter:
         if self.closed:
             return
         self._writer.flush()
-        self._sync()
+        # metadata.yaml unsynced: a power cut may leave the previous one, which `recorder
+        # repair` rewrites anyway; its fsync was a third of a flush's CPU.
+        self._sync(durable=False)
         self.flushes += 1
         self._unflushed_since = None
 
-    def _sync(self) -> None:
+    def _sync(self, durable: bool) -> None:
         self._stream.flush()
         os.fsync(self._stream.fileno())
-        write_metadata_file(self.directory, self.contents())
+        write_metadata_file(self.directory, self.contents(), durable)
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes) and write metadata.yaml, atomically."""

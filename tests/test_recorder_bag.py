@@ -17,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import pytest
@@ -81,6 +82,11 @@ def read_everywhere(bag: Path) -> dict[str, list[int]]:
         for _, channel, message in reader.iter_messages(log_time_order=False):
             by_mcap.setdefault(channel.topic, []).append(message.data)
     assert summary.statistics.message_count == sum(len(v) for v in by_mcap.values())
+    data = mcap_file.read_bytes()
+    footer = len(data) - 8 - 29  # the footer record (opcode, length, 3 fields) before the magic
+    summary_start = int.from_bytes(data[footer + 9: footer + 17], "little")
+    crc = int.from_bytes(data[footer + 25: footer + 29], "little")
+    assert crc == zlib.crc32(data[summary_start: footer + 25])  # the spec's summary CRC
     with AnyReader([bag]) as reader:
         by_rosbags: dict[str, list[bytes]] = {}
         for connection, _, data in reader.messages():
