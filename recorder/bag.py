@@ -45,7 +45,7 @@ NO_MESSAGES_START_NS = 9223372036854775807  # rosbag2's starting_time of a bag w
 CHUNK_SIZE = 768 * 1024  # rosbag2_storage_mcap's default chunk size
 # A received message reaches the disk within this (plus one drain period of the node):
 # the bound on what a dying recorder loses. 5 flushes a second cost 3-4 ms of CPU per
-# second of a 1 kHz trial, ~2 % of the recorder's (docs/ros_stack.md).
+# second of a 1 kHz trial, 2-3 % of the recorder's (docs/ros_stack.md).
 FLUSH_PERIOD_S = 0.2
 LIBRARY = "prosthesis_stack recorder (rosbag2 conventions)"
 
