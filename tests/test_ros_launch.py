@@ -231,8 +231,9 @@ def test_invalid_parameter_file_exits_2(tmp_path):
 
 
 def test_a_dying_plant_fails_the_launch_naming_it(tmp_path):
-    plant = tmp_path / "dying_plant.sh"
-    plant.write_text("#!/bin/sh\nsleep 5\necho 'plant: rig lost' >&2\nexit 3\n")
+    plant = tmp_path / "dying_plant.sh"  # dies once the recorder is up (its bag exists)
+    plant.write_text(f"#!/bin/sh\nuntil [ -f '{tmp_path}/bag/metadata.yaml' ]; do sleep 0.1; done\n"
+                     "sleep 1\necho 'plant: rig lost' >&2\nexit 3\n")
     plant.chmod(0o755)
     out = launch("--plant", plant, "--domain-id", 31, "--bag", tmp_path / "bag")
     assert out.returncode == 1, out.stdout + out.stderr
