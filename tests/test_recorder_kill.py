@@ -30,6 +30,8 @@ from recorder.bag import FLUSH_PERIOD_S
 from stack_common import contract as c
 from tests.ros_helpers import processes_on_domain
 
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
+
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 ENV = {**os.environ, "PYTHON": sys.executable}
