@@ -1,30 +1,50 @@
-"""What the recorder's periodic flush costs: CPU, file size and flush count by flush period.
+"""The recorder's flush: what it costs, and what a kill -9 of the recorder loses.
 
     .venv/bin/python benchmarks/bench_recorder.py [--seconds 20] [--repeat 3]
+                                                  [--kills N] [--domain-id 57]
 
-The messages are the stack's own (the contract's seven topics, CDR from the core's
+Cost: the messages are the stack's own (the contract's seven topics, CDR from the core's
 closed-loop trial, ``analysis.synthetic.trial_messages``), written through
 ``recorder.bag.BagWriter`` as the recorder writes them, its clock stepped with the
 messages' stamps as in a real-time 1 kHz trial. Each period runs in turn, ``--repeat``
 times interleaved; the figure is the best CPU time (process time: compression, the
 writes, the fsyncs' CPU, metadata.yaml) per second of trial. ``inf`` is the chunk-size
-rule alone (768 KiB), as the recorder wrote before it flushed on time.
+rule alone (768 KiB).
+
+Loss (``--kills N``): N ``launch.sh`` trials per mode (realtime, lockstep); about 2.5 s
+into each, the recorder gets SIGKILL, ``recorder repair`` finishes its bag, and the
+figure is how long before the kill the newest message on disk was received (the bound:
+the flush period plus a drain period, when the recorder is not starved of CPU) and the
+samples kept of those sent. Needs its own ROS domain (``--domain-id``).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import yaml
+from mcap.reader import make_reader
+
 from analysis.synthetic import trial_messages
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from recorder.bag import BagWriter
-from stack_common.cli_args import positive_int
+from recorder.bag import FLUSH_PERIOD_S, BagWriter
+from recorder.repair import repair_bag
+from stack_common.cli_args import non_negative_int, positive_int
 from stack_common.contract import TOPICS
+from stack_contract.cdr import read_joint_state
+from stack_contract.names import DEFAULT_RATE_HZ, JOINT_STATES, sample_from_ns
+
+REPO = Path(__file__).resolve().parent.parent
 
 PERIODS_S = (math.inf, 1.0, 0.2, 0.05)
 
@@ -46,13 +66,94 @@ def record(messages, directory: Path, period_s: float) -> tuple[float, int, int]
     return cpu, (directory / bag.file_name).stat().st_size, bag.flushes
 
 
+def recorder_pid(domain_id: int) -> int | None:
+    """The ``python -m recorder`` process on ROS domain ``domain_id``."""
+    for entry in Path("/proc").iterdir():
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if b"recorder" in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
+            return int(entry.name)
+    return None
+
+
+def joint_states_flushed(bag: Path) -> int:
+    try:
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return sum(t["message_count"] for t in meta["topics_with_message_count"] or []
+                   if t["topic_metadata"]["name"] == JOINT_STATES)
+    except (OSError, TypeError, KeyError, yaml.YAMLError):
+        return 0
+
+
+def kill_run(mode: str, bag: Path, domain_id: int) -> dict:
+    """One trial whose recorder is killed about 2.5 s in; what the repaired bag kept."""
+    proc = subprocess.Popen(["bash", str(REPO / "ros2_ws" / "launch.sh"), "--mode", mode, "--duration", "60",
+                             "--domain-id", str(domain_id), "--bag", str(bag)], cwd=REPO,
+                            env={**os.environ, "PYTHON": sys.executable},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while joint_states_flushed(bag) <= 100:  # past sample 0's hand-shake: the trial runs
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError(f"{mode}: the trial did not start (launch.sh exit {proc.poll()})")
+            time.sleep(0.02)
+        time.sleep(2.5)
+        pid = recorder_pid(domain_id)
+        if pid is None:
+            raise RuntimeError(f"{mode}: no recorder process on domain {domain_id}")
+        killed_ns = time.time_ns()
+        os.kill(pid, signal.SIGKILL)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    repair_bag(bag)
+    newest, joint = 0, []
+    with next(bag.glob("*.mcap")).open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            newest = max(newest, message.log_time)
+            if channel.topic == JOINT_STATES:
+                joint.append((message.log_time, read_joint_state(message.data).stamp_ns))
+    received = np.array([t for t, _ in joint])
+    samples = [sample_from_ns(stamp, DEFAULT_RATE_HZ) for _, stamp in joint]
+    lost_s = (killed_ns - newest) / 1e9
+    recent = received[received > received[-1] - 500_000_000]  # the rate just before the kill
+    per_s = (len(recent) - 1) / ((recent[-1] - recent[0]) / 1e9)
+    sent = len(samples) + per_s * max(lost_s, 0.0)
+    holes = len(samples) != samples[-1] + 1
+    return {"mode": mode, "sent": sent, "kept": len(samples), "lost_ms": lost_s * 1e3, "per_s": per_s,
+            "holes": holes}
+
+
+def kills(n: int, domain_id: int) -> None:
+    print(f"kill -9 of the recorder about 2.5 s into a trial; bound {FLUSH_PERIOD_S * 1e3:.0f} ms + a drain "
+          "period")
+    print(f"{'mode':>9} {'killed at':>10} {'kept':>6} {'kept %':>7} {'newest on disk':>15} {'samples/s':>10}")
+    with tempfile.TemporaryDirectory(prefix="bench_recorder_kill_") as tmp:
+        for run in range(n):
+            for mode in ("realtime", "lockstep"):
+                r = kill_run(mode, Path(tmp) / f"{mode}{run}", domain_id)
+                print(f"{mode:>9} {r['sent']:>10.0f} {r['kept']:>6d} {r['kept'] / r['sent']:>7.1%} "
+                      f"{r['lost_ms']:>12.0f} ms {r['per_s']:>10.0f}"
+                      + ("  (samples missing inside: the middleware's loss)" if r["holes"] else ""))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=positive_int, default=20,
                         help="trial seconds written per run, rounded up to whole 4 s trials")
     parser.add_argument("--repeat", type=positive_int, default=3)
+    parser.add_argument("--kills", type=non_negative_int, default=0, metavar="N",
+                        help="also kill the recorder of N trials per mode (launch.sh; ~30 s each)")
+    parser.add_argument("--domain-id", type=non_negative_int, default=57, help="0..232")
     args = parser.parse_args(argv)
+    if args.domain_id > 232:
+        parser.error(f"--domain-id must be 0..232, got {args.domain_id}")
     trials = math.ceil(args.seconds / 4)
     result = simulate(settings=ClosedLoopSettings(duration_s=4.0))
     messages = list(trial_messages(result, repeat=trials))
@@ -74,6 +175,8 @@ def main(argv=None) -> int:
         extra_ms = (cpu - base_cpu) / seconds * 1e3
         print(f"{period:>10g} s {flushes:>8d} {cpu / seconds * 1e3:>9.2f} {extra_ms:>+8.2f} "
               f"{size / seconds:>9.0f} {size / base_size - 1:>+7.1%}")
+    if args.kills:
+        kills(args.kills, args.domain_id)
     return 0
 
 

@@ -11,13 +11,14 @@ On-disk conventions followed (those of rosbag2_storage_mcap):
 * ``<dir>/metadata.yaml``: ``rosbag2_bagfile_information`` version 9, key order and
   block style as rosbag2 (yaml-cpp) emits it.
 
-What survives the recorder's death (kill -9, a crash, a power cut): a chunk is closed,
-written and fsync'ed once its oldest message has waited ``flush_period_s`` (0.2 s by
-default; also at 768 KiB, rosbag2's chunk size), and ``metadata.yaml`` is written when
-the bag opens and rewritten after every flush, so the messages on disk and the metadata
-agree. At most the last ``flush_period_s`` of messages is lost; what is on disk lacks
-only the MCAP summary, which ``python -m recorder repair BAG`` (:mod:`recorder.repair`)
-writes. While it records, the writer holds an exclusive ``flock`` on the MCAP file.
+What survives the recorder's death (kill -9, a crash, a power cut): a chunk is closed
+and written once its oldest message has waited ``flush_period_s`` (0.2 s by default;
+also at 768 KiB, rosbag2's chunk size) and fsync'ed right after in a thread of its own,
+and ``metadata.yaml`` is written when the bag opens and rewritten after every flush, so
+the messages on disk and the metadata agree. At most the last ``flush_period_s`` of
+messages is lost; what is on disk lacks only the MCAP summary, which ``python -m
+recorder repair BAG`` (:mod:`recorder.repair`) writes. While it records, the writer
+holds an exclusive ``flock`` on the MCAP file.
 
 Messages are written as received (serialized CDR bytes); nothing is decoded.
 No rclpy here.
@@ -29,6 +30,7 @@ import fcntl
 import json
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -201,6 +203,43 @@ def rosbag2_metadata_record(bag: BagContents) -> dict[str, str]:
     return {"serialized_metadata": metadata_yaml(bag, top_level=False), "ROS_DISTRO": ROS_DISTRO}
 
 
+class _Fsyncer:
+    """fsync of one file in a thread of its own. A flush hands its chunk to the kernel,
+    which is all a process's death needs, and goes on; the fsync that makes it survive a
+    power cut waits on the disk here (146 ms once on this loaded machine) instead of in
+    the recorder's drain."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._wanted = threading.Event()
+        self._stopping = False
+        self.slowest_s = 0.0
+        self.error: OSError | None = None
+        self._thread = threading.Thread(target=self._run, name="bag_fsync", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        self._wanted.set()
+
+    def _run(self) -> None:
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            if self._stopping:
+                return
+            started = time.perf_counter()
+            try:
+                os.fsync(self._fd)
+            except OSError as exc:  # kept for the writer's owner to report; the next may succeed
+                self.error = exc
+            self.slowest_s = max(self.slowest_s, time.perf_counter() - started)
+
+    def stop(self) -> None:
+        self._stopping = True
+        self._wanted.set()
+        self._thread.join()
+
+
 @dataclass
 class BagWriter:
     """Write one bag directory; ``close()`` finalises the MCAP file and metadata.yaml.
@@ -241,8 +280,12 @@ class BagWriter:
         self.end_ns: int | None = None
         self.closed = False
         self.flushes = 0
+        self.slowest_flush_s = 0.0  # wall time of the longest flush, in the caller's thread
         self._unflushed_since: float | None = None
-        self._sync(durable=True)  # header and metadata.yaml (custom_data) on disk at once
+        self._stream.flush()
+        os.fsync(self._stream.fileno())  # header and metadata.yaml (custom_data) on disk at once
+        write_metadata_file(self.directory, self.contents())
+        self._fsyncer = _Fsyncer(self._stream.fileno())
 
     def add_topic(self, name: str, msg_type: str, qos: list[QosRecord]) -> Topic:
         if name in self.topics:
@@ -291,27 +334,36 @@ class BagWriter:
         return True
 
     def flush(self) -> None:
-        """Close the open chunk, write it (with its message indexes) and fsync; then
-        rewrite metadata.yaml to describe exactly what the file now holds."""
+        """Close the open chunk and write it (with its message indexes) to the kernel, then
+        rewrite metadata.yaml to describe exactly what the file now holds; the fsync
+        follows in the writer's fsync thread."""
         if self.closed:
             return
+        started = time.perf_counter()
         self._writer.flush()
         # metadata.yaml unsynced: a power cut may leave the previous one, which `recorder
         # repair` rewrites anyway; its fsync was a third of a flush's CPU.
-        self._sync(durable=False)
+        write_metadata_file(self.directory, self.contents(), durable=False)
+        self._fsyncer.request()
+        self.slowest_flush_s = max(self.slowest_flush_s, time.perf_counter() - started)
         self.flushes += 1
         self._unflushed_since = None
 
-    def _sync(self, durable: bool) -> None:
-        self._stream.flush()
-        os.fsync(self._stream.fileno())
-        write_metadata_file(self.directory, self.contents(), durable)
+    @property
+    def slowest_fsync_s(self) -> float:
+        return self._fsyncer.slowest_s
+
+    @property
+    def fsync_error(self) -> OSError | None:
+        """The last fsync that failed (EIO, ENOSPC on some file systems), if one did."""
+        return self._fsyncer.error
 
     def close(self) -> None:
         """Finish the MCAP file (summary, indexes) and write metadata.yaml, atomically."""
         if self.closed:
             return
         self.closed = True
+        self._fsyncer.stop()
         self._writer.add_metadata("rosbag2", rosbag2_metadata_record(self.contents()))
         self._writer.finish()
         self._stream.flush()

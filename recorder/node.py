@@ -179,9 +179,14 @@ class RecorderNode(Node):
         self.bag.close()
         counts = {t.name: t.count for t in self.bag.topics.values()}
         usage = resource.getrusage(resource.RUSAGE_SELF)
+        if self.bag.fsync_error is not None:
+            self.get_logger().error(f"an fsync of the bag failed ({self.bag.fsync_error.strerror}): "
+                                    "what was written survives this process, maybe not a power cut")
         self.get_logger().info(f"bag finalised: {self.bag.directory} "
                                f"({self.bag.message_count} messages: {counts}; {self.bag.flushes} "
-                               f"flushes; recorder CPU {usage.ru_utime + usage.ru_stime:.2f} s)")
+                               f"flushes, slowest {self.bag.slowest_flush_s * 1e3:.1f} ms, slowest fsync "
+                               f"{self.bag.slowest_fsync_s * 1e3:.1f} ms; "
+                               f"recorder CPU {usage.ru_utime + usage.ru_stime:.2f} s)")
 
 
 class _Source:
