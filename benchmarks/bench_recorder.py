@@ -1,7 +1,7 @@
 """The recorder's flush: what it costs, and what a kill -9 of the recorder loses.
 
     .venv/bin/python benchmarks/bench_recorder.py [--seconds 20] [--repeat 3]
-                                                  [--kills N] [--domain-id 57]
+                                                  [--kills N] [--background-nice 10] [--domain-id 57]
 
 Cost: the messages are the stack's own (the contract's seven topics, CDR from the core's
 closed-loop trial, ``analysis.synthetic.trial_messages``), written through
@@ -88,10 +88,11 @@ def joint_states_flushed(bag: Path) -> int:
         return 0
 
 
-def kill_run(mode: str, bag: Path, domain_id: int) -> dict:
+def kill_run(mode: str, bag: Path, domain_id: int, nice: int) -> dict:
     """One trial whose recorder is killed about 2.5 s in; what the repaired bag kept."""
-    proc = subprocess.Popen(["bash", str(REPO / "ros2_ws" / "launch.sh"), "--mode", mode, "--duration", "60",
-                             "--domain-id", str(domain_id), "--bag", str(bag)], cwd=REPO,
+    launch = ["bash", str(REPO / "ros2_ws" / "launch.sh"), "--mode", mode, "--duration", "60",
+              "--domain-id", str(domain_id), "--bag", str(bag), "--background-nice", str(nice)]
+    proc = subprocess.Popen(launch, cwd=REPO,
                             env={**os.environ, "PYTHON": sys.executable},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -129,14 +130,14 @@ def kill_run(mode: str, bag: Path, domain_id: int) -> dict:
             "holes": holes}
 
 
-def kills(n: int, domain_id: int) -> None:
-    print(f"kill -9 of the recorder about 2.5 s into a trial; bound {FLUSH_PERIOD_S * 1e3:.0f} ms + a drain "
-          "period")
+def kills(n: int, domain_id: int, nice: int) -> None:
+    print(f"kill -9 of the recorder (niced {nice}) about 2.5 s into a trial; bound "
+          f"{FLUSH_PERIOD_S * 1e3:.0f} ms + a drain period")
     print(f"{'mode':>9} {'killed at':>10} {'kept':>6} {'kept %':>7} {'newest on disk':>15} {'samples/s':>10}")
     with tempfile.TemporaryDirectory(prefix="bench_recorder_kill_") as tmp:
         for run in range(n):
             for mode in ("realtime", "lockstep"):
-                r = kill_run(mode, Path(tmp) / f"{mode}{run}", domain_id)
+                r = kill_run(mode, Path(tmp) / f"{mode}{run}", domain_id, nice)
                 print(f"{mode:>9} {r['sent']:>10.0f} {r['kept']:>6d} {r['kept'] / r['sent']:>7.1%} "
                       f"{r['lost_ms']:>12.0f} ms {r['per_s']:>10.0f}"
                       + ("  (samples missing inside: the middleware's loss)" if r["holes"] else ""))
@@ -151,9 +152,13 @@ def main(argv=None) -> int:
     parser.add_argument("--kills", type=non_negative_int, default=0, metavar="N",
                         help="also kill the recorder of N trials per mode (launch.sh; ~30 s each)")
     parser.add_argument("--domain-id", type=non_negative_int, default=57, help="0..232")
+    parser.add_argument("--background-nice", type=non_negative_int, default=10,
+                        help="the recorder's niceness in the --kills trials (launch.sh's option, 0..19)")
     args = parser.parse_args(argv)
     if args.domain_id > 232:
         parser.error(f"--domain-id must be 0..232, got {args.domain_id}")
+    if args.background_nice > 19:
+        parser.error(f"--background-nice must be 0..19, got {args.background_nice}")
     trials = math.ceil(args.seconds / 4)
     result = simulate(settings=ClosedLoopSettings(duration_s=4.0))
     messages = list(trial_messages(result, repeat=trials))
@@ -176,7 +181,7 @@ def main(argv=None) -> int:
         print(f"{period:>10g} s {flushes:>8d} {cpu / seconds * 1e3:>9.2f} {extra_ms:>+8.2f} "
               f"{size / seconds:>9.0f} {size / base_size - 1:>+7.1%}")
     if args.kills:
-        kills(args.kills, args.domain_id)
+        kills(args.kills, args.domain_id, args.background_nice)
     return 0
 
 

@@ -244,8 +244,9 @@ class _Fsyncer:
 class BagWriter:
     """Write one bag directory; ``close()`` finalises the MCAP file and metadata.yaml.
 
-    ``flush_if_due()`` (the recorder calls it on every drain) closes the open chunk once
-    its oldest message is ``flush_period_s`` old, by ``clock`` (monotonic seconds).
+    A write, and ``flush_if_due()`` (the recorder calls it on every drain, for when no
+    message comes), close the open chunk once its oldest message is ``flush_period_s``
+    old, by ``clock`` (monotonic seconds).
     """
 
     directory: Path
@@ -312,8 +313,13 @@ class BagWriter:
             self.start_ns = log_time_ns
         if self.end_ns is None or log_time_ns > self.end_ns:
             self.end_ns = log_time_ns
+        # Checked here too, not only between drains: a recorder catching up takes a backlog
+        # for as long as messages keep coming, and its chunk must close on time meanwhile.
+        now = self.clock()
         if self._unflushed_since is None:
-            self._unflushed_since = self.clock()
+            self._unflushed_since = now
+        elif now - self._unflushed_since >= self.flush_period_s:
+            self.flush()
 
     @property
     def message_count(self) -> int:

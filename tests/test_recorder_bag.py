@@ -32,7 +32,6 @@ from recorder.repair import RepairError, repair_bag
 ROOT = Path(__file__).resolve().parent.parent
 CLOCK_HZ = 1024  # samples per second of the writer's clock (binary fractions: exact sums)
 PERIOD_S = 0.25
-PER_CHUNK = int(PERIOD_S * CLOCK_HZ) + 1  # a chunk closes when its oldest sample is 0.25 s old
 T0_NS = 1_700_000_000_000_000_000
 CHILD = r"""
 import sys, time
@@ -46,13 +45,39 @@ grf = bag.add_topic("/grf", "geometry_msgs/msg/WrenchStamped", [])
 for k in range(n):
     clock[0] = k / 1024
     t = 1_700_000_000_000_000_000 + k * 1_000_000
-    bag.write(joint, k.to_bytes(4, "little") + bytes(196), t, t - 40_000)
     if k % 2 == 0:
-        bag.write(grf, k.to_bytes(4, "little") + bytes(60), t + 1000, t - 30_000)
+        bag.write(grf, k.to_bytes(4, "little") + bytes(60), t, t - 30_000)
+    bag.write(joint, k.to_bytes(4, "little") + bytes(196), t + 1000, t - 40_000)
     bag.flush_if_due()
 print(bag.flushes, flush=True)
 time.sleep(120)
 """
+
+
+def child_writes(n: int):
+    """The child's writes in order, as (its clock in s, topic, sample)."""
+    for k in range(n):
+        if k % 2 == 0:
+            yield k / CLOCK_HZ, "/grf", k
+        yield k / CLOCK_HZ, "/joint_states", k
+
+
+def chunks_on_disk(n: int, period_s: float = PERIOD_S) -> list[dict[str, list[int]]]:
+    """The chunks the flush rule makes of the child's writes: a write closes the chunk once
+    the chunk's first write is ``period_s`` old. The open chunk at the end is not on disk."""
+    chunks, chunk, since = [], {"/joint_states": [], "/grf": []}, None
+    for clock, topic, k in child_writes(n):
+        chunk[topic].append(k)
+        if since is None:
+            since = clock
+        elif clock - since >= period_s:
+            chunks.append(chunk)
+            chunk, since = {"/joint_states": [], "/grf": []}, None
+    return chunks
+
+
+def kept_of(chunks) -> dict[str, list[int]]:
+    return {topic: [k for chunk in chunks for k in chunk[topic]] for topic in ("/joint_states", "/grf")}
 
 
 def killed_writer(path: Path, n: int, period_s: float = PERIOD_S) -> int:
@@ -111,10 +136,11 @@ def test_a_killed_writer_loses_only_what_it_had_not_flushed(tmp_path):
         AnyReader([bag]).open()
     report = repair_bag(bag)
     kept = read_everywhere(bag)
-    assert flushes == n // PER_CHUNK == report.chunks
-    assert kept["/joint_states"] == list(range(flushes * PER_CHUNK))
-    assert kept["/grf"] == list(range(0, flushes * PER_CHUNK, 2))
-    assert n - len(kept["/joint_states"]) <= PERIOD_S * CLOCK_HZ  # the bound: one flush period
+    chunks = chunks_on_disk(n)
+    assert flushes == len(chunks) == report.chunks
+    assert kept == kept_of(chunks)  # exactly what the rule had flushed, in order
+    assert kept["/joint_states"] == list(range(len(kept["/joint_states"])))
+    assert n - len(kept["/joint_states"]) <= PERIOD_S * CLOCK_HZ + 1  # the bound: one flush period
     assert not report.complete and report.torn_bytes == 0
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["custom_data"] == {"scale": "1.0", "params": "paper_gains.yaml"}
@@ -173,7 +199,6 @@ def test_a_file_cut_anywhere_repairs_to_the_whole_chunks_before_the_cut(tmp_path
     rng = random.Random(20151028)
     cuts = sorted(c for c in {*ends, *(e - 1 for e in ends), *(e + 5 for e in ends[:-1]),
                               *rng.sample(range(ends[0], mcap.stat().st_size), 20)} if c >= ends[0])
-    full = read_everywhere_after_repair(unfinished_copy(tmp_path, "reference"))
     for i, cut in enumerate(cuts):
         whole_chunks = sum(1 for _, opcode, end in layout if opcode == 0x06 and end <= cut)
         bag = unfinished_copy(tmp_path, f"cut{i}")
@@ -184,17 +209,13 @@ def test_a_file_cut_anywhere_repairs_to_the_whole_chunks_before_the_cut(tmp_path
         report = repair_bag(bag)
         kept = read_everywhere(bag)
         # Every chunk that ended before the cut, whole and in order; nothing after it.
-        assert kept.get("/joint_states", []) == full["/joint_states"][:whole_chunks * PER_CHUNK], cut
+        expected = kept_of(chunks_on_disk(1500)[:whole_chunks])
+        assert {t: kept.get(t, []) for t in expected} == expected, cut
         assert report.chunks == whole_chunks
         if report.torn_bytes:
             assert report.torn_file.read_bytes() == original[cut - report.torn_bytes:cut]
         assert repair_bag(bag).complete  # a second repair finds the file finished
         shutil.rmtree(bag)
-
-
-def read_everywhere_after_repair(bag: Path) -> dict[str, list[int]]:
-    repair_bag(bag)
-    return read_everywhere(bag)
 
 
 def test_cut_message_indexes_of_the_last_chunk_are_written_anew(tmp_path):
@@ -207,7 +228,7 @@ def test_cut_message_indexes_of_the_last_chunk_are_written_anew(tmp_path):
     report = repair_bag(bag)
     assert "message indexes" in report.stop
     kept = read_everywhere(bag)
-    assert kept["/joint_states"] == list(range(report.chunks * PER_CHUNK))  # the last chunk whole
+    assert kept == kept_of(chunks_on_disk(1500)[:report.chunks])  # the last chunk whole
     assert report.chunks == sum(1 for _, opcode, _ in records(file) if opcode == 0x06)
 
 
@@ -225,7 +246,7 @@ def test_a_chunk_that_fails_its_crc_is_cut_and_kept_aside(tmp_path):
     report = repair_bag(bag)
     assert f"a corrupt record at byte {start}" in report.stop
     assert report.torn_bytes == size - start and report.chunks == len(chunks) - 1
-    assert read_everywhere(bag)["/joint_states"] == list(range((len(chunks) - 1) * PER_CHUNK))
+    assert read_everywhere(bag) == kept_of(chunks_on_disk(1500)[:len(chunks) - 1])
 
 
 def test_a_close_that_died_in_its_summary_is_finished_without_a_second_metadata_record(tmp_path):
@@ -281,8 +302,10 @@ def test_the_repair_command_prints_what_it_kept_and_exits_0(tmp_path):
     bag = unfinished_copy(tmp_path, "bag")
     out = run_repair(bag)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.startswith(f"repaired {bag}: source_0.mcap kept 1928 messages ")
-    assert "/joint_states 1285, /grf 643" in out.stdout
+    kept = kept_of(chunks_on_disk(1500))
+    joint, grf = len(kept["/joint_states"]), len(kept["/grf"])
+    assert out.stdout.startswith(f"repaired {bag}: source_0.mcap kept {joint + grf} messages ")
+    assert f"/joint_states {joint}, /grf {grf}" in out.stdout
     again = run_repair(bag)
     assert again.returncode == 0 and "is complete" in again.stdout and "nothing changed" in again.stdout
 
