@@ -27,7 +27,7 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 
 from analysis.bag import open_bag
-from stack_common import contract as c
+from stack_contract.names import JOINT_STATES
 from tests.ros_helpers import processes_on_domain
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
@@ -47,9 +47,10 @@ def flushed(bag: Path) -> dict[str, int]:
     return {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"] or []}
 
 
-def wait_for(predicate, timeout_s: float, what: str) -> None:
+def wait_for(predicate, proc, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
+        assert proc.poll() is None, f"launch.sh exited {proc.returncode} before {what}: {proc.communicate()}"
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.02)
 
@@ -62,7 +63,8 @@ def test_a_recorder_killed_mid_trial_leaves_a_bag_repair_finishes(tmp_path, mode
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         # Sample 0 waits for the controller's first answer; past 100 samples the trial runs.
-        wait_for(lambda: flushed(bag).get(c.JOINT_STATES, 0) > 100, 120, "the trial's first samples on disk")
+        wait_for(lambda: flushed(bag).get(JOINT_STATES, 0) > 100, proc, 120,
+                 "the trial's first samples on disk")
         time.sleep(2.5)
         (recorder,) = processes_on_domain(domain, "recorder")
         declared = flushed(bag)
@@ -89,7 +91,7 @@ def test_a_recorder_killed_mid_trial_leaves_a_bag_repair_finishes(tmp_path, mode
             received.setdefault(channel.topic, []).append(message.log_time)
     assert statistics.message_count == sum(len(v) for v in received.values())
     with AnyReader([bag]) as reader:
-        connections = [x for x in reader.connections if x.topic == c.JOINT_STATES]
+        connections = [x for x in reader.connections if x.topic == JOINT_STATES]
         stamps = [reader.deserialize(raw, conn.msgtype).header.stamp
                   for conn, _, raw in reader.messages(connections=connections)]
         decoded = sum(1 for conn, _, raw in reader.messages() if reader.deserialize(raw, conn.msgtype))
