@@ -35,16 +35,18 @@ import numpy as np
 import yaml
 from mcap.reader import make_reader
 
-from analysis.synthetic import trial_messages
-from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from recorder.bag import FLUSH_PERIOD_S, BagWriter
-from recorder.repair import repair_bag
-from stack_common.cli_args import non_negative_int, positive_int
-from stack_common.contract import TOPICS
-from stack_contract.cdr import read_joint_state
-from stack_contract.names import DEFAULT_RATE_HZ, JOINT_STATES, sample_from_ns
-
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from analysis.synthetic import trial_messages  # noqa: E402
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate  # noqa: E402
+from recorder.bag import FLUSH_PERIOD_S, BagWriter  # noqa: E402
+from recorder.repair import repair_bag  # noqa: E402
+from stack_common.cli_args import non_negative_int, positive_int  # noqa: E402
+from stack_common.contract import TOPICS  # noqa: E402
+from stack_contract.cdr import read_joint_state  # noqa: E402
+from stack_contract.names import DEFAULT_RATE_HZ, JOINT_STATES, sample_from_ns  # noqa: E402
+from tests.ros_helpers import processes_on_domain  # noqa: E402
 
 PERIODS_S = (math.inf, 1.0, 0.2, 0.05)
 
@@ -64,19 +66,6 @@ def record(messages, directory: Path, period_s: float) -> tuple[float, int, int]
     bag.close()
     cpu = time.process_time() - start
     return cpu, (directory / bag.file_name).stat().st_size, bag.flushes
-
-
-def recorder_pid(domain_id: int) -> int | None:
-    """The ``python -m recorder`` process on ROS domain ``domain_id``."""
-    for entry in Path("/proc").iterdir():
-        try:
-            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
-            environ = (entry / "environ").read_bytes().split(b"\0")
-        except (OSError, ValueError):
-            continue
-        if b"recorder" in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
-            return int(entry.name)
-    return None
 
 
 def joint_states_flushed(bag: Path) -> int:
@@ -102,9 +91,10 @@ def kill_run(mode: str, bag: Path, domain_id: int, nice: int) -> dict:
                 raise RuntimeError(f"{mode}: the trial did not start (launch.sh exit {proc.poll()})")
             time.sleep(0.02)
         time.sleep(2.5)
-        pid = recorder_pid(domain_id)
-        if pid is None:
-            raise RuntimeError(f"{mode}: no recorder process on domain {domain_id}")
+        pids = processes_on_domain(domain_id, "recorder")
+        if len(pids) != 1:
+            raise RuntimeError(f"{mode}: {len(pids)} recorder processes on domain {domain_id}, not one")
+        (pid,) = pids
         killed_ns = time.time_ns()
         os.kill(pid, signal.SIGKILL)
         proc.wait(timeout=120)
