@@ -309,7 +309,8 @@ RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
         --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"} \
-        ${NAMESPACE:+--namespace "$NAMESPACE"} ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"}
+        ${NAMESPACE:+--namespace "$NAMESPACE"} ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"} \
+        --custom-data "$TRIAL_DATA"
     PLANT_NAME=composed
 else
     start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"

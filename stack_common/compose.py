@@ -32,9 +32,10 @@ def _overrides(values: dict) -> list[Parameter]:
 def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, scale: float = 1.0,
                 controller: ControllerParameters | None = None, gait_csv: str = "",
                 gait_period_s: float = 0.0, bag: str | None = None, sim_extra: dict | None = None,
-                controller_extra: dict | None = None, namespace: str = "") -> dict:
+                controller_extra: dict | None = None, namespace: str = "", custom_data: str = "") -> dict:
     """Create the nodes in ``context`` (in ``namespace``, "" = the root); returns {name: node}.
-    The recorder only with ``bag``."""
+    The recorder only with ``bag``; ``custom_data`` is its parameter (the trial's settings for
+    metadata.yaml, ``key=value;key=value``)."""
     from controller_node.node import GAIN_PARAMETERS, ControllerNode
     from recorder.node import RecorderNode
     from reference_node.node import ReferenceNode
@@ -48,7 +49,8 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     nodes = {}
     where = {"context": context, "namespace": namespace}
     if bag:
-        nodes["recorder"] = RecorderNode(**where, parameter_overrides=_overrides({"bag": str(bag)}))
+        nodes["recorder"] = RecorderNode(**where, parameter_overrides=_overrides({"bag": str(bag),
+                                                                               "custom_data": custom_data}))
     nodes["reference_node"] = ReferenceNode(**where, parameter_overrides=_overrides(
         {"rate_hz": rate, "gait_csv": gait_csv, "gait_period_s": float(gait_period_s),
          "duration_s": float(duration_s), "use_sim_time": True, "wait_for_subscribers": readers}))
@@ -92,6 +94,7 @@ def main(argv=None) -> int:
     parser.add_argument("--bag", required=True)
     parser.add_argument("--clock-every", type=positive_int, default=1, help="/clock every n-th sample")
     parser.add_argument("--namespace", default="", help="the ROS namespace of every node (e.g. /leg1)")
+    parser.add_argument("--custom-data", default="", help="the bag's custom_data, key=value;key=value")
     args = parser.parse_args(argv)
     try:
         controller = load_parameters(args.params) if args.params else ControllerParameters()
@@ -110,7 +113,7 @@ def main(argv=None) -> int:
                             gait_csv=str(Path(args.gait).resolve()) if args.gait else "",
                             gait_period_s=args.gait_period,
                             bag=args.bag, sim_extra={"clock_every": args.clock_every},
-                            namespace=args.namespace)
+                            namespace=args.namespace, custom_data=args.custom_data)
         executor = make_executor(context)
         for node in nodes.values():
             executor.add_node(node)

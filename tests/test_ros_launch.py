@@ -130,13 +130,24 @@ def test_times_are_rosbag2s_reception_as_log_time_source_as_publish_time(bag):
 
 def test_custom_data_names_files_by_name_and_hash_not_this_machines_paths(bag):
     path, _ = bag
-    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    data = meta["custom_data"]
+    data = custom_data(path)
     params = ROOT / "ros2_ws" / "config" / "paper_gains.yaml"
     assert data["params"] == "paper_gains.yaml"
     assert data["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
     assert data["plant"] == "sim" and data["mode"] == "lockstep" and data["rate_hz"] == "1000"
     assert not [v for v in data.values() if "/" in v or str(ROOT) in v]
+
+
+def custom_data(bag_dir: Path) -> dict:
+    meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return meta["custom_data"]
+
+
+def test_a_composed_stack_records_the_same_trial_settings(tmp_path, bag):
+    path, _ = bag
+    out = launch("--compose", "--duration", "0.2", "--domain-id", 38, "--bag", tmp_path / "composed")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert custom_data(tmp_path / "composed") == {**custom_data(path), "duration_s": "0.2"}
 
 
 def test_rosbags_reads_and_decodes_the_bag(bag):
