@@ -45,7 +45,7 @@ from recorder.repair import repair_bag  # noqa: E402
 from stack_common.cli_args import non_negative_int, positive_int  # noqa: E402
 from stack_common.contract import TOPICS  # noqa: E402
 from stack_contract.cdr import read_joint_state  # noqa: E402
-from stack_contract.names import DEFAULT_RATE_HZ, JOINT_STATES, sample_from_ns  # noqa: E402
+from stack_contract.names import DEFAULT_RATE_HZ, JOINT_STATES, resolve, sample_from_ns  # noqa: E402
 from tests.ros_helpers import processes_on_domain  # noqa: E402
 
 PERIODS_S = (math.inf, 1.0, 0.2, 0.05)
@@ -54,7 +54,7 @@ PERIODS_S = (math.inf, 1.0, 0.2, 0.05)
 def record(messages, directory: Path, period_s: float) -> tuple[float, int, int]:
     """(CPU seconds, file bytes, flushes) of writing ``messages`` into a new bag."""
     clock = [0.0]
-    types = {name: msg_type for name, msg_type, _ in TOPICS}
+    types = {resolve(name): msg_type for name, msg_type, _ in TOPICS}  # the bag's root names
     start = time.process_time()
     bag = BagWriter(directory, flush_period_s=period_s, clock=lambda: clock[0])
     topics = {}
