@@ -65,7 +65,7 @@ RECORDER_SPECS = (  # all read-only: a bag's settings are fixed for the recordin
                low_open=True), read_only=True),
     Spec("flush_period_s", FLUSH_PERIOD_S, "a chunk is written and fsync'ed once its oldest message "
          "is this old: the most a killed recorder loses, plus a drain period",
-         Bound(0.0, 60.0, "s", "at 1 kHz a chunk reaches rosbag2's 768 KiB in 0.4-1.8 s anyway",
+         Bound(0.0, 60.0, "s", "the 768 KiB chunk rule alone closes one every 0.4-1.8 s at 1 kHz",
                low_open=True), read_only=True),
     Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority (below the plant's and controller's)",
          FIFO_PRIORITY, read_only=True),
