@@ -45,9 +45,10 @@ from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part o
     GaitSamples,
     read_gait_csv,
 )
+from .data_files import data_file
 from .plant import sample_time
 
-DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "gait"
+DATA_DIR = data_file("gait")  # the source tree's data/gait, or an installed copy
 CSU_FILE = DATA_DIR / "gtk_leg2d_rawdata.txt"
 CSU_HARMONICS = 8  # ≈ 6.7 Hz at the 1.195 s stride, the leg2d.m 6 Hz filter's band
 HEEL_STRIKE_THRESHOLD_N = 50.0
