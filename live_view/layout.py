@@ -29,11 +29,13 @@ def _topic(name: str) -> str:
 
 
 def _series(value: str, label: str, *, stamped: bool = False) -> fl.PlotSeries:
-    return fl.PlotSeries(value=value, label=label, timestamp_method="headerStamp" if stamped else "receiveTime")
+    method = "headerStamp" if stamped else "receiveTime"
+    return fl.PlotSeries(value=value, label=label, timestamp_method=method)
 
 
 def _plot(title: str, series: list[fl.PlotSeries], y_label: str) -> fl.PlotPanel:
-    return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=series, show_legend=True, y_axis_label=y_label))
+    config = fl.PlotConfig(paths=series, show_legend=True, y_axis_label=y_label)
+    return fl.PlotPanel(title=title, config=config)
 
 
 def _column(*panels) -> fl.SplitContainer:
@@ -50,8 +52,8 @@ def tracking_plot(index: int) -> fl.PlotPanel:
 
 def leg_view() -> fl.ThreeDeePanel:
     urdf = fl.BaseRendererUrdfLayerSettings(
-        instance_id="prosthesis-leg-urdf", layer_id="foxglove.Urdf", label="prosthesis leg", source_type="topic",
-        topic=_topic(ROBOT_DESCRIPTION), control_mode="transforms")
+        instance_id="prosthesis-leg-urdf", layer_id="foxglove.Urdf", label="prosthesis leg",
+        source_type="topic", topic=_topic(ROBOT_DESCRIPTION), control_mode="transforms")
     return fl.ThreeDeePanel(title="leg (URDF, TF)", config=fl.ThreeDeeConfig(
         follow_tf=BASE_FRAME, layers={urdf.instance_id: urdf}))
 
@@ -81,7 +83,8 @@ def layout_json() -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m live_view.layout", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE.json", help="write here (default: stdout)")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE.json",
+                        help="write here (default: stdout)")
     args = parser.parse_args(argv)
     if args.out is None:
         sys.stdout.write(layout_json())
