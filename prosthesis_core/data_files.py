@@ -22,7 +22,7 @@ from pathlib import Path
 # (ros2_ws/src/ament_setup.py), and so does pyproject.toml (a test keeps the two equal).
 KINDS = {
     "gait": ("prosthesis_core", "data/gait", ("*",)),
-    "config": ("prosthesis_stack", "ros2_ws/config", ("*.yaml", "*.xml")),
+    "config": ("prosthesis_nodes", "ros2_ws/config", ("*.yaml", "*.xml")),
     "urdf": ("prosthesis_description", "ros2_ws/src/prosthesis_description/urdf", ("*.urdf",)),
     "foxglove": ("prosthesis_description", "ros2_ws/src/prosthesis_description/foxglove", ("*.json",)),
 }
