@@ -9,8 +9,10 @@
 
 Off the control loop's critical path: /joint_states is read best effort, keep last 1, so the
 plant's writer neither waits for this node nor keeps samples for it; states that arrive
-while this node is busy are superseded, not queued. A malformed state is rejected and
-counted by reason on /diagnostics, never published.
+while this node is busy are superseded, not queued. With ``start_on_clock`` (launch.sh sets
+it) the node reads /joint_states only from the trial's first /clock on, so it is never one
+of the readers a plant waits for before sample 0 (INTERFACES.md, start-up). A malformed
+state is rejected and counted by reason on /diagnostics, never published.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
@@ -68,6 +71,8 @@ class LegDescriptionNode(Node):
         self.frame_prefix = declare(self, "frame_prefix", "", "prefix of every frame id (two legs, one tree)")
         rate_hz = declare(self, "rate_hz", c.DEFAULT_RATE_HZ,
                           "the control loop's rate (Hz), to read a stamp's sample index", 1.0, 100000.0)
+        start_on_clock = declare(self, "start_on_clock", False,
+                                 "read /joint_states only once /clock has ticked (the trial has started)")
         self.rate_hz = float(rate_hz)
         try:
             self.session = DescriptionSession(urdf or leg_urdf(), float(frequency))
@@ -82,9 +87,23 @@ class LegDescriptionNode(Node):
         self.pub_description.publish(String(data=self.session.urdf_xml))
         self.pub_static.publish(TFMessage(transforms=[
             _transform_msg(t, 0, self.frame_prefix) for t in self.session.static_transforms()]))
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_joint_state, JOINT_STATES_QOS, raw=True)
+        self._clock_sub = None
+        if start_on_clock:
+            self._clock_sub = self.create_subscription(Clock, c.CLOCK, self._on_first_clock, c.CLOCK_QOS,
+                                                       raw=True)
+        else:
+            self._read_joint_states()
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"robot '{self.session.tree.robot_name}', /tf at most {float(frequency):g} Hz")
+
+    def _read_joint_states(self) -> None:
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_joint_state, JOINT_STATES_QOS, raw=True)
+
+    def _on_first_clock(self, _data: bytes) -> None:
+        if self._clock_sub is not None:
+            self.destroy_subscription(self._clock_sub)
+            self._clock_sub = None
+            self._read_joint_states()
 
     def _on_joint_state(self, data: bytes) -> None:
         try:

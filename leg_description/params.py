@@ -12,7 +12,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
 _TYPES = {str: ParameterType.PARAMETER_STRING, float: ParameterType.PARAMETER_DOUBLE,
-          int: ParameterType.PARAMETER_INTEGER}
+          int: ParameterType.PARAMETER_INTEGER, bool: ParameterType.PARAMETER_BOOL}
 
 
 def declare(node: Node, name: str, default, description: str, lower=None, upper=None):

@@ -67,8 +67,9 @@ class LiveForwarder:
     """
 
     def __init__(self, topics, clock: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 name: str = "prosthesis_stack") -> None:
+                 name: str = "prosthesis_stack", on_first_clock=None) -> None:
         self.clock = clock
+        self._on_first_clock = on_first_clock
         self.context = foxglove.Context()
         self.channels = {t.topic: foxglove.Channel(t.topic, message_encoding="cdr",
                                                    schema=schema_for(t.type_name), context=self.context)
@@ -93,6 +94,9 @@ class LiveForwarder:
                 pass  # forwarded as it is; only the viewer's time ignores it
             else:
                 self.server.broadcast_time(self.time_ns)
+            if self._on_first_clock is not None:
+                first, self._on_first_clock = self._on_first_clock, None
+                first()
         if topic in self.latched:
             self._last[topic] = data
         self.channels[topic].log(data, log_time=self.time_ns)

@@ -8,8 +8,11 @@ q against qd per joint, efforts, GRF and diagnostics, live.
 Off the control loop's critical path: every 1 kHz topic is read best effort, keep last
 ``queue_depth``, so no writer of the loop waits for this node, repairs a sample for it or
 keeps one back; when this node (niced by launch.sh) falls behind, messages are dropped
-here, not delayed there. Latched topics (robot_description, /tf_static) are read
-reliable, transient local, as they are offered. Bytes go to Foxglove as they arrived
+here, not delayed there. With ``start_on_clock`` (launch.sh sets it) the streams are read
+only from the trial's first /clock on, so this node is never one of the readers a plant,
+controller or reference node waits for before sample 0 (INTERFACES.md, start-up).
+Latched topics (robot_description, /tf_static) are read reliable, transient local, as
+they are offered. Bytes go to Foxglove as they arrived
 (``live_view.forwarder``); nothing is decoded but /clock's time.
 """
 
@@ -40,20 +43,35 @@ class LiveViewNode(Node):
                        0, 65535)
         depth = declare(self, "queue_depth", 10,
                         "messages kept per topic while this node is busy (older ones are dropped)", 1, 10000)
+        start_on_clock = declare(self, "start_on_clock", False,
+                                 "read the streams only once /clock has ticked (the trial has started)")
         stream_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                                 reliability=ReliabilityPolicy.BEST_EFFORT,
                                 durability=DurabilityPolicy.VOLATILE)
         topics = [Forwarded(self.resolve_topic_name(t.topic), t.type_name, t.latched) for t in FORWARDED]
         try:
-            self.forwarder = LiveForwarder(topics, self.resolve_topic_name(n.CLOCK), host=address, port=port)
+            self.forwarder = LiveForwarder(topics, self.resolve_topic_name(n.CLOCK), host=address, port=port,
+                                           on_first_clock=self._read_streams)
         except RuntimeError as exc:  # the port is taken, the address is not this machine's
             raise ValueError(f"live view cannot serve on {address}:{port}: {exc}") from None
+        clock = self.resolve_topic_name(n.CLOCK)
+        self._streams = [(t, stream_qos) for t in topics if not t.latched and t.topic != clock]
         for t in topics:
-            self.create_subscription(message_class(t.type_name), t.topic, self._forward_to(t.topic),
-                                     LATCHED_QOS if t.latched else stream_qos, raw=True)
+            if t.latched or t.topic == clock:
+                qos = LATCHED_QOS if t.latched else stream_qos
+                self.create_subscription(message_class(t.type_name), t.topic, self._forward_to(t.topic), qos,
+                                         raw=True)
+        if not start_on_clock:
+            self._read_streams()
         self.url = f"ws://{address}:{self.forwarder.port}"
         print(f"live view: {self.url}", flush=True)
         self.get_logger().info(f"Foxglove WebSocket server at {self.url}, {len(topics)} topics")
+
+    def _read_streams(self) -> None:
+        streams, self._streams = self._streams, []
+        for t, qos in streams:
+            self.create_subscription(message_class(t.type_name), t.topic, self._forward_to(t.topic), qos,
+                                     raw=True)
 
     def _forward_to(self, topic: str):
         forward = self.forwarder.forward

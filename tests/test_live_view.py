@@ -230,3 +230,26 @@ def test_the_shipped_layout_is_generated_and_plots_fields_that_exist():
     assert "ThreeDee" in panels
     urdf_layer = next(iter(layout["items"][0]["content"]["config"]["layers"].values()))
     assert urdf_layer["sourceType"] == "topic" and urdf_layer["topic"] == DESCRIPTION
+
+
+def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_starts():
+    """launch.sh's observers must not stand in for a reader the plant waits for before sample 0:
+    they read the streams only from the first /clock on."""
+    with ros_context(162) as context:
+        plant = Node("plant_under_test", context=context)
+        pub_state, pub_grf, pub_clock, _ = create_plant_publishers(plant)
+        start = [Parameter("start_on_clock", value=True)]
+        description = LegDescriptionNode(context=context, parameter_overrides=start)
+        view = LiveViewNode(context=context, parameter_overrides=[*start, Parameter("port", value=0)])
+        spinner = Spinner(context, plant, description, view)
+        try:
+            assert wait_for(lambda: pub_clock.get_subscription_count() == 2)  # both wait on /clock
+            time.sleep(0.5)  # discovery has had time to match anything there is
+            assert pub_state.get_subscription_count() == 0 and pub_grf.get_subscription_count() == 0
+            pub_clock.publish(clock_cdr(0, 1000.0))
+            assert wait_for(lambda: pub_state.get_subscription_count() == 2
+                            and pub_grf.get_subscription_count() == 1)
+        finally:
+            spinner.stop()
+            for node in (plant, description, view):
+                node.destroy_node()
