@@ -43,8 +43,8 @@ def test_a_non_editable_install_finds_its_data(wheel, tmp_path):
     subprocess.run([sys._base_executable, "-m", "venv", str(venv)], check=True, timeout=120)
     site = venv / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
     (site / "project_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "--no-deps", "--no-index",
-                    str(wheel)], check=True, timeout=300, capture_output=True)
+    subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "--no-deps",
+                    "--no-index", str(wheel)], check=True, timeout=300, capture_output=True)
     probe = ("import prosthesis_core, prosthesis_core.data_files as d\n"
              "from prosthesis_core.gait import load_csu_strides\n"
              "print(prosthesis_core.__file__)\n"
