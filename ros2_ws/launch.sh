@@ -6,6 +6,7 @@
 #                     [--params FILE] [--scale K] [--gait FILE.csv [--gait-period S]] [--bag DIR] [--domain-id N]
 #                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
 #                     [--clock-every N] [--background-nice N] [--cpu-latency US] [--namespace NS]
+#                     [--tf] [--live [PORT]]
 #
 # The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
 # nodes and still leaves a finalised bag. --compose runs all nodes in one process;
@@ -22,6 +23,9 @@
 # --gait-period S loops it at S (whole strides). The launch prints where the reference came from.
 # --rig HOST:PORT needs the rig's key in $PROSTHESIS_RIG_KEY_FILE (or $PROSTHESIS_RIG_KEY)
 # unless HOST is loopback; --rig emulator gets a fresh key for each run (docs/hardware.md).
+# --tf: /robot_description and /tf from /joint_states (leg_description). --live [PORT]: a
+# Foxglove WebSocket server at ws://127.0.0.1:PORT (default 8765; 0: any free port) with
+# the topics, the URDF and TF, implies --tf; both are niced like the recorder (docs/ros2.md).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -48,9 +52,12 @@ CLOCK_EVERY=10
 BACKGROUND_NICE=10
 CPU_LATENCY=""
 NAMESPACE=""
+TF=0
+LIVE=0
+LIVE_PORT=8765
 
 usage() {
-    sed -n '2,26p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,30p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -74,6 +81,9 @@ while [[ $# -gt 0 ]]; do
         --background-nice) need_value "$@"; BACKGROUND_NICE="$2"; shift 2 ;;
         --cpu-latency) need_value "$@"; CPU_LATENCY="$2"; shift 2 ;;
         --namespace) need_value "$@"; NAMESPACE="$2"; shift 2 ;;
+        --tf) TF=1; shift ;;
+        --live) LIVE=1; TF=1
+                if [[ $# -ge 2 && "$2" != --* ]]; then LIVE_PORT="$2"; shift 2; else shift; fi ;;
         -h|--help) usage; exit 0 ;;
         *) die_usage "unknown option '$1'" ;;
     esac
@@ -90,6 +100,8 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
     || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
 [[ -z "$NAMESPACE" || "$NAMESPACE" =~ ^(/[A-Za-z_][A-Za-z0-9_]*)+$ ]] \
     || die_usage "--namespace must be a ROS namespace such as /leg1 (/-separated names of letters, digits, _), got '$NAMESPACE'"
+[[ "$LIVE_PORT" =~ ^[0-9]{1,5}$ ]] && (( LIVE_PORT <= 65535 )) \
+    || die_usage "--live PORT must be an integer 0..65535, got '$LIVE_PORT'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"
 [[ -z "$GAIT_PERIOD" ]] || is_positive_number "$GAIT_PERIOD" \
@@ -158,6 +170,10 @@ if [[ "$PLANT" == hardware && "$RIG" != emulator ]]; then  # the rig's key, befo
     key_check="$("$PY" -m hardware_bridge.link check "$RIG_HOST" 2>&1)" \
         || die_usage "--rig $RIG: ${key_check##*error: }"
 fi
+(( ! TF )) || "$PY" -c 'import tf2_msgs.msg' 2>/dev/null \
+    || die_usage "--tf/--live need tf2_msgs: run 'make' (it builds tf2_msgs into the venv) or source ROS 2"
+(( ! LIVE )) || "$PY" -c 'import foxglove' 2>/dev/null \
+    || die_usage "--live needs foxglove-sdk: pip install 'prosthesis-stack[live]' (make installs it)"
 [[ -n "$BAG" ]] || BAG="$ROOT/bags/run_$(date +%Y%m%d_%H%M%S)"
 case "$BAG" in /*) ;; *) BAG="$PWD/$BAG" ;; esac
 
@@ -283,6 +299,26 @@ stop_progress() {  # ends its line, so what follows starts on a fresh one
     wait "$PROGRESS_PID" 2>/dev/null
     PROGRESS_PID=""
 }
+start_observers() {  # --tf, --live: they read the streams from the first /clock on (start_on_clock)
+    if (( TF )); then
+        start_node leg_description "${BACKGROUND[@]}" "$PY" -m leg_description --ros-args "${NS_ARGS[@]}" \
+            -p start_on_clock:=true -p use_sim_time:=true
+    fi
+    (( LIVE )) || return 0
+    start_node live_view "${BACKGROUND[@]}" "$PY" -m live_view --ros-args "${NS_ARGS[@]}" -p "port:=$LIVE_PORT" -p start_on_clock:=true
+    local url="" t=0
+    while (( t < 600 )) && [[ -z "$url" ]]; do
+        url="$(grep -m1 -o 'ws://[0-9.]*:[0-9]*' "$LOGS/live_view.log" 2>/dev/null)"
+        [[ -n "$url" ]] || { alive "$(pid_of live_view)" || break; sleep 0.1; t=$((t + 1)); }
+    done
+    if [[ -z "$url" ]]; then
+        echo "launch.sh: error: the live view did not start; its log:" >&2
+        tail -n 25 "$LOGS/live_view.log" >&2
+        return 1
+    fi
+    echo "launch.sh: live view at $url (Foxglove: Open connection, Foxglove WebSocket; layout:" \
+         "$("$PY" -m prosthesis_core.data_files foxglove/prosthesis_leg.json))"
+}
 
 STOPPING=0
 stop_all() {  # the recorder last: it drains what the others sent, then finalises the bag
@@ -305,6 +341,7 @@ echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAM
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
 hold_cpu_latency
+start_observers || { stop_all; exit 1; }
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
 if (( COMPOSE )); then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
