@@ -69,11 +69,8 @@ class LegDescriptionNode(Node):
         frequency = declare(self, "publish_frequency", DEFAULT_PUBLISH_FREQUENCY_HZ,
                             "most /tf messages per second of joint-state time (Hz)", 0.1, 10000.0)
         self.frame_prefix = declare(self, "frame_prefix", "", "prefix of every frame id (two legs, one tree)")
-        rate_hz = declare(self, "rate_hz", c.DEFAULT_RATE_HZ,
-                          "the control loop's rate (Hz), to read a stamp's sample index", 1.0, 100000.0)
         start_on_clock = declare(self, "start_on_clock", False,
                                  "read /joint_states only once /clock has ticked (the trial has started)")
-        self.rate_hz = float(rate_hz)
         try:
             self.session = DescriptionSession(urdf or leg_urdf(), float(frequency))
         except UrdfError as exc:
@@ -107,7 +104,7 @@ class LegDescriptionNode(Node):
 
     def _on_joint_state(self, data: bytes) -> None:
         try:
-            sample = joint_state_from_cdr(data, self.rate_hz)
+            sample = joint_state_from_cdr(data, c.DEFAULT_RATE_HZ)  # only the stamp is used, not k
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
             return

@@ -171,7 +171,7 @@ def test_tf_follows_joint_states_at_20_hz_of_their_time_and_bad_ones_are_counted
 @pytest.mark.parametrize("args, message", [
     (["-p", "publish_frequency:=0.0"], "parameter publish_frequency"),
     (["-p", "robot_description:=<robot name='x'/>"], "robot_description"),
-    (["-p", "rate_hz:=-3.0"], "parameter rate_hz"),
+    (["-p", "publish_frequency:=20"], "parameter publish_frequency"),  # an integer for a double
 ])
 def test_bad_parameters_exit_2_naming_them(args, message):
     out = subprocess.run([sys.executable, "-m", "leg_description", "--ros-args", *args],

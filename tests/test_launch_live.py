@@ -1,0 +1,72 @@
+"""``ros2_ws/launch.sh --live``: a lockstep trial with the live view, watched by a client
+speaking the Foxglove WebSocket protocol. The bag must stay complete (the observers never
+stand in for the recorder at start-up) and equal the offline run.
+
+ROS domain id 163 is this file's.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from leg_description.urdf import leg_urdf
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from recorder.summary import read_bag
+from stack_common import contract as c
+from stack_common.conversions import joint_state_from_cdr
+from tests.foxglove_client import FoxgloveClient
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / "ros2_ws" / "launch.sh"
+ENV = {**os.environ, "PYTHON": sys.executable}
+DURATION_S = 2.0
+
+
+@pytest.fixture(scope="module")
+def watched(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("live") / "trial"
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", str(DURATION_S), "--domain-id", "163",
+                             "--live", "0", "--bag", str(bag)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=ENV, cwd=ROOT)
+    lines = []
+    url = None
+    for line in proc.stdout:
+        lines.append(line)
+        match = re.search(r"live view at (ws://[\d.]+:\d+)", line)
+        if match:
+            url = match[1]
+            break
+    assert url, "".join(lines) + proc.communicate(timeout=120)[0]
+    client = FoxgloveClient(url)
+    client.subscribe(c.JOINT_STATES, "/robot_description", "/tf")
+    client.pump_until(lambda: proc.poll() is not None, 300)
+    client.close()
+    rest, _ = proc.communicate(timeout=120)
+    return proc.returncode, "".join(lines) + rest, client, bag
+
+
+def test_the_trial_passes_and_its_bag_equals_the_offline_run(watched):
+    code, out, _, bag = watched
+    assert code == 0, out
+    traj = read_bag(bag)
+    offline = simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
+    assert traj.missing == []
+    np.testing.assert_array_equal(traj.x, offline.x)
+
+
+def test_the_viewer_sees_the_leg_move(watched):
+    code, out, client, _ = watched
+    assert client.count("/robot_description") >= 1
+    assert leg_urdf().encode() in client.received.messages["/robot_description"][-1][1]
+    states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(c.JOINT_STATES, [])]
+    assert len(states) > 100, out
+    ks = [s.k for s in states]
+    assert ks == sorted(ks) and ks[-1] == round(DURATION_S * 1000) - 1
+    assert client.count("/tf") >= 10  # 20 Hz of sim time over 2 s, best effort
