@@ -32,8 +32,8 @@ DURATION_S = 2.0
 @pytest.fixture(scope="module")
 def watched(tmp_path_factory):
     bag = tmp_path_factory.mktemp("live") / "trial"
-    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", str(DURATION_S), "--domain-id", "163",
-                             "--live", "0", "--bag", str(bag)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    args = ["--duration", str(DURATION_S), "--domain-id", "163", "--live", "0", "--bag", str(bag)]
+    proc = subprocess.Popen(["bash", str(LAUNCH), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, env=ENV, cwd=ROOT)
     lines = []
     url = None
