@@ -70,3 +70,28 @@ def test_the_viewer_sees_the_leg_move(watched):
     ks = [s.k for s in states]
     assert ks == sorted(ks) and ks[-1] == round(DURATION_S * 1000) - 1
     assert client.count("/tf") >= 10  # 20 Hz of sim time over 2 s, best effort
+
+
+def test_a_taken_port_fails_the_launch_naming_it(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        args = ["--duration", "1", "--domain-id", "163", "--live", str(port), "--bag", str(tmp_path / "bag")]
+        out = subprocess.run(["bash", str(LAUNCH), *args], capture_output=True, text=True, env=ENV, cwd=ROOT,
+                             timeout=180)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "the live view did not start" in out.stderr and f"127.0.0.1:{port}" in out.stderr
+    assert "Address already in use" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--live", "65536"], "--live PORT must be an integer 0..65535"),
+    (["--live", "x"], "--live PORT must be an integer 0..65535"),
+])
+def test_a_bad_live_port_exits_2_before_anything_starts(args, message):
+    out = subprocess.run(["bash", str(LAUNCH), *args], capture_output=True, text=True, env=ENV, cwd=ROOT,
+                         timeout=60)
+    assert out.returncode == 2 and message in out.stderr and "launch.sh: bag" not in out.stdout
