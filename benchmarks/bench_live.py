@@ -8,7 +8,9 @@ Each pair: ``benchmarks/timer_floor.py`` at the same settings, then a realtime t
 (``launch.sh --mode realtime``) without and with ``--live`` (the order alternates from pair
 to pair), and, with ``--lockstep S``, an S-second lockstep trial without and with it. In the
 ``--live`` runs a client speaking the Foxglove WebSocket protocol subscribes to every
-channel, as a viewer showing the whole layout would, and counts what it receives.
+channel, as a viewer showing the whole layout would, and counts what it receives; it runs at
+``--viewer-nice`` (default 19: a viewer elsewhere; a Foxglove app on these two cores at normal
+priority competes with the loop like any other program).
 Figures: the plant's missed periods, late commands and state→command p50/p99 (its final
 /diagnostics in the bag); lockstep's real-time factor.
 """
@@ -37,8 +39,9 @@ PY = REPO / ".venv" / "bin" / "python"
 LAUNCH = REPO / "ros2_ws" / "launch.sh"
 
 
-def watch(url: str, done: threading.Event, counts: dict) -> None:
+def watch(url: str, done: threading.Event, counts: dict, nice: int) -> None:
     """Subscribe to every advertised channel and drain until the trial ends."""
+    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)  # this thread only (Linux)
     client = FoxgloveClient(url)
     client.pump_until(lambda: len(client.received.channels) >= 10, 10)
     client.subscribe(*client.received.channels)
@@ -47,8 +50,9 @@ def watch(url: str, done: threading.Event, counts: dict) -> None:
     client.close()
 
 
-def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, domain_id: int) -> dict:
-    bag = tmp / f"{mode}_{'live' if live else 'plain'}_{domain_id}"
+def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, pair: int) -> dict:
+    domain_id = args.domain_id
+    bag = tmp / f"{pair}_{mode}_{'live' if live else 'plain'}"
     cmd = ["bash", str(LAUNCH), "--mode", mode, "--duration", str(duration_s), "--bag", str(bag),
            "--domain-id", str(domain_id)]
     if mode == "realtime" and args.rt_priority:
@@ -64,16 +68,20 @@ def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, domain_id: 
         out.append(line)
         match = re.search(r"live view at (ws://[\d.]+:\d+)", line)
         if match:
-            watcher = threading.Thread(target=watch, args=(match[1], done, counts), daemon=True)
+            watcher = threading.Thread(target=watch, args=(match[1], done, counts, args.viewer_nice),
+                                       daemon=True)
             watcher.start()
     proc.wait()
     done.set()
     if watcher is not None:
         watcher.join(timeout=30)
-    if proc.returncode != 0:
+    incomplete = "the lockstep bag is incomplete" in "".join(out)
+    if proc.returncode != 0 and not incomplete:
         raise SystemExit(f"bench_live: {' '.join(cmd)} failed:\n{''.join(out)}")
-    sim = read_bag(bag).diagnostics["sim_node"]
+    traj = read_bag(bag)
+    sim = traj.diagnostics["sim_node"]
     return {"mode": mode, "live": live, "viewer_messages": sum(counts.values()),
+            "bag_missing": len(traj.missing),
             "viewer_joint_states": counts.get("/joint_states", 0),
             **{k: sim.get(k) for k in ("steps", "real_time_factor", "missed_periods", "late_commands",
                                         "state_to_command_latency_p50_us", "state_to_command_latency_p99_us",
@@ -82,6 +90,8 @@ def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, domain_id: 
 
 def row(r: dict) -> str:
     label = f"with --live (viewer got {r['viewer_messages']} messages)" if r["live"] else "without"
+    if r["bag_missing"] and r["mode"] == "lockstep":
+        label += f", BAG INCOMPLETE: {r['bag_missing']} samples missing"
     if r["mode"] == "lockstep":
         return f"  lockstep {label}: real-time factor {float(r['real_time_factor']):.2f}"
     steps = int(r["steps"])
@@ -100,6 +110,7 @@ def main() -> int:
     parser.add_argument("--rt-priority", type=int, default=50)
     parser.add_argument("--cpu-latency", type=int, default=None)
     parser.add_argument("--domain-id", type=int, default=165)
+    parser.add_argument("--viewer-nice", type=int, default=19, help="niceness of the viewer thread (0..19)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     if args.pairs < 1 or not args.duration > 0 or args.lockstep < 0:
@@ -113,10 +124,9 @@ def main() -> int:
         for pair in range(args.pairs):
             floor = measure_in_subprocess(min(args.duration, 20.0), args.rt_priority, args.cpu_latency)
             order = (False, True) if pair % 2 == 0 else (True, False)
-            runs = [trial(args, "realtime", args.duration, live, Path(tmp), args.domain_id) for live in order]
+            runs = [trial(args, "realtime", args.duration, live, Path(tmp), pair) for live in order]
             if args.lockstep:
-                runs += [trial(args, "lockstep", args.lockstep, live, Path(tmp), args.domain_id)
-                         for live in order]
+                runs += [trial(args, "lockstep", args.lockstep, live, Path(tmp), pair) for live in order]
             results.append({"pair": pair, "timer_floor": floor, "runs": runs})
             if not args.json:
                 print(f"pair {pair}: {describe(floor)}")
