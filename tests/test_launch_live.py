@@ -11,6 +11,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -44,12 +45,22 @@ def watched(tmp_path_factory):
             url = match[1]
             break
     assert url, "".join(lines) + proc.communicate(timeout=120)[0]
-    client = FoxgloveClient(url)
-    client.subscribe(c.JOINT_STATES, "/robot_description", "/tf")
-    client.pump_until(lambda: proc.poll() is not None, 300)
-    client.close()
-    rest, _ = proc.communicate(timeout=120)
-    return proc.returncode, "".join(lines) + rest, client, bag
+    watched = {}
+
+    def watch() -> None:
+        # At the observers' priority: a viewer on these two cores at normal priority takes
+        # the recorder's CPU like any other program would (docs/ros2.md).
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        client = watched["client"] = FoxgloveClient(url)
+        client.subscribe(c.JOINT_STATES, "/robot_description", "/tf")
+        client.pump_until(lambda: proc.poll() is not None, 300)
+        client.close()
+
+    viewer = threading.Thread(target=watch, daemon=True)
+    viewer.start()
+    rest, _ = proc.communicate(timeout=300)
+    viewer.join(timeout=60)
+    return proc.returncode, "".join(lines) + rest, watched["client"], bag
 
 
 def test_the_trial_passes_and_its_bag_equals_the_offline_run(watched):
