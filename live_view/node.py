@@ -13,7 +13,8 @@ only from the trial's first /clock on, so this node is never one of the readers 
 controller or reference node waits for before sample 0 (INTERFACES.md, start-up).
 Latched topics (robot_description, /tf_static) are read reliable, transient local, as
 they are offered. Bytes go to Foxglove as they arrived
-(``live_view.forwarder``); nothing is decoded but /clock's time.
+(``live_view.forwarder``), at most ``max_rate_hz`` (100) messages per topic per second
+of /clock time; nothing is decoded but /clock's time.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from stack_common import names as n
 from .forwarder import DEFAULT_PORT, FORWARDED, Forwarded, LiveForwarder
 
 NODE_NAME = "live_view"
+DEFAULT_MAX_RATE_HZ = 100.0  # per topic: plots and the 3D view draw at screen rate
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -45,13 +47,15 @@ class LiveViewNode(Node):
                         "messages kept per topic while this node is busy (older ones are dropped)", 1, 10000)
         start_on_clock = declare(self, "start_on_clock", False,
                                  "read the streams only once /clock has ticked (the trial has started)")
+        max_rate = declare(self, "max_rate_hz", DEFAULT_MAX_RATE_HZ,
+                           "most messages per second of /clock time sent per topic (0: every one)", 0.0, 1e6)
         stream_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                                 reliability=ReliabilityPolicy.BEST_EFFORT,
                                 durability=DurabilityPolicy.VOLATILE)
         topics = [Forwarded(self.resolve_topic_name(t.topic), t.type_name, t.latched) for t in FORWARDED]
         try:
             self.forwarder = LiveForwarder(topics, self.resolve_topic_name(n.CLOCK), host=address, port=port,
-                                           on_first_clock=self._read_streams)
+                                           on_first_clock=self._read_streams, max_rate_hz=max_rate)
         except RuntimeError as exc:  # the port is taken, the address is not this machine's
             raise ValueError(f"live view cannot serve on {address}:{port}: {exc}") from None
         clock = self.resolve_topic_name(n.CLOCK)

@@ -50,7 +50,7 @@ def watched(tmp_path_factory):
     def watch() -> None:
         # At the observers' priority: a viewer on these two cores at normal priority takes
         # the recorder's CPU like any other program would (docs/ros2.md).
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_IDLE, os.sched_param(0))
         client = watched["client"] = FoxgloveClient(url)
         client.subscribe(c.JOINT_STATES, "/robot_description", "/tf")
         client.pump_until(lambda: proc.poll() is not None, 300)
@@ -77,9 +77,9 @@ def test_the_viewer_sees_the_leg_move(watched):
     assert client.count("/robot_description") >= 1
     assert leg_urdf().encode() in client.received.messages["/robot_description"][-1][1]
     states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(c.JOINT_STATES, [])]
-    assert len(states) > 100, out
+    assert len(states) > 50, out  # 100 Hz of the 1 kHz stream (max_rate_hz), best effort
     ks = [s.k for s in states]
-    assert ks == sorted(ks) and ks[-1] == round(DURATION_S * 1000) - 1
+    assert ks == sorted(ks) and ks[-1] >= round(DURATION_S * 1000) - 50  # up to the trial's end
     assert client.count("/tf") >= 10  # 20 Hz of sim time over 2 s, best effort
 
 

@@ -83,7 +83,8 @@ def live():
         pub_state, _, pub_clock, _ = create_plant_publishers(plant)
         description = LegDescriptionNode(context=context, parameter_overrides=[
             Parameter("publish_frequency", value=1000.0)])
-        view = LiveViewNode(context=context, parameter_overrides=[Parameter("port", value=0)])
+        view = LiveViewNode(context=context, parameter_overrides=[Parameter("port", value=0),
+                                                                  Parameter("max_rate_hz", value=0.0)])
         spinner = Spinner(context, plant, description, view)
         try:
             client = FoxgloveClient(view.url)
@@ -253,3 +254,29 @@ def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_start
             spinner.stop()
             for node in (plant, description, view):
                 node.destroy_node()
+
+
+def test_max_rate_thins_each_stream_by_clock_time_and_counts_what_it_drops():
+    """The default live view: at most 100 messages a second of /clock time per topic."""
+    from live_view.forwarder import Forwarded, LiveForwarder
+
+    topics = [Forwarded(c.JOINT_STATES, "sensor_msgs/msg/JointState"),
+              Forwarded(c.CLOCK, "rosgraph_msgs/msg/Clock")]
+    forwarder = LiveForwarder(topics, c.CLOCK, port=0, max_rate_hz=100.0)
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{forwarder.port}")
+        client.subscribe(c.JOINT_STATES, c.CLOCK)
+        time.sleep(0.3)  # the subscription reaches the server
+        for k in range(100):
+            forwarder.forward(c.CLOCK, clock_cdr(k, 1000.0))
+            forwarder.forward(c.JOINT_STATES, joint_state_cdr(k, 1000.0, np.zeros(6), np.zeros(3)))
+        assert client.pump_until(lambda: client.count(c.JOINT_STATES) == 10 and client.count(c.CLOCK) == 100,
+                                 10)
+        stamps = [log_time for log_time, _ in client.received.messages[c.JOINT_STATES]]
+        assert stamps == [k * 10**6 for k in range(0, 100, 10)]
+        assert forwarder.forwarded[c.JOINT_STATES] == 10 and forwarder.thinned[c.JOINT_STATES] == 90
+        client.close()
+    finally:
+        forwarder.stop()
+    with pytest.raises(ValueError, match="max_rate_hz"):
+        LiveForwarder(topics, c.CLOCK, port=0, max_rate_hz=-1.0)
