@@ -25,7 +25,7 @@
 # unless HOST is loopback; --rig emulator gets a fresh key for each run (docs/hardware.md).
 # --tf: /robot_description and /tf from /joint_states (leg_description). --live [PORT]: a
 # Foxglove WebSocket server at ws://127.0.0.1:PORT (default 8765; 0: any free port) with
-# the topics, the URDF and TF, implies --tf; both run at nice 19, below the recorder (docs/ros2.md).
+# the topics, the URDF and TF, implies --tf; both run at SCHED_IDLE, below the recorder (docs/ros2.md).
 # A node that dies makes this script exit 1 naming it; a bad option exits 2 before
 # anything starts. See docs/ros_stack.md.
 set -u
@@ -299,16 +299,20 @@ stop_progress() {  # ends its line, so what follows starts on a fresh one
     wait "$PROGRESS_PID" 2>/dev/null
     PROGRESS_PID=""
 }
-# --tf, --live: observers at the lowest priority, below the recorder (which must lose nothing;
-# they may drop), reading the streams from the first /clock on (start_on_clock).
-OBSERVER=(nice -n 19)
+# --tf, --live: observers at SCHED_IDLE, below everything (the recorder must lose nothing,
+# they may drop): at nice 19 a busy viewer still cost a lockstep bag 1950 samples once.
+# They read the streams from the first /clock on (start_on_clock).
+OBSERVER=(chrt --idle 0)
+command -v chrt >/dev/null 2>&1 || OBSERVER=(nice -n 19)
 start_observers() {
     if (( TF )); then
         start_node leg_description "${OBSERVER[@]}" "$PY" -m leg_description --ros-args "${NS_ARGS[@]}" \
             -p start_on_clock:=true -p use_sim_time:=true
     fi
     (( LIVE )) || return 0
-    start_node live_view "${OBSERVER[@]}" "$PY" -m live_view --ros-args "${NS_ARGS[@]}" -p "port:=$LIVE_PORT" -p start_on_clock:=true
+    # shellcheck disable=SC2086  # LIVE_VIEW_ARGS (extra -p flags, e.g. max_rate_hz) is split on purpose
+    start_node live_view "${OBSERVER[@]}" "$PY" -m live_view --ros-args "${NS_ARGS[@]}" -p "port:=$LIVE_PORT" \
+        -p start_on_clock:=true ${LIVE_VIEW_ARGS:-}
     local url="" t=0
     while (( t < 600 )) && [[ -z "$url" ]]; do
         url="$(grep -m1 -o 'ws://[0-9.]*:[0-9]*' "$LOGS/live_view.log" 2>/dev/null)"
