@@ -9,8 +9,9 @@ Each pair: ``benchmarks/timer_floor.py`` at the same settings, then a realtime t
 to pair), and, with ``--lockstep S``, an S-second lockstep trial without and with it. In the
 ``--live`` runs a client speaking the Foxglove WebSocket protocol subscribes to every
 channel, as a viewer showing the whole layout would, and counts what it receives; it runs at
-``--viewer-nice`` (default 19: a viewer elsewhere; a Foxglove app on these two cores at normal
-priority competes with the loop like any other program).
+SCHED_IDLE as the observers do (``--viewer-nice N``: normal scheduling at nice N instead; a
+Foxglove app on these two cores at normal priority competes with the loop like any other
+program). ``--max-rate HZ``: the live view's ``max_rate_hz`` (default: its own, 100).
 Figures: the plant's missed periods, late commands and state→command p50/p99 (its final
 /diagnostics in the bag); lockstep's real-time factor.
 """
@@ -39,9 +40,12 @@ PY = REPO / ".venv" / "bin" / "python"
 LAUNCH = REPO / "ros2_ws" / "launch.sh"
 
 
-def watch(url: str, done: threading.Event, counts: dict, nice: int) -> None:
+def watch(url: str, done: threading.Event, counts: dict, nice: int | None) -> None:
     """Subscribe to every advertised channel and drain until the trial ends."""
-    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)  # this thread only (Linux)
+    if nice is None:  # this thread only (Linux)
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_IDLE, os.sched_param(0))
+    else:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     client = FoxgloveClient(url)
     client.pump_until(lambda: len(client.received.channels) >= 10, 10)
     client.subscribe(*client.received.channels)
@@ -61,8 +65,11 @@ def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, pair: int) 
         cmd += ["--cpu-latency", str(args.cpu_latency)]
     if live:
         cmd += ["--live", "0"]
+    env = {**os.environ, "PYTHON": str(PY)}
+    if live and args.max_rate is not None:
+        env["LIVE_VIEW_ARGS"] = f"-p max_rate_hz:={args.max_rate}"
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHON": str(PY)}, cwd=REPO)
+                            env=env, cwd=REPO)
     out, done, counts, watcher = [], threading.Event(), {}, None
     for line in proc.stdout:
         out.append(line)
@@ -110,7 +117,9 @@ def main() -> int:
     parser.add_argument("--rt-priority", type=int, default=50)
     parser.add_argument("--cpu-latency", type=int, default=None)
     parser.add_argument("--domain-id", type=int, default=165)
-    parser.add_argument("--viewer-nice", type=int, default=19, help="niceness of the viewer thread (0..19)")
+    parser.add_argument("--viewer-nice", type=int, default=None,
+                        help="the viewer at this niceness, not SCHED_IDLE")
+    parser.add_argument("--max-rate", type=float, default=None, metavar="HZ", help="live_view max_rate_hz")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     if args.pairs < 1 or not args.duration > 0 or args.lockstep < 0:
