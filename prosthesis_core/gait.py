@@ -48,8 +48,7 @@ from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part o
 from .data_files import data_file
 from .plant import sample_time
 
-DATA_DIR = data_file("gait")  # the source tree's data/gait, or an installed copy
-CSU_FILE = DATA_DIR / "gtk_leg2d_rawdata.txt"
+CSU_NAME = "gait/gtk_leg2d_rawdata.txt"  # in data/gait, or an installed copy (prosthesis_core.data_files)
 CSU_HARMONICS = 8  # ≈ 6.7 Hz at the 1.195 s stride, the leg2d.m 6 Hz filter's band
 HEEL_STRIKE_THRESHOLD_N = 50.0
 
@@ -556,12 +555,23 @@ def _rising_crossings(t: np.ndarray, signal: np.ndarray, level: float) -> np.nda
     return t[idx] + frac * (t[idx + 1] - t[idx])
 
 
-def load_csu_strides(path: Path = CSU_FILE) -> CsuStrides:
-    """q1, q2, q3 over the complete right strides of the CSU file (SOURCE.md recipe).
+def __getattr__(name: str):
+    # Looked up when used, not at import: the core imports (and runs a user's gait) without them.
+    if name == "DATA_DIR":
+        return data_file("gait")
+    if name == "CSU_FILE":
+        return data_file(CSU_NAME)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def load_csu_strides(path: Path | None = None) -> CsuStrides:
+    """q1, q2, q3 over the complete right strides of the CSU file (SOURCE.md recipe; default:
+    the bundled one).
 
     Heel strikes are where the right belt's vertical GRF rises through 50 N; the
     few missing marker samples are filled by linear interpolation in time.
     """
+    path = data_file(CSU_NAME) if path is None else Path(path)
     raw = np.genfromtxt(path, comments="%")
     t = raw[:, 0]
     hip_x, hip_y, knee_x, knee_y, ankle_x, ankle_y = (_fill_gaps(t, raw[:, c]) for c in range(3, 9))
@@ -578,13 +588,14 @@ def load_csu_strides(path: Path = CSU_FILE) -> CsuStrides:
     return CsuStrides(t[window] - strikes[0], q, strikes, stride)
 
 
-def csu_gait(harmonics: int = CSU_HARMONICS, path: Path = CSU_FILE) -> FourierGait:
+def csu_gait(harmonics: int = CSU_HARMONICS, path: Path | None = None) -> FourierGait:
     """The bundled default gait: t = 0 at a right heel strike.
 
     The project's own derivation (data/gait/README.md), not a user's file: the strides are
     averaged into one loop and filtered to the leg2d.m band, so its residual (stride-to-stride
     variation and marker noise) is reported, not held to ``RESIDUAL_TOLERANCE``.
     """
+    path = data_file(CSU_NAME) if path is None else Path(path)
     strides = load_csu_strides(path)
     n_strides = len(strides.heel_strikes_s) - 1
     gait = fit_fourier(strides.t, strides.q, strides.stride_s, harmonics,
