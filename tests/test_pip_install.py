@@ -7,6 +7,7 @@ project venv's site-packages for numpy and numba; it runs from outside the sourc
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -22,9 +23,14 @@ DATA = ("gait/gtk_leg2d_rawdata.txt", "gait/LICENSE-Apache-2.0.txt", "config/pap
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
+    """Built from a copy of the tree: setuptools writes build/ and *.egg-info beside the source."""
     out = tmp_path_factory.mktemp("wheel")
+    source = out / "source"
+    skip = shutil.ignore_patterns(".venv", ".git", "bags", "build", "install", "log", "*.egg-info", "__pycache__",
+                                  ".*_cache", ".hypothesis")
+    shutil.copytree(REPO, source, ignore=skip)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-                    "-w", str(out), str(REPO)], check=True, timeout=300, capture_output=True)
+                    "-w", str(out), str(source)], check=True, timeout=300, capture_output=True)
     (path,) = out.glob("prosthesis_stack-*.whl")
     return path
 
