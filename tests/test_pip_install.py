@@ -26,8 +26,8 @@ def wheel(tmp_path_factory):
     """Built from a copy of the tree: setuptools writes build/ and *.egg-info beside the source."""
     out = tmp_path_factory.mktemp("wheel")
     source = out / "source"
-    skip = shutil.ignore_patterns(".venv", ".git", "bags", "build", "install", "log", "*.egg-info", "__pycache__",
-                                  ".*_cache", ".hypothesis")
+    skip = shutil.ignore_patterns(".venv", ".git", "bags", "build", "install", "log", "*.egg-info",
+                                  "__pycache__", ".*_cache", ".hypothesis")
     shutil.copytree(REPO, source, ignore=skip)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
                     "-w", str(out), str(source)], check=True, timeout=300, capture_output=True)
