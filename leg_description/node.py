@@ -10,8 +10,8 @@
 Off the control loop's critical path: /joint_states is read best effort, keep last 1, so the
 plant's writer neither waits for this node nor keeps samples for it; states that arrive
 while this node is busy are superseded, not queued. With ``start_on_clock`` (launch.sh sets
-it) the node reads /joint_states only from the trial's first /clock on, so it is never one
-of the readers a plant waits for before sample 0 (INTERFACES.md, start-up). A malformed
+it) the node reads /joint_states only once /clock shows the trial running (past sample 0,
+``session.TrialStart``), so it is never one of the readers a node waits for at start-up. A malformed
 state is rejected and counted by reason on /diagnostics, never published.
 """
 
@@ -29,6 +29,7 @@ from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
 from stack_common import contract as c
+from stack_common.cdr import CdrError, read_clock
 from stack_common.conversions import MessageRejected, joint_state_from_cdr
 from stack_common.diagnostics import OK, WARN, RejectCounter, diagnostic_array
 from stack_common.ros_time import steady_clock
@@ -36,7 +37,7 @@ from stack_common.ros_time import steady_clock
 from .kinematics import Transform, UrdfError
 from .names import NODE_NAME, ROBOT_DESCRIPTION, TF, TF_STATIC
 from .params import declare
-from .session import DescriptionSession
+from .session import DescriptionSession, TrialStart
 from .urdf import leg_urdf
 
 # robot_state_publisher's and tf2_ros's profiles, so RViz, Foxglove and tf2 listeners match.
@@ -70,7 +71,7 @@ class LegDescriptionNode(Node):
                             "most /tf messages per second of joint-state time (Hz)", 0.1, 10000.0)
         self.frame_prefix = declare(self, "frame_prefix", "", "prefix of every frame id (two legs, one tree)")
         start_on_clock = declare(self, "start_on_clock", False,
-                                 "read /joint_states only once /clock has ticked (the trial has started)")
+                                 "read /joint_states only once /clock shows the trial running")
         try:
             self.session = DescriptionSession(urdf or leg_urdf(), float(frequency))
         except UrdfError as exc:
@@ -85,9 +86,9 @@ class LegDescriptionNode(Node):
         self.pub_static.publish(TFMessage(transforms=[
             _transform_msg(t, 0, self.frame_prefix) for t in self.session.static_transforms()]))
         self._clock_sub = None
+        self._trial = TrialStart()
         if start_on_clock:
-            self._clock_sub = self.create_subscription(Clock, c.CLOCK, self._on_first_clock, c.CLOCK_QOS,
-                                                       raw=True)
+            self._clock_sub = self.create_subscription(Clock, c.CLOCK, self._on_clock, c.CLOCK_QOS, raw=True)
         else:
             self._read_joint_states()
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
@@ -96,8 +97,12 @@ class LegDescriptionNode(Node):
     def _read_joint_states(self) -> None:
         self.create_subscription(JointState, c.JOINT_STATES, self._on_joint_state, JOINT_STATES_QOS, raw=True)
 
-    def _on_first_clock(self, _data: bytes) -> None:
-        if self._clock_sub is not None:
+    def _on_clock(self, data: bytes) -> None:
+        try:
+            ns = read_clock(data)
+        except CdrError:
+            return
+        if self._clock_sub is not None and self._trial.clock(ns):
             self.destroy_subscription(self._clock_sub)
             self._clock_sub = None
             self._read_joint_states()

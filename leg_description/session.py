@@ -44,3 +44,28 @@ class DescriptionSession:
         self._last_ns = stamp_ns
         self.published += 1
         return self.tree.transforms(q)
+
+
+class TrialStart:
+    """When an observer may join: once /clock has moved past the first time it showed.
+
+    The plant publishes sample 1 only after sample 0 was answered (both modes; the bridge
+    too), and by then every node's start-up wait for its readers (INTERFACES.md) is over, so
+    a reader added later cannot stand in for the recorder. Sample 0's own /clock is too
+    early: the controller may still be waiting for the recorder's command reader then.
+    """
+
+    def __init__(self) -> None:
+        self._first_ns: int | None = None
+        self.started = False
+
+    def clock(self, ns: int) -> bool:
+        """Feed a /clock time; True exactly once, when the trial is first seen running."""
+        if self.started:
+            return False
+        if self._first_ns is None:
+            self._first_ns = ns
+            return False
+        if ns != self._first_ns:
+            self.started = True
+        return self.started

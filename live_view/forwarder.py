@@ -25,6 +25,7 @@ import foxglove
 from foxglove.websocket import Capability, ChannelView, Client, ServerListener
 
 from leg_description.names import ROBOT_DESCRIPTION, TF, TF_STATIC
+from leg_description.session import TrialStart
 from recorder.msgdefs import full_definition
 from stack_common import names as n
 from stack_common.cdr import CdrError, read_clock
@@ -73,13 +74,14 @@ class LiveForwarder:
     """
 
     def __init__(self, topics, clock: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 name: str = "prosthesis_stack", on_first_clock=None, max_rate_hz: float = 0.0) -> None:
+                 name: str = "prosthesis_stack", on_trial_start=None, max_rate_hz: float = 0.0) -> None:
         if not (math.isfinite(max_rate_hz) and max_rate_hz >= 0):
             raise ValueError(f"max_rate_hz must be a finite number >= 0, got {max_rate_hz!r}")
         self.clock = clock
         self.min_period_ns = int(round(1e9 / max_rate_hz)) if max_rate_hz > 0 else 0
         self._sent_at: dict[str, int] = {}
-        self._on_first_clock = on_first_clock
+        self._on_trial_start = on_trial_start
+        self._trial = TrialStart()
         self.context = foxglove.Context()
         self.channels = {t.topic: foxglove.Channel(t.topic, message_encoding="cdr",
                                                    schema=schema_for(t.type_name), context=self.context)
@@ -105,9 +107,8 @@ class LiveForwarder:
                 pass  # forwarded as it is; only the viewer's time ignores it
             else:
                 self.server.broadcast_time(self.time_ns)
-            if self._on_first_clock is not None:
-                first, self._on_first_clock = self._on_first_clock, None
-                first()
+            if self._trial.clock(self.time_ns) and self._on_trial_start is not None:
+                self._on_trial_start()
         if topic in self.latched:
             self._last[topic] = data
         elif self.min_period_ns and topic != self.clock:

@@ -9,8 +9,8 @@ Off the control loop's critical path: every 1 kHz topic is read best effort, kee
 ``queue_depth``, so no writer of the loop waits for this node, repairs a sample for it or
 keeps one back; when this node (niced by launch.sh) falls behind, messages are dropped
 here, not delayed there. With ``start_on_clock`` (launch.sh sets it) the streams are read
-only from the trial's first /clock on, so this node is never one of the readers a plant,
-controller or reference node waits for before sample 0 (INTERFACES.md, start-up).
+only once /clock shows the trial running (past sample 0, ``leg_description.session.TrialStart``),
+so this node is never one of the readers a node waits for at start-up (INTERFACES.md).
 Latched topics (robot_description, /tf_static) are read reliable, transient local, as
 they are offered. Bytes go to Foxglove as they arrived
 (``live_view.forwarder``), at most ``max_rate_hz`` (100) messages per topic per second
@@ -46,7 +46,7 @@ class LiveViewNode(Node):
         depth = declare(self, "queue_depth", 10,
                         "messages kept per topic while this node is busy (older ones are dropped)", 1, 10000)
         start_on_clock = declare(self, "start_on_clock", False,
-                                 "read the streams only once /clock has ticked (the trial has started)")
+                                 "read the streams only once /clock shows the trial running")
         max_rate = declare(self, "max_rate_hz", DEFAULT_MAX_RATE_HZ,
                            "most messages per second of /clock time sent per topic (0: every one)", 0.0, 1e6)
         stream_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
@@ -55,7 +55,7 @@ class LiveViewNode(Node):
         topics = [Forwarded(self.resolve_topic_name(t.topic), t.type_name, t.latched) for t in FORWARDED]
         try:
             self.forwarder = LiveForwarder(topics, self.resolve_topic_name(n.CLOCK), host=address, port=port,
-                                           on_first_clock=self._read_streams, max_rate_hz=max_rate)
+                                           on_trial_start=self._read_streams, max_rate_hz=max_rate)
         except RuntimeError as exc:  # the port is taken, the address is not this machine's
             raise ValueError(f"live view cannot serve on {address}:{port}: {exc}") from None
         clock = self.resolve_topic_name(n.CLOCK)

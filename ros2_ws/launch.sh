@@ -301,7 +301,7 @@ stop_progress() {  # ends its line, so what follows starts on a fresh one
 }
 # --tf, --live: observers at SCHED_IDLE, below everything (the recorder must lose nothing,
 # they may drop): at nice 19 a busy viewer still cost a lockstep bag 1950 samples once.
-# They read the streams from the first /clock on (start_on_clock).
+# They read the streams once /clock shows the trial past sample 0 (start_on_clock).
 OBSERVER=(chrt --idle 0)
 command -v chrt >/dev/null 2>&1 || OBSERVER=(nice -n 19)
 start_observers() {

@@ -20,7 +20,7 @@ from tf2_msgs.msg import TFMessage
 from leg_description.kinematics import JointTree, UrdfError, quaternion_from_rpy, rotate
 from leg_description.names import ROBOT_DESCRIPTION, TF, TF_STATIC
 from leg_description.node import LegDescriptionNode
-from leg_description.session import DescriptionSession
+from leg_description.session import DescriptionSession, TrialStart
 from leg_description.urdf import JointLimits, leg_urdf
 from stack_common import contract as c
 from stack_common.conversions import joint_state_cdr
@@ -106,6 +106,13 @@ def test_a_stamp_that_goes_back_starts_anew():
     assert session.on_joint_state(5 * 10**9, [0.0, 1.0, 0.5]) is not None
     assert session.on_joint_state(5 * 10**9 + 1000, [0.0, 1.0, 0.5]) is None
     assert session.on_joint_state(0, [0.0, 1.0, 0.5]) is not None  # the plant restarted
+
+
+def test_the_trial_start_is_the_first_clock_after_sample_0s():
+    trial = TrialStart()
+    assert [trial.clock(ns) for ns in (0, 0, 10_000_000, 20_000_000)] == [False, False, True, False]
+    joined_late = TrialStart()  # an observer that missed sample 0's /clock
+    assert [joined_late.clock(ns) for ns in (30_000_000, 40_000_000)] == [False, True]
 
 
 # --- the node ----------------------------------------------------------------------------

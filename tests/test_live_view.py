@@ -233,9 +233,9 @@ def test_the_shipped_layout_is_generated_and_plots_fields_that_exist():
     assert urdf_layer["sourceType"] == "topic" and urdf_layer["topic"] == DESCRIPTION
 
 
-def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_starts():
-    """launch.sh's observers must not stand in for a reader the plant waits for before sample 0:
-    they read the streams only from the first /clock on."""
+def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_runs():
+    """launch.sh's observers must not stand in for a reader any node waits for at start-up:
+    they read the streams only once /clock has moved past sample 0's time."""
     with ros_context(162) as context:
         plant = Node("plant_under_test", context=context)
         pub_state, pub_grf, pub_clock, _ = create_plant_publishers(plant)
@@ -247,7 +247,11 @@ def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_start
             assert wait_for(lambda: pub_clock.get_subscription_count() == 2)  # both wait on /clock
             time.sleep(0.5)  # discovery has had time to match anything there is
             assert pub_state.get_subscription_count() == 0 and pub_grf.get_subscription_count() == 0
-            pub_clock.publish(clock_cdr(0, 1000.0))
+            pub_clock.publish(clock_cdr(0, 1000.0))  # sample 0: the controller may still wait for readers
+            assert wait_for(lambda: view.forwarder.forwarded[c.CLOCK] == 1)
+            time.sleep(0.5)
+            assert pub_state.get_subscription_count() == 0 and pub_grf.get_subscription_count() == 0
+            pub_clock.publish(clock_cdr(10, 1000.0))  # sample 0 was answered: the trial runs
             assert wait_for(lambda: pub_state.get_subscription_count() == 2
                             and pub_grf.get_subscription_count() == 1)
         finally:
