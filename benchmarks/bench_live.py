@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
-from recorder.summary import read_bag  # noqa: E402
+from recorder.summary import summary  # noqa: E402
 from stack_common import cpu_latency  # noqa: E402
 from tests.foxglove_client import FoxgloveClient  # noqa: E402
 
@@ -85,10 +85,10 @@ def trial(args, mode: str, duration_s: float, live: bool, tmp: Path, pair: int) 
     incomplete = "the lockstep bag is incomplete" in "".join(out)
     if proc.returncode != 0 and not incomplete:
         raise SystemExit(f"bench_live: {' '.join(cmd)} failed:\n{''.join(out)}")
-    traj = read_bag(bag)
-    sim = traj.diagnostics["sim_node"]
+    report = summary(bag)
+    sim = report["sim"]
     return {"mode": mode, "live": live, "viewer_messages": sum(counts.values()),
-            "bag_missing": len(traj.missing),
+            "bag_missing": report["missing_samples"],
             "viewer_joint_states": counts.get("/joint_states", 0),
             **{k: sim.get(k) for k in ("steps", "real_time_factor", "missed_periods", "late_commands",
                                         "state_to_command_latency_p50_us", "state_to_command_latency_p99_us",

@@ -29,10 +29,10 @@ from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
 from stack_common import contract as c
-from stack_common.cdr import CdrError, read_clock
-from stack_common.conversions import MessageRejected, joint_state_from_cdr
 from stack_common.diagnostics import OK, WARN, RejectCounter, diagnostic_array
 from stack_common.ros_time import steady_clock
+from stack_contract.cdr import CdrError, read_clock
+from stack_contract.samples import MessageRejected, joint_state_from_cdr
 
 from .kinematics import Transform, UrdfError
 from .names import NODE_NAME, ROBOT_DESCRIPTION, TF, TF_STATIC

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from stack_common.names import JOINT_NAMES
+from stack_contract.names import JOINT_NAMES
 
 from .kinematics import JointTree, Transform, UrdfError
 

@@ -31,7 +31,7 @@ from hardware_bridge.safety import SafetyConfig
 from prosthesis_core.params import LegParams, TreadmillParams
 from rig_emulator.emulator import END_STOPS
 from stack_common.cli_args import positive_float
-from stack_common.names import GRF_FRAME, JOINT_NAMES
+from stack_contract.names import GRF_FRAME, JOINT_NAMES
 
 ROBOT_NAME = "prosthesis_leg"
 BASE_FRAME = "base_link"  # fixed to the rig: origin on the hip slide at q1 = 0

@@ -27,8 +27,8 @@ from foxglove.websocket import Capability, ChannelView, Client, ServerListener
 from leg_description.names import ROBOT_DESCRIPTION, TF, TF_STATIC
 from leg_description.session import TrialStart
 from recorder.msgdefs import full_definition
-from stack_common import names as n
-from stack_common.cdr import CdrError, read_clock
+from stack_contract import names as n
+from stack_contract.cdr import CdrError, read_clock
 
 DEFAULT_PORT = 8765
 

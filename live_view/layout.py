@@ -18,7 +18,7 @@ import foxglove.layouts as fl
 
 from leg_description.names import ROBOT_DESCRIPTION
 from leg_description.urdf import BASE_FRAME
-from stack_common import names as n
+from stack_contract import names as n
 
 UNITS = ("m", "rad", "rad")
 

@@ -7,7 +7,7 @@ q against qd per joint, efforts, GRF and diagnostics, live.
 
 Off the control loop's critical path: every 1 kHz topic is read best effort, keep last
 ``queue_depth``, so no writer of the loop waits for this node, repairs a sample for it or
-keeps one back; when this node (niced by launch.sh) falls behind, messages are dropped
+keeps one back; when this node (at SCHED_IDLE under launch.sh) falls behind, messages are dropped
 here, not delayed there. With ``start_on_clock`` (launch.sh sets it) the streams are read
 only once /clock shows the trial running (past sample 0, ``leg_description.session.TrialStart``),
 so this node is never one of the readers a node waits for at start-up (INTERFACES.md).
@@ -26,7 +26,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from leg_description.params import declare
 from recorder.node import message_class
-from stack_common import names as n
+from stack_contract import names as n
 
 from .forwarder import DEFAULT_PORT, FORWARDED, Forwarded, LiveForwarder
 

@@ -100,7 +100,7 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
     || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
 [[ -z "$NAMESPACE" || "$NAMESPACE" =~ ^(/[A-Za-z_][A-Za-z0-9_]*)+$ ]] \
     || die_usage "--namespace must be a ROS namespace such as /leg1 (/-separated names of letters, digits, _), got '$NAMESPACE'"
-[[ "$LIVE_PORT" =~ ^[0-9]{1,5}$ ]] && (( LIVE_PORT <= 65535 )) \
+{ [[ "$LIVE_PORT" =~ ^[0-9]{1,5}$ ]] && (( LIVE_PORT <= 65535 )); } \
     || die_usage "--live PORT must be an integer 0..65535, got '$LIVE_PORT'"
 [[ -f "$PARAMS" && -r "$PARAMS" ]] || die_usage "--params: no readable file '$PARAMS'"
 [[ -z "$GAIT" || -f "$GAIT" ]] || die_usage "--gait: no file '$GAIT'"

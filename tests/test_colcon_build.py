@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analysis.bag import open_bag
+from analysis.trial import analyse
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from recorder.summary import read_bag
 from stack_common import contract as c
 from tests.foxglove_client import FoxgloveClient
 
@@ -31,7 +32,8 @@ OWNER = {"prosthesis_core": "prosthesis_core", "leg_description": "prosthesis_de
          "live_view": "prosthesis_description"}  # every other module: prosthesis_nodes
 DURATION_S = 0.5
 
-pytestmark = pytest.mark.skipif(not COLCON.exists(), reason="colcon is not installed (run make)")
+pytestmark = [pytest.mark.skipif(not COLCON.exists(), reason="colcon is not installed (run make)"),
+              pytest.mark.processes]  # starts the stack's processes (make test-fast skips it)
 
 
 def package_of(script: str) -> str:
@@ -158,12 +160,12 @@ def trial(workspace):
 def test_a_lockstep_trial_from_the_install_space_equals_the_offline_loop(trial):
     bag, codes, logs, _ = trial
     assert all(code == 0 for code in codes.values()), (codes, logs)
-    traj = read_bag(bag)
+    trial = analyse(open_bag(bag), plot_points=None)
     n = round(DURATION_S * 1000)
-    assert traj.missing == [] and traj.counts[c.JOINT_STATES] == n
+    assert trial.completeness.missing == 0 and trial.topic_counts[c.JOINT_STATES] == n
     offline = simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
-    np.testing.assert_array_equal(traj.x, offline.x)
-    np.testing.assert_array_equal(traj.u, offline.u)
+    np.testing.assert_array_equal(trial.series["x"], offline.x)
+    np.testing.assert_array_equal(trial.series["u"], offline.u)
 
 
 def test_the_installed_live_view_serves_the_installed_urdf(trial, workspace):

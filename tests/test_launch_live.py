@@ -17,17 +17,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analysis.bag import open_bag
+from analysis.trial import analyse
 from leg_description.urdf import leg_urdf
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from recorder.summary import read_bag
 from stack_common import contract as c
-from stack_common.conversions import joint_state_from_cdr
+from stack_contract.samples import joint_state_from_cdr
 from tests.foxglove_client import FoxgloveClient
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
 ENV = {**os.environ, "PYTHON": sys.executable}
 DURATION_S = 2.0
+pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
 @pytest.fixture(scope="module")
@@ -66,10 +68,10 @@ def watched(tmp_path_factory):
 def test_the_trial_passes_and_its_bag_equals_the_offline_run(watched):
     code, out, _, bag = watched
     assert code == 0, out
-    traj = read_bag(bag)
+    trial = analyse(open_bag(bag), plot_points=None)
     offline = simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
-    assert traj.missing == []
-    np.testing.assert_array_equal(traj.x, offline.x)
+    assert trial.completeness.missing == 0
+    np.testing.assert_array_equal(trial.series["x"], offline.x)
 
 
 def test_the_viewer_sees_the_leg_move(watched):

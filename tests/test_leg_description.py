@@ -23,9 +23,9 @@ from leg_description.node import LegDescriptionNode
 from leg_description.session import DescriptionSession, TrialStart
 from leg_description.urdf import JointLimits, leg_urdf
 from stack_common import contract as c
-from stack_common.conversions import joint_state_cdr
 from stack_common.diagnostics import values_from_status
 from stack_common.plant_endpoints import create_plant_publishers
+from stack_contract.samples import joint_state_cdr
 from tests.ros_helpers import executor_for, ros_context, spin_until
 
 URDF = leg_urdf()
@@ -175,6 +175,7 @@ def test_tf_follows_joint_states_at_20_hz_of_their_time_and_bad_ones_are_counted
     assert values["tf_published"] == "4" and values["joint_states_received"] == "200"
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("args, message", [
     (["-p", "publish_frequency:=0.0"], "parameter publish_frequency"),
     (["-p", "robot_description:=<robot name='x'/>"], "robot_description"),
@@ -187,12 +188,14 @@ def test_bad_parameters_exit_2_naming_them(args, message):
     assert message in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.processes
 def test_live_view_refuses_a_bad_port_with_exit_2():
     out = subprocess.run([sys.executable, "-m", "live_view", "--ros-args", "-p", "port:=70000"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "parameter port" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.processes
 def test_leg_description_urdf_cli_writes_the_shipped_file(tmp_path):
     out = tmp_path / "leg.urdf"
     subprocess.run([sys.executable, "-m", "leg_description.urdf", "--out", str(out)], check=True, timeout=60)

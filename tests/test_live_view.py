@@ -26,9 +26,9 @@ from live_view.forwarder import FORWARDED
 from live_view.node import LiveViewNode
 from recorder.msgdefs import full_definition
 from stack_common import contract as c
-from stack_common.conversions import clock_cdr, joint_state_cdr
 from stack_common.node_main import make_executor
 from stack_common.plant_endpoints import create_plant_publishers
+from stack_contract.samples import clock_cdr, joint_state_cdr
 from tests.foxglove_client import FoxgloveClient
 from tests.ros_helpers import ros_context
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.processes  # pip and a throwaway venv: slow (make test-fast skips it)
 DATA = ("gait/gtk_leg2d_rawdata.txt", "gait/LICENSE-Apache-2.0.txt", "config/paper_gains.yaml",
         "config/fastdds.xml", "urdf/prosthesis_leg.urdf", "foxglove/prosthesis_leg.json")
 

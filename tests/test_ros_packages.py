@@ -23,7 +23,8 @@ PACKAGES = sorted(p.parent.name for p in SRC.glob("*/package.xml"))
 # Python modules -> rosdep keys, for the third-party imports the nodes make.
 ROSDEP = {"numpy": "python3-numpy", "yaml": "python3-yaml", "matplotlib": "python3-matplotlib"}
 PYPI_ONLY = re.compile(r"<!-- PyPI only, no rosdep key: ([\w\-, ]+?) -->")
-PYPI_MODULES = {"numba": "numba", "mcap": "mcap", "foxglove": "foxglove-sdk"}
+PYPI_MODULES = {"numba": "numba", "mcap": "mcap", "lz4": "lz4", "zstandard": "zstandard", "dask": "dask",
+                "distributed": "distributed", "foxglove": "foxglove-sdk"}
 # Imported only by tests' fixtures or an optional code path.
 OPTIONAL = {"rosbags", "pinocchio"}
 

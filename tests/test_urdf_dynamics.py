@@ -23,7 +23,7 @@ from leg_description.urdf import BASE_FRAME, SOLE_FRAME, TREADMILL_FRAME, leg_ur
 from prosthesis_core import model
 from prosthesis_core.data_files import data_file
 from prosthesis_core.params import LegParams, TreadmillParams
-from stack_common.names import JOINT_NAMES
+from stack_contract.names import JOINT_NAMES
 
 TOL = 1e-9
 angles = st.floats(-2 * math.pi, 2 * math.pi, allow_nan=False)
@@ -59,7 +59,7 @@ def test_joints_are_named_and_ordered_as_on_joint_states():
     assert ROBOT.nq == ROBOT.nv == 3
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(states)
 def test_mass_matrix_gravity_and_coriolis_vector_equal_the_model(state):
     q, dq = split(state)

@@ -27,7 +27,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- PyPI only, no rosdep key: numba, mcap -->
+  <!-- PyPI only, no rosdep key: numba, mcap, lz4, zstandard, dask, distributed -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -9,7 +9,7 @@ from ament_setup import ament_python_setup  # noqa: E402
 
 ament_python_setup(
     "prosthesis_nodes",
-    ("stack_common", "sim_node", "controller_node", "reference_node", "recorder", "hardware_bridge",
-     "rig_emulator", "tuner", "analysis"),
+    ("stack_contract", "stack_common", "sim_node", "controller_node", "reference_node", "recorder",
+     "hardware_bridge", "rig_emulator", "tuner", "analysis"),
     "ROS 2 nodes of the prosthesis stack: simulated leg, adaptive impedance controller, gait reference, "
     "recorder, hardware bridge and rig emulator")
