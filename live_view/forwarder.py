@@ -9,16 +9,10 @@ ROS 2 bag or foxglove_bridge. Time is the stack's: a message is logged at the ne
 is broadcast to clients (the WebSocket protocol's ``time`` message), as foxglove_bridge
 does with ``use_sim_time``. Latched topics (the URDF, the static transforms) are logged
 again whenever a client subscribes, so a viewer that connects mid-trial still gets them.
-
-``max_rate_hz`` (0: every message) thins each stream to at most that many messages per
-second of that time: the first message after each step of /clock goes out, the rest are
-counted and dropped. A viewer draws at screen rate; sending it 1 kHz of six topics cost a
-lockstep trial a third of its speed here (docs/ros2.md).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import foxglove
@@ -74,12 +68,8 @@ class LiveForwarder:
     """
 
     def __init__(self, topics, clock: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 name: str = "prosthesis_stack", on_trial_start=None, max_rate_hz: float = 0.0) -> None:
-        if not (math.isfinite(max_rate_hz) and max_rate_hz >= 0):
-            raise ValueError(f"max_rate_hz must be a finite number >= 0, got {max_rate_hz!r}")
+                 name: str = "prosthesis_stack", on_trial_start=None) -> None:
         self.clock = clock
-        self.min_period_ns = int(round(1e9 / max_rate_hz)) if max_rate_hz > 0 else 0
-        self._sent_at: dict[str, int] = {}
         self._on_trial_start = on_trial_start
         self._trial = TrialStart()
         self.context = foxglove.Context()
@@ -89,7 +79,6 @@ class LiveForwarder:
         self.latched = {t.topic for t in topics if t.latched}
         self._last: dict[str, bytes] = {}
         self.forwarded = dict.fromkeys(self.channels, 0)
-        self.thinned = dict.fromkeys(self.channels, 0)
         self.time_ns = 0
         self.server = foxglove.start_server(name=name, host=host, port=port, capabilities=[Capability.Time],
                                             server_listener=_Resend(self), context=self.context)
@@ -111,12 +100,6 @@ class LiveForwarder:
                 self._on_trial_start()
         if topic in self.latched:
             self._last[topic] = data
-        elif self.min_period_ns and topic != self.clock:
-            sent = self._sent_at.get(topic)
-            if sent is not None and 0 <= self.time_ns - sent < self.min_period_ns:
-                self.thinned[topic] += 1
-                return
-            self._sent_at[topic] = self.time_ns
         self.channels[topic].log(data, log_time=self.time_ns)
         self.forwarded[topic] += 1
 

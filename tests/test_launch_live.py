@@ -79,9 +79,9 @@ def test_the_viewer_sees_the_leg_move(watched):
     assert client.count("/robot_description") >= 1
     assert leg_urdf().encode() in client.received.messages["/robot_description"][-1][1]
     states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(c.JOINT_STATES, [])]
-    assert len(states) > 50, out  # 100 Hz of the 1 kHz stream (max_rate_hz), best effort
+    assert len(states) > 20, out  # the newest one 100 times a second of wall time (max_rate_hz)
     ks = [s.k for s in states]
-    assert ks == sorted(ks) and ks[-1] >= round(DURATION_S * 1000) - 50  # up to the trial's end
+    assert ks == sorted(ks) and ks[-1] >= 0.9 * DURATION_S * 1000  # near the end (taken at 100 Hz)
     assert client.count("/tf") >= 10  # 20 Hz of sim time over 2 s, best effort
 
 

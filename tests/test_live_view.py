@@ -260,27 +260,35 @@ def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_runs(
                 node.destroy_node()
 
 
-def test_max_rate_thins_each_stream_by_clock_time_and_counts_what_it_drops():
-    """The default live view: at most 100 messages a second of /clock time per topic."""
-    from live_view.forwarder import Forwarded, LiveForwarder
-
-    topics = [Forwarded(c.JOINT_STATES, "sensor_msgs/msg/JointState"),
-              Forwarded(c.CLOCK, "rosgraph_msgs/msg/Clock")]
-    forwarder = LiveForwarder(topics, c.CLOCK, port=0, max_rate_hz=100.0)
-    try:
-        client = FoxgloveClient(f"ws://127.0.0.1:{forwarder.port}")
-        client.subscribe(c.JOINT_STATES, c.CLOCK)
-        time.sleep(0.3)  # the subscription reaches the server
-        for k in range(100):
-            forwarder.forward(c.CLOCK, clock_cdr(k, 1000.0))
-            forwarder.forward(c.JOINT_STATES, joint_state_cdr(k, 1000.0, np.zeros(6), np.zeros(3)))
-        assert client.pump_until(lambda: client.count(c.JOINT_STATES) == 10 and client.count(c.CLOCK) == 100,
-                                 10)
-        stamps = [log_time for log_time, _ in client.received.messages[c.JOINT_STATES]]
-        assert stamps == [k * 10**6 for k in range(0, 100, 10)]
-        assert forwarder.forwarded[c.JOINT_STATES] == 10 and forwarder.thinned[c.JOINT_STATES] == 90
-        client.close()
-    finally:
-        forwarder.stop()
-    with pytest.raises(ValueError, match="max_rate_hz"):
-        LiveForwarder(topics, c.CLOCK, port=0, max_rate_hz=-1.0)
+def test_by_default_each_stream_is_taken_at_max_rate_the_newest_message_each_time():
+    """No Python per message: the reader keeps its newest, a 50 Hz timer takes it."""
+    with ros_context(163) as context:
+        plant = Node("plant_under_test", context=context)
+        pub_state, _, pub_clock, _ = create_plant_publishers(plant)
+        view = LiveViewNode(context=context, parameter_overrides=[Parameter("port", value=0),
+                                                                  Parameter("max_rate_hz", value=50.0)])
+        spinner = Spinner(context, plant, view)
+        try:
+            client = FoxgloveClient(view.url)
+            client.subscribe(c.JOINT_STATES)
+            assert wait_for(lambda: pub_state.get_subscription_count() == 1)
+            time.sleep(0.3)
+            published = {}
+            started = time.monotonic()
+            for k in range(1000):  # 1 kHz for about a second
+                published[k] = joint_state_cdr(k, 1000.0, np.full(6, k * 1e-3), np.zeros(3))
+                pub_clock.publish(clock_cdr(k, 1000.0))
+                pub_state.publish(published[k])
+                time.sleep(max(0.0, started + (k + 1) * 1e-3 - time.monotonic()))
+            elapsed = time.monotonic() - started
+            client.pump_until(lambda: False, 0.5)
+            got = [payload for _, payload in client.received.messages.get(c.JOINT_STATES, [])]
+            ks = [k for payload in got for k, sent in published.items() if sent == payload]
+            assert len(ks) == len(got)  # each one of the published messages, unchanged
+            assert ks == sorted(set(ks))  # newer each time
+            assert 10 <= len(ks) <= 50 * elapsed + 5, (len(ks), elapsed)
+            client.close()
+        finally:
+            spinner.stop()
+            for node in (plant, view):
+                node.destroy_node()
