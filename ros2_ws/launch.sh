@@ -301,9 +301,13 @@ stop_progress() {  # ends its line, so what follows starts on a fresh one
 }
 # --tf, --live: observers at SCHED_IDLE, below everything (the recorder must lose nothing,
 # they may drop): at nice 19 a busy viewer still cost a lockstep bag 1950 samples once.
-# They read the streams once /clock shows the trial past sample 0 (start_on_clock).
-OBSERVER=(chrt --idle 0)
-command -v chrt >/dev/null 2>&1 || OBSERVER=(nice -n 19)
+# Over UDP, not Fast DDS's shared memory: a writer delivering into a reader's shared-memory
+# port takes that port's lock, and a reader's thread preempted while holding it (the fate
+# of a SCHED_IDLE thread) can stall the loop's writers; a UDP datagram to a slow reader is
+# dropped, never waited for. They read the streams once /clock shows the trial past
+# sample 0 (start_on_clock).
+OBSERVER=(env FASTDDS_BUILTIN_TRANSPORTS=UDPv4 chrt --idle 0)
+command -v chrt >/dev/null 2>&1 || OBSERVER=(env FASTDDS_BUILTIN_TRANSPORTS=UDPv4 nice -n 19)
 start_observers() {
     if (( TF )); then
         start_node leg_description "${OBSERVER[@]}" "$PY" -m leg_description --ros-args "${NS_ARGS[@]}" \
