@@ -30,13 +30,14 @@ from tf2_msgs.msg import TFMessage
 
 from stack_common import contract as c
 from stack_common.diagnostics import OK, WARN, RejectCounter, diagnostic_array
+from stack_common.parameters import declare
 from stack_common.ros_time import steady_clock
 from stack_contract.cdr import CdrError, read_clock
 from stack_contract.samples import MessageRejected, joint_state_from_cdr
 
 from .kinematics import Transform, UrdfError
 from .names import NODE_NAME, ROBOT_DESCRIPTION, TF, TF_STATIC
-from .params import declare
+from .params import LEG_DESCRIPTION_SPECS
 from .session import DescriptionSession, TrialStart
 from .urdf import leg_urdf
 
@@ -48,7 +49,6 @@ TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Reli
 TF_STATIC_QOS = DESCRIPTION_QOS
 JOINT_STATES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                               reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-DEFAULT_PUBLISH_FREQUENCY_HZ = 20.0  # robot_state_publisher's default
 
 
 def _transform_msg(t: Transform, stamp_ns: int, prefix: str) -> TransformStamped:
@@ -64,14 +64,11 @@ def _transform_msg(t: Transform, stamp_ns: int, prefix: str) -> TransformStamped
 
 class LegDescriptionNode(Node):
     def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        urdf = declare(self, "robot_description", "",
-                       "URDF XML of the leg; empty: the model of Table I (python -m leg_description.urdf)")
-        frequency = declare(self, "publish_frequency", DEFAULT_PUBLISH_FREQUENCY_HZ,
-                            "most /tf messages per second of joint-state time (Hz)", 0.1, 10000.0)
-        self.frame_prefix = declare(self, "frame_prefix", "", "prefix of every frame id (two legs, one tree)")
-        start_on_clock = declare(self, "start_on_clock", False,
-                                 "read /joint_states only once /clock shows the trial running")
+        super().__init__(NODE_NAME, **c.with_own_clock(kwargs))
+        values = declare(self, LEG_DESCRIPTION_SPECS)
+        urdf, frequency = values["robot_description"], values["publish_frequency"]
+        self.frame_prefix = values["frame_prefix"]
+        start_on_clock = values["start_on_clock"]
         try:
             self.session = DescriptionSession(urdf or leg_urdf(), float(frequency))
         except UrdfError as exc:

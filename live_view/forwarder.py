@@ -20,28 +20,22 @@ from foxglove.websocket import Capability, ChannelView, Client, ServerListener
 
 from leg_description.names import ROBOT_DESCRIPTION, TF, TF_STATIC
 from leg_description.session import TrialStart
+from live_view.params import DEFAULT_PORT
 from recorder.msgdefs import full_definition
 from stack_contract import names as n
 from stack_contract.cdr import CdrError, read_clock
-
-DEFAULT_PORT = 8765
+from stack_contract.topics import TOPICS
 
 
 @dataclass(frozen=True)
 class Forwarded:
-    topic: str
+    topic: str  # relative (resolved in the node's namespace) until the node resolves it
     type_name: str  # pkg/msg/Type
     latched: bool = False  # transient local: the last message is re-sent to new subscribers
 
 
 FORWARDED = (
-    Forwarded(n.JOINT_STATES, "sensor_msgs/msg/JointState"),
-    Forwarded(n.GRF, "geometry_msgs/msg/WrenchStamped"),
-    Forwarded(n.COMMANDS, "std_msgs/msg/Float64MultiArray"),
-    Forwarded(n.REFERENCE, "trajectory_msgs/msg/JointTrajectory"),
-    Forwarded(n.CONTROLLER_STATE, "std_msgs/msg/Float64MultiArray"),
-    Forwarded(n.DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray"),
-    Forwarded(n.CLOCK, "rosgraph_msgs/msg/Clock"),
+    *(Forwarded(n.relative(t.name), t.msgtype) for t in TOPICS),
     Forwarded(TF, "tf2_msgs/msg/TFMessage"),
     Forwarded(TF_STATIC, "tf2_msgs/msg/TFMessage", latched=True),
     Forwarded(ROBOT_DESCRIPTION, "std_msgs/msg/String", latched=True),

@@ -25,16 +25,15 @@ import sys
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from leg_description.params import declare
 from recorder.node import message_class
+from stack_common import contract as c
+from stack_common.parameters import declare
 from stack_common.polled import PolledSubscriptions
 from stack_common.ros_time import steady_clock
-from stack_contract import names as n
 
-from .forwarder import DEFAULT_PORT, FORWARDED, Forwarded, LiveForwarder
+from .forwarder import FORWARDED, Forwarded, LiveForwarder
+from .params import LIVE_VIEW_SPECS, NODE_NAME
 
-NODE_NAME = "live_view"
-DEFAULT_MAX_RATE_HZ = 100.0  # per topic: plots and the 3D view draw at screen rate
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -42,23 +41,16 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
 class LiveViewNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        address = declare(self, "address", "127.0.0.1",
-                          "address the WebSocket server binds (0.0.0.0: every interface)")
-        port = declare(self, "port", DEFAULT_PORT, "WebSocket port (0: any free port, printed at start)",
-                       0, 65535)
-        self.max_rate_hz = declare(self, "max_rate_hz", DEFAULT_MAX_RATE_HZ,
-                                   "streams taken this often (Hz), the newest message each; 0: every message",
-                                   0.0, 10000.0)
-        depth = declare(self, "queue_depth", 10,
-                        "with max_rate_hz 0: messages kept per topic while this node is busy", 1, 10000)
-        start_on_clock = declare(self, "start_on_clock", False,
-                                 "read the streams only once /clock shows the trial running")
+        values = declare(self, LIVE_VIEW_SPECS)
+        address, port, depth = values["address"], values["port"], values["queue_depth"]
+        self.max_rate_hz = values["max_rate_hz"]
+        start_on_clock = values["start_on_clock"]
         # Polled: keep only the newest; called back: keep a few while busy, drop the older.
         self._stream_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1 if self.max_rate_hz else depth,
                                       reliability=ReliabilityPolicy.BEST_EFFORT,
                                       durability=DurabilityPolicy.VOLATILE)
         topics = [Forwarded(self.resolve_topic_name(t.topic), t.type_name, t.latched) for t in FORWARDED]
-        clock = self.resolve_topic_name(n.CLOCK)
+        clock = self.resolve_topic_name(c.CLOCK)
         self._pending = [t for t in topics if not t.latched and t.topic != clock]
         self._polled: list[tuple[str, object]] = []
         self._intake = PolledSubscriptions(self) if self.max_rate_hz else None

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
@@ -23,6 +25,7 @@ from leg_description.node import LegDescriptionNode
 from leg_description.session import DescriptionSession, TrialStart
 from leg_description.urdf import JointLimits, leg_urdf
 from stack_common import contract as c
+from stack_common.conversions import joint_state_msg
 from stack_common.diagnostics import values_from_status
 from stack_common.plant_endpoints import create_plant_publishers
 from stack_contract.samples import joint_state_cdr
@@ -177,9 +180,10 @@ def test_tf_follows_joint_states_at_20_hz_of_their_time_and_bad_ones_are_counted
 
 @pytest.mark.processes
 @pytest.mark.parametrize("args, message", [
-    (["-p", "publish_frequency:=0.0"], "parameter publish_frequency"),
+    (["-p", "publish_frequency:=0.0"], "publish_frequency must satisfy 0 < value <= 10000 Hz"),
+    (["-p", "publish_frequency:=fast"], "publish_frequency must be a number"),
     (["-p", "robot_description:=<robot name='x'/>"], "robot_description"),
-    (["-p", "publish_frequency:=20"], "parameter publish_frequency"),  # an integer for a double
+    (["-p", "start_on_clock:=3"], "start_on_clock must be true or false"),
 ])
 def test_bad_parameters_exit_2_naming_them(args, message):
     out = subprocess.run([sys.executable, "-m", "leg_description", "--ros-args", *args],
@@ -192,7 +196,8 @@ def test_bad_parameters_exit_2_naming_them(args, message):
 def test_live_view_refuses_a_bad_port_with_exit_2():
     out = subprocess.run([sys.executable, "-m", "live_view", "--ros-args", "-p", "port:=70000"],
                          capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "parameter port" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "port must satisfy 0 <= value <= 65535" in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 @pytest.mark.processes
@@ -203,3 +208,64 @@ def test_leg_description_urdf_cli_writes_the_shipped_file(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "leg_description.urdf", "--scale", "-1"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--scale" in bad.stderr
+
+
+def test_every_observer_parameter_is_typed_read_only_with_its_range():
+    from rcl_interfaces.msg import ParameterType
+
+    from live_view.node import LiveViewNode
+    from stack_common.parameters import RCLPY_PARAMETERS
+
+    with ros_context(166) as context:
+        nodes = [LegDescriptionNode(context=context),
+                 LiveViewNode(context=context, parameter_overrides=[Parameter("port", value=0)])]
+        try:
+            for node in nodes:
+                names = [n for n in node.list_parameters([], 0).names if n not in RCLPY_PARAMETERS]
+                assert len(names) >= 4, node.get_name()
+                for name, d in zip(names, node.describe_parameters(names), strict=True):
+                    where = f"{node.get_name()}.{name}"
+                    assert d.read_only and not d.dynamic_typing and d.description, where
+                    if d.type in (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER):
+                        assert d.floating_point_range or d.integer_range, where
+            frequency = nodes[0].describe_parameters(["publish_frequency"])[0]
+            assert frequency.floating_point_range[0].to_value == 10000.0 and "[Hz]" in frequency.description
+            refused = nodes[1].set_parameters([Parameter("max_rate_hz", value=10.0)])[0]
+            assert not refused.successful and "read-only" in refused.reason
+        finally:
+            for node in nodes:
+                node.destroy_node()
+
+
+def test_in_a_namespace_the_description_and_tf_move_with_the_leg():
+    with ros_context(166, ["--ros-args", "-r", "__ns:=/leg1"]) as context:
+        node = LegDescriptionNode(context=context)
+        probe = Node("probe", context=context, use_global_arguments=False)
+        try:
+            assert node.pub_tf.topic_name == "/leg1/tf"
+            assert node.pub_static.topic_name == "/leg1/tf_static"
+            assert node.pub_description.topic_name == "/leg1/robot_description"
+            pub_state = probe.create_publisher(JointState, "/leg1/joint_states", c.STATE_QOS)
+            got = []
+            probe.create_subscription(TFMessage, "/leg1/tf", got.append, 10)
+            with executor_for(context, node, probe) as executor:
+                assert spin_until(executor, lambda: pub_state.get_subscription_count() == 1, 10)
+                state = np.array([0.01, 1.0, 0.5, 0, 0, 0])
+                pub_state.publish(joint_state_msg(0, 1000.0, state, np.zeros(3)))
+                assert spin_until(executor, lambda: got, 5)
+            children = [t.child_frame_id for t in got[0].transforms]
+            assert children == ["hip_carriage", "thigh_link", "shank_link"]
+        finally:
+            probe.destroy_node()
+            node.destroy_node()
+
+
+def test_interfaces_md_lists_the_observers_parameters_as_declared():
+    from pathlib import Path
+
+    from leg_description.params import observer_specs
+    from stack_common.parameters import markdown_table
+
+    text = (Path(__file__).resolve().parent.parent / "ros2_ws" / "INTERFACES.md").read_text()
+    block = text.split("<!-- observer parameters: python -m leg_description.params -->\n")[1]
+    assert block.split("\n<!-- end observer parameters -->")[0] == markdown_table(observer_specs())

@@ -18,8 +18,9 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from leg_description import names
 from leg_description.kinematics import JointTree
-from leg_description.names import ROBOT_DESCRIPTION, TF, TF_STATIC
+from leg_description.names import ROBOT_DESCRIPTION
 from leg_description.node import LegDescriptionNode
 from leg_description.urdf import leg_urdf
 from live_view.forwarder import FORWARDED
@@ -33,7 +34,9 @@ from tests.foxglove_client import FoxgloveClient
 from tests.ros_helpers import ros_context
 
 N_SAMPLES = 120
-DESCRIPTION = "/" + ROBOT_DESCRIPTION
+# The channels carry the resolved names (the root namespace here).
+JOINT_STATES, CLOCK, DESCRIPTION, TF, TF_STATIC = (c.resolve(t) for t in (
+    c.JOINT_STATES, c.CLOCK, ROBOT_DESCRIPTION, names.TF, names.TF_STATIC))
 
 
 class Spinner:
@@ -88,7 +91,7 @@ def live():
         spinner = Spinner(context, plant, description, view)
         try:
             client = FoxgloveClient(view.url)
-            client.subscribe(c.JOINT_STATES, c.CLOCK, TF, TF_STATIC, DESCRIPTION)
+            client.subscribe(JOINT_STATES, CLOCK, TF, TF_STATIC, DESCRIPTION)
             # The latched URDF is re-sent on subscribing: once it is here, so are the subscriptions.
             assert client.pump_until(lambda: client.count(DESCRIPTION) >= 1, 10.0)
             assert wait_for(lambda: pub_state.get_subscription_count() == 2)
@@ -98,7 +101,7 @@ def live():
                 published.append(data)
                 pub_clock.publish(clock_cdr(k, 1000.0))
                 pub_state.publish(data)
-                assert client.pump_until(lambda k=k: client.count(c.JOINT_STATES) == k + 1, 10.0), k
+                assert client.pump_until(lambda k=k: client.count(JOINT_STATES) == k + 1, 10.0), k
             assert client.pump_until(lambda: client.count(TF) >= N_SAMPLES, 10.0)
             late = FoxgloveClient(view.url)  # a viewer that connects mid-trial
             late.subscribe(DESCRIPTION, TF_STATIC)
@@ -125,9 +128,9 @@ def test_every_topic_is_advertised_as_cdr_with_its_ros2msg_schema(live):
 
 def test_joint_states_arrive_unchanged_and_decode_from_the_advertised_schema(live):
     client, _, published, states, _ = live
-    received = client.received.messages[c.JOINT_STATES]
+    received = client.received.messages[JOINT_STATES]
     assert [payload for _, payload in received] == published  # the CDR bytes, as sent
-    decode = decoder(client.received.channels[c.JOINT_STATES])
+    decode = decoder(client.received.channels[JOINT_STATES])
     for k, ((log_time, payload), state) in enumerate(zip(received, states, strict=True)):
         msg = decode(payload)
         assert list(msg.name) == list(c.JOINT_NAMES)
@@ -248,7 +251,7 @@ def test_with_start_on_clock_the_observers_are_no_readers_before_the_trial_runs(
             time.sleep(0.5)  # discovery has had time to match anything there is
             assert pub_state.get_subscription_count() == 0 and pub_grf.get_subscription_count() == 0
             pub_clock.publish(clock_cdr(0, 1000.0))  # sample 0: the controller may still wait for readers
-            assert wait_for(lambda: view.forwarder.forwarded[c.CLOCK] == 1)
+            assert wait_for(lambda: view.forwarder.forwarded[CLOCK] == 1)
             time.sleep(0.5)
             assert pub_state.get_subscription_count() == 0 and pub_grf.get_subscription_count() == 0
             pub_clock.publish(clock_cdr(10, 1000.0))  # sample 0 was answered: the trial runs
@@ -270,7 +273,7 @@ def test_by_default_each_stream_is_taken_at_max_rate_the_newest_message_each_tim
         spinner = Spinner(context, plant, view)
         try:
             client = FoxgloveClient(view.url)
-            client.subscribe(c.JOINT_STATES)
+            client.subscribe(JOINT_STATES)
             assert wait_for(lambda: pub_state.get_subscription_count() == 1)
             time.sleep(0.3)
             published = {}
@@ -282,11 +285,40 @@ def test_by_default_each_stream_is_taken_at_max_rate_the_newest_message_each_tim
                 time.sleep(max(0.0, started + (k + 1) * 1e-3 - time.monotonic()))
             elapsed = time.monotonic() - started
             client.pump_until(lambda: False, 0.5)
-            got = [payload for _, payload in client.received.messages.get(c.JOINT_STATES, [])]
+            got = [payload for _, payload in client.received.messages.get(JOINT_STATES, [])]
             ks = [k for payload in got for k, sent in published.items() if sent == payload]
             assert len(ks) == len(got)  # each one of the published messages, unchanged
             assert ks == sorted(set(ks))  # newer each time
             assert 10 <= len(ks) <= 50 * elapsed + 5, (len(ks), elapsed)
+            client.close()
+        finally:
+            spinner.stop()
+            for node in (plant, view):
+                node.destroy_node()
+
+
+def test_in_a_namespace_the_live_view_forwards_that_legs_topics():
+    """One live view per leg: its channels are its namespace's topics, its time that leg's clock."""
+    with ros_context(164, ["--ros-args", "-r", "__ns:=/leg1"]) as context:
+        plant = Node("plant_under_test", context=context)
+        pub_state, _, pub_clock, _ = create_plant_publishers(plant)
+        view = LiveViewNode(context=context, parameter_overrides=[Parameter("port", value=0),
+                                                                  Parameter("max_rate_hz", value=0.0)])
+        spinner = Spinner(context, plant, view)
+        try:
+            assert pub_state.topic_name == "/leg1/joint_states"
+            client = FoxgloveClient(view.url)
+            expected = {"/leg1/" + t.topic for t in FORWARDED}
+            assert client.pump_until(lambda: set(client.received.channels) == expected, 10.0), \
+                sorted(client.received.channels)
+            client.subscribe("/leg1/joint_states")
+            assert wait_for(lambda: pub_state.get_subscription_count() == 1)
+            data = joint_state_cdr(5, 1000.0, np.zeros(6), np.zeros(3))
+            pub_clock.publish(clock_cdr(5, 1000.0))
+            pub_state.publish(data)
+            assert client.pump_until(lambda: client.count("/leg1/joint_states") == 1, 10.0)
+            assert client.received.messages["/leg1/joint_states"][0][1] == data
+            assert view.forwarder.time_ns == 5_000_000
             client.close()
         finally:
             spinner.stop()
