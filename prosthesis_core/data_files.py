@@ -18,10 +18,11 @@ import sys
 from pathlib import Path
 
 # The first component of a data path -> (the ROS package whose share/ holds it, its
-# folder in the source tree, the files installed). The colcon packages install these
+# folder in the source tree, the files installed: patterns of that folder, a pattern's
+# subfolder kept below share/<package>/<kind>/). The colcon packages install these
 # (ros2_ws/src/ament_setup.py), and so does pyproject.toml (a test keeps the two equal).
 KINDS = {
-    "gait": ("prosthesis_core", "data/gait", ("*",)),
+    "gait": ("prosthesis_core", "data/gait", ("*.txt", "*.md", "examples/*")),
     "config": ("prosthesis_nodes", "ros2_ws/config", ("*.yaml", "*.xml")),
     "urdf": ("prosthesis_description", "ros2_ws/src/prosthesis_description/urdf", ("*.urdf",)),
     "foxglove": ("prosthesis_description", "ros2_ws/src/prosthesis_description/foxglove", ("*.json",)),

@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit
 
 from .bounds import Bound
+from .data_files import data_file
 from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part of this API)
     ACCELERATION_COLUMNS,
     POSITION_COLUMNS,
@@ -45,7 +46,6 @@ from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part o
     GaitSamples,
     read_gait_csv,
 )
-from .data_files import data_file
 from .plant import sample_time
 
 CSU_NAME = "gait/gtk_leg2d_rawdata.txt"  # in data/gait, or an installed copy (prosthesis_core.data_files)

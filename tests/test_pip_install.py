@@ -42,7 +42,9 @@ def test_the_wheel_holds_the_data_files_in_the_colcon_layout(wheel):
     assert "share/prosthesis_core/gait/gtk_leg2d_rawdata.txt" in data
     assert "share/prosthesis_nodes/config/paper_gains.yaml" in data
     assert "share/prosthesis_description/urdf/prosthesis_leg.urdf" in data
-    assert not any(n.endswith((".png", ".csv")) for n in data)  # PSO records stay in the tree
+    assert "share/prosthesis_core/gait/examples/csu_walk_200hz.csv" in data  # the gait file to start from
+    # PSO records stay in the tree
+    assert not any(n.endswith((".png", ".csv")) for n in data if "/gait/examples/" not in n)
 
 
 def test_a_non_editable_install_finds_its_data(wheel, tmp_path):

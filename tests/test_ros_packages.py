@@ -106,8 +106,13 @@ def test_every_console_script_belongs_to_a_wrapped_module():
 
 def test_pip_installs_the_data_files_where_data_files_looks():
     """pyproject's data-files are the table of prosthesis_core.data_files, in the colcon layout."""
-    expected = {f"share/{package}/{kind}": sorted(f"{source}/{pattern}" for pattern in patterns)
-                for kind, (package, source, patterns) in KINDS.items()}
+    expected: dict[str, list] = {}
+    for kind, (package, source, patterns) in KINDS.items():
+        for pattern in patterns:
+            folder = pattern.rpartition("/")[0]
+            target = f"share/{package}/{kind}" + (f"/{folder}" if folder else "")
+            expected.setdefault(target, []).append(f"{source}/{pattern}")
+    expected = {k: sorted(v) for k, v in expected.items()}
     got = {k: sorted(v) for k, v in PYPROJECT["tool"]["setuptools"]["data-files"].items()}
     assert got == expected
     for kind, (package, _, _) in KINDS.items():

@@ -48,8 +48,14 @@ def ament_python_setup(package: str, modules: tuple[str, ...], description: str)
     for kind, (owner, source_dir, patterns) in _data_kinds().items():
         if owner != package:
             continue
-        files = sorted({f for pattern in patterns for f in (REPO / source_dir).glob(pattern) if f.is_file()})
-        data_files.append((f"share/{package}/{kind}", [_relative(f, here) for f in files]))
+        by_folder: dict[str, set] = {}
+        for pattern in patterns:  # a pattern's subfolder stays a subfolder of share/<package>/<kind>
+            folder = os.path.dirname(pattern)
+            target = f"share/{package}/{kind}" + (f"/{folder}" if folder else "")
+            by_folder.setdefault(target, set()).update(
+                f for f in (REPO / source_dir).glob(pattern) if f.is_file())
+        data_files += [(target, [_relative(f, here) for f in sorted(files)])
+                       for target, files in by_folder.items()]
     setup(
         name=package,
         version=project["version"],
