@@ -22,7 +22,7 @@ import pytest
 from analysis.bag import open_bag
 from analysis.trial import analyse
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from stack_common import contract as c
+from stack_contract import names as n
 from tests.foxglove_client import FoxgloveClient
 
 REPO = Path(__file__).resolve().parent.parent
@@ -126,8 +126,12 @@ def trial(workspace):
                                  str(data / "paper_gains.yaml"), "-p", "use_sim_time:=true", "-p",
                                  "wait_for_subscribers:=2", "-p", "state_timeout_s:=2.0", "-p",
                                  "reference_timeout_s:=2.0"),
-        "leg_description": start(install, env, run, "leg_description"),
-        "live_view": start(install, env, run, "live_view", "--ros-args", "-p", "port:=0"),
+        # As launch.sh starts them: readers of the streams only once the trial runs, so they
+        # never stand in for the recorder a node waits for at start-up.
+        "leg_description": start(install, env, run, "leg_description", "--ros-args", "-p",
+                                 "start_on_clock:=true", "-p", "use_sim_time:=true"),
+        "live_view": start(install, env, run, "live_view", "--ros-args", "-p", "port:=0", "-p",
+                           "start_on_clock:=true"),
     }
     sim = start(install, env, run, "sim_node", "--ros-args", "-p", "rate_hz:=1000.0", "-p", "mode:=lockstep",
                 "-p", f"duration_s:={DURATION_S}", "-p", "wait_for_subscribers:=2", "-p", "clock_every:=10",
@@ -161,8 +165,8 @@ def test_a_lockstep_trial_from_the_install_space_equals_the_offline_loop(trial):
     bag, codes, logs, _ = trial
     assert all(code == 0 for code in codes.values()), (codes, logs)
     trial = analyse(open_bag(bag), plot_points=None)
-    n = round(DURATION_S * 1000)
-    assert trial.completeness.missing == 0 and trial.topic_counts[c.JOINT_STATES] == n
+    n_samples = round(DURATION_S * 1000)
+    assert trial.completeness.missing == 0 and trial.topic_counts[n.JOINT_STATES] == n_samples
     offline = simulate(settings=ClosedLoopSettings(duration_s=DURATION_S))
     np.testing.assert_array_equal(trial.series["x"], offline.x)
     np.testing.assert_array_equal(trial.series["u"], offline.u)

@@ -21,7 +21,7 @@ from analysis.bag import open_bag
 from analysis.trial import analyse
 from leg_description.urdf import leg_urdf
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
-from stack_common import contract as c
+from stack_contract import names as n
 from stack_contract.samples import joint_state_from_cdr
 from tests.foxglove_client import FoxgloveClient
 
@@ -54,7 +54,7 @@ def watched(tmp_path_factory):
         # the recorder's CPU like any other program would (docs/ros2.md).
         os.sched_setscheduler(threading.get_native_id(), os.SCHED_IDLE, os.sched_param(0))
         client = watched["client"] = FoxgloveClient(url)
-        client.subscribe(c.JOINT_STATES, "/robot_description", "/tf")
+        client.subscribe(n.JOINT_STATES, "/robot_description", "/tf")
         client.pump_until(lambda: proc.poll() is not None, 300)
         client.close()
 
@@ -78,11 +78,15 @@ def test_the_viewer_sees_the_leg_move(watched):
     code, out, client, _ = watched
     assert client.count("/robot_description") >= 1
     assert leg_urdf().encode() in client.received.messages["/robot_description"][-1][1]
-    states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(c.JOINT_STATES, [])]
-    assert len(states) > 20, out  # the newest one 100 times a second of wall time (max_rate_hz)
+    states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(n.JOINT_STATES, [])]
+    # How many arrive is the observers' share of two busy cores (SCHED_IDLE: none while the loop
+    # and the recorder want both; benchmarks/bench_live.py counts them on a quiet machine), so
+    # this checks what holds at any share: newer states each time, the leg in motion, its TF.
+    assert len(states) >= 2, out
     ks = [s.k for s in states]
-    assert ks == sorted(ks) and ks[-1] >= 0.9 * DURATION_S * 1000  # near the end (taken at 100 Hz)
-    assert client.count("/tf") >= 10  # 20 Hz of sim time over 2 s, best effort
+    assert ks == sorted(set(ks))
+    assert not np.array_equal(states[0].q, states[-1].q)
+    assert client.count("/tf") >= 1
 
 
 def test_a_taken_port_fails_the_launch_naming_it(tmp_path):
