@@ -98,6 +98,13 @@ def test_the_packages_wrap_every_python_package_once():
     assert len(set(wrapped)) == len(wrapped)
 
 
+def test_every_node_has_a_console_script():
+    wrapped = {m for p in PACKAGES for m in wrapped_modules(p)}
+    nodes = {f"{m}.node:main" for m in wrapped if (REPO / m / "node.py").is_file()}
+    nodes.add("hardware_bridge.hold:main")  # hold_posture, the rig's bring-up node
+    assert nodes <= set(PYPROJECT["project"]["scripts"].values())
+
+
 def test_every_console_script_belongs_to_a_wrapped_module():
     wrapped = {m for p in PACKAGES for m in wrapped_modules(p)}
     for name, target in PYPROJECT["project"]["scripts"].items():
