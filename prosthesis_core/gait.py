@@ -37,7 +37,6 @@ import numpy as np
 from numba import njit
 
 from .bounds import Bound
-from .data_files import data_file
 from .gait_file import (  # noqa: F401 (GaitFileError and the columns are part of this API)
     ACCELERATION_COLUMNS,
     POSITION_COLUMNS,
@@ -553,6 +552,14 @@ def _rising_crossings(t: np.ndarray, signal: np.ndarray, level: float) -> np.nda
     idx = np.nonzero((signal[:-1] < level) & (signal[1:] >= level))[0]
     frac = (level - signal[idx]) / (signal[idx + 1] - signal[idx])
     return t[idx] + frac * (t[idx + 1] - t[idx])
+
+
+def data_file(relative: str) -> Path:
+    # Imported when used: `python -m prosthesis_core.data_files` runs that module as __main__,
+    # and a copy imported beforehand by the package (through this one) makes runpy warn.
+    from .data_files import data_file as lookup
+
+    return lookup(relative)
 
 
 def __getattr__(name: str):
