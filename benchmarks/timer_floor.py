@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/timer_floor.py [--duration 60] [--rt-priority 50]
                                                [--cpu-latency US] [--json]
 
-The loop is the sim node's realtime loop without the node: sleep to the next 1 ms
-deadline, count a missed period when a tick starts more than one period late, catch
-up without skipping ticks (``--cpu-latency``: with /dev/cpu_dma_latency held, as
+The loop is the stack's one fixed-rate loop (``stack_common.fixed_rate.FixedRateLoop``,
+the sim's realtime loop and the composed real-time loop) with nothing in it: sleep to
+the next 1 ms deadline, count a missed period when a tick starts a period or more late,
+catch up without skipping ticks (``--cpu-latency``: with /dev/cpu_dma_latency held, as
 launch.sh --cpu-latency holds it). What this misses, any 1 kHz process on the machine misses;
 bench_ros and bench_bridge run it beside their realtime runs, at the same priority.
 """
@@ -17,13 +18,13 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from stack_common import cpu_latency  # noqa: E402
+from stack_common.fixed_rate import CATCH_UP, FixedRateLoop  # noqa: E402
 
 RATE_HZ = 1000.0
 
@@ -38,18 +39,14 @@ def measure(duration_s: float, rt_priority: int = 0) -> dict:
             print(f"timer_floor: SCHED_FIFO {rt_priority} refused ({exc}); normal priority",
                   file=sys.stderr)
             rt_priority = 0
-    period = 1.0 / RATE_HZ
     n = int(round(duration_s * RATE_HZ))
     lateness = np.empty(n)
-    deadline = time.perf_counter()
+    loop = FixedRateLoop(RATE_HZ, CATCH_UP)
+    loop.start()
     for k in range(n):
-        now = time.perf_counter()
-        if deadline > now:
-            time.sleep(deadline - now)
-            now = time.perf_counter()
-        lateness[k] = now - deadline
-        deadline += period
-    missed = int(np.count_nonzero(lateness > period))
+        tick = loop.next()
+        lateness[k] = tick.lateness_ns * 1e-9
+    missed = loop.missed_periods
     stalls = int(np.count_nonzero((lateness[1:] > 0.010) & (lateness[:-1] <= 0.010)))
     return {"ticks": n, "rt_priority": rt_priority, "missed_periods": missed,
             "missed_fraction": missed / n, "stalls_over_10ms": stalls,
