@@ -2,12 +2,18 @@
 
 Publishes sample k (/joint_states, /grf, /clock, all stamped t_k = k / rate) and
 integrates one period with the command held (zero-order hold), as the offline loop
-of :mod:`prosthesis_core.closed_loop` does:
+of :mod:`prosthesis_core.closed_loop` does (:mod:`sim_node.session` decides):
 
 * ``lockstep`` (default): sample k+1 is published only after the command answering
   sample k has arrived, so a run equals ``tuner evaluate`` sample for sample;
-* ``realtime``: a 1 kHz wall-clock loop applies the newest command, like a rig, and
-  counts missed periods, late commands and the state→command latency.
+* ``realtime``: a 1 kHz wall-clock loop (:class:`stack_common.fixed_rate.FixedRateLoop`)
+  applies the newest command, like a rig, and counts missed periods, late commands and
+  the state→command latency.
+
+Standalone, the node reads /effort_controller/commands. Composed with the controller
+in one process (``control_loop``, ``composed=True``), it subscribes to no command: the
+loop steps the plant and the controller in one thread and the node publishes for
+observers only.
 
 The latency statistics are the loop's, samples 1 on: sample 0 waits for the controller
 to come up (``first_answer_ms`` reports that hand-shake on its own).
@@ -20,7 +26,6 @@ import math
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import fields
 
 import numpy as np
@@ -43,16 +48,8 @@ from stack_common.conversions import (
     joint_state_cdr,
     stamp_for_sample,
 )
-from stack_common.diagnostics import (
-    ERROR,
-    OK,
-    WARN,
-    LatencyStats,
-    RateMeter,
-    RejectCounter,
-    SentStates,
-    diagnostic_array,
-)
+from stack_common.diagnostics import diagnostic_array
+from stack_common.fixed_rate import FixedRateLoop, Overrun
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -63,9 +60,15 @@ from stack_common.parameters import (
     integer_at_least,
 )
 from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
+from stack_common.plant_run import START, TIMED_OUT, PlantRun, PlantSample, StartGate
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
+from .session import SimSession
+
 MODES = ("lockstep", "realtime")
+# Realtime: a stall of up to 50 periods is caught up (each period still one sample); a longer
+# one (the machine, or a stopped process) is skipped, not replayed as a burst of samples.
+SIM_OVERRUN = Overrun(catch_up_limit=50)
 
 
 _READ_ONLY = {"read_only": True}  # a run's plant is fixed: restart the node to change it
@@ -158,103 +161,103 @@ class SimConfig:
 
 
 class SimNode(Node):
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, *, composed: bool = False, **kwargs) -> None:
         super().__init__(c.SIM_NODE, **c.with_own_clock(kwargs))
         self.config = SimConfig(declare(self, SIM_SPECS))
         cfg = self.config
-        self.plant = PlantSimulator(cfg.plant_leg, cfg.treadmill,
-                                    PlantConfig(cfg.rate_hz, cfg.settings.substeps), cfg.x0)
+        self.composed = composed
+        self.run = PlantRun(c.SIM_NODE, cfg.mode, cfg.rate_hz, self.get_logger().warning)
+        self.session = SimSession(PlantSimulator(cfg.plant_leg, cfg.treadmill,
+                                                 PlantConfig(cfg.rate_hz, cfg.settings.substeps), cfg.x0),
+                                  self.run, cfg.n_samples)
         self.done = Future()
-        self.exit_code = 0
-        self.k = 0
-        self.effort = np.zeros(3)  # applied over the period that ended at sample k
-        self.started = False
-        self.finished = False
-        self.rejects = RejectCounter(self.get_logger().warning)
-        self.latency = LatencyStats()
-        self.steps = RateMeter()
-        self.missed_periods = 0
-        self.max_tick_lateness = 0.0  # realtime: the loop's worst wake-up (s)
-        self.first_answer_s = None  # sample 0 published → its answer (the start-up hand-shake)
-        self.late_commands = 0
-        self.commands_received = 0
-        self._sent_at: deque[tuple[int, float]] = deque()
-        self._newest_command = np.zeros(3)
-        self._sent_states = SentStates()  # realtime: paired with /controller/state
-        self._last_command_time = 0.0
-        self.answered_k = -1
-        self._lock = threading.Lock()
-        self._t_start = 0.0
-        self._trial_clock_running = False
-        self._t_end = None
-        self._wait_started = time.monotonic()
+        self._gate = StartGate(time.monotonic(), cfg.wait_timeout_s,
+                               DISCOVERY_SETTLE_S if cfg.wait_for_subscribers else 0.0)
         self._rt_thread_started = False
-        self._matched_at = None
 
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
-        # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
-        self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
-                                                c.COMMAND_QOS, raw=True)
-        if cfg.mode == "realtime":
-            # The command has no stamp; /controller/state (t_s) says which sample it answered.
-            self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
-                                     c.CONTROLLER_STATE_QOS, raw=True)
+        self.sub_cmd = None
         clock = steady_clock()
-        self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
+        if not composed:
+            # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
+            self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
+                                                    c.COMMAND_QOS, raw=True)
+            if cfg.mode == "realtime":
+                # The command has no stamp; /controller/state (t_s) says which sample it answered.
+                self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
+                                         c.CONTROLLER_STATE_QOS, raw=True)
+            self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
         self.get_logger().info(
             f"{cfg.mode}, {cfg.rate_hz:g} Hz, {cfg.settings.substeps} RK4 sub-steps, scale "
-            f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
+            f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped")
+            + (", composed with the controller" if composed else ""))
+
+    @property
+    def rejects(self):
+        return self.run.rejects
+
+    @property
+    def exit_code(self) -> int:
+        return self.run.exit_code
+
+    @property
+    def k(self) -> int:
+        return self.session.k
 
     # --- start-up: wait until the readers are matched, so sample 0 is not lost ----------
-    def _try_start(self) -> None:
-        if self.started:
-            return
+    def readers_matched(self) -> bool:
         need = self.config.wait_for_subscribers
         ready = matched({"state": self.pub_state, "grf": self.pub_grf, "clock": self.pub_clock},
-                        {"state": need, "grf": need, "clock": max(need - 1, 0)}) \
-            and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
-        if ready and need and self._matched_at is None:
-            self._matched_at = time.monotonic()  # let the readers' side of discovery settle too
-        if ready and need and time.monotonic() - self._matched_at < DISCOVERY_SETTLE_S:
+                        {"state": need, "grf": need, "clock": max(need - 1, 0)})
+        if self.sub_cmd is not None:
+            ready = ready and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
+        return ready
+
+    def start_verdict(self) -> str:
+        """WAIT, START or TIMED_OUT (stack_common.plant_run.StartGate); a time-out says why."""
+        verdict = self._gate.poll(self.readers_matched(), time.monotonic())
+        if verdict == TIMED_OUT:
+            need = self.config.wait_for_subscribers
+            self.get_logger().error(
+                f"no controller after {self.config.wait_timeout_s:g} s: /joint_states has "
+                f"{self.pub_state.get_subscription_count()} reader(s), need {need}"
+                + ("" if self.sub_cmd is None else
+                   f"; /effort_controller/commands has {self.sub_cmd.get_publisher_count()} writer(s)"))
+        return verdict
+
+    def _try_start(self) -> None:
+        if self.run.started or self.run.finished:
             return
-        if not ready:
-            if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
-                self.get_logger().error(
-                    f"no controller after {self.config.wait_timeout_s:g} s: /joint_states has "
-                    f"{self.pub_state.get_subscription_count()} reader(s), need {need}; "
-                    f"/effort_controller/commands has {self.sub_cmd.get_publisher_count()} writer(s)")
-                self._finish(1)
+        verdict = self.start_verdict()
+        if verdict == TIMED_OUT:
+            self.finish(1)
+        if verdict != START:
             return
         self._start_timer.cancel()
-        self.started = True
-        self._t_start = time.perf_counter()
+        self.run.begin(time.perf_counter())
         set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, whole_process=True)
         # Sample 0 waits for its answer in both modes; realtime then runs on the wall clock.
-        self._publish_sample()
+        self._publish(self.session.sample())
 
-    def _publish_sample(self) -> None:
-        k, rate = self.k, self.config.rate_hz
-        self.pub_grf.publish(grf_cdr(k, rate, self.plant.grf[0], self.plant.grf[1]))
-        with self._lock:
-            sent = time.perf_counter()
-            if self.config.mode == "lockstep":
-                self._sent_at.append((k, sent))
-            else:
-                self._sent_states.published(k, sent)
-        self.pub_state.publish(joint_state_cdr(k, rate, self.plant.state, self.effort))
+    # --- samples out ----------------------------------------------------------------------
+    def sample_messages(self, sample: PlantSample) -> list:
+        """(publisher, serialized message) pairs of sample k: /grf, /joint_states, and /clock
+        on its decimation; the GRF first, so a controller has it when the state arrives."""
+        k, rate = sample.k, self.config.rate_hz
+        out = [(self.pub_grf, grf_cdr(k, rate, sample.grf[0], sample.grf[1])),
+               (self.pub_state, joint_state_cdr(k, rate, sample.state, sample.effort))]
         if publishes_clock(k, self.config.clock_every, self.config.n_samples):
-            self.pub_clock.publish(clock_cdr(k, rate))
+            out.append((self.pub_clock, clock_cdr(k, rate)))
+        return out
 
-    def _advance(self, effort: np.ndarray) -> None:
-        """Integrate one period with ``effort`` held: sample k → k + 1 (Eq. 1, RK4)."""
-        self.plant.step(effort)
-        self.effort = effort
-        self.k += 1
-        self.steps.tick()
-
-    def _run_complete(self) -> bool:
-        return self.config.n_samples is not None and self.k >= self.config.n_samples
+    def _publish(self, sample: PlantSample) -> None:
+        (grf_pub, grf), (state_pub, state), *clock = self.sample_messages(sample)
+        grf_pub.publish(grf)
+        self.session.published(sample.k, time.perf_counter())
+        state_pub.publish(state)
+        for pub, data in clock:
+            pub.publish(data)
 
     # --- commands -------------------------------------------------------------------
     def _on_command(self, data: bytes) -> None:
@@ -262,21 +265,10 @@ class SimNode(Node):
         try:
             effort = command_from_cdr(data)
         except MessageRejected as exc:
-            self.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
+            self.run.rejects.reject(exc.reason, exc.detail + " (zero effort applied instead)")
             effort = np.zeros(3)
-        with self._lock:
-            if self.started and not self._trial_clock_running:
-                self._trial_clock_running = True
-                # The trial's wall clock starts with the answer to sample 0, as the rig's does:
-                # a slow discovery at start-up is not part of the real-time factor.
-                self._t_start = now
-            if self.config.mode == "lockstep" and self._sent_at:  # one command per state
-                k, sent = self._sent_at.popleft()
-                self._add_latency(k, now - sent)
-            self.commands_received += 1
-            self._last_command_time = now
-            self._newest_command = effort
-        if not self.started or self.finished:
+        advance = self.session.on_command(effort, now)
+        if not self.run.started or self.run.finished:
             return
         if self.config.mode == "realtime":
             if not self._rt_thread_started:  # the controller is up: start the 1 kHz loop
@@ -284,11 +276,12 @@ class SimNode(Node):
                 self.get_logger().info("sample 0 answered: the 1 kHz loop starts")
                 threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
             return
-        self._advance(effort)
-        if self._run_complete():
-            self._finish(0)
-        else:
-            self._publish_sample()
+        if advance:
+            self.session.advance(effort)
+            if self.session.complete:
+                self.finish(0)
+            else:
+                self._publish(self.session.sample())
 
     # --- realtime -------------------------------------------------------------------------
     def _on_controller_state(self, data: bytes) -> None:
@@ -296,88 +289,36 @@ class SimNode(Node):
         t_s = controller_state_time_from_cdr(data)
         if t_s is None:
             return
-        k = int(round(t_s * self.config.rate_hz))
-        with self._lock:
-            latency = self._sent_states.answered(k, self._last_command_time)
-            if latency is not None:
-                self._add_latency(k, latency)
-                self.answered_k = max(self.answered_k, k)
-
-    def _add_latency(self, k: int, seconds: float) -> None:
-        if k == 0:
-            self.first_answer_s = seconds
-        else:
-            self.latency.add(seconds)
+        self.session.answered(int(round(t_s * self.config.rate_hz)))
 
     def _realtime_loop(self) -> None:
-        period = 1.0 / self.config.rate_hz
-        self._commands_at_last_tick = 0
         set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, whole_process=True)
-        deadline = time.perf_counter()  # sample 0 is answered: step now
-        while not self.finished:
-            now = time.perf_counter()
-            if deadline - now > 0:
-                time.sleep(deadline - now)
-                now = time.perf_counter()
-            late = now - deadline
-            self.max_tick_lateness = max(self.max_tick_lateness, late)
-            if late > 50 * period:
-                # The schedule is lost (the machine stalled, or the process was stopped):
-                # the periods that went by are skipped, not replayed, and each is a miss.
-                self.missed_periods += int(late / period)
-                deadline = now
-            elif late > period:
-                self.missed_periods += 1
-            with self._lock:
-                answered = self.commands_received > self._commands_at_last_tick
-                self._commands_at_last_tick = self.commands_received
-                effort = self._newest_command.copy()
-            if not answered:
-                self.late_commands += 1
-            self._advance(effort)
-            if self._run_complete():
-                self._finish(0)
+        loop = FixedRateLoop(self.config.rate_hz, SIM_OVERRUN)
+        loop.start()  # sample 0 is answered: step now
+        while not self.run.finished:
+            tick = loop.next()
+            self.run.missed_periods = loop.missed_periods
+            self.run.tick_was_late(tick.wake_lateness_ns * 1e-9)
+            self.session.advance(self.session.realtime_effort())
+            if self.session.complete:
+                self.finish(0)
                 return
-            self._publish_sample()
-            deadline += period
+            self._publish(self.session.sample())
 
     # --- reports --------------------------------------------------------------------------
     def summary(self) -> dict:
-        wall = (self._t_end or time.perf_counter()) - self._t_start if self.started else 0.0
-        sim_time = self.k / self.config.rate_hz
-        return {"node": c.SIM_NODE, "mode": self.config.mode, "steps": self.k,
-                "sim_time_s": sim_time, "wall_time_s": wall,
-                "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
-                "missed_periods": self.missed_periods, "late_commands": self.late_commands,
-                "max_tick_lateness_us": self.max_tick_lateness * 1e6,
-                "first_answer_ms": None if self.first_answer_s is None else self.first_answer_s * 1e3,
-                "rejected": dict(self.rejects.counts), **self.latency.percentiles_us()}
+        return self.run.summary(time.perf_counter())
 
     def _publish_diagnostics(self, final: bool = False) -> None:
-        s = self.summary()
-        level = OK
-        if self.rejects.total or self.missed_periods or self.late_commands:
-            level = WARN
-        if self.exit_code:
-            level = ERROR
-        state = "finished" if self.finished else ("running" if self.started else "waiting for the controller")
-        values = {"mode": s["mode"], "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
-                  "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.steps.rate():.1f}",
-                  "real_time_factor": f"{s['real_time_factor']:.4f}",
-                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
-                  "max_tick_lateness_us": f"{s['max_tick_lateness_us']:.1f}",
-                  "first_answer_ms": "" if s["first_answer_ms"] is None else f"{s['first_answer_ms']:.3f}",
-                  **self.latency.values("state_to_command_latency"), **self.rejects.values(),
-                  "final": str(final).lower()}
+        level, state = self.run.status()
+        values = self.run.diagnostic_values(time.perf_counter(), final)
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(self.k, self.config.rate_hz),
                                                c.SIM_NODE, level, state, values))
 
-    def _finish(self, code: int) -> None:
-        if self.finished:
+    def finish(self, code: int) -> None:
+        """The run is over: the final report, every reader acknowledged, the summary line."""
+        if not self.run.end(code, time.perf_counter()):
             return
-        self.finished = True
-        self.exit_code = code
-        self._t_end = time.perf_counter()
         self._publish_diagnostics(final=True)
         # Every reader (the recorder above all) has the last samples before we go.
         from rclpy.duration import Duration
