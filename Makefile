@@ -47,7 +47,7 @@ SCRIPTS := ros2_ws/launch.sh ros2_ws/robustness.sh .ci/run ros2_ws/interfaces/in
 # ruff on the Python, shellcheck on the shell scripts
 lint: $(TF2_MSGS)
 	$(PY) -m ruff check prosthesis_core tuner analysis stack_common stack_contract sim_node controller_node \
-		reference_node recorder hardware_bridge rig_emulator leg_description live_view benchmarks tests ros2_ws/src
+		reference_node recorder hardware_bridge rig_emulator leg_description live_view control_loop benchmarks tests ros2_ws/src
 	$(VENV)/bin/shellcheck $(SCRIPTS)
 
 # Speed figures (printed, never asserted); run on a quiet machine. See docs/*.md.

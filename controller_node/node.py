@@ -9,6 +9,13 @@ is a ROS parameter (``--params-file ros2_ws/config/paper_gains.yaml``) with a ty
 descriptor and the core's range (:mod:`prosthesis_core.bounds`); a runtime set is validated by
 :func:`prosthesis_core.gains_file.parameters_from_mapping` and applied after it is accepted
 (``stack_common.parameters``). The rate and the start-up settings are read-only.
+
+Standalone, the node answers /joint_states and /grf from its executor's callbacks.
+Composed with the plant in one process (``control_loop``, ``composed=True``), it
+subscribes to neither: the loop thread steps the session for each sample
+(:class:`controller_node.composed.LoopController`), the references reach it through a
+window the executor thread fills (never a wait on the loop's side), a parameter set is
+handed to the loop's next tick, and the node publishes for observers only.
 """
 
 from __future__ import annotations
@@ -41,7 +48,8 @@ from stack_common.conversions import (
     joint_state_from_cdr,
     reference_from_cdr,
 )
-from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, RejectCounter, diagnostic_array
+from stack_common.diagnostics import ERROR, OK, WARN, diagnostic_array
+from stack_common.handover import LatestValue, ReferenceWindow
 from stack_common.parameters import (
     FIFO_PRIORITY,
     WAIT_FOR_SUBSCRIBERS,
@@ -53,7 +61,8 @@ from stack_common.parameters import (
 from stack_common.polled import PolledSubscriptions
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
-from .session import DUPLICATE, STARTUP_TIMEOUT_S, ControllerSession
+from .report import ControllerCounters
+from .session import STARTUP_TIMEOUT_S, ControllerSession
 
 GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
 _DESCRIPTIONS = {
@@ -96,45 +105,60 @@ def validate_gains(values: dict) -> ControllerParameters:
 
 
 class ControllerNode(Node):
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, *, composed: bool = False, **kwargs) -> None:
         super().__init__(c.CONTROLLER_NODE, **c.with_own_clock(kwargs))
         values = {**declare(self, GAIN_SPECS), **declare(self, NODE_SPECS)}
         params = self._validate({k: values[k] for k in GAIN_PARAMETERS})
+        self.composed = composed
         self.session = ControllerSession(params)
-        install_callbacks(self, GAIN_SPECS, self._validate, self.session.update_parameters)
+        # Composed, the loop thread owns the session: an accepted set is applied at its next tick.
+        self.parameter_sets = LatestValue()
+        install_callbacks(self, GAIN_SPECS, self._validate,
+                          self.parameter_sets.put if composed else self.session.update_parameters)
         wait = values["wait_for_subscribers"]
         self.wait_for_subscribers = wait
         self.session.startup_timeout_s = values["startup_timeout_s"]
         self.ready = wait == 0
         self._matched_at = None
-        self.rejects = RejectCounter(self.get_logger().warning)
-        self.latency = LatencyStats()
-        self.commands = RateMeter()
-        self.duplicates = 0
-        self.watchdog_message = None
-        self.watchdog_events = 0
+        self.counters = ControllerCounters(self.get_logger().warning)
+        self.references = ReferenceWindow() if composed else None
+        if composed:
+            self.counters.separate_reference_rejects()  # the executor thread takes references
 
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
-        # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth of
-        # this node's time on the lockstep critical path.
-        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
         # References are published far ahead (the reference node's look-ahead): taken in
-        # batches by the watchdog timer, or when a state's own is not in yet, instead of a
-        # callback each (which arrived ten at a time, on the critical path of every 10th step).
+        # batches by a timer, or when a state's own is not in yet, instead of a callback
+        # each (which arrived ten at a time, on the critical path of every 10th step).
         self._polled = PolledSubscriptions(self)
         self.sub_reference = self._polled.create(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
-                                 raw=True)
         clock = steady_clock()
-        self.create_timer(values["watchdog_period_s"], self._on_watchdog, clock=clock)
+        period = values["watchdog_period_s"]
+        if composed:
+            self.create_timer(period, self._take_references, clock=clock)
+        else:
+            # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth
+            # of this node's time on the lockstep critical path.
+            self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
+            self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
+                                     raw=True)
+            self.create_timer(period, self._on_watchdog, clock=clock)
+            set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
-        set_fifo_priority(values["fifo_priority"], self.get_logger().warning,
-                          whole_process=True)
         g = params.gains
         self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
-                               f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}")
+                               f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}"
+                               + (", composed with the plant" if composed else ""))
+
+    # The counters by their old names (tests and tools read them).
+    @property
+    def rejects(self):
+        return self.counters.rejects
+
+    @property
+    def latency(self):
+        return self.counters.latency
 
     def _validate(self, values: dict) -> ControllerParameters:
         return validate_gains({**values, "use_sim_time": self.get_parameter("use_sim_time").value})
@@ -163,12 +187,24 @@ class ControllerNode(Node):
         self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
 
     def _take_references(self) -> None:
-        """Every /reference message waiting, into the session (a bad one counted)."""
+        """Every /reference message waiting, into the session, or composed into the loop's
+        window (a bad one counted)."""
+        rate = self.session.rate_hz
         while (taken := self.sub_reference.take()) is not None:
             try:
-                self.session.on_reference(reference_from_cdr(taken[0], self.session.rate_hz))
+                sample = reference_from_cdr(taken[0], rate)
             except MessageRejected as exc:
-                self.rejects.reject("reference_" + exc.reason, exc.detail)
+                self.counters.reference_rejects.reject("reference_" + exc.reason, exc.detail)
+                continue
+            if self.references is not None:
+                self.references.put(sample.k, sample.reference)
+            else:
+                self.session.on_reference(sample)
+
+    def is_ready(self) -> bool:
+        """Its readers (the plant and the recorder on the commands, the recorder on
+        /controller/state) and a reference node matched, and the discovery settled."""
+        return self._is_ready()
 
     def _is_ready(self) -> bool:
         if not self.ready:
@@ -187,21 +223,25 @@ class ControllerNode(Node):
         return self.ready
 
     def _report(self, rejected) -> None:
-        for reason, detail in rejected:
-            if reason == DUPLICATE:
-                self.duplicates += 1
-            else:
-                self.rejects.reject(reason, detail)
+        self.counters.report(rejected)
 
     # --- outputs -----------------------------------------------------------------------
     def _answer(self, answer, t0: float) -> None:
         if answer is None:  # waiting for GRF / reference, or for the plant's reader to match
             return
         self.pub_cmd.publish(command_cdr(answer.effort))
-        self.latency.add(time.perf_counter() - t0)
-        self.commands.tick()
+        self.counters.latency.add(time.perf_counter() - t0)
+        self.counters.commands.tick()
         if answer.stepped:
-            self.watchdog_message = None
+            self.counters.stepped()
+            self.pub_state.publish(controller_state_cdr(sample_time(answer.k, self.session.rate_hz),
+                                                        answer.monitor, answer.effort, answer.te_hat))
+
+    def publish_answer(self, answer) -> None:
+        """Composed: the command and controller state of an answer, for observers (called
+        by the loop's observer thread; the loop applied the effort already)."""
+        self.pub_cmd.publish(command_cdr(answer.effort))
+        if answer.stepped:
             self.pub_state.publish(controller_state_cdr(sample_time(answer.k, self.session.rate_hz),
                                                         answer.monitor, answer.effort, answer.te_hat))
 
@@ -213,34 +253,17 @@ class ControllerNode(Node):
         answer, rejected, message = self.session.watchdog(now)
         self._report(rejected)
         if message is not None:
-            self.watchdog_events += 1
-            self.watchdog_message = message
-            self.get_logger().warning(message, throttle_duration_sec=1.0)
+            self.counters.watchdog_said(message)
         if answer is not None:
             self.pub_cmd.publish(command_cdr(answer.effort))
 
+    def publish_diagnostics(self) -> None:
+        self._publish_diagnostics()
+
     def _publish_diagnostics(self) -> None:
-        s = self.session
-        level, message = OK, "running" if s.last_answered >= 0 else "waiting for states"
-        if self.rejects.total:
-            level, message = WARN, f"{self.rejects.total} message(s) rejected"
-        if self.watchdog_message:
-            level, message = WARN, self.watchdog_message
-        if s.faulted:
-            level, message = ERROR, "controller produced a non-finite effort: zero effort"
-        steps = s.controller.steps
-        values = {"rate_hz": f"{s.rate_hz:g}", "command_rate_hz": f"{self.commands.rate():.1f}",
-                  "samples_answered": steps, "last_sample": s.last_answered,
-                  "duplicates_resent": self.duplicates, "watchdog_events": self.watchdog_events,
-                  "zero_effort": str(bool(self.watchdog_message) or s.faulted).lower(),
-                  "adaptation_active": str(steps > 0 and s.adaptation_active_samples > 0
-                                           and s.adapting_now()).lower(),
-                  "adaptation_active_fraction":
-                      f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
-                  "effort_clamped_samples": s.clamped_samples,
-                  **self.latency.values("state_to_command_latency"), **self.rejects.values()}
+        level, message = self.counters.status(self.session, OK, WARN, ERROR)
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,
-                                               level, message, values))
+                                               level, message, self.counters.values(self.session)))
 
     def destroy_node(self) -> None:
         self._polled.destroy()

@@ -1,20 +1,23 @@
 #!/usr/bin/env bash
-# Launch the prosthesis stack: plant, controller, gait reference and recorder, each its own
-# process; wait for the trial; stop everything; finalise the bag; print a summary.
+# Launch the prosthesis stack: plant, controller, gait reference and recorder; wait for the
+# trial; stop everything; finalise the bag; print a summary.
 #
 #   ros2_ws/launch.sh [--duration S] [--mode lockstep|realtime] [--plant sim|hardware|EXECUTABLE]
-#                     [--params FILE] [--scale K] [--gait FILE.csv [--gait-period S]] [--bag DIR] [--domain-id N]
-#                     [--compose] [--rt-priority N] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
-#                     [--clock-every N] [--background-nice N] [--cpu-latency US] [--namespace NS]
+#                     [--topology composed|distributed|single-process] [--params FILE] [--scale K]
+#                     [--gait FILE.csv [--gait-period S]] [--bag DIR] [--domain-id N] [--rt-priority N]
+#                     [--cpu-latency US|off] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
+#                     [--clock-every N] [--background-nice N] [--namespace NS]
 #                     [--tf] [--live [PORT]]
 #
-# The run ends when the plant exits (sim_node exits after --duration). Ctrl-C stops all
-# nodes and still leaves a finalised bag. --compose runs all nodes in one process;
-# --rt-priority N (realtime) runs the plant loop and the controller SCHED_FIFO at N.
+# The run ends when the plant exits (the sim after --duration). Ctrl-C stops all nodes and
+# still leaves a finalised bag. --topology (sim only): composed (default) runs the sim and
+# the controller in one process, the loop in one thread; distributed, every node its own
+# process; single-process, every node in one process. --rt-priority N: the loop SCHED_FIFO
+# at N; --cpu-latency US: hold /dev/cpu_dma_latency at US (0: idle CPUs poll, not halt).
+# In realtime with the sim both default on (50, 0) where the process may, and a refusal
+# is one warning line; --rt-priority 0 and --cpu-latency off turn them off.
 # --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
 # --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
-# --cpu-latency US: hold /dev/cpu_dma_latency at US for the run (0: idle CPUs poll, not
-# halt; real-time tuning, needs write access; refused = a warning, the run goes on).
 # On a terminal, one line of progress a second (sim time, missed periods, latency p99,
 # safety state, from /diagnostics); nothing of it when the output is not a terminal.
 # --namespace NS: every node in ROS namespace NS (e.g. /leg1: /leg1/joint_states ...), so
@@ -44,8 +47,8 @@ GAIT=""
 GAIT_PERIOD=""
 BAG=""
 DOMAIN_ID=0
-COMPOSE=0
-RT_PRIORITY=0
+TOPOLOGY=""
+RT_PRIORITY=""
 MODE_SET=0  # --plant hardware defaults to realtime
 RIG=""
 CLOCK_EVERY=10
@@ -57,7 +60,7 @@ LIVE=0
 LIVE_PORT=8765
 
 usage() {
-    sed -n '2,30p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -74,7 +77,8 @@ while [[ $# -gt 0 ]]; do
         --gait-period) need_value "$@"; GAIT_PERIOD="$2"; shift 2 ;;
         --bag) need_value "$@"; BAG="$2"; shift 2 ;;
         --domain-id) need_value "$@"; DOMAIN_ID="$2"; shift 2 ;;
-        --compose) COMPOSE=1; shift ;;
+        --topology) need_value "$@"; TOPOLOGY="$2"; shift 2 ;;
+        --compose) die_usage "--compose is now --topology single-process (every node in one process)" ;;
         --rt-priority) need_value "$@"; RT_PRIORITY="$2"; shift 2 ;;
         --rig) need_value "$@"; RIG="$2"; shift 2 ;;
         --clock-every) need_value "$@"; CLOCK_EVERY="$2"; shift 2 ;;
@@ -93,11 +97,13 @@ is_positive_number "$DURATION" || die_usage "--duration must be a number of seco
 is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SCALE'"
 [[ "$MODE" == lockstep || "$MODE" == realtime ]] || die_usage "--mode must be lockstep or realtime, got '$MODE'"
 { [[ "$DOMAIN_ID" =~ ^[0-9]+$ ]] && (( DOMAIN_ID <= 232 )); } || die_usage "--domain-id must be an integer 0..232, got '$DOMAIN_ID'"
-{ [[ "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( RT_PRIORITY <= 99 )); } || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
+{ [[ -z "$RT_PRIORITY" || "$RT_PRIORITY" =~ ^[0-9]+$ ]] && (( ${RT_PRIORITY:-0} <= 99 )); } \
+    || die_usage "--rt-priority must be an integer 0..99, got '$RT_PRIORITY'"
 { [[ "$CLOCK_EVERY" =~ ^[0-9]+$ ]] && (( CLOCK_EVERY >= 1 )); } || die_usage "--clock-every must be an integer >= 1, got '$CLOCK_EVERY'"
 { [[ "$BACKGROUND_NICE" =~ ^[0-9]+$ ]] && (( BACKGROUND_NICE <= 19 )); } || die_usage "--background-nice must be an integer 0..19, got '$BACKGROUND_NICE'"
-{ [[ -z "$CPU_LATENCY" || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] && (( ${CPU_LATENCY:-0} <= 2000000000 )); } \
-    || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000, got '$CPU_LATENCY'"
+{ [[ -z "$CPU_LATENCY" || "$CPU_LATENCY" == off || "$CPU_LATENCY" =~ ^[0-9]{1,10}$ ]] \
+    && { [[ "$CPU_LATENCY" == off ]] || (( ${CPU_LATENCY:-0} <= 2000000000 )); }; } \
+    || die_usage "--cpu-latency must be an integer number of microseconds 0..2000000000 or 'off', got '$CPU_LATENCY'"
 [[ -z "$NAMESPACE" || "$NAMESPACE" =~ ^(/[A-Za-z_][A-Za-z0-9_]*)+$ ]] \
     || die_usage "--namespace must be a ROS namespace such as /leg1 (/-separated names of letters, digits, _), got '$NAMESPACE'"
 { [[ "$LIVE_PORT" =~ ^[0-9]{1,5}$ ]] && (( LIVE_PORT <= 65535 )); } \
@@ -156,7 +162,7 @@ start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags
         RIG_HOST="${line%:*}"
         RIG_PORT="${line##*:}"
     fi
-    PLANT_ARGS+=(-p "rig_host:=$RIG_HOST" -p "rig_port:=$RIG_PORT")
+    PLANT_PARAMS+=(-p "rig_host:=$RIG_HOST" -p "rig_port:=$RIG_PORT")
     echo "launch.sh: rig $RIG_HOST:$RIG_PORT ($RIG)"
 }
 rig_report() {  # after the run: what the emulator saw (its counters are in its stats file)
@@ -164,7 +170,24 @@ rig_report() {  # after the run: what the emulator saw (its counters are in its 
     grep -h "rig_emulator: stopped" "$LOGS/rig_emulator.log" || true
 }
 # --- end of --plant hardware ---------------------------------------------------------------------
-(( COMPOSE == 0 )) || [[ "$PLANT" == sim ]] || die_usage "--compose runs the sim in-process; it cannot be combined with --plant EXECUTABLE"
+# --- topology: the sim and the controller in one process unless asked otherwise ---------------------
+if [[ -z "$TOPOLOGY" ]]; then
+    TOPOLOGY=distributed
+    [[ "$PLANT" == sim ]] && TOPOLOGY=composed
+fi
+case "$TOPOLOGY" in
+    composed|single-process)
+        [[ "$PLANT" == sim ]] || die_usage "--topology $TOPOLOGY runs the sim in-process; --plant $PLANT runs as its own process (--topology distributed)" ;;
+    distributed) ;;
+    *) die_usage "--topology must be composed, distributed or single-process, got '$TOPOLOGY'" ;;
+esac
+# --- real-time settings: on by default in realtime with the sim, where the process may -----------
+if [[ "$MODE" == realtime && "$PLANT" == sim ]]; then
+    [[ -n "$RT_PRIORITY" ]] || RT_PRIORITY=50
+    [[ -n "$CPU_LATENCY" ]] || CPU_LATENCY=0
+fi
+RT_PRIORITY="${RT_PRIORITY:-0}"
+[[ "$CPU_LATENCY" == off ]] && CPU_LATENCY=""
 [[ -x "$PY" ]] || die_usage "no Python at $PY (run 'make test' once, or set PYTHON)"
 if [[ "$PLANT" == hardware && "$RIG" != emulator ]]; then  # the rig's key, before anything starts
     key_check="$("$PY" -m hardware_bridge.link check "$RIG_HOST" 2>&1)" \
@@ -217,19 +240,33 @@ GAIT_PATH=""
 WATCHDOG=()
 [[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0)
 
-PLANT_ARGS=(--ros-args "${COMMON[@]}" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
-            "${GAIT_ARG[@]}" -p wait_for_subscribers:=2 -p "fifo_priority:=$RT_PRIORITY"
-            -p "clock_every:=$CLOCK_EVERY")
-CONTROLLER_ARGS=(--ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS" -p use_sim_time:=true
-                 -p wait_for_subscribers:=2
-                 "${WATCHDOG[@]}" -p "fifo_priority:=$RT_PRIORITY")
+# Each node's parameters (without --ros-args: the composed process takes them per node).
+# Readers before the first sample: the plant's and controller's are each other and the
+# recorder (2); composed, the recorder only (1): the loop reads no topic.
+READERS=2
+[[ "$TOPOLOGY" == composed ]] && READERS=1
+plant_params() {  # after the real-time settings are known (a refused priority is 0)
+    PLANT_PARAMS=(-p "rate_hz:=$RATE" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
+                  "${GAIT_ARG[@]}" -p "wait_for_subscribers:=$READERS" -p "fifo_priority:=$RT_PRIORITY"
+                  -p "clock_every:=$CLOCK_EVERY")
+    CONTROLLER_SETS=(-p use_sim_time:=true -p "wait_for_subscribers:=$READERS" "${WATCHDOG[@]}"
+                     -p "fifo_priority:=$RT_PRIORITY")
+}
+per_node() {  # per_node FLAG -p a:=1 ...: the same as FLAG a:=1 ... (python -m control_loop's options)
+    local flag="$1"; shift
+    PER_NODE=()
+    while [[ $# -gt 0 ]]; do
+        [[ "$1" == -p ]] && PER_NODE+=("$flag" "$2")
+        shift 2
+    done
+}
 REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}" -p "duration_s:=$DURATION"
                 -p wait_for_subscribers:=2)
 # The recorder stays at normal priority: at SCHED_FIFO it starved the reference node.
 # The trial's settings go into the bag's metadata.yaml custom_data, for offline analysis;
 # a file as its name and content hash (key_sha256), never this machine's path.
 file_data() { echo "$1=$(basename "$2");$1_sha256=$(sha256sum < "$2" | cut -d' ' -f1)"; }
-TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;$(file_data params "$PARAMS");clock_every=$CLOCK_EVERY"
+TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;topology=$TOPOLOGY;$(file_data params "$PARAMS");clock_every=$CLOCK_EVERY"
 if [[ "$PLANT" == sim || "$PLANT" == hardware ]]; then TRIAL_DATA+=";plant=$PLANT"
 else TRIAL_DATA+=";$(file_data plant "${PLANT_CMD[0]}")"; fi
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";$(file_data gait "$GAIT")"
@@ -266,6 +303,8 @@ stop_node() {  # stop_node NAME [SECONDS]: SIGINT, then SIGTERM, then SIGKILL
     return 0
 }
 
+REFUSED=()  # real-time settings the system refused, with why (one warning line names them all)
+REFUSED_KEYS=()  # the same for the bag's metadata (no ':' or ';': the value is YAML in a key=value list)
 hold_cpu_latency() {  # --cpu-latency: the kernel's request lives as long as its holder process
     [[ -n "$CPU_LATENCY" ]] || return 0
     # CPU_LATENCY_DEVICE: another device file (the tests use one that cannot be opened).
@@ -281,10 +320,32 @@ hold_cpu_latency() {  # --cpu-latency: the kernel's request lives as long as its
         alive "$(pid_of cpu_latency)" || break
         sleep 0.1; t=$((t + 1))
     done
-    echo "launch.sh: warning: --cpu-latency $CPU_LATENCY not applied, running without it:" \
-         "$(tail -n 1 "$LOGS/cpu_latency.log")" >&2
+    REFUSED+=("--cpu-latency $CPU_LATENCY ($(tail -n 1 "$LOGS/cpu_latency.log" | sed 's/^cpu_latency: //'))")
+    REFUSED_KEYS+=("cpu_latency_us $CPU_LATENCY")
     stop_node cpu_latency 1
     unset 'NAMES[-1]' 'PIDS[-1]'
+}
+check_rt_priority() {  # --rt-priority: the nodes would only warn, so ask the kernel first
+    (( RT_PRIORITY > 0 )) || return 0
+    local why
+    if why="$("$PY" -m stack_common.rt_thread "$RT_PRIORITY" 2>&1)"; then
+        echo "launch.sh: SCHED_FIFO $RT_PRIORITY for the loop"
+    else
+        REFUSED+=("--rt-priority $RT_PRIORITY ($why)")
+        REFUSED_KEYS+=("rt_priority $RT_PRIORITY")
+        RT_PRIORITY=0
+    fi
+}
+apply_rt_settings() {  # what was applied, and what was refused, go into the bag's metadata
+    check_rt_priority
+    hold_cpu_latency
+    TRIAL_DATA+=";rt_priority=$RT_PRIORITY"
+    (( ${#REFUSED[@]} )) || return 0
+    local why keys
+    printf -v why '%s; ' "${REFUSED[@]}"
+    printf -v keys '%s, ' "${REFUSED_KEYS[@]}"
+    echo "launch.sh: warning: real-time settings not applied, running without them: ${why%; }" >&2
+    TRIAL_DATA+=";rt_refused=${keys%, }"
 }
 
 PROGRESS_PID=""
@@ -348,13 +409,14 @@ trap 'INTERRUPTED=1' INT TERM
 trap '' PIPE
 trap 'stop_all' EXIT
 
-echo "launch.sh: $MODE, plant $PLANT, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
+echo "launch.sh: $MODE, plant $PLANT, $TOPOLOGY, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
-hold_cpu_latency
+apply_rt_settings
+plant_params
 start_observers || { stop_all; exit 1; }
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
-if (( COMPOSE )); then
+if [[ "$TOPOLOGY" == single-process ]]; then
     start_node composed "$PY" -m stack_common.compose --mode "$MODE" --duration "$DURATION" --scale "$SCALE" \
         --params "$PARAMS" --bag "$BAG" --clock-every "$CLOCK_EVERY" ${GAIT:+--gait "$GAIT"} \
         ${NAMESPACE:+--namespace "$NAMESPACE"} ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"} \
@@ -363,14 +425,26 @@ if (( COMPOSE )); then
 else
     start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
     start_node reference_node "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
-    start_node controller_node "$PY" -m controller_node "${CONTROLLER_ARGS[@]}"
-    PLANT_NAME=plant
-    [[ "$PLANT" == sim ]] && PLANT_NAME=sim_node
-    if [[ "$PLANT" == hardware ]]; then
-        PLANT_NAME=hardware_bridge
-        start_rig || { stop_all; exit 1; }
+    if [[ "$TOPOLOGY" == composed ]]; then
+        # The sim and the controller in one process (control_loop), each node's parameters its
+        # own; CONTROL_LOOP_ARGS: the process's options (the benchmarks' thread-layout runs).
+        per_node --sim "${PLANT_PARAMS[@]}"; LOOP_SIM=("${PER_NODE[@]}")
+        per_node --controller "${CONTROLLER_SETS[@]}"; LOOP_CONTROLLER=("${PER_NODE[@]}")
+        PLANT_NAME=control_loop
+        # shellcheck disable=SC2086  # CONTROL_LOOP_ARGS is split into flags on purpose
+        start_node control_loop "$PY" -m control_loop ${CONTROL_LOOP_ARGS:-} "${LOOP_SIM[@]}" \
+            "${LOOP_CONTROLLER[@]}" --ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS"
+    else
+        start_node controller_node "$PY" -m controller_node --ros-args "${NS_ARGS[@]}" \
+            --params-file "$CONTROLLER_PARAMS" "${CONTROLLER_SETS[@]}"
+        PLANT_NAME=plant
+        [[ "$PLANT" == sim ]] && PLANT_NAME=sim_node
+        if [[ "$PLANT" == hardware ]]; then
+            PLANT_NAME=hardware_bridge
+            start_rig || { stop_all; exit 1; }
+        fi
+        start_node "$PLANT_NAME" "${PLANT_CMD[@]}" --ros-args "${NS_ARGS[@]}" "${PLANT_PARAMS[@]}"
     fi
-    start_node "$PLANT_NAME" "${PLANT_CMD[@]}" "${PLANT_ARGS[@]}"
 fi
 
 start_progress  # after the last line the start-up prints, before the trial's first second
@@ -403,7 +477,7 @@ trap - INT TERM
 rig_report
 
 RECORDER_LOG="$LOGS/recorder.log"
-(( COMPOSE )) && RECORDER_LOG="$LOGS/composed.log"
+[[ "$TOPOLOGY" == single-process ]] && RECORDER_LOG="$LOGS/composed.log"
 if [[ -f "$BAG/metadata.yaml" ]] && ! grep -q "bag finalised" "$RECORDER_LOG" 2>/dev/null; then
     echo "launch.sh: error: the recorder did not finish the bag $BAG;" \
          "'$PY -m recorder repair $BAG' keeps every message it flushed" >&2

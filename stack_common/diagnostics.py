@@ -51,7 +51,9 @@ class LatencyStats:
     bins of 1 µs up to 5 ms, 10 µs up to 50 ms, 1 ms up to 10 s (one overflow bin above);
     a percentile is its bin's midpoint, the maximum is exact. (Percentiles over every
     sample of the run took 1-3 ms per 2 Hz report after a minute: a stall of the 1 kHz
-    loop twice a second.) Thread-safe: a realtime loop adds while the report timer reads.
+    loop twice a second.) Thread-safe: a realtime loop adds while the report timer reads;
+    the reader takes no lock (its copy of the bins is one C call under the GIL), so the
+    loop never waits for a report being built.
     """
 
     # (upper edge µs, bin width µs) of each range; the first bin of a range starts at
@@ -91,17 +93,17 @@ class LatencyStats:
         return self._n
 
     def percentiles_us(self) -> dict[str, float]:
-        with self._lock:
-            counts = np.frombuffer(self._counts, dtype=np.int64).copy()
-            n, max_us = self._n, self._max_us
+        counts = np.frombuffer(self._counts, dtype=np.int64).copy()
+        n, max_us = int(counts.sum()), self._max_us
         if n == 0:
             return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
         cumulative = np.cumsum(counts)
+        cap = max_us if max_us > float("-inf") else float("inf")  # read between a bin and the maximum
         out = {}
         for name, q in (("p50_us", 0.50), ("p99_us", 0.99)):
             i = int(np.searchsorted(cumulative, q * n))  # the bin holding the q-th sample
-            out[name] = float(min(self._lower_us[i] + self._width_us[i] / 2, max_us))
-        out["max_us"] = float(max_us)
+            out[name] = float(min(self._lower_us[i] + self._width_us[i] / 2, cap))
+        out["max_us"] = float(max_us) if max_us > float("-inf") else out["p99_us"]
         return out
 
     def values(self, prefix: str) -> dict[str, str]:

@@ -96,8 +96,17 @@ class PlantRun:
             self._t_start = now
 
     @property
+    def started_at(self) -> float:
+        """When sample 0 went out, or (once running) when the trial clock started."""
+        return self._t_start
+
+    @property
     def trial_clock_running(self) -> bool:
         return self._trial_clock_running
+
+    def log_with(self, log_warning) -> None:
+        """Rejections logged through ``log_warning`` from now on (the composed loop: off its thread)."""
+        self.rejects = RejectCounter(log_warning)
 
     def end(self, code: int, now: float) -> bool:
         """The run is over (the first call wins); False when it already was."""

@@ -152,7 +152,7 @@ def test_duplicate_state_resends_without_stepping(rig):
     plant.state(2)
     assert spin_until(executor, lambda: len(plant.commands) == n + 1)
     np.testing.assert_array_equal(plant.commands[-1], plant.commands[-2])
-    assert controller.session.controller.steps == steps and controller.duplicates == 1
+    assert controller.session.controller.steps == steps and controller.counters.duplicates == 1
 
 
 def test_out_of_order_and_stale_states_are_rejected(rig):

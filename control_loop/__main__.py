@@ -1,0 +1,7 @@
+"""`python -m control_loop [options] --ros-args ...`"""
+
+import sys
+
+from .process import main
+
+sys.exit(main())

@@ -1,0 +1,102 @@
+"""The real-time loop: the plant and the controller stepped in one thread (no rclpy here).
+
+As ros2_control's controller manager runs read() → update() → write() for the hardware
+and its controllers in one real-time thread, each tick here is
+
+1. read: sample k from the plant (:meth:`sim_node.session.SimSession.sample`);
+2. update: the controller's answer to it (:meth:`controller_node.composed.LoopController.answer`);
+3. write: the effort applied to the plant, which integrates the period (sample k + 1);
+4. the sample and the answer handed to the observers' outbox
+   (:class:`stack_common.handover.ObserverOutbox`): the /joint_states, /grf, /clock,
+   /effort_controller/commands and /controller/state messages are published off this
+   thread, after the effort is applied, and never delay it.
+
+State → command latency is 1–3 (the plant's measurement in hand → the command applied),
+on the same terms as the standalone sim's (its state published → the command arrived).
+Sample 0 is the start-up hand-shake: it waits for its reference (up to the controller's
+``startup_timeout_s``), and its latency is ``first_answer_ms``. Then, in realtime, the
+fixed-rate loop (:class:`stack_common.fixed_rate.FixedRateLoop`, the sim's overrun
+policy) runs a tick per period; in lockstep the ticks follow one another at once, each
+sample waiting for its reference as the standalone controller does.
+
+A tick whose sample the controller could not answer (its reference missing) applies the
+newest effort again and counts a late command, as the standalone plant does when no
+command arrived in a period.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from controller_node.composed import LoopController
+from sim_node.session import SimSession
+from stack_common.fixed_rate import FixedRateLoop, Overrun
+from stack_common.handover import ObserverOutbox
+
+
+class ControlLoop:
+    def __init__(self, plant: SimSession, controller: LoopController, outbox: ObserverOutbox,
+                 observe_sample: Callable, observe_answer: Callable, *, realtime: bool, rate_hz: float,
+                 overrun: Overrun, clock_ns=time.monotonic_ns, sleep=time.sleep,
+                 perf=time.perf_counter) -> None:
+        self.plant = plant
+        self.controller = controller
+        self.outbox = outbox
+        self._observe_sample = observe_sample
+        self._observe_answer = observe_answer
+        self.realtime = realtime
+        self.rate_hz = rate_hz
+        self.overrun = overrun
+        self._clock_ns = clock_ns
+        self._sleep = sleep
+        self._perf = perf
+        self.held = np.zeros(3)  # the effort in force: the newest answer's
+        self.fixed_rate: FixedRateLoop | None = None
+        self.on_tick: Callable[[int], None] | None = None  # a test's probe, after each tick
+
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        """The loop thread's body: sample 0 (the hand-shake), then a tick per period until the
+        plant's run is complete or ``should_stop()``."""
+        run = self.plant.run
+        run.begin(self._perf())
+        self.step(wait=True)
+        if self.realtime:
+            self.fixed_rate = FixedRateLoop(self.rate_hz, self.overrun, clock_ns=self._clock_ns,
+                                            sleep=self._sleep)
+            self.fixed_rate.start()  # sample 0 is answered: sample 1 now
+        while not self.plant.complete and not should_stop():
+            if self.fixed_rate is not None:
+                tick = self.fixed_rate.next()
+                run.missed_periods = self.fixed_rate.missed_periods
+                run.tick_was_late(tick.wake_lateness_ns * 1e-9)
+            self.step(wait=not self.realtime)
+
+    def step(self, wait: bool) -> None:
+        """One tick: read sample k, answer it, apply the answer (sample k + 1), hand both to
+        the observers."""
+        run = self.plant.run
+        t_read = self._perf()
+        sample = self.plant.sample()
+        answer = self.controller.answer(sample, wait)
+        if answer is None:
+            run.late_commands += 1
+        else:
+            self.held = answer.effort
+        t_applied = self._perf()
+        self.plant.advance(self.held)  # write: the command applied, the plant's period integrated
+        if answer is not None:
+            run.commands_received += 1
+            if answer.k is not None:
+                since = run.started_at if sample.k == 0 else t_read  # sample 0: the hand-shake
+                run.answered_after(sample.k, t_applied - since)
+                self.controller.counters.latency.add(t_applied - t_read)
+            self.controller.counters.commands.tick()
+            run.trial_clock_starts(t_applied)
+        self.outbox.put(self._observe_sample, sample)
+        if answer is not None:
+            self.outbox.put(self._observe_answer, answer)
+        if self.on_tick is not None:
+            self.on_tick(sample.k)

@@ -1,0 +1,92 @@
+"""The controller's part of a tick of the composed real-time loop (no rclpy here).
+
+In its own process the controller node answers /joint_states and /grf messages; composed
+with the plant (``control_loop``), the loop thread hands it sample k directly and applies
+the effort it returns. The rules are the session's, so both hostings answer the same
+samples the same way:
+
+* the reference for sample k comes from the window the executor thread fills
+  (:class:`stack_common.handover.ReferenceWindow`); realtime never waits for it: a sample
+  without its reference is not answered (the plant holds the newest command, a late
+  command), is counted ``missing_reference`` when the next sample supersedes it, and after
+  ``state_timeout_s`` with no answered sample the watchdog's zero effort applies, as in
+  the standalone node;
+* lockstep (no deadline) and sample 0 in either mode (the start-up hand-shake) wait for
+  the reference up to ``reference_timeout_s`` (``startup_timeout_s`` for sample 0), then
+  the sample is answered with zero effort, as the standalone node's watchdog does;
+* a parameter set made on the executor thread is applied at the start of the next tick.
+"""
+
+from __future__ import annotations
+
+import time
+
+from stack_common.conversions import GrfSample, JointSample, ReferenceSample
+from stack_common.handover import LatestValue, ReferenceWindow
+from stack_common.plant_run import PlantSample
+from stack_contract.names import stamp_ns
+
+from .report import ControllerCounters
+from .session import Answer, ControllerSession
+
+# A wait that ends exactly at the session's timeout would find it not yet exceeded.
+_PAST_TIMEOUT_S = 0.001
+_WAIT_SLICE_S = 0.1  # how often a long wait checks whether the process is stopping
+
+
+class LoopController:
+    def __init__(self, session: ControllerSession, counters: ControllerCounters, references: ReferenceWindow,
+                 parameter_sets: LatestValue, *, clock=time.monotonic, should_stop=lambda: False) -> None:
+        self.session = session
+        self.counters = counters
+        self.references = references
+        self.parameter_sets = parameter_sets
+        self._clock = clock
+        self._should_stop = should_stop  # a wait for a reference ends early when the process stops
+
+    def answer(self, sample: PlantSample, wait: bool) -> Answer | None:
+        """The answer to sample k (an effort to apply), or None: nothing new to apply.
+
+        ``wait``: lockstep or the hand-shake, may wait for the reference (see the module)."""
+        session = self.session
+        params = self.parameter_sets.take()
+        if params is not None:
+            session.update_parameters(params)
+        now = self._clock()
+        k = sample.k
+        rate = session.rate_hz
+        ns = stamp_ns(k, rate)
+        reference = self.references.get(k)
+        if reference is not None:
+            session.on_reference(ReferenceSample(k, reference))
+        state = sample.state
+        session.on_grf(GrfSample(k, ns, sample.grf[0], sample.grf[1]))
+        answer, rejected = session.on_state(JointSample(k, ns, state[0:3], state[3:6], sample.effort), now)
+        if rejected:
+            self.counters.report(rejected)
+        while answer is None and wait and session.pending is not None and not self._should_stop():
+            answer = self._wait_for_reference(k)
+        if answer is None:
+            answer = self._watchdog(self._clock())
+        if answer is not None and answer.stepped:
+            self.counters.stepped()
+        return answer
+
+    def _wait_for_reference(self, k: int) -> Answer | None:
+        session = self.session
+        timeout = session.params.node["reference_timeout_s"] if session.last_answered >= 0 \
+            else session.startup_timeout_s
+        remaining = session.pending_since + timeout + _PAST_TIMEOUT_S - self._clock()
+        reference = self.references.wait_for(k, min(remaining, _WAIT_SLICE_S))
+        if reference is None:
+            return self._watchdog(self._clock())  # zero effort, counted, once the wait is over
+        session.on_reference(ReferenceSample(k, reference))
+        return session.try_step(self._clock())
+
+    def _watchdog(self, now: float) -> Answer | None:
+        answer, rejected, message = self.session.watchdog(now)
+        if rejected:
+            self.counters.report(rejected)
+        if message is not None:
+            self.counters.watchdog_said(message)
+        return answer

@@ -1,0 +1,176 @@
+"""What crosses between the real-time loop thread and the other threads of its process,
+without the loop ever waiting for one of them (no rclpy here).
+
+ros2_control's pattern: the controller manager's loop reads set-points from a
+realtime buffer and publishes for observers through a RealtimePublisher that drops
+rather than waits. Here:
+
+* :class:`ReferenceWindow`: the references the reference node publishes ahead (its
+  look-ahead, 500 samples), written by the executor thread as they arrive, read by the
+  loop for the sample it is answering. No lock on the loop's side: a slot is written
+  (invalidate, value, index) and read (index, value, index again) so a read during a
+  write sees "not there", never a torn value. The loop only waits in lockstep, which has
+  no deadline (``wait_for``).
+* :class:`LatestValue`: the newest of something set elsewhere (a parameter set), taken
+  by the loop at its next tick.
+* :class:`ObserverOutbox`: the loop's messages for observers (the recorder, live views),
+  published by a thread of its own; when that thread falls ``capacity`` items behind, new
+  items are dropped and counted. In lockstep (``synchronous``) the loop publishes them
+  itself and, every ``ack_every`` items, waits until every reader has acknowledged them,
+  so a writer's history never overwrites a sample the recorder has not received.
+
+CPython's GIL makes each list slot and attribute store atomic; what the loop must never
+do is block on a lock a non-real-time thread may hold while it is descheduled.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from queue import SimpleQueue
+
+WINDOW_SIZE = 4096  # > the reference node's look-ahead (500) and the writer history (1000)
+
+
+class ReferenceWindow:
+    def __init__(self, size: int = WINDOW_SIZE) -> None:
+        self._size = size
+        self._k = [-1] * size
+        self._values: list = [None] * size
+        self._waiting = False
+        self._changed = threading.Condition()
+        self.received = 0
+        self.newest = -1
+
+    def put(self, k: int, value) -> None:
+        """Sample k's reference (the writer: one thread). ``value`` is never changed after."""
+        i = k % self._size
+        self._k[i] = -1
+        self._values[i] = value
+        self._k[i] = k
+        self.received += 1
+        if k > self.newest:
+            self.newest = k
+        if self._waiting:
+            with self._changed:
+                self._changed.notify_all()
+
+    def get(self, k: int):
+        """Sample k's reference, or None when it has not arrived (or was overwritten)."""
+        i = k % self._size
+        if self._k[i] != k:
+            return None
+        value = self._values[i]
+        return value if self._k[i] == k else None
+
+    def wait_for(self, k: int, timeout_s: float):
+        """Lockstep only: sample k's reference, waiting up to ``timeout_s``; None if it did not come."""
+        value = self.get(k)
+        if value is not None or timeout_s <= 0:
+            return value
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            self._waiting = True
+            try:
+                while (value := self.get(k)) is None:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        return None
+                    self._changed.wait(remaining)
+            finally:
+                self._waiting = False
+        return value
+
+
+class LatestValue:
+    """``put`` from any thread; ``take`` returns the newest value once (None: nothing new)."""
+
+    def __init__(self) -> None:
+        self._value = None
+
+    def put(self, value) -> None:
+        self._value = value
+
+    def take(self):
+        value, self._value = self._value, None  # one tuple swap: atomic under the GIL
+        return value
+
+
+class ObserverOutbox:
+    """Observers' messages off the loop's critical path.
+
+    ``put(fn, *args)``: ``fn(*args)`` publishes (it encodes too, so that work leaves the
+    loop thread as well). ``synchronous``: call it at once in the caller's thread and, every
+    ``ack_every`` calls (0: never), ``wait_for_acks()`` (lockstep). Otherwise a thread started
+    by :meth:`start` calls it; ``dropped`` counts what came while ``capacity`` were waiting.
+    """
+
+    def __init__(self, *, synchronous: bool, capacity: int = 512, ack_every: int = 0,
+                 wait_for_acks: Callable[[], None] = lambda: None, on_error=None) -> None:
+        self.synchronous = synchronous
+        self.capacity = capacity
+        self._ack_every = ack_every
+        self._wait_for_acks = wait_for_acks
+        self._on_error = on_error or (lambda exc: None)
+        self._queue: SimpleQueue = SimpleQueue()
+        self._put = 0  # counters, each written by one thread only
+        self._done = 0
+        self.dropped = 0
+        self.published = 0
+        self.max_backlog = 0
+        self._thread: threading.Thread | None = None
+        self._stop = object()
+
+    @property
+    def backlog(self) -> int:
+        return self._put - self._done
+
+    def put(self, fn, *args) -> bool:
+        """Publish, or hand over for publishing; False when dropped."""
+        if self.synchronous:
+            self._call(fn, args)
+            if self._ack_every and self.published % self._ack_every == 0:
+                self._wait_for_acks()
+            return True
+        backlog = self._put - self._done
+        if backlog >= self.capacity:
+            self.dropped += 1
+            return False
+        if backlog + 1 > self.max_backlog:
+            self.max_backlog = backlog + 1
+        self._put += 1
+        self._queue.put((fn, args))
+        return True
+
+    def _call(self, fn, args) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - an observer's failure must not stop the loop
+            self._on_error(exc)
+        self.published += 1
+
+    def start(self, name: str = "observers", on_start: Callable[[], None] | None = None) -> None:
+        if self.synchronous or self._thread is not None:
+            return
+
+        def run() -> None:
+            if on_start is not None:
+                on_start()
+            while (item := self._queue.get()) is not self._stop:
+                self._call(*item)
+                self._done += 1
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 5.0) -> bool:
+        """Publish what is waiting, then stop the thread; True when everything went out."""
+        if self._thread is None:
+            self._wait_for_acks()
+            return True
+        self._queue.put(self._stop)
+        self._thread.join(timeout_s)
+        alive = self._thread.is_alive()
+        self._thread = None
+        return not alive and self.backlog == 0
