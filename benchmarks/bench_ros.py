@@ -7,20 +7,22 @@
 1. ``pingpong``: a bare rclpy ping-pong between two processes (EventsExecutor,
    reliable, Float64MultiArray of 3) under launch.sh's middleware settings: the
    middleware's own round-trip limit here (``pingpong_async``: rmw's default publication).
-2. ``lockstep``: ros2_ws/launch.sh, every node its own process, with the recorder;
+2. ``lockstep``: ros2_ws/launch.sh --topology distributed, every node its own process, with the recorder;
    steps per second, real-time factor, and the ratio to the ping-pong rate; each of
    launch.sh's speed settings undone in turn (``lockstep_async``,
    ``lockstep_clock_every_1``, ``lockstep_not_niced``); also with ``--rt-priority``
    (``lockstep_fifo``: plant and controller SCHED_FIFO). With ``--cpu-latency``
    (default 0; ``-1`` skips): the ping-pong and the lockstep run again with
    /dev/cpu_dma_latency held (``*_cpu_latency``), the ratio against that ping-pong.
-3. ``composed``: the same, all nodes in one process (launch.sh --compose); and
-   ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
-4. ``realtime``: launch.sh --mode realtime for 60 s at 1 kHz with ``--rt-priority``,
+3. ``composed``: the same, all nodes in one process (launch.sh --topology single-process);
+   ``lockstep_loop``: the sim and the controller in one process (--topology composed, the
+   default); and ``lockstep_single_executor``: separate processes on SingleThreadedExecutor.
+4. ``realtime``: launch.sh --mode realtime --topology distributed for 60 s at 1 kHz with ``--rt-priority``,
    ``realtime_cpu_latency`` with ``--cpu-latency`` as well, and
    ``realtime_normal_priority`` with neither: missed periods, late commands,
    state→command latency p50/p99/max; each right after the machine's own floor at the
    same priority (``*_timer_floor``: benchmarks/timer_floor.py, a bare 1 kHz loop).
+   The composed real-time loop against this floor is benchmarks/bench_rtloop.py.
 
 Targets: lockstep ≥ 2× real time and ≥ half the ping-pong rate;
 realtime ≤ 0.1 % missed periods and p99 latency ≤ 0.5 ms.
@@ -134,10 +136,11 @@ def _pingpong(domain_id: int, n: int) -> dict:
             child.wait()
 
 
-def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None) -> dict:
+def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None,
+           topology: str = "distributed") -> dict:
     bag = Path(tempfile.mkdtemp(prefix="bench_ros_")) / "bag"
     cmd = ["bash", str(LAUNCH), "--duration", str(duration), "--domain-id", str(domain_id),
-           "--bag", str(bag), *extra]
+           "--bag", str(bag), "--topology", topology, *extra]
     t0 = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600 + 5 * duration,
                          env={**os.environ, **(env or {})})
@@ -159,7 +162,7 @@ def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None
             "bag_messages": sum(summary["counts"].values()), "cost": summary["Cost"],
             "bag_joint_states": summary["counts"].get("/joint_states", 0),
             "bag_missing_samples": summary["missing_samples"],
-            "launch_wall_s": wall}
+            "launch_wall_s": wall, "plant": sim}
 
 
 def main(argv=None) -> int:
@@ -201,9 +204,10 @@ def main(argv=None) -> int:
     results["lockstep_fifo"] = launch(args.domain_id, args.duration, "--rt-priority", str(args.rt_priority))
     results["lockstep_single_executor"] = launch(args.domain_id, args.duration,
                                                  env={"PROSTHESIS_EXECUTOR": "single"})
-    results["composed"] = launch(args.domain_id, args.duration, "--compose")
+    results["composed"] = launch(args.domain_id, args.duration, topology="single-process")
+    results["lockstep_loop"] = launch(args.domain_id, args.duration, topology="composed")
     variants = ("lockstep", "lockstep_async", "lockstep_clock_every_1", "lockstep_not_niced",
-                "lockstep_fifo", "lockstep_single_executor", "composed")
+                "lockstep_fifo", "lockstep_single_executor", "composed", "lockstep_loop")
     for key in variants:
         results[key]["ratio_to_pingpong"] = results[key]["step_rate_hz"] / results["pingpong"]["rate_hz"]
     if latency is not None:
@@ -224,7 +228,7 @@ def main(argv=None) -> int:
         for key, priority, held in runs:
             # The machine's own floor at the same settings, just before: what a bare loop misses.
             results[key + "_timer_floor"] = measure_in_subprocess(args.realtime_s, priority, held)
-            extra = () if held is None else ("--cpu-latency", str(held))
+            extra = ("--cpu-latency", "off") if held is None else ("--cpu-latency", str(held))
             rt = launch(args.domain_id, args.realtime_s, "--mode", "realtime", "--rt-priority", str(priority),
                         *extra)
             rt["missed_fraction"] = rt["missed_periods"] / max(rt["steps"], 1)
@@ -249,7 +253,8 @@ def main(argv=None) -> int:
                     ("  same, /clock every sample", results["lockstep_clock_every_1"]),
                     ("  same, recorder not niced", results["lockstep_not_niced"]),
                     ("lockstep, separate processes + recorder, SCHED_FIFO", results["lockstep_fifo"]),
-                    ("lockstep, composed", co),
+                    ("lockstep, all nodes in one process", co),
+                    ("lockstep, sim and controller in one process (the loop)", results["lockstep_loop"]),
                     ("lockstep, separate processes, SingleThreadedExecutor",
                      results["lockstep_single_executor"]), *tuned):
         print(f"{name}: {r['step_rate_hz']:.0f} steps/s, real-time factor {r['real_time_factor']:.2f} "

@@ -36,6 +36,9 @@ from sim_node.session import SimSession
 from stack_common.fixed_rate import FixedRateLoop, Overrun
 from stack_common.handover import ObserverOutbox
 
+# A tick's timestamps (record_profile): its deadline, then after each stage of step().
+PROFILE_POINTS = ("deadline", "woke", "read", "answered", "integrated", "handed_over")
+
 
 class ControlLoop:
     def __init__(self, plant: SimSession, controller: LoopController, outbox: ObserverOutbox,
@@ -56,6 +59,13 @@ class ControlLoop:
         self.held = np.zeros(3)  # the effort in force: the newest answer's
         self.fixed_rate: FixedRateLoop | None = None
         self.on_tick: Callable[[int], None] | None = None  # a test's probe, after each tick
+        self.on_realtime_start: Callable[[], None] | None = None
+        self.profile: np.ndarray | None = None  # (n, len(PROFILE_POINTS)): perf_counter s per tick
+
+    def record_profile(self, max_ticks: int) -> None:
+        """Keep each tick's timestamps (PROFILE_POINTS) for the first ``max_ticks`` ticks."""
+        self.profile = np.full((max_ticks, len(PROFILE_POINTS)), np.nan)
+        self._profiled = 0
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """The loop thread's body: sample 0 (the hand-shake), then a tick per period until the
@@ -67,19 +77,24 @@ class ControlLoop:
             self.fixed_rate = FixedRateLoop(self.rate_hz, self.overrun, clock_ns=self._clock_ns,
                                             sleep=self._sleep)
             self.fixed_rate.start()  # sample 0 is answered: sample 1 now
+            if self.on_realtime_start is not None:
+                self.on_realtime_start()
         while not self.plant.complete and not should_stop():
+            deadline = None
             if self.fixed_rate is not None:
                 tick = self.fixed_rate.next()
                 run.missed_periods = self.fixed_rate.missed_periods
                 run.tick_was_late(tick.wake_lateness_ns * 1e-9)
-            self.step(wait=not self.realtime)
+                deadline = tick.deadline_ns * 1e-9  # perf_counter and monotonic_ns: CLOCK_MONOTONIC
+            self.step(wait=not self.realtime, deadline=deadline)
 
-    def step(self, wait: bool) -> None:
+    def step(self, wait: bool, deadline: float | None = None) -> None:
         """One tick: read sample k, answer it, apply the answer (sample k + 1), hand both to
         the observers."""
         run = self.plant.run
         t_read = self._perf()
         sample = self.plant.sample()
+        t_sampled = self._perf() if self.profile is not None else 0.0
         answer = self.controller.answer(sample, wait)
         if answer is None:
             run.late_commands += 1
@@ -95,8 +110,13 @@ class ControlLoop:
                 self.controller.counters.latency.add(t_applied - t_read)
             self.controller.counters.commands.tick()
             run.trial_clock_starts(t_applied)
+        t_advanced = self._perf() if self.profile is not None else 0.0
         self.outbox.put(self._observe_sample, sample)
         if answer is not None:
             self.outbox.put(self._observe_answer, answer)
+        if self.profile is not None and self._profiled < len(self.profile):
+            self.profile[self._profiled] = (np.nan if deadline is None else deadline, t_read, t_sampled,
+                                            t_applied, t_advanced, self._perf())
+            self._profiled += 1
         if self.on_tick is not None:
             self.on_tick(sample.k)

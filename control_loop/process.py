@@ -3,12 +3,13 @@ path (state k → control law → command k) in one thread of its own.
 
     python -m control_loop [--sim NAME:=VALUE ...] [--controller NAME:=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
-                           [--observer-priority below|normal] --ros-args --params-file FILE ...
+                           [--observer-priority below|normal] [--profile FILE.npz]
+                           --ros-args --params-file FILE ...
 
 Both nodes keep their names, parameters (``--sim mode:=realtime`` sets sim_node's,
 ``--controller NAME:=VALUE`` and the ``--params-file`` the controller's; a value is read
-as YAML, as ``-p`` reads it; these win over the file) and topics: /joint_states, /grf, /clock and /diagnostics from the sim,
-/effort_controller/commands, /controller/state and /diagnostics from the controller, on
+as YAML, as ``-p`` reads it; these win over the file) and topics: /joint_states, /grf,
+/clock and /diagnostics from the sim, /effort_controller/commands, /controller/state and /diagnostics from the controller, on
 the contract of ros2_ws/INTERFACES.md, so the recorder, the reference node and the
 analysis are unchanged. What changes is the path between them: no topic, no process hop
 (:mod:`control_loop.loop`).
@@ -30,10 +31,13 @@ Threads (docs/ros_stack.md has the measurements behind each choice):
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
@@ -48,8 +52,9 @@ from stack_common.handover import ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, make_executor
 from stack_common.plant_run import START, TIMED_OUT
 from stack_common.ros_time import set_fifo_priority, steady_clock
+from stack_common.rt_thread import name_this_thread
 
-from .loop import ControlLoop
+from .loop import PROFILE_POINTS, ControlLoop
 
 SWITCH_INTERVAL_US = 200
 OBSERVER_LAYOUTS = ("thread", "inline")
@@ -86,6 +91,13 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
                              "or inline in the loop thread after each tick")
     parser.add_argument("--observer-priority", choices=OBSERVER_PRIORITIES, default="below",
                         help="the observers' thread: SCHED_FIFO one below the loop (default), or normal")
+    parser.add_argument("--executor-priority", choices=OBSERVER_PRIORITIES, default="below",
+                        help="the executor's thread (reference intake, diagnostics, parameters): "
+                             "SCHED_FIFO one below the loop (default), or normal")
+    parser.add_argument("--publication", choices=("synchronous", "asynchronous"), default=None,
+                        help="Fast DDS's publication mode in this process (default: the environment's)")
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="write each tick's timestamps (control_loop.loop.PROFILE_POINTS) to this .npz")
     args = parser.parse_args(argv)
     if not 1 <= args.switch_interval_us <= 100_000:
         parser.error(f"--switch-interval-us must be in 1..100000, got {args.switch_interval_us}")
@@ -116,9 +128,14 @@ class ComposedLoop:
                            controller.parameter_sets, should_stop=lambda: self.stopping),
             self.outbox, self._publish_sample, controller.publish_answer,
             realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
+        if options.profile is not None:
+            self.loop.record_profile(sim.config.n_samples or 600_000)
+        self.loop.on_realtime_start = lambda: self._log_off_the_loop_info(
+            "sample 0 answered: the 1 kHz loop starts")
         sim.run.extra.update({"topology": "composed"})
         self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
         self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
+        self.executor_tid = threading.get_native_id()  # built on the thread that spins
 
     # --- observers ---------------------------------------------------------------------------
     def _publish_sample(self, sample) -> None:
@@ -128,6 +145,9 @@ class ComposedLoop:
     def _log_off_the_loop(self, text: str) -> None:
         # A log line is a /rosout publish too: never on the loop's thread in realtime.
         self.outbox.put(self.sim.get_logger().warning, text)
+
+    def _log_off_the_loop_info(self, text: str) -> None:
+        self.outbox.put(self.sim.get_logger().info, text)
 
     def _observer_failed(self, exc: Exception) -> None:
         self.sim.get_logger().error(f"publishing for observers failed: {exc!r}",
@@ -161,12 +181,19 @@ class ComposedLoop:
 
     # --- the loop thread ----------------------------------------------------------------------
     def _run(self) -> None:
+        name_this_thread("control_loop")
         if self.priority > 0 and set_fifo_priority(self.priority, self.sim.get_logger().warning):
             self.loop_priority = f"SCHED_FIFO {self.priority}"
         self.sim.run.extra["loop_priority"] = self.loop_priority
         observer_priority = self.priority - 1 if (self.options.observer_priority == "below"
                                                   and self.loop_priority != "normal") else 0
-        self.outbox.start(on_start=lambda: set_fifo_priority(observer_priority, lambda _text: None))
+        def observer_thread_starts() -> None:
+            name_this_thread("observers")
+            set_fifo_priority(observer_priority, lambda _text: None)
+
+        self.outbox.start(on_start=observer_thread_starts)
+        if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
+            os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
         code = 0
         try:
             self.loop.run(should_stop=lambda: self.stopping)
@@ -179,6 +206,10 @@ class ComposedLoop:
                 self.sim.get_logger().warning("observers' thread did not drain in time")
             self.sim.run.extra["observer_drops"] = self.outbox.dropped
             self.sim.run.extra["observer_max_backlog"] = self.outbox.max_backlog
+            self.sim.run.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
+            if self.options.profile is not None and self.loop.profile is not None:
+                np.savez(self.options.profile, points=np.array(PROFILE_POINTS),
+                         ticks=self.loop.profile[:self.loop._profiled])
             self.controller.publish_diagnostics()
             self.sim.finish(code)
 
@@ -188,6 +219,8 @@ def main(args=None) -> int:
     options = parse_options(remove_ros_args(argv)[1:])
     stop = _StopSignals()
     die_with_parent()
+    if options.publication is not None:
+        os.environ["RMW_FASTRTPS_PUBLICATION_MODE"] = options.publication.upper()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     sys.setswitchinterval(options.switch_interval_us * 1e-6)
     sim = controller = composed = None

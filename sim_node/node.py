@@ -310,6 +310,8 @@ class SimNode(Node):
         return self.run.summary(time.perf_counter())
 
     def _publish_diagnostics(self, final: bool = False) -> None:
+        if self.run.finished and not final:
+            return  # the final report is the last one
         level, state = self.run.status()
         values = self.run.diagnostic_values(time.perf_counter(), final)
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(self.k, self.config.rate_hz),

@@ -1,8 +1,10 @@
 """The whole stack in one process: sim, controller, reference and recorder nodes on
-one executor (``launch.sh --compose``; also what the in-process tests run).
+one executor (``launch.sh --topology single-process``; also what the in-process tests run).
 
 Same nodes, same parameters and topics as the multi-process launch; only the
 process boundary is gone. ``python -m stack_common.compose --bag DIR [...]``.
+``build_stack(..., loop=True)``: the sim and the controller composed as in
+``control_loop`` (one thread steps both), the reference node and recorder beside them.
 """
 
 from __future__ import annotations
@@ -32,10 +34,14 @@ def _overrides(values: dict) -> list[Parameter]:
 def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, scale: float = 1.0,
                 controller: ControllerParameters | None = None, gait_csv: str = "",
                 gait_period_s: float = 0.0, bag: str | None = None, sim_extra: dict | None = None,
-                controller_extra: dict | None = None, namespace: str = "", custom_data: str = "") -> dict:
+                controller_extra: dict | None = None, namespace: str = "", custom_data: str = "",
+                loop: bool = False) -> dict:
     """Create the nodes in ``context`` (in ``namespace``, "" = the root); returns {name: node}.
     The recorder only with ``bag``; ``custom_data`` is its parameter (the trial's settings for
-    metadata.yaml, ``key=value;key=value``)."""
+    metadata.yaml, ``key=value;key=value``).
+
+    ``loop``: the sim and the controller composed (``control_loop.process.ComposedLoop``,
+    which the sim node keeps; its thread starts once the readers are matched)."""
     from controller_node.node import GAIN_PARAMETERS, ControllerNode
     from recorder.node import RecorderNode
     from reference_node.node import ReferenceNode
@@ -43,7 +49,7 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
 
     controller = controller or ControllerParameters()
     rate = controller.node["rate_hz"]
-    readers = 2 if bag else 1
+    readers = (2 if bag else 1) - (1 if loop else 0)  # composed, the plant reads no topic
     gains = {k: v for k, v in controller.to_ros_parameters().items() if k in GAIN_PARAMETERS}
     watchdog = {"state_timeout_s": 2.0, "reference_timeout_s": 2.0} if mode == "lockstep" else {}
     nodes = {}
@@ -54,13 +60,18 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     nodes["reference_node"] = ReferenceNode(**where, parameter_overrides=_overrides(
         {"rate_hz": rate, "gait_csv": gait_csv, "gait_period_s": float(gait_period_s),
          "duration_s": float(duration_s), "use_sim_time": True, "wait_for_subscribers": readers}))
-    nodes["controller_node"] = ControllerNode(**where, parameter_overrides=_overrides(
+    nodes["controller_node"] = ControllerNode(composed=loop, **where, parameter_overrides=_overrides(
         {**gains, **watchdog, "use_sim_time": True, "wait_for_subscribers": readers,
          **(controller_extra or {})}))
-    nodes["sim_node"] = SimNode(**where, parameter_overrides=_overrides(
+    nodes["sim_node"] = SimNode(composed=loop, **where, parameter_overrides=_overrides(
         {"mode": mode, "duration_s": float(duration_s), "scale": float(scale), "rate_hz": rate,
          "gait_csv": gait_csv, "gait_period_s": float(gait_period_s), "wait_for_subscribers": readers,
          **(sim_extra or {})}))
+    if loop:
+        from control_loop.process import ComposedLoop, parse_options
+
+        nodes["sim_node"].composed_loop = ComposedLoop(nodes["sim_node"], nodes["controller_node"],
+                                                       parse_options([]))
     return nodes
 
 

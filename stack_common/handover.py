@@ -119,6 +119,7 @@ class ObserverOutbox:
         self.dropped = 0
         self.published = 0
         self.max_backlog = 0
+        self.busy_s = 0.0  # time spent in fn calls (its thread's share of the GIL, roughly)
         self._thread: threading.Thread | None = None
         self._stop = object()
 
@@ -144,10 +145,12 @@ class ObserverOutbox:
         return True
 
     def _call(self, fn, args) -> None:
+        t0 = time.perf_counter()
         try:
             fn(*args)
         except Exception as exc:  # noqa: BLE001 - an observer's failure must not stop the loop
             self._on_error(exc)
+        self.busy_s += time.perf_counter() - t0
         self.published += 1
 
     def start(self, name: str = "observers", on_start: Callable[[], None] | None = None) -> None:

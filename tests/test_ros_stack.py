@@ -1,5 +1,6 @@
 """All nodes in one process (private context, own domain): a 0.5 s lockstep trial must
-equal the offline simulation sample for sample, and its bag Table II ``tuner evaluate``.
+equal the offline simulation sample for sample, and its bag Table II ``tuner evaluate``,
+with the sim and the controller as separate nodes on topics and composed in one loop.
 
 ROS domain ids 20–24 are this file's.
 """
@@ -20,11 +21,12 @@ from tests.ros_helpers import executor_for, ros_context
 DURATION_S = 0.5
 
 
-@pytest.fixture(scope="module")
-def lockstep_bag(tmp_path_factory):
+@pytest.fixture(scope="module", params=["topics", "composed"])
+def lockstep_bag(tmp_path_factory, request):
     bag = tmp_path_factory.mktemp("stack") / "bag"
-    with ros_context(20) as context:
-        nodes = build_stack(context, mode="lockstep", duration_s=DURATION_S, bag=str(bag))
+    composed = request.param == "composed"
+    with ros_context(21 if composed else 20) as context:
+        nodes = build_stack(context, mode="lockstep", duration_s=DURATION_S, bag=str(bag), loop=composed)
         with executor_for(context, *nodes.values()) as executor:
             code = spin_stack(executor, nodes, timeout_s=120)
             sim_summary = nodes["sim_node"].summary()

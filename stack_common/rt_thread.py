@@ -1,6 +1,7 @@
-"""Whether this process may run SCHED_FIFO at a priority (no rclpy here).
+"""Real-time threads: whether this process may run SCHED_FIFO at a priority, and names
+that show in ``top -H`` / ``ps -L`` (no rclpy here).
 
-    python -m stack_common.rt_probe PRIORITY     (launch.sh runs it before applying its defaults)
+    python -m stack_common.rt_thread PRIORITY    (launch.sh runs it before applying its defaults)
 
 Exit 0 when the kernel grants it (root, CAP_SYS_NICE, or an RLIMIT_RTPRIO that allows
 it); otherwise exit 1 with the reason on stderr, in one line. The probe asks for the
@@ -9,8 +10,12 @@ priority itself and exits, so it leaves nothing behind.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import sys
+
+PR_SET_NAME = 15
 
 
 def fifo_refusal(priority: int) -> str | None:
@@ -24,10 +29,16 @@ def fifo_refusal(priority: int) -> str | None:
     return None
 
 
+def name_this_thread(name: str) -> None:
+    """The kernel's name of the calling thread (15 bytes; Python's thread names stay in Python)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+
+
 def main(argv=None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1 or not args[0].isdigit() or not 1 <= int(args[0]) <= 99:
-        print("usage: python -m stack_common.rt_probe PRIORITY (1..99)", file=sys.stderr)
+        print("usage: python -m stack_common.rt_thread PRIORITY (1..99)", file=sys.stderr)
         return 2
     refusal = fifo_refusal(int(args[0]))
     if refusal is not None:

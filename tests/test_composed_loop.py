@@ -1,0 +1,175 @@
+"""The composed real-time loop in-process (private context, own domain): sim_node and
+controller_node composed, the reference node and an observer beside them, realtime.
+
+* every command is the control law's for its state (a fresh core controller, replayed on
+  what the nodes published, gives the same efforts bit for bit);
+* the loop does not wait on the executor's thread: with that thread blocked in a
+  callback, the loop goes on ticking (the test waits on the loop's own ticks, not on time);
+* a stalled reference node never delays a command: each sample still gets its tick, the
+  samples without a reference are counted and the command is held, then zeroed.
+
+ROS domain ids 60–64 are this file's.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from control_loop.process import ComposedLoop, parse_options
+from controller_node.node import ControllerNode
+from controller_node.session import MISSING_REFERENCE
+from prosthesis_core.controller import AdaptiveImpedanceController
+from prosthesis_core.gait import load_gait
+from reference_node.node import ReferenceNode
+from sim_node.node import SimNode
+from stack_common import contract as c
+from stack_common.conversions import controller_state_from_msg, grf_from_msg, joint_state_from_msg
+from stack_common.diagnostics import values_from_status
+from tests.ros_helpers import executor_for, ros_context, spin_until
+
+RATE = 1000.0
+
+
+class Observer(Node):
+    """Plays the recorder: every sample's state, GRF, command and controller state."""
+
+    def __init__(self, context) -> None:
+        super().__init__("observer", context=context)
+        self.states, self.grf, self.cstates, self.commands, self.diagnostics = {}, {}, {}, [], {}
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.STATE_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.STATE_QOS)
+        self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_cstate,
+                                 c.CONTROLLER_STATE_QOS)
+        self.create_subscription(Float64MultiArray, c.COMMANDS, lambda m: self.commands.append(list(m.data)),
+                                 c.COMMAND_QOS)
+        self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self._on_diag, c.DIAGNOSTICS_QOS)
+
+    def _on_state(self, msg) -> None:
+        s = joint_state_from_msg(msg, RATE)
+        self.states[s.k] = s
+
+    def _on_grf(self, msg) -> None:
+        g = grf_from_msg(msg, RATE)
+        self.grf[g.k] = (g.fx, g.fz)
+
+    def _on_cstate(self, msg) -> None:
+        v = controller_state_from_msg(msg)
+        self.cstates[int(round(v[0] * RATE))] = v
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            self.diagnostics[status.name] = values_from_status(status)
+
+
+def run_composed(domain_id: int, duration_s: float, *, lookahead: int = 500, during=None):
+    """Run the composed loop to its end; ``during(executor, nodes, loop)`` is called between
+    spins. Returns (observer, sim, controller, loop)."""
+    with ros_context(domain_id) as context:
+        observer = Observer(context)
+        reference = ReferenceNode(context=context, parameter_overrides=[
+            Parameter("use_sim_time", value=True), Parameter("wait_for_subscribers", value=1),
+            Parameter("lookahead", value=lookahead)])
+        controller = ControllerNode(composed=True, context=context, parameter_overrides=[
+            Parameter("use_sim_time", value=True), Parameter("wait_for_subscribers", value=1)])
+        sim = SimNode(composed=True, context=context, parameter_overrides=[
+            Parameter("mode", value="realtime"), Parameter("duration_s", value=duration_s),
+            Parameter("wait_for_subscribers", value=1)])
+        loop = ComposedLoop(sim, controller, parse_options([]))
+        nodes = {"observer": observer, "reference": reference, "controller": controller, "sim": sim}
+        with executor_for(context, *nodes.values()) as executor:
+            finished = spin_until(executor, lambda: sim.done.done() or (during is not None and
+                                                                        during(executor, nodes, loop)),
+                                  timeout_s=120)
+            finished = finished and spin_until(executor, sim.done.done, timeout_s=120)
+            spin_until(executor, lambda: len(observer.states) >= sim.k, timeout_s=5)
+            assert finished and sim.exit_code == 0, sim.summary()
+            for _ in range(20):
+                executor.spin_once(timeout_sec=0.01)
+            return observer, sim, controller, loop
+
+
+@pytest.fixture(scope="module")
+def blocked_executor_run():
+    """A 0.5 s run; at sample 100 the executor's thread blocks inside a callback until the
+    loop has ticked 150 more times (a deadlock, and a failed test, if the loop waited on it)."""
+    ticks_while_blocked = []
+    release = threading.Event()
+    state = {"blocked": False}
+
+    def during(executor, nodes, loop):
+        if not state["blocked"] and nodes["sim"].k >= 100:
+            state["blocked"] = True
+            start = nodes["sim"].k
+            loop.loop.on_tick = lambda k: release.set() if k >= start + 150 else None
+            released = release.wait(timeout=60)  # the executor's thread, stuck here
+            ticks_while_blocked.append((released, nodes["sim"].k - start))
+        return False
+
+    observer, sim, controller, loop = run_composed(60, 0.5, during=during)
+    return observer, sim, controller, ticks_while_blocked
+
+
+def test_every_command_is_the_control_law_for_its_state(blocked_executor_run):
+    observer, sim, controller, _ = blocked_executor_run
+    gait = load_gait()
+    core = AdaptiveImpedanceController(controller.session.controller.config)
+    answered = sorted(observer.cstates)
+    assert len(answered) >= 0.9 * sim.k and sim.k == 500
+    u_slice = c.CONTROLLER_STATE_SLICES["u"]
+    for k in answered:  # the loop steps the controller on exactly these samples, in order
+        s = observer.states[k]
+        ref = gait.sample(k / RATE)
+        u = core.step(s.q, s.dq, observer.grf[k], ref[0:3], ref[3:6], ref[6:9])
+        np.testing.assert_array_equal(observer.cstates[k][u_slice], u, err_msg=f"sample {k}")
+        if k + 1 in observer.states:  # applied at once, over the period that ends at k + 1
+            np.testing.assert_array_equal(observer.states[k + 1].effort, u)
+    assert len(observer.commands) == len(answered) + controller.counters.watchdog_events
+
+
+def test_the_loop_ticks_on_while_the_executor_thread_is_blocked(blocked_executor_run):
+    _, _, _, ticks_while_blocked = blocked_executor_run
+    assert ticks_while_blocked and ticks_while_blocked[0][0], ticks_while_blocked
+    assert ticks_while_blocked[0][1] >= 150
+
+
+def test_both_nodes_report_on_diagnostics(blocked_executor_run):
+    observer, sim, _, _ = blocked_executor_run
+    plant = observer.diagnostics[c.SIM_NODE]
+    assert plant["final"] == "true" and int(plant["steps"]) == 500
+    assert plant["topology"] == "composed" and plant["observer_drops"] == "0"
+    assert "tick_lateness_p99_us" in plant and "state_to_command_latency_p99_us" in plant
+    assert int(observer.diagnostics[c.CONTROLLER_NODE]["samples_answered"]) >= 450
+
+
+def test_a_stalled_reference_node_never_delays_a_command():
+    """The reference node stops publishing at sample 100 (removed from the executor; its
+    look-ahead is 50): every sample still gets its tick and its command (held, then the
+    watchdog's zero), the samples without a reference are counted."""
+    state = {"stopped": False}
+
+    def during(executor, nodes, loop):
+        if not state["stopped"] and nodes["sim"].k >= 100:
+            state["stopped"] = True
+            executor.remove_node(nodes["reference"])
+        return False
+
+    observer, sim, controller, loop = run_composed(61, 0.6, lookahead=50, during=during)
+    assert sim.k == 600 and sorted(observer.states) == list(range(600))  # every tick, every sample
+    last_ref = controller.references.newest
+    assert 100 <= last_ref < 300
+    missing = controller.counters.rejects.counts[MISSING_REFERENCE]
+    assert missing >= 600 - last_ref - 2
+    assert sim.run.late_commands + controller.counters.watchdog_events >= 600 - last_ref - 1
+    # Held at first, then the watchdog's zero effort (state_timeout_s 50 ms).
+    zeroed = [k for k in range(last_ref + 60, 600) if np.all(observer.states[k].effort == 0.0)]
+    assert len(zeroed) == 600 - (last_ref + 60)
+    assert int(observer.diagnostics[c.CONTROLLER_NODE][f"rejected.{MISSING_REFERENCE}"]) == missing

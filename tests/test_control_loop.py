@@ -1,0 +1,137 @@
+"""The composed loop's ticks without ROS (control_loop.loop): read → update → write on the
+core objects, realtime on a fake clock. Lockstep equals the offline loop bit for bit;
+realtime answers every sample the control law's way and never waits for a missing
+reference (held command, counted, then the watchdog's zero effort)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control_loop.loop import ControlLoop
+from controller_node.composed import LoopController
+from controller_node.report import ControllerCounters
+from controller_node.session import MISSING_REFERENCE, ControllerSession
+from prosthesis_core.closed_loop import ClosedLoopSettings, plant_for, simulate
+from prosthesis_core.controller import AdaptiveImpedanceController
+from prosthesis_core.gains_file import ControllerParameters
+from prosthesis_core.gait import load_gait
+from prosthesis_core.params import LegParams, TreadmillParams
+from prosthesis_core.plant import PlantConfig, PlantSimulator
+from sim_node.node import SIM_OVERRUN
+from sim_node.session import SimSession
+from stack_common.handover import LatestValue, ObserverOutbox, ReferenceWindow
+from stack_common.plant_run import PlantRun
+from tests.fake_clock import FakeClock
+
+RATE = 1000.0
+
+
+class Observed:
+    """What the loop handed to its observers, in order."""
+
+    def __init__(self) -> None:
+        self.samples = []
+        self.answers = []
+
+    def sample(self, s) -> None:
+        self.samples.append(s)
+
+    def answer(self, a) -> None:
+        self.answers.append(a)
+
+
+def build(mode: str, n: int, references: range | None, clock: FakeClock | None = None,
+          params: ControllerParameters | None = None):
+    gait = load_gait()
+    settings = ClosedLoopSettings(duration_s=n / RATE)
+    plant = PlantSimulator(plant_for(settings, 1.0, LegParams()), TreadmillParams(), PlantConfig(RATE, 4),
+                           settings.initial_state(gait))
+    sim = SimSession(plant, PlantRun("sim_node", mode, RATE, lambda _t: None), n)
+    window = ReferenceWindow()
+    for k in references if references is not None else range(n):
+        window.put(k, gait.sample(k / RATE))
+    session = ControllerSession(params or ControllerParameters())
+    counters = ControllerCounters(lambda _t: None)
+    wall = (lambda: clock() * 1e-9) if clock is not None else None
+    controller = LoopController(session, counters, window, LatestValue(),
+                                **({"clock": wall} if wall else {}))
+    observed = Observed()
+    kwargs = {"clock_ns": clock, "sleep": clock.sleep, "perf": wall} if clock is not None else {}
+    loop = ControlLoop(sim, controller, ObserverOutbox(synchronous=True), observed.sample, observed.answer,
+                       realtime=mode == "realtime", rate_hz=RATE, overrun=SIM_OVERRUN, **kwargs)
+    return loop, observed, window, gait
+
+
+def test_lockstep_ticks_equal_the_offline_loop_bit_for_bit():
+    n = 300
+    loop, observed, _, _ = build("lockstep", n, None)
+    loop.run()
+    offline = simulate(settings=ClosedLoopSettings(duration_s=n / RATE))
+    x = np.array([s.state for s in observed.samples])
+    u = np.array([a.effort for a in observed.answers])
+    np.testing.assert_array_equal(x, offline.x)
+    np.testing.assert_array_equal(u, offline.u)
+    np.testing.assert_array_equal(np.array([s.grf for s in observed.samples]), offline.grf)
+    assert loop.plant.run.steps == n and loop.plant.run.late_commands == 0
+
+
+def test_realtime_each_command_is_the_control_law_for_its_state():
+    """On a fake clock: every sample answered in order, each effort the one a fresh core
+    controller computes for the same state, GRF and reference."""
+    clock = FakeClock()
+    loop, observed, _, gait = build("realtime", 200, None, clock)
+    loop.run()
+    core = AdaptiveImpedanceController(loop.controller.session.controller.config)
+    assert [a.k for a in observed.answers] == list(range(200))
+    for s, a in zip(observed.samples, observed.answers, strict=True):
+        ref = gait.sample(s.k / RATE)
+        u = core.step(s.state[:3], s.state[3:], s.grf, ref[0:3], ref[3:6], ref[6:9])
+        np.testing.assert_array_equal(a.effort, u)
+    # Sample k + 1 carries the effort that answered k: applied at once, over its period.
+    for before, after in zip(observed.samples, observed.samples[1:], strict=False):
+        np.testing.assert_array_equal(after.effort, observed.answers[before.k].effort)
+    assert loop.fixed_rate.missed_periods == 0 and all(s <= 1e-3 for s in clock.sleeps)
+
+
+def test_a_missing_reference_holds_the_command_counts_it_then_the_watchdog_zeroes():
+    """References stop at sample 100 (a stalled reference node): the loop keeps its period
+    (never a wait), holds the newest command, counts each unanswerable sample, and after
+    state_timeout_s (50 ms) applies the watchdog's zero effort."""
+    clock = FakeClock()
+    loop, observed, _, _ = build("realtime", 300, range(100), clock)
+    loop.run()
+    run, counters = loop.plant.run, loop.controller.counters
+    assert run.steps == 300 and loop.fixed_rate.missed_periods == 0
+    assert all(s <= 1e-3 + 1e-12 for s in clock.sleeps)  # no tick waited beyond its deadline
+    held = [s.effort for s in observed.samples[101:150]]
+    assert all(np.array_equal(e, observed.answers[99].effort) for e in held)
+    # 200 unanswerable samples: each a late command, but for the watchdog's zero answers (one
+    # every state_timeout_s); 100..298 superseded unanswered, 299 still pending at the end.
+    assert counters.watchdog_events >= 3
+    assert run.late_commands + counters.watchdog_events == 200
+    assert counters.rejects.counts[MISSING_REFERENCE] == 199
+    assert all(np.all(s.effort == 0.0) for s in observed.samples[160:])
+
+
+def test_a_parameter_set_reaches_the_loop_at_its_next_tick():
+    clock = FakeClock()
+    loop, observed, _, _ = build("realtime", 50, None, clock)
+    loop.on_tick = lambda k: loop.controller.parameter_sets.put(limited) if k == 19 else None
+    limit = [1.0, 1.0, 1.0]
+    base = ControllerParameters()
+    limited = ControllerParameters(base.gains, base.impedance, {**base.node, "effort_limit": limit})
+    loop.run()
+    assert any(np.any(np.abs(a.effort) > 1.0) for a in observed.answers[:20])
+    assert all(np.all(np.abs(a.effort) <= 1.0) for a in observed.answers[20:])
+
+
+@pytest.mark.parametrize("stall_s", [0.02, 0.3])
+def test_a_stalled_machine_costs_missed_periods_and_every_sample_is_still_answered(stall_s):
+    clock = FakeClock()
+    loop, observed, _, _ = build("realtime", 400, None, clock)
+    loop.on_tick = lambda k: clock.advance(stall_s) if k == 100 else None
+    loop.run()
+    assert [a.k for a in observed.answers] == list(range(400))
+    assert loop.fixed_rate.missed_periods == pytest.approx(stall_s * RATE, abs=1)
+    assert loop.plant.run.max_tick_lateness_s >= stall_s - 1e-3

@@ -1,0 +1,114 @@
+"""What crosses between the real-time loop's thread and the others (stack_common.handover):
+the references' window, a latest value, the observers' outbox. Waits are on events, never
+on wall-clock rates."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from stack_common.handover import LatestValue, ObserverOutbox, ReferenceWindow
+
+
+def test_a_reference_is_there_once_put_and_never_before():
+    window = ReferenceWindow(size=8)
+    assert window.get(3) is None
+    ref = np.arange(9.0)
+    window.put(3, ref)
+    assert window.get(3) is ref and window.get(2) is None and window.get(11) is None
+    assert window.newest == 3 and window.received == 1
+
+
+def test_an_overwritten_slot_no_longer_answers_for_the_old_sample():
+    window = ReferenceWindow(size=8)
+    window.put(3, np.zeros(9))
+    window.put(11, np.ones(9))  # the same slot, 8 samples on
+    assert window.get(3) is None and window.get(11)[0] == 1.0
+
+
+def test_wait_for_returns_when_the_reference_arrives_from_another_thread():
+    window = ReferenceWindow()
+    waiting = threading.Event()
+    got = []
+
+    def reader():
+        waiting.set()
+        got.append(window.wait_for(5, timeout_s=30.0))
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    waiting.wait(10)
+    window.put(4, np.zeros(9))
+    window.put(5, np.full(9, 5.0))
+    thread.join(30)
+    assert not thread.is_alive() and got[0][0] == 5.0
+
+
+def test_wait_for_gives_up_after_its_timeout():
+    assert ReferenceWindow().wait_for(0, timeout_s=0.01) is None
+    assert ReferenceWindow().wait_for(0, timeout_s=0.0) is None
+
+
+def test_latest_value_is_taken_once_and_the_newest_wins():
+    slot = LatestValue()
+    assert slot.take() is None
+    slot.put(1)
+    slot.put(2)
+    assert slot.take() == 2 and slot.take() is None
+
+
+def test_synchronous_outbox_publishes_inline_and_waits_for_acks_every_n():
+    acks = []
+    outbox = ObserverOutbox(synchronous=True, ack_every=3, wait_for_acks=lambda: acks.append(True))
+    out = []
+    for i in range(7):
+        outbox.put(out.append, i)
+    assert out == list(range(7)) and len(acks) == 2
+    assert outbox.close()
+    assert len(acks) == 3  # closing flushes: every reader acknowledged at the end
+
+
+def test_threaded_outbox_publishes_in_order_and_drains_on_close():
+    outbox = ObserverOutbox(synchronous=False, capacity=1000)
+    out = []
+    outbox.start()
+    for i in range(500):
+        assert outbox.put(out.append, i)
+    assert outbox.close()
+    assert out == list(range(500)) and outbox.dropped == 0
+
+
+def test_a_stalled_observer_thread_makes_the_outbox_drop_never_wait():
+    """The observers' thread is stuck in a publish: the loop's puts return at once, and those
+    beyond the capacity are dropped and counted."""
+    release = threading.Event()
+    entered = threading.Event()
+    outbox = ObserverOutbox(synchronous=False, capacity=4)
+    out = []
+
+    def stuck(i):
+        entered.set()
+        release.wait(30)
+        out.append(i)
+
+    outbox.start()
+    outbox.put(stuck, 0)
+    entered.wait(10)
+    accepted = [outbox.put(out.append, i) for i in range(1, 10)]
+    assert accepted == [True, True, True] + [False] * 6
+    assert outbox.dropped == 6 and outbox.max_backlog == 4
+    release.set()
+    assert outbox.close()
+    assert out == [0, 1, 2, 3]
+
+
+def test_an_observer_failure_is_reported_and_the_next_item_still_goes_out():
+    errors = []
+    outbox = ObserverOutbox(synchronous=False, on_error=errors.append)
+    out = []
+    outbox.start()
+    outbox.put(lambda: 1 / 0)
+    outbox.put(out.append, "next")
+    assert outbox.close()
+    assert out == ["next"] and isinstance(errors[0], ZeroDivisionError)
