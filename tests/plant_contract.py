@@ -8,6 +8,8 @@ echoed, the GRF frame, and the closed-loop response to commands. (pyswarms'
 
 The test plays the controller: :class:`ContractController` answers every state with the
 core's AdaptiveImpedanceController on the bundled gait, so the leg walks as in a trial.
+A plant composed with its controller (``control_loop``: ``answers_itself``) is only
+observed: the test records the commands from /controller/state, and the same checks hold.
 It uses gains that tolerate a late command (Kd = λ = 30): with the paper's gains the 1 kHz
 loop diverges within ~35 samples once commands arrive one period late (offline check in
 docs/hardware.md), which a realtime plant on a loaded machine cannot rule out.
@@ -69,11 +71,13 @@ class Recording:
 
 
 class ContractController(Node):
-    """Answers each (state, GRF) pair of one sample with the core controller's effort."""
+    """Answers each (state, GRF) pair of one sample with the core controller's effort, or
+    (``answer=False``, a plant with its own controller) records the answers it sees."""
 
-    def __init__(self, context: Context, recording: Recording) -> None:
+    def __init__(self, context: Context, recording: Recording, answer: bool = True) -> None:
         super().__init__("contract_controller", context=context)
         self.rec = recording
+        self.answers = answer
         self.gait = csu_gait()
         self.core = AdaptiveImpedanceController(ControllerConfig(gains=DELAY_TOLERANT_GAINS, rate_hz=RATE_HZ))
         self.pub = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
@@ -83,7 +87,15 @@ class ContractController(Node):
                                  c.CLOCK_QOS)
         self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self.rec.diagnostics.append,
                                  c.DIAGNOSTICS_QOS)
+        if not answer:
+            self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
+                                     c.CONTROLLER_STATE_QOS)
+            self.create_subscription(Float64MultiArray, c.COMMANDS, lambda m: None, c.COMMAND_QOS)
         self._pending = None
+
+    def _on_controller_state(self, msg: Float64MultiArray) -> None:
+        k = int(round(msg.data[0] * RATE_HZ))
+        self.rec.commands[k] = np.array(msg.data[c.CONTROLLER_STATE_SLICES["u"]])
 
     def _on_grf(self, msg: WrenchStamped) -> None:
         g = grf_from_msg(msg, RATE_HZ)
@@ -99,7 +111,7 @@ class ContractController(Node):
 
     def _answer(self) -> None:
         s = self._pending
-        if s is None or s.k not in self.rec.grf:
+        if not self.answers or s is None or s.k not in self.rec.grf:
             return
         self._pending = None
         g = grf_from_msg(self.rec.grf[s.k], RATE_HZ)
@@ -116,6 +128,7 @@ class PlantHandle(abc.ABC):
     nodes: list
     realtime: bool
     effort_limit: np.ndarray | None = None  # a plant that clamps efforts says where
+    answers_itself = False  # composed with its controller: the test only observes
 
     @abc.abstractmethod
     def finished(self) -> bool: ...
@@ -179,8 +192,8 @@ class PlantContract(abc.ABC):
         context = Context()
         rclpy.init(context=context, domain_id=cls.domain_id)
         rec = Recording()
-        ctl = ContractController(context, rec)
         plant = cls().start_plant(context, cls.duration_s)
+        ctl = ContractController(context, rec, answer=not plant.answers_itself)
         executor = EventsExecutor(context=context)
         for node in (ctl, *plant.nodes):
             executor.add_node(node)
@@ -192,9 +205,15 @@ class PlantContract(abc.ABC):
                 if not graph and len(rec.states) > 10:
                     with contextlib.suppress(RuntimeError):  # NodeNameNonExistentError: not discovered yet
                         graph = _graph(ctl, plant.node_name)
-            end = time.monotonic() + 0.3  # the last messages in flight
-            while time.monotonic() < end:
+            # The last messages in flight: spin until 0.3 s pass without one (a fast plant can
+            # finish with thousands still queued for this node), at most 20 s.
+            end, seen = time.monotonic() + 20.0, None
+            quiet_since = time.monotonic()
+            while time.monotonic() < end and time.monotonic() - quiet_since < 0.3:
                 executor.spin_once(timeout_sec=0.02)
+                now_seen = (len(rec.raw_states), len(rec.grf), len(rec.commands), len(rec.clock_ns))
+                if now_seen != seen:
+                    seen, quiet_since = now_seen, time.monotonic()
             assert plant.finished(), "the plant did not finish its run in time: " + plant.report()
             if isinstance(plant, ProcessPlant):
                 assert plant.proc.returncode == 0, plant.output()
@@ -213,7 +232,10 @@ class PlantContract(abc.ABC):
         assert pubs[c.resolve(c.GRF)] == ["geometry_msgs/msg/WrenchStamped"]
         assert pubs[c.resolve(c.DIAGNOSTICS)] == ["diagnostic_msgs/msg/DiagnosticArray"]
         assert pubs[c.resolve(c.CLOCK)] == ["rosgraph_msgs/msg/Clock"]
-        assert subs[c.resolve(c.COMMANDS)] == ["std_msgs/msg/Float64MultiArray"]
+        if plant.answers_itself:  # its controller is in the same thread: no command topic read
+            assert c.resolve(c.COMMANDS) not in subs
+        else:
+            assert subs[c.resolve(c.COMMANDS)] == ["std_msgs/msg/Float64MultiArray"]
         for topic in (c.JOINT_STATES, c.GRF):
             reliability, durability = qos[topic]
             assert reliability == ReliabilityPolicy.RELIABLE and durability == DurabilityPolicy.VOLATILE

@@ -100,5 +100,7 @@ def test_launch_holds_the_latency_for_the_run_and_releases_it(tmp_path):
 def test_launch_warns_and_runs_on_when_the_request_is_refused(tmp_path):
     out = launch(tmp_path, 41, CPU_LATENCY_DEVICE=str(tmp_path / "nope"))
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "--cpu-latency 0 not applied" in out.stderr and "nope" in out.stderr
-    assert "cpu_latency_us" not in custom_data(tmp_path / "bag")
+    assert "real-time settings not applied" in out.stderr and "--cpu-latency 0 (" in out.stderr
+    assert "nope" in out.stderr
+    data = custom_data(tmp_path / "bag")
+    assert "cpu_latency_us" not in data and data["rt_refused"] == "cpu_latency_us 0"

@@ -1,5 +1,6 @@
-"""Both plants pass the same contract: sim_node (in-process, lockstep) and the
-hardware bridge in front of the rig emulator (a separate process, loopback UDP)."""
+"""Every plant passes the same contract: sim_node (in-process, lockstep), sim_node composed
+with the controller in one loop (in-process, lockstep and realtime), and the hardware bridge
+in front of the rig emulator (a separate process, loopback UDP)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,11 @@ import pytest
 from plant_contract import PlantContract, PlantHandle, ProcessPlant
 from rclpy.parameter import Parameter
 
+from control_loop.process import ComposedLoop, parse_options
+from controller_node.node import ControllerNode
 from hardware_bridge.node import NODE_NAME
 from hardware_bridge.safety import SafetyConfig
+from reference_node.node import ReferenceNode
 from rig_emulator.process import EmulatorProcess
 from sim_node.node import SimNode
 from stack_common import contract as c
@@ -38,6 +42,42 @@ class TestSimLockstepContract(PlantContract):
         node = SimNode(context=context, parameter_overrides=[
             Parameter("mode", value="lockstep"), Parameter("duration_s", value=duration_s)])
         return _NodePlant(node, c.SIM_NODE, realtime=False)
+
+
+class _ComposedPlant(_NodePlant):
+    answers_itself = True
+
+
+def _composed_plant(context, mode: str, duration_s: float) -> _ComposedPlant:
+    """sim_node and controller_node composed (control_loop), with the reference node."""
+    reference = ReferenceNode(context=context, parameter_overrides=[
+        Parameter("use_sim_time", value=True), Parameter("wait_for_subscribers", value=1)])
+    # Lockstep waits for each reference as launch.sh's lockstep does (2 s, not 50 ms).
+    relaxed = [Parameter("state_timeout_s", value=2.0), Parameter("reference_timeout_s", value=2.0)] \
+        if mode == "lockstep" else []
+    controller = ControllerNode(composed=True, context=context, parameter_overrides=[
+        Parameter("use_sim_time", value=True), Parameter("wait_for_subscribers", value=1), *relaxed])
+    sim = SimNode(composed=True, context=context, parameter_overrides=[
+        Parameter("mode", value=mode), Parameter("duration_s", value=duration_s)])
+    sim.composed_loop = ComposedLoop(sim, controller, parse_options([]))
+    plant = _ComposedPlant(sim, c.SIM_NODE, realtime=mode == "realtime",
+                           on_stop=lambda: (controller.destroy_node(), reference.destroy_node()))
+    plant.nodes = [sim, controller, reference]
+    return plant
+
+
+class TestComposedLockstepContract(PlantContract):
+    domain_id = 114
+
+    def start_plant(self, context, duration_s):
+        return _composed_plant(context, "lockstep", duration_s)
+
+
+class TestComposedRealtimeContract(PlantContract):
+    domain_id = 116
+
+    def start_plant(self, context, duration_s):
+        return _composed_plant(context, "realtime", duration_s)
 
 
 class TestBridgeEmulatorContract(PlantContract):

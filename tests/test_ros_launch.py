@@ -1,8 +1,11 @@
-"""End to end: ros2_ws/launch.sh (every node its own process) for 1 s, then the bag is read
-back with readers other than the recorder: ``rosbags`` (rosbag2 Reader, its CDR
-deserializer and the bag's own message definitions) and the ``mcap`` package.
-Also: bad options exit 2 before anything starts, a dying plant makes the script exit
-non-zero naming it, and Ctrl-C still leaves a readable bag.
+"""End to end: ros2_ws/launch.sh for 1 s (the sim and the controller composed in one
+process, the default; and every node its own process), then the bag is read back with
+readers other than the recorder: ``rosbags`` (rosbag2 Reader, its CDR deserializer and the
+bag's own message definitions) and the ``mcap`` package; in both topologies the lockstep
+bag equals the offline loop bit for bit. Also: bad options exit 2 before anything starts,
+a dying plant makes the script exit non-zero naming it, Ctrl-C still leaves a readable
+bag, a stalled realtime loop counts every period it lost, and a refused SCHED_FIFO falls
+back to normal priority with one warning line, recorded in the bag.
 
 ROS domain ids 30–39 are this file's.
 """
@@ -12,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -53,8 +57,17 @@ def bag(tmp_path_factory):
     return path, out.stdout
 
 
+@pytest.fixture(scope="module")
+def distributed_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("launch") / "trial"
+    out = launch("--duration", "1", "--domain-id", 37, "--bag", path, "--topology", "distributed")
+    assert out.returncode == 0, out.stdout + out.stderr
+    return path, out.stdout
+
+
 def test_launch_prints_the_summary(bag):
     _, stdout = bag
+    assert "lockstep, plant sim, composed" in stdout
     assert "steps 1000 (lockstep)" in stdout and "real-time factor" in stdout
     assert "Table II from the bag (1000 samples, 0 missing)" in stdout
 
@@ -145,13 +158,26 @@ def custom_data(bag_dir: Path) -> dict:
 
 def test_a_composed_stack_records_the_same_trial_settings(tmp_path, bag):
     path, _ = bag
-    out = launch("--compose", "--duration", "0.2", "--domain-id", 38, "--bag", tmp_path / "composed")
+    out = launch("--topology", "single-process", "--duration", "0.2", "--domain-id", 38,
+                 "--bag", tmp_path / "composed")
     assert out.returncode == 0, out.stdout + out.stderr
-    assert custom_data(tmp_path / "composed") == {**custom_data(path), "duration_s": "0.2"}
+    assert custom_data(tmp_path / "composed") == {**custom_data(path), "duration_s": "0.2",
+                                                  "topology": "single-process"}
 
 
 def test_rosbags_reads_and_decodes_the_bag(bag):
-    path, _ = bag
+    check_bag_equals_the_offline_loop(bag[0])
+
+
+def test_distributed_lockstep_bag_equals_the_offline_loop_too(distributed_bag):
+    path, stdout = distributed_bag
+    assert "lockstep, plant sim, distributed" in stdout
+    check_bag_equals_the_offline_loop(path)
+
+
+def check_bag_equals_the_offline_loop(path: Path) -> None:
+    """Read with rosbags: complete, on the contract, and x, GRF bit-identical to the offline
+    loop, Table II to 1e-9."""
     with Reader(path) as plain:
         assert plain.message_count == sum(x.msgcount for x in plain.connections)
     with AnyReader([path]) as reader:  # types from the bag's own definitions
@@ -205,6 +231,11 @@ def test_rosbags_reads_and_decodes_the_bag(bag):
     (["--background-nice", "20"], "--background-nice"),
     (["--cpu-latency", "-1"], "--cpu-latency"),
     (["--cpu-latency", "12345678901"], "--cpu-latency"),
+    (["--cpu-latency", "none"], "--cpu-latency"),
+    (["--rt-priority", "100"], "--rt-priority"),
+    (["--topology", "ring"], "--topology"),
+    (["--topology", "composed", "--plant", "/bin/true"], "runs the sim in-process"),
+    (["--compose"], "--topology single-process"),
     (["--bogus"], "unknown option"),
     (["--duration"], "needs a value"),
 ])
@@ -284,22 +315,26 @@ def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
     assert "steps 300 (lockstep)" in out.stdout and "(300 samples, 0 missing)" in out.stdout
 
 
-def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path):
-    """SIGSTOP the sim for 0.3 s: its 1 kHz loop skips the periods that went by (it does
-    not replay them) and counts each one as missed, and reports the stall as its worst tick."""
+@pytest.mark.parametrize(("topology", "module", "domain"), [("composed", "control_loop", 36),
+                                                             ("distributed", "sim_node", 38)])
+def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology, module, domain):
+    """SIGSTOP the plant's process for 0.3 s: its 1 kHz loop skips the periods that went by
+    (it does not replay them) and counts each one as missed, and reports the stall as its
+    worst tick."""
     proc = subprocess.Popen(["bash", str(LAUNCH), "--mode", "realtime", "--duration", "3",
-                             "--domain-id", "36", "--bag", str(tmp_path / "bag")],
+                             "--domain-id", str(domain), "--bag", str(tmp_path / "bag"),
+                             "--topology", topology],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         while "logs " not in (line := proc.stdout.readline()):
             assert line, "launch.sh ended before it named its log directory"
-        sim_log = Path(line.split("logs ", 1)[1].strip()) / "sim_node.log"
+        sim_log = Path(line.split("logs ", 1)[1].strip()) / f"{module}.log"
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (
                 sim_log.exists() and "the 1 kHz loop starts" in sim_log.read_text()):
             time.sleep(0.05)
         time.sleep(0.5)
-        (sim,) = processes_on_domain(36, "sim_node")
+        (sim,) = processes_on_domain(domain, module)
         os.kill(sim, signal.SIGSTOP)
         time.sleep(0.3)
         os.kill(sim, signal.SIGCONT)
@@ -315,3 +350,30 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path):
     assert float(summary["max_tick_lateness_us"]) >= 290_000
     assert float(summary["first_answer_ms"]) > 0  # the hand-shake, reported apart from the loop's latency
     assert "worst tick" in stdout
+
+
+def can_drop_sys_nice() -> bool:
+    return os.geteuid() == 0 and shutil.which("setpriv") is not None
+
+
+@pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
+def test_refused_real_time_priority_falls_back_with_one_warning_recorded_in_the_bag(tmp_path):
+    """Realtime's defaults ask for SCHED_FIFO 50; without CAP_SYS_NICE the kernel refuses: the
+    run goes on at normal priority, says so in one line, and the bag's metadata records it."""
+    bag = tmp_path / "bag"
+    out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice", "bash", str(LAUNCH),
+                          "--mode", "realtime", "--duration", "1", "--domain-id", "39", "--bag", str(bag),
+                          "--cpu-latency", "off"],
+                         capture_output=True, text=True, timeout=180, env=ENV, cwd=ROOT)
+    assert out.returncode == 0, out.stdout + out.stderr
+    warnings = [line for line in out.stderr.splitlines() if "warning" in line]
+    assert len(warnings) == 1, out.stderr
+    assert "real-time settings not applied" in warnings[0] and "--rt-priority 50 (" in warnings[0]
+    assert "Operation not permitted" in warnings[0]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["custom_data"]["rt_priority"] == "0"
+    assert meta["custom_data"]["rt_refused"] == "rt_priority 50"
+    read = subprocess.run([sys.executable, "-m", "recorder.summary", str(bag), "--json"],
+                          capture_output=True, text=True, cwd=ROOT, check=True)
+    plant = json.loads(read.stdout)["sim"]
+    assert plant["loop_priority"] == "normal" and int(plant["steps"]) == 1000
