@@ -12,7 +12,9 @@ One go, each run right after the other (the machine's stalls change minute to mi
    timestamps, summarised per stage of the critical path;
 3. ``distributed``: the same with ``--topology distributed`` (every node its own process);
 4. ``--study S``: the composed loop for S seconds in each thread layout and GIL switch
-   interval (``CONTROL_LOOP_ARGS``), between two floors of S seconds.
+   interval (``CONTROL_LOOP_ARGS``; ``--variants 0,1,..`` picks rows of ``STUDY``),
+   ``--repeat R`` rounds interleaved (a minute's stalls fall on every variant alike), with
+   a floor of S seconds before each round; the medians over the rounds are printed.
 
 Targets: composed missed periods ≤ the floor's + 0.05 percentage points, state→command
 p99 ≤ 250 µs and p50 ≤ 100 µs.
@@ -107,35 +109,43 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--domain-id", type=int, default=int(os.environ.get("BENCH_ROS_DOMAIN_ID", 58)))
     parser.add_argument("--study", type=float, default=0.0, help="seconds per thread-layout run (0: none)")
+    parser.add_argument("--repeat", type=int, default=1, help="rounds of the study, interleaved")
+    parser.add_argument("--variants", default="", help="rows of STUDY to run, e.g. 0,1,6 (default: all)")
+    parser.add_argument("--skip-main", action="store_true", help="the study only")
     parser.add_argument("--profile", action="store_true", help="profile the composed run's ticks")
     parser.add_argument("--skip-distributed", action="store_true")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if not args.duration > 0 or args.study < 0:
         parser.error("--duration must be > 0 and --study >= 0")
+    variants = [STUDY[int(i)] for i in args.variants.split(",")] if args.variants else list(STUDY)
     results: dict = {"load_average": os.getloadavg()}
-    results["floor"] = floor(args.duration)
-    profile = Path(tempfile.mkdtemp(prefix="bench_rtloop_")) / "ticks.npz" if args.profile else None
-    results["composed"] = realtime(args.domain_id, args.duration,
-                                   loop_args=f"--profile {profile}" if profile else "")
-    if profile is not None:
-        results["composed_profile"] = profile_summary(profile)
-    if not args.skip_distributed:
-        results["distributed"] = realtime(args.domain_id, args.duration, topology="distributed")
+    if not args.skip_main:
+        results["floor"] = floor(args.duration)
+        profile = Path(tempfile.mkdtemp(prefix="bench_rtloop_")) / "ticks.npz" if args.profile else None
+        results["composed"] = realtime(args.domain_id, args.duration,
+                                       loop_args=f"--profile {profile}" if profile else "")
+        if profile is not None:
+            results["composed_profile"] = profile_summary(profile)
+        if not args.skip_distributed:
+            results["distributed"] = realtime(args.domain_id, args.duration, topology="distributed")
     if args.study:
-        results["study_floor_before"] = floor(args.study)
-        results["study"] = {name: realtime(args.domain_id, args.study, loop_args=loop_args)
-                            for name, loop_args in STUDY}
-        results["study_floor_after"] = floor(args.study)
+        results["study_floors"] = []
+        results["study"] = {name: [] for name, _ in variants}
+        for _ in range(max(args.repeat, 1)):
+            results["study_floors"].append(floor(args.study))
+            for name, loop_args in variants:
+                results["study"][name].append(realtime(args.domain_id, args.study, loop_args=loop_args))
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
-    base = results["floor"]
     print(f"load average {results['load_average']}")
-    print(describe(base))
-    print(line("composed (defaults)", results["composed"], base))
-    if "distributed" in results:
-        print(line("distributed (--topology distributed)", results["distributed"], base))
+    if "floor" in results:
+        base = results["floor"]
+        print(describe(base))
+        print(line("composed (defaults)", results["composed"], base))
+        if "distributed" in results:
+            print(line("distributed (--topology distributed)", results["distributed"], base))
     if "composed_profile" in results:
         prof = results["composed_profile"]
         print(f"composed loop, {prof['ticks']} ticks, per stage (us): "
@@ -145,10 +155,18 @@ def main(argv=None) -> int:
             print(f"  {label}: {s['p50_us']:.1f} / {s['p99_us']:.1f} / {s['max_us']:.0f} / "
                   f"{s['mean_in_slowest_1pct_us']:.1f}")
     if args.study:
-        print(describe(results["study_floor_before"]))
-        for name, r in results["study"].items():
-            print(line(f"  {name}", r, results["study_floor_before"]))
-        print(describe(results["study_floor_after"]))
+        for floor_run in results["study_floors"]:
+            print("  " + describe(floor_run))
+        for name, runs in results["study"].items():
+            for r in runs:
+                print(line(f"  {name}", r))
+            if len(runs) > 1:
+                med = {key: float(np.median([r[key] for r in runs]))
+                       for key in ("missed_fraction", "latency_p50_us", "latency_p99_us")}
+                med_wake = np.median([float(r.get("tick_lateness_p99_us", "nan")) for r in runs])
+                print(f"  {name}: median of {len(runs)}: missed {100 * med['missed_fraction']:.3f} %, "
+                      f"p50 {med['latency_p50_us']:.0f} us, p99 {med['latency_p99_us']:.0f} us, "
+                      f"tick wake-up p99 {med_wake:.0f} us")
     return 0
 
 

@@ -67,6 +67,11 @@ class ControlLoop:
         self.profile = np.full((max_ticks, len(PROFILE_POINTS)), np.nan)
         self._profiled = 0
 
+    def profiled_ticks(self) -> np.ndarray:
+        if self.profile is None:
+            return np.empty((0, len(PROFILE_POINTS)))
+        return self.profile[:self._profiled]
+
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """The loop thread's body: sample 0 (the hand-shake), then a tick per period until the
         plant's run is complete or ``should_stop()``."""

@@ -135,6 +135,7 @@ class ComposedLoop:
         sim.run.extra.update({"topology": "composed"})
         self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
         self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
+        sim.composed_loop = self  # the plant node knows what drives it (tests reach the loop so)
         self.executor_tid = threading.get_native_id()  # built on the thread that spins
 
     # --- observers ---------------------------------------------------------------------------
@@ -164,6 +165,10 @@ class ComposedLoop:
                 pub.wait_for_all_acked(Duration(seconds=2.0))
 
     # --- start-up -----------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self._started
+
     def _try_start(self) -> None:
         if self._started:
             return
@@ -193,7 +198,10 @@ class ComposedLoop:
 
         self.outbox.start(on_start=observer_thread_starts)
         if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
-            os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
+            try:
+                os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
+            except OSError as exc:
+                self.sim.get_logger().warning(f"the executor's thread stays at normal priority ({exc})")
         code = 0
         try:
             self.loop.run(should_stop=lambda: self.stopping)
@@ -209,7 +217,7 @@ class ComposedLoop:
             self.sim.run.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
             if self.options.profile is not None and self.loop.profile is not None:
                 np.savez(self.options.profile, points=np.array(PROFILE_POINTS),
-                         ticks=self.loop.profile[:self.loop._profiled])
+                         ticks=self.loop.profiled_ticks())
             self.controller.publish_diagnostics()
             self.sim.finish(code)
 
@@ -241,7 +249,7 @@ def main(args=None) -> int:
             executor.spin_until_future_complete(sim.done, timeout_sec=0.1)
         if not sim.done.done():  # a signal: the loop stops after its tick, the run is finalised
             composed.stopping = True
-            if not composed.thread.is_alive() and not composed._started:
+            if not composed.started:
                 sim.finish(0)
             deadline = time.monotonic() + 5.0
             while not sim.done.done() and time.monotonic() < deadline:

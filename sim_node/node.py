@@ -171,6 +171,7 @@ class SimNode(Node):
                                                  PlantConfig(cfg.rate_hz, cfg.settings.substeps), cfg.x0),
                                   self.run, cfg.n_samples)
         self.done = Future()
+        self.composed_loop = None  # composed: the control_loop.process.ComposedLoop that drives it
         self._gate = StartGate(time.monotonic(), cfg.wait_timeout_s,
                                DISCOVERY_SETTLE_S if cfg.wait_for_subscribers else 0.0)
         self._rt_thread_started = False

@@ -70,8 +70,7 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     if loop:
         from control_loop.process import ComposedLoop, parse_options
 
-        nodes["sim_node"].composed_loop = ComposedLoop(nodes["sim_node"], nodes["controller_node"],
-                                                       parse_options([]))
+        ComposedLoop(nodes["sim_node"], nodes["controller_node"], parse_options([]))
     return nodes
 
 

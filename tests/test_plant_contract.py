@@ -59,7 +59,7 @@ def _composed_plant(context, mode: str, duration_s: float) -> _ComposedPlant:
         Parameter("use_sim_time", value=True), Parameter("wait_for_subscribers", value=1), *relaxed])
     sim = SimNode(composed=True, context=context, parameter_overrides=[
         Parameter("mode", value=mode), Parameter("duration_s", value=duration_s)])
-    sim.composed_loop = ComposedLoop(sim, controller, parse_options([]))
+    ComposedLoop(sim, controller, parse_options([]))
     plant = _ComposedPlant(sim, c.SIM_NODE, realtime=mode == "realtime",
                            on_stop=lambda: (controller.destroy_node(), reference.destroy_node()))
     plant.nodes = [sim, controller, reference]
