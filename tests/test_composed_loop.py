@@ -162,14 +162,17 @@ def test_a_stalled_reference_node_never_delays_a_command():
             executor.remove_node(nodes["reference"])
         return False
 
-    observer, sim, controller, loop = run_composed(61, 0.6, lookahead=50, during=during)
-    assert sim.k == 600 and sorted(observer.states) == list(range(600))  # every tick, every sample
+    n = 700
+    observer, sim, controller, loop = run_composed(61, n / RATE, lookahead=50, during=during)
+    assert sim.k == n and sorted(observer.states) == list(range(n))  # every tick, every sample
     last_ref = controller.references.newest
-    assert 100 <= last_ref < 300
+    assert 100 <= last_ref < 450  # the node stopped at ~100, its last reference 50 ahead
     missing = controller.counters.rejects.counts[MISSING_REFERENCE]
-    assert missing >= 600 - last_ref - 2
-    assert sim.run.late_commands + controller.counters.watchdog_events >= 600 - last_ref - 1
-    # Held at first, then the watchdog's zero effort (state_timeout_s 50 ms).
-    zeroed = [k for k in range(last_ref + 60, 600) if np.all(observer.states[k].effort == 0.0)]
-    assert len(zeroed) == 600 - (last_ref + 60)
+    assert missing >= n - last_ref - 2
+    assert sim.run.late_commands + controller.counters.watchdog_events >= n - last_ref - 1
+    # Held at first, then the watchdog's zero effort (state_timeout_s 50 ms of wall time,
+    # about 50 samples: the loop never runs ahead of the wall clock; 100 leaves room for a
+    # late tick).
+    zeroed = [k for k in range(last_ref + 100, n) if np.all(observer.states[k].effort == 0.0)]
+    assert len(zeroed) == n - (last_ref + 100)
     assert int(observer.diagnostics[c.CONTROLLER_NODE][f"rejected.{MISSING_REFERENCE}"]) == missing
