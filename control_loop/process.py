@@ -9,10 +9,10 @@ path (state k → control law → command k) in one thread of its own.
 Both nodes keep their names, parameters (``--sim mode:=realtime`` sets sim_node's,
 ``--controller NAME:=VALUE`` and the ``--params-file`` the controller's; a value is read
 as YAML, as ``-p`` reads it; these win over the file) and topics: /joint_states, /grf,
-/clock and /diagnostics from the sim, /effort_controller/commands, /controller/state and /diagnostics from the controller, on
-the contract of ros2_ws/INTERFACES.md, so the recorder, the reference node and the
-analysis are unchanged. What changes is the path between them: no topic, no process hop
-(:mod:`control_loop.loop`).
+/clock and /diagnostics from the sim, /effort_controller/commands, /controller/state and
+/diagnostics from the controller, on the contract of ros2_ws/INTERFACES.md, so the
+recorder, the reference node and the analysis are unchanged. What changes is the path
+between them: no topic, no process hop (:mod:`control_loop.loop`).
 
 Threads (docs/ros_stack.md has the measurements behind each choice):
 
