@@ -1,14 +1,15 @@
 """The real-time loop process: sim_node and controller_node in one process, the critical
 path (state k → control law → command k) in one thread of its own.
 
-    python -m control_loop [--sim NAME:=VALUE ...] [--controller NAME:=VALUE ...]
+    python -m control_loop [--sim NAME=VALUE ...] [--controller NAME=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
                            [--observer-priority below|normal] [--profile FILE.npz]
                            --ros-args --params-file FILE ...
 
-Both nodes keep their names, parameters (``--sim mode:=realtime`` sets sim_node's,
-``--controller NAME:=VALUE`` and the ``--params-file`` the controller's; a value is read
-as YAML, as ``-p`` reads it; these win over the file) and topics: /joint_states, /grf,
+Both nodes keep their names, parameters (``--sim mode=realtime`` sets sim_node's,
+``--controller NAME=VALUE`` and the ``--params-file`` the controller's; a value is read
+as YAML, as ``-p`` reads it; these win over the file; not ``NAME:=VALUE``, which rcl takes
+for a remap rule and removes from the arguments) and topics: /joint_states, /grf,
 /clock and /diagnostics from the sim, /effort_controller/commands, /controller/state and
 /diagnostics from the controller, on the contract of ros2_ws/INTERFACES.md, so the
 recorder, the reference node and the analysis are unchanged. What changes is the path
@@ -62,12 +63,12 @@ OBSERVER_PRIORITIES = ("below", "normal")
 
 
 def assignment(text: str) -> tuple[str, object]:
-    """``NAME:=VALUE`` (the value read as YAML, as rcl reads ``-p``) for a node's parameter."""
+    """``NAME=VALUE`` (the value read as YAML, as rcl reads ``-p``) for a node's parameter."""
     import yaml
 
-    name, sep, value = text.partition(":=")
-    if not sep or not name or any(ch.isspace() for ch in name):
-        raise argparse.ArgumentTypeError(f"expected NAME:=VALUE, got {text!r}")
+    name, sep, value = text.partition("=")
+    if not sep or not name or any(ch.isspace() or ch == ":" for ch in name):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (a parameter name, no ':'), got {text!r}")
     try:
         return name, yaml.safe_load(value)
     except yaml.YAMLError as exc:
@@ -80,10 +81,10 @@ def overrides(pairs) -> list[Parameter]:
 
 def parse_options(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m control_loop", description=__doc__.splitlines()[0])
-    parser.add_argument("--sim", type=assignment, action="append", default=[], metavar="NAME:=VALUE",
+    parser.add_argument("--sim", type=assignment, action="append", default=[], metavar="NAME=VALUE",
                         help="a sim_node parameter (repeatable)")
     parser.add_argument("--controller", type=assignment, action="append", default=[],
-                        metavar="NAME:=VALUE", help="a controller_node parameter (repeatable)")
+                        metavar="NAME=VALUE", help="a controller_node parameter (repeatable)")
     parser.add_argument("--switch-interval-us", type=int, default=SWITCH_INTERVAL_US,
                         help=f"sys.setswitchinterval for the process, µs (default {SWITCH_INTERVAL_US})")
     parser.add_argument("--observers", choices=OBSERVER_LAYOUTS, default="thread",

@@ -252,11 +252,11 @@ plant_params() {  # after the real-time settings are known (a refused priority i
     CONTROLLER_SETS=(-p use_sim_time:=true -p "wait_for_subscribers:=$READERS" "${WATCHDOG[@]}"
                      -p "fifo_priority:=$RT_PRIORITY")
 }
-per_node() {  # per_node FLAG -p a:=1 ...: the same as FLAG a:=1 ... (python -m control_loop's options)
+per_node() {  # per_node FLAG -p a:=1 ...: the same as FLAG a=1 ... (python -m control_loop's options)
     local flag="$1"; shift
     PER_NODE=()
     while [[ $# -gt 0 ]]; do
-        [[ "$1" == -p ]] && PER_NODE+=("$flag" "$2")
+        [[ "$1" == -p ]] && PER_NODE+=("$flag" "${2/:=/=}")
         shift 2
     done
 }

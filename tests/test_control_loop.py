@@ -135,3 +135,27 @@ def test_a_stalled_machine_costs_missed_periods_and_every_sample_is_still_answer
     assert [a.k for a in observed.answers] == list(range(400))
     assert loop.fixed_rate.missed_periods == pytest.approx(stall_s * RATE, abs=1)
     assert loop.plant.run.max_tick_lateness_s >= stall_s - 1e-3
+
+
+def test_per_node_parameters_survive_rcl_and_keep_their_yaml_types():
+    # NAME:=VALUE before --ros-args is rcl's (deprecated) remap syntax: rcl removes it from
+    # argv, so the process takes NAME=VALUE.
+    from rclpy.utilities import remove_ros_args
+
+    from control_loop.process import parse_options
+
+    argv = ["control_loop", "--sim", "mode=lockstep", "--controller", "use_sim_time=true",
+            "--sim", "rate_hz=1000", "--sim", "gait_csv=/a b/g.csv", "--ros-args", "-p", "x:=1"]
+    options = parse_options(remove_ros_args(argv)[1:])
+    assert options.sim == [("mode", "lockstep"), ("rate_hz", 1000), ("gait_csv", "/a b/g.csv")]
+    assert options.controller == [("use_sim_time", True)]
+
+
+@pytest.mark.parametrize("bad", ["mode:=lockstep", "mode", "=1", "a b=1"])
+def test_a_malformed_per_node_parameter_exits_2_naming_it(bad, capsys):
+    from control_loop.process import parse_options
+
+    with pytest.raises(SystemExit) as exc:
+        parse_options(["--sim", bad])
+    assert exc.value.code == 2
+    assert repr(bad) in capsys.readouterr().err
