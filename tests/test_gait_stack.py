@@ -94,8 +94,8 @@ def test_composed_stack_with_a_looped_file_equals_tuner_evaluate(tmp_path):
     path = write_function(tmp_path / "strides.csv", np.arange(2778) / 1000.0, "q")
     period = 1.0 / STRIDE_HZ
     bag = tmp_path / "bag"
-    out = launch("--duration", "0.5", "--compose", "--gait", path, "--gait-period", repr(period),
-                 "--domain-id", 91, "--bag", bag)
+    out = launch("--duration", "0.5", "--topology", "single-process", "--gait", path,
+                 "--gait-period", repr(period), "--domain-id", 91, "--bag", bag)
     gait = load_gait(path, period_s=period, last_sample_s=0.499)
     assert gait.provenance.looped and "looped, period" in out.stdout
     states, refs = read_states_and_references(bag)

@@ -209,8 +209,8 @@ def test_a_namespace_that_is_not_a_ros_namespace_exits_2_before_starting(tmp_pat
 
 
 def test_a_composed_stack_runs_in_a_namespace_too(tmp_path):
-    out = subprocess.run(["bash", str(LAUNCH), "--compose", "--namespace", "/leg3", "--duration", "0.2",
-                          "--domain-id", "91", "--bag", str(tmp_path / "bag")],
+    out = subprocess.run(["bash", str(LAUNCH), "--topology", "single-process", "--namespace", "/leg3",
+                          "--duration", "0.2", "--domain-id", "91", "--bag", str(tmp_path / "bag")],
                          capture_output=True, text=True, timeout=180, env=ENV, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     report = summary(tmp_path / "bag")
