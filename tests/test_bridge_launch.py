@@ -17,6 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, write_new_key
 from rig_emulator.process import REPO
+from stack_common.plant_endpoints import publishes_clock
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
@@ -44,12 +45,20 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
     with Reader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
         names = set()
-        diag = [c for c in reader.connections if c.topic == "/diagnostics"]
-        for con, _, raw in reader.messages(connections=diag):
-            names |= {s.name for s in typestore.deserialize_cdr(raw, con.msgtype).status}
+        samples: dict[str, set[int]] = {"/joint_states": set(), "/clock": set()}
+        wanted = [c for c in reader.connections if c.topic in ("/diagnostics", *samples)]
+        for con, _, raw in reader.messages(connections=wanted):
+            msg = typestore.deserialize_cdr(raw, con.msgtype)
+            if con.topic == "/diagnostics":
+                names |= {s.name for s in msg.status}
+            else:
+                stamp = msg.clock if con.topic == "/clock" else msg.header.stamp
+                samples[con.topic].add(round((stamp.sec + stamp.nanosec * 1e-9) * 1000))
     assert counts["/joint_states"] >= 500 and counts["/grf"] == counts["/joint_states"]
-    # launch.sh's default --clock-every 10: /clock carries every 10th sample
-    assert counts["/clock"] >= counts["/joint_states"] // 10 and counts["/effort_controller/commands"] > 0
+    # launch.sh's default --clock-every 10: /clock carries every 10th sample the bridge
+    # published, and the run's last (a missed rig period is a gap in k, so not a count)
+    assert samples["/clock"] == {k for k in samples["/joint_states"] if publishes_clock(k, 10, 1000)}
+    assert counts["/effort_controller/commands"] > 0
     assert {"hardware_bridge", "controller_node"} <= names
 
 
