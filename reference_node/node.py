@@ -59,7 +59,11 @@ REFERENCE_SPECS = (  # all read-only: a run's reference is fixed (restart the no
     # Matched readers of /reference before the first sample (controller, recorder), plus a
     # settle time: a transient-local late joiner gets the history only via the reliability
     # protocol's repair, seconds later, and may lose what the history no longer holds.
-    Spec("wait_for_subscribers", 0, "matched readers of /reference before the first sample",
+    # Above 0 it also waits for the plant's writer on follow_topic: a reader matched after the
+    # plant has passed the look-ahead would hear nothing more in lockstep (the plant waits for
+    # the reference it lacks), and the controller's reference timeout would cut the samples.
+    Spec("wait_for_subscribers", 0, "matched readers of /reference (and, above 0, the plant's writer on "
+         "follow_topic) before the first sample",
          WAIT_FOR_SUBSCRIBERS, read_only=True),
     Spec("settle_s", DISCOVERY_SETTLE_S, "after the readers matched, wait this long before sample 0",
          Bound(0.0, 60.0, "s", "discovery's other side settles within tenths of a second"),
@@ -105,12 +109,11 @@ class ReferenceNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
         if self.config.follow_topic == c.CLOCK:
-            self.create_subscription(Clock, c.CLOCK, lambda data: self._follow(data, read_clock),
-                                     c.CLOCK_QOS, raw=True)
+            follow = (Clock, c.CLOCK, lambda data: self._follow(data, read_clock), c.CLOCK_QOS)
         else:
-            self.create_subscription(JointState, c.JOINT_STATES,
-                                     lambda data: self._follow(data, lambda d: read_joint_state(d).stamp_ns),
-                                     c.STATE_QOS, raw=True)
+            follow = (JointState, c.JOINT_STATES,
+                      lambda data: self._follow(data, lambda d: read_joint_state(d).stamp_ns), c.STATE_QOS)
+        self._sub_follow = self.create_subscription(*follow, raw=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
         self._need = values["wait_for_subscribers"]
         self._settle_s = values["settle_s"]
@@ -123,7 +126,8 @@ class ReferenceNode(Node):
     def _try_start(self) -> None:
         now = time.monotonic()
         if self._matched_at is None:
-            if self.pub.get_subscription_count() < self._need:
+            if self.pub.get_subscription_count() < self._need or (
+                    self._need and self._sub_follow.get_publisher_count() < 1):
                 return
             self._matched_at = now
         if now - self._matched_at < (self._settle_s if self._need else 0.0):
