@@ -225,8 +225,9 @@ class Stack:
 
 
 def read_bag(bag: Path) -> dict:
-    """Counts per topic and the bridge's last /diagnostics values, with rosbags (not our reader)."""
-    counts, bridge = {}, None
+    """Counts per topic, the bridge's last /diagnostics values and every safety event its
+    reports named (each event is reported at once), with rosbags (not our reader)."""
+    counts, bridge, events = {}, None, set()
     with Reader(bag) as reader:
         for con in reader.connections:
             counts[con.topic] = con.msgcount
@@ -236,7 +237,9 @@ def read_bag(bag: Path) -> dict:
             for status in msg.status:
                 if status.name == "hardware_bridge":
                     bridge = {kv.key: kv.value for kv in status.values} | {"message": status.message}
-    return {"counts": counts, "bridge": bridge}
+                    if bridge.get("last_events", "none") != "none":
+                        events.update(bridge["last_events"].split(" | "))
+    return {"counts": counts, "bridge": bridge, "events": events}
 
 
 class DiagnosticsWatch:

@@ -121,7 +121,8 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
     assert np.any(rec2["effort"][t > before_reset] != 0.0)
     bag = read_bag(stack.bag)
     assert bag["bridge"]["rig_restarts"] == "1" and int(bag["bridge"]["fault_resets"]) >= 1
-    assert "rig restarted" in bag["bridge"]["last_events"]
+    # (Named in the report at the restart: later events may push it out of the last five.)
+    assert any(event.startswith("rig restarted") for event in bag["events"]), bag["events"]
 
 
 def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
