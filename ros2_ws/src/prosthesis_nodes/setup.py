@@ -1,5 +1,6 @@
 """ament_python package prosthesis_nodes: the nodes, the real-time loop process, the hardware
-bridge, the rig emulator, the tuner and the offline analysis, with the parameter files (share/prosthesis_nodes/config)."""
+bridge, the rig emulator, the tuner and the offline analysis, with the parameter files
+(share/prosthesis_nodes/config)."""
 
 import sys
 from pathlib import Path
