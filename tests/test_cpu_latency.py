@@ -1,6 +1,10 @@
 """stack_common.cpu_latency: the /dev/cpu_dma_latency request, its holder process, and
 launch.sh --cpu-latency (held for the run, released after it, refused = a warning).
-ROS domain ids 40–41 are this file's."""
+ROS domain ids 40–41 are this file's.
+
+The device reports the lowest request of every process on the machine, so a release is
+checked as the kernel defines it: no file of ours has the device open any more (another
+process's request, e.g. a realtime run's, may hold the value down meanwhile)."""
 
 from __future__ import annotations
 
@@ -27,7 +31,8 @@ def test_the_request_holds_while_open_and_ends_when_closed():
     before = cpu_latency.current()
     with cpu_latency.held(0):
         assert cpu_latency.current() == 0
-    assert cpu_latency.current() == before
+        assert os.getpid() in device_holders()
+    assert released(before, lambda pid, _env: pid == os.getpid())
 
 
 @pytest.mark.parametrize("value", [-1, 2_000_000_001, 1.5, True, "0"])
@@ -42,6 +47,26 @@ def test_a_device_that_cannot_be_opened_is_refused_naming_it(tmp_path):
         cpu_latency.hold(0, str(missing))
     with cpu_latency.held(None, str(missing)):  # None: nothing requested, nothing opened
         pass
+
+
+def device_holders() -> dict[int, bytes]:
+    """{pid: environ} of the processes with /dev/cpu_dma_latency open (each holds a request)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        try:
+            if any(os.readlink(fd) == cpu_latency.DEVICE for fd in (entry / "fd").iterdir()):
+                found[int(entry.name)] = (entry / "environ").read_bytes()
+        except (OSError, ValueError):
+            continue
+    return found
+
+
+def released(before: int, ours) -> bool:
+    """None of our requests is open; with no other request, the device reads as before."""
+    holders = device_holders()
+    if any(ours(pid, environ) for pid, environ in holders.items()):
+        return False
+    return bool(holders) or cpu_latency.current() == before
 
 
 def holder(*args):
@@ -61,7 +86,7 @@ def test_the_holder_process_holds_until_sigterm():
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert cpu_latency.current() == before
+    assert released(before, lambda pid, _env: pid == proc.pid)
 
 
 def test_the_holder_exits_1_with_the_reason_when_refused(tmp_path):
@@ -86,14 +111,17 @@ def custom_data(bag: Path) -> dict:
 @pytest.mark.processes
 def test_launch_holds_the_latency_for_the_run_and_releases_it(tmp_path):
     before = cpu_latency.current()
-    out = launch(tmp_path, 40)
+    mark = f"CPU_LATENCY_TEST_RUN={tmp_path}"  # inherited by the launch's holder process
+    out = launch(tmp_path, 40, CPU_LATENCY_TEST_RUN=str(tmp_path))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "held at 0 us for the run" in out.stdout
     assert custom_data(tmp_path / "bag")["cpu_latency_us"] == "0"
+    def ours(_pid, environ):
+        return mark.encode() in environ.split(b"\0")
     deadline = time.monotonic() + 5  # the holder has exited with the launch
-    while cpu_latency.current() != before and time.monotonic() < deadline:
+    while not released(before, ours) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert cpu_latency.current() == before
+    assert released(before, ours)
 
 
 @pytest.mark.processes
