@@ -5,7 +5,15 @@ analysis a batch at a time, :mod:`stack_contract.samples`) applies these rules t
 values of a sample in the contract's joint order, after its structure (names, lengths,
 frame, layout) has been checked. A value is valid when it is finite and within its
 field's bounds; :data:`VALUE_RULES` holds the bounds, one row per field with its
-units. Bounds not stated are the whole finite range (finite is the only rule then).
+units and the physical reason for its bounds. Bounds not stated are the whole finite
+range (finite is the only rule then). The bounds are what a leg on this rig can
+physically do, well beyond the paper's trial (its peaks: |q̇| 0.24 m/s, 2.6 and
+6.4 rad/s; |u| 3752 N, 201 and 145 N·m; Fz 825 N): a value beyond is a corrupted or
+forged message (the probe's q̇ = 1e200), not a measurement, and is rejected
+(``out_of_range``) before it reaches any computation.
+
+A stamp is judged too (:mod:`stack_contract.freshness`): one from the future beyond
+:data:`FUTURE_BOUND_S` is rejected (``future_stamp``).
 
 Each rule is evaluated two ways from the same numbers: :meth:`ValueRule.violation` for
 one message (a few Python comparisons: the nodes' hot path takes ~1 µs for it) and
@@ -21,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from prosthesis_core.closed_loop import ClosedLoopSettings
+
 from .names import CONTROLLER_STATE_FIELDS, CONTROLLER_STATE_SIZE, CONTROLLER_STATE_SLICES, JOINT_NAMES
 
 # Rejection reasons (the keys of the rejected-message counters in /diagnostics and in
@@ -34,6 +44,18 @@ DUPLICATE_JOINT = "duplicate_joint"
 BAD_FRAME = "bad_frame"
 BAD_LAYOUT = "bad_layout"
 MALFORMED = "malformed"  # bytes that are not a message of the topic's type
+FUTURE_STAMP = "future_stamp"  # a stamp beyond the reader's bound ahead of its plant's clock
+
+# How far ahead of the plant's newest state (plus the wall time since it arrived) a state or
+# GRF stamp may lie. A plant's samples advance one period at a time (a lost UDP packet or a
+# skipped rig period is a gap of a few); a pause of the plant is covered by the wall-time
+# allowance. It equals the controller's default max_state_age_s: a GRF inside the bound
+# cannot make the next state stale.
+FUTURE_BOUND_S = 0.05
+# /reference is published ahead of the plant (the reference node's look-ahead, at most
+# REFERENCE_QOS.depth - 1 = 999 samples): a reference more than this many samples ahead of
+# the plant's newest state is from the future (the controller keeps this many).
+REFERENCE_WINDOW_SAMPLES = 2000
 
 FINITE_MAX = sys.float_info.max  # |v| ≤ this is "finite": the default bound
 
@@ -49,13 +71,15 @@ class MessageRejected(ValueError):
 
 @dataclass(frozen=True)
 class Field:
-    """One field of a sample: its entries' names and units, and the bounds of each entry."""
+    """One field of a sample: its entries' names and units, the bounds of each entry and
+    the physical reason for them (``why``, required when a bound is stated)."""
 
     name: str  # as in the message ("velocity", "force", ...)
     entries: tuple[str, ...]  # one name per value (joints, axes)
     units: tuple[str, ...]
     low: float | tuple[float, ...] = -FINITE_MAX  # one bound for all entries, or one each
     high: float | tuple[float, ...] = FINITE_MAX
+    why: str = ""
 
     def __post_init__(self) -> None:
         if len(self.units) != len(self.entries):
@@ -66,6 +90,12 @@ class Field:
         pairs = zip(self.lows, self.highs, strict=True)
         if not all(-FINITE_MAX <= lo <= hi <= FINITE_MAX for lo, hi in pairs):
             raise ValueError(f"{self.name}: bounds {self.lows} .. {self.highs} must be finite and ordered")
+        if self.bounded and not self.why:
+            raise ValueError(f"{self.name}: a bounded field says why (its physical reason)")
+
+    @property
+    def bounded(self) -> bool:
+        return any(lo != -FINITE_MAX for lo in self.lows) or any(hi != FINITE_MAX for hi in self.highs)
 
     @property
     def lows(self) -> tuple[float, ...]:
@@ -141,26 +171,69 @@ def _controller_state_units() -> tuple[str, ...]:
     return tuple(units)
 
 
+def _symmetric(name: str, entries, units, high: tuple[float, ...], why: str) -> Field:
+    """A field whose entries lie in [-high, high]."""
+    return Field(name, entries, units, low=tuple(-h for h in high), high=high, why=why)
+
+
+# The bounds, each with its physical reason (the trial's figures: the paper's gains, nominal
+# plant, `tuner evaluate`). ClosedLoopSettings holds the two the offline loop judges
+# divergence by; the table takes them from there.
+_DIVERGED = ClosedLoopSettings()
+EFFORT_BOUND = _DIVERGED.effort_bound  # N, N·m, N·m
+POSITION_BOUND = (2 * _DIVERGED.hip_travel_bound_m, 2 * math.pi, 2 * math.pi)  # m, rad, rad
+VELOCITY_BOUND = (20.0, 100.0, 100.0)  # m/s, rad/s, rad/s
+ACCELERATION_BOUND = (1000.0, 1.0e4, 1.0e4)  # m/s², rad/s², rad/s²
+FORCE_BOUND = 1.0e5  # N, each axis of the GRF
+TORQUE_BOUND = 1.0e5  # N·m, each axis of the GRF's torque (the contract sends 0)
+
+_WHY_POSITION = ("the hip within twice the carriage travel at which the offline loop calls a trial "
+                 "diverged (±0.5 m); thigh and knee within one turn (their end stops lie well "
+                 "inside it; a value beyond is degrees, or a leg that ran away)")
+_WHY_VELOCITY = ("the carriage (51 kg) pushed by the whole effort bound over the whole position bound "
+                 "reaches 19.8 m/s; 100 rad/s is fifteen times the trial's fastest knee (6.4 rad/s) "
+                 "and four times the fastest human knee (~25 rad/s in a kick)")
+_WHY_EFFORT = ("the offline loop's divergence bound (ClosedLoopSettings.effort_bound), 2.7 times the "
+               "trial's hip peak and seventy times its knee peak; a controller clamps to its "
+               "effort_limit inside it")
+_WHY_ACCELERATION = ("a hundred g at the hip, 10⁴ rad/s² at the joints: ~100 times the bundled gait's "
+                     "peaks (3.4 m/s², 27 and 113 rad/s²)")
+_WHY_GRF = ("two hundred times the leg's weight (51 kg, 500 N); the trial's peak Fz is 825 N, the "
+            "belt (37 kN/m) pressed by the hip's whole position bound gives 37 kN")
+_POSITION = _symmetric("position", _JOINTS, _POSITION_UNITS, POSITION_BOUND, _WHY_POSITION)
+_VELOCITY = _symmetric("velocity", _JOINTS, _VELOCITY_UNITS, VELOCITY_BOUND, _WHY_VELOCITY)
+_EFFORT_HIGH = tuple(EFFORT_BOUND)
+
+
+def _controller_state_bounds(sign: int) -> tuple[float, ...]:
+    bounds = [sign * FINITE_MAX] * CONTROLLER_STATE_SIZE
+    bounds[CONTROLLER_STATE_SLICES["u"]] = [sign * b for b in EFFORT_BOUND]
+    return tuple(bounds)
+
+
 # The one table: every field of every sample kind, its units and bounds.
 VALUE_RULES = {
     "joint_state": ValueRule("/joint_states", (
-        Field("position", _JOINTS, _POSITION_UNITS),
-        Field("velocity", _JOINTS, _VELOCITY_UNITS),
-        Field("effort", _JOINTS, _EFFORT_UNITS),
+        _POSITION,
+        _VELOCITY,
+        _symmetric("effort", _JOINTS, _EFFORT_UNITS, _EFFORT_HIGH, _WHY_EFFORT),
     )),
     "grf": ValueRule("/grf", (
-        Field("force", _AXES, ("N",) * 3),
-        Field("torque", _AXES, ("N·m",) * 3),
+        _symmetric("force", _AXES, ("N",) * 3, (FORCE_BOUND,) * 3, _WHY_GRF),
+        _symmetric("torque", _AXES, ("N·m",) * 3, (TORQUE_BOUND,) * 3, _WHY_GRF + " (times 1 m)"),
     )),
     "reference": ValueRule("/reference", (
-        Field("positions", _JOINTS, _POSITION_UNITS),
-        Field("velocities", _JOINTS, _VELOCITY_UNITS),
-        Field("accelerations", _JOINTS, ("m/s²", "rad/s²", "rad/s²")),
+        _symmetric("positions", _JOINTS, _POSITION_UNITS, POSITION_BOUND, _WHY_POSITION),
+        _symmetric("velocities", _JOINTS, _VELOCITY_UNITS, VELOCITY_BOUND, _WHY_VELOCITY),
+        _symmetric("accelerations", _JOINTS, ("m/s²", "rad/s²", "rad/s²"), ACCELERATION_BOUND,
+                   _WHY_ACCELERATION),
     )),
     "command": ValueRule("command", (
-        Field("effort", _JOINTS, _EFFORT_UNITS),
+        _symmetric("effort", _JOINTS, _EFFORT_UNITS, _EFFORT_HIGH, _WHY_EFFORT),
     )),
     "controller_state": ValueRule("/controller/state", (
-        Field("data", CONTROLLER_STATE_FIELDS, _controller_state_units()),
+        Field("data", CONTROLLER_STATE_FIELDS, _controller_state_units(),
+              low=_controller_state_bounds(-1), high=_controller_state_bounds(1),
+              why="u (the effort published) within the effort bound; the rest finite"),
     )),
 }

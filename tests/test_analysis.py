@@ -181,7 +181,7 @@ def _with_rows(result, **changes):
 
 
 @pytest.mark.parametrize("change, t_div, counted, reason", [
-    ({"u": (500, [0.0, 0.0, 2.0e4])}, 0.5, 500, "effort u3"),
+    ({"u": (500, [0.0, 0.0, 1.0e4])}, 0.5, 500, "effort u3"),  # clamped at the bound (beyond: rejected)
     ({"x": (250, [0.6, 1.2, 0.2, 0.0, 0.0, 0.0])}, 0.25, 250, "hip travel"),
 ])
 def test_divergence_reported_like_the_closed_loop(nominal, tmp_path, change, t_div, counted, reason):
@@ -214,11 +214,12 @@ def test_divergence_of_the_paper_gains_at_minus_30_percent_names_a_state(tmp_pat
     offline = simulate(settings=settings)
     assert offline.diverged
     k = len(offline.t)
-    # the sample the offline loop refused: its effort beyond the bound, appended to the bag
+    # the sample the offline loop refused: its effort beyond the bound, as the controller
+    # publishes it (clamped at effort_limit, at the bound), appended to the bag
     grown = dataclasses.replace(
         offline, t=np.append(offline.t, k / 1000.0), x=np.vstack([offline.x, offline.x[-1]]),
         reference=np.vstack([offline.reference, offline.reference[-1]]),
-        u=np.vstack([offline.u, [0.0, 0.0, 5.0e4]]), grf=np.vstack([offline.grf, offline.grf[-1]]),
+        u=np.vstack([offline.u, [0.0, 0.0, 1.0e4]]), grf=np.vstack([offline.grf, offline.grf[-1]]),
         **{n: np.vstack([getattr(offline, n), getattr(offline, n)[-1]])
            for n in ("qr", "dqr", "s", "s_delta", "p_hat")})
     result = analyse(open_bag(write_trial_bag(tmp_path / "b07", grown)))
@@ -396,7 +397,7 @@ def test_figures_and_markdown_report(nominal_bag, nominal, tmp_path):
 def test_robustness_table_reports_divergence(nominal, tmp_path):
     bags = [write_trial_bag(tmp_path / "n", nominal)]
     bags.append(write_trial_bag(tmp_path / "m", dataclasses.replace(
-        _with_rows(nominal, u=(15, [0, 0, 3e4])), settings=ClosedLoopSettings(duration_s=1.0, scale=0.7))))
+        _with_rows(nominal, u=(15, [0, 0, 1e4])), settings=ClosedLoopSettings(duration_s=1.0, scale=0.7))))
     plus = simulate(settings=ClosedLoopSettings(duration_s=1.0, scale=1.3))
     bags.append(write_trial_bag(tmp_path / "p", plus))
     trials = [analyse(open_bag(b)) for b in bags]

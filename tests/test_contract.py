@@ -109,12 +109,14 @@ CASES = [
     ("/joint_states", 16, _js(16, frame="map")[:19] + b"x" + _js(16, frame="map")[20:], "malformed"),
     ("/joint_states", 17, _js(17, frame="map"), None),
     ("/joint_states", 18, _js(18) + bytes(12), None),  # padded, as rmw_fastrtps sends
+    ("/joint_states", 19, _js(19, velocity=(0.0, 1e200, 0.0)), "out_of_range"),  # the probe's q̇
     ("/grf", 20, _wrench(20, force=(NAN, 0.0, 50.0)), "non_finite"),
     ("/grf", 21, _wrench(21, torque=(0.0, INF, 0.0)), "non_finite"),
     ("/grf", 22, _wrench(22, frame="world"), "bad_frame"),
     ("/grf", 23, _wrench(23)[:30], "malformed"),
     ("/grf", 24, _big_endian_wrench(24), None),
     ("/grf", 25, _nanosec(_wrench(25), 2**32 - 1), "malformed"),
+    ("/grf", 26, _wrench(26, force=(-10.0, 0.0, 1e300)), "out_of_range"),
     ("/reference", 27, _reference(27, points=(((NAN, 1, 0), (0, 0, 0), (0, 0, 0), (), 0),)), "non_finite"),
     ("/reference", 28, _reference(28, points=(((0, 1, 0), (0, 0, 0), (), (), 0),)), "wrong_length"),
     ("/reference", 29, _reference(29, points=(((0, 1, 0), (0, 0, 0), (0, 0, 0), (), 0),) * 2),
@@ -122,17 +124,21 @@ CASES = [
     ("/reference", 30, _reference(30, REORDERED, points=(((0.2, 0.0, 1.1), (0.2, 0.0, 0.1), (2.0, 0.0, 1.0),
                                                           (), 5),)), None),
     ("/reference", 31, _reference(31, ("hip_vertical", "thigh", "foot")), "unknown_joint"),
+    ("/reference", 32, _reference(32, REORDERED, points=(((0.2, 0.0, 1.1), (0.2, 0.0, 0.1), (2.0, 0.0, 1e6),
+                                                          (), 0),)), "out_of_range"),
     ("/controller/state", 33, _controller_state(33, values=_state_values(33, 22, NAN)), "non_finite"),
     ("/controller/state", 34, _controller_state(34, label="t_s,a,b"), "bad_layout"),
     ("/controller/state", 35, _controller_state(35, values=_state_values(35)[:20]), "wrong_length"),
     ("/controller/state", 36, _shuffled_state(36), None),
     ("/controller/state", 37, _controller_state(37)[:-5], "malformed"),
     ("/controller/state", 38, _controller_state(38, values=_state_values(38, 15, INF)), "non_finite"),
+    ("/controller/state", 39, _controller_state(39, values=_state_values(39, 22, 1e300)), "out_of_range"),
     ("/effort_controller/commands", 40, _command(data=(1.0, NAN, 3.0)), "non_finite"),
     ("/effort_controller/commands", 41, _command(label="", data=(1.0, 2.0)), "wrong_length"),
     ("/effort_controller/commands", 42, _command(label="knee,hip_vertical,thigh"), None),
     ("/effort_controller/commands", 43, _command(label="knee,hip,thigh"), "unknown_joint"),
     ("/effort_controller/commands", 44, _command(label="", data=(1.0, 2.0, 3.0)), None),
+    ("/effort_controller/commands", 45, _command(data=(1e300, 2.0, 3.0)), "out_of_range"),  # the probe's
     ("/clock", 46, _nanosec(cdr.write_clock(names.stamp_ns(46, RATE))), "malformed"),
 ]
 
@@ -185,8 +191,8 @@ def analysed(tmp_path_factory):
 def test_the_table_exercises_both_paths_of_every_topic():
     """Each topic has messages in the template's shape and in others, valid and rejected."""
     reasons = {reason for *_, reason in CASES}
-    assert {"non_finite", "malformed", "wrong_length", "unknown_joint", "missing_joint", "duplicate_joint",
-            "bad_frame", "bad_layout", None} <= reasons
+    assert {"non_finite", "out_of_range", "malformed", "wrong_length", "unknown_joint", "missing_joint",
+            "duplicate_joint", "bad_frame", "bad_layout", None} <= reasons
     for topic in NODE_PATH:
         shapes = {_fixed_layout(topic).read(p) is not None for t, _, p, _ in CASES if t == topic}
         assert True in shapes or topic in ("/clock",), topic
@@ -228,7 +234,7 @@ def test_the_analysis_reads_what_the_nodes_accept_as_the_same_sample(analysed):
             np.testing.assert_array_equal(row["u"], got[21:24])
             np.testing.assert_array_equal(row["p_hat"], got[13:21])
     # a rejected GRF leaves its sample without one, not out of the table
-    for k in (20, 21, 22, 23, 25):
+    for k in (20, 21, 22, 23, 25, 26):
         assert np.all(np.isnan(result.series["grf"][rows[k]]))
 
 
@@ -243,7 +249,7 @@ def test_a_rejected_message_is_counted_in_the_launch_summary_and_does_not_crash_
 
 # --- the value rules ---------------------------------------------------------------------------
 
-BOUNDED = ValueRule("/test", (Field("a", ("x", "y"), ("m", "m"), low=-1.0, high=(2.0, 3.0)),
+BOUNDED = ValueRule("/test", (Field("a", ("x", "y"), ("m", "m"), low=-1.0, high=(2.0, 3.0), why="a test"),
                               Field("b", ("z",), ("N",))))
 edges = st.sampled_from([-1.0, 2.0, 3.0, FINITE_MAX, -FINITE_MAX])
 values_rows = st.lists(st.lists(st.one_of(st.floats(), edges), min_size=3, max_size=3), min_size=1,
@@ -270,15 +276,33 @@ def test_bounds_name_field_entry_and_unit():
     assert rejected.reason == "out_of_range" and "a x = 2.5 m outside [-1, 2] m" in rejected.detail
     assert BOUNDED.violation([0.0, 0.0, math.inf]).reason == "non_finite"
     with pytest.raises(ValueError, match="bounds"):
-        Field("c", ("x",), ("m",), low=1.0, high=0.0)
+        Field("c", ("x",), ("m",), low=1.0, high=0.0, why="a test")
     with pytest.raises(ValueError, match="bounds"):
-        Field("c", ("x", "y"), ("m", "m"), low=(0.0,))
+        Field("c", ("x", "y"), ("m", "m"), low=(0.0,), why="a test")
+    with pytest.raises(ValueError, match="says why"):
+        Field("c", ("x",), ("m",), low=0.0)
 
 
 def test_every_value_has_a_unit():
     for rule in VALUE_RULES.values():
         for f in rule.fields:
             assert len(f.units) == len(f.entries) and all(f.units), f.name
+
+
+def test_every_measured_value_has_physical_bounds_beyond_the_paper_trial():
+    """The bounds reject the probe's finite nonsense and pass the trial's every sample."""
+    trial = simulate()
+    bounded = {"joint_state": np.hstack([trial.x, trial.u]), "command": trial.u,
+               "reference": trial.reference, "grf": np.hstack([-trial.grf[:, :1], np.zeros((len(trial.t), 1)),
+                                                              trial.grf[:, 1:], np.zeros((len(trial.t), 3))])}
+    for kind, values in bounded.items():
+        rule = VALUE_RULES[kind]
+        assert all(f.bounded and f.why for f in rule.fields), kind
+        assert not rule.violations(values).any(), kind
+        for column in range(rule.size):  # every entry has a bound below 1e200
+            row = values[0].copy()
+            row[column] = 1e200
+            assert rule.violation(row.tolist()).reason == "out_of_range", (kind, column)
 
 
 # --- layouts and sample indices ------------------------------------------------------------------
