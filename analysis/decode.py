@@ -3,13 +3,20 @@
 Every message of a contract topic is judged by :mod:`stack_contract.samples`, the
 rules the nodes apply: a message the nodes would reject is counted here under the
 same reason and not used. Each topic's messages of a chunk are decoded in one batch.
+Stamps from the future are judged as the controller judges them
+(:class:`FutureStamps`, :mod:`stack_contract.freshness`), the bag's log times (the
+recorder's reception times) standing for the controller's wall clock.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
 
 from stack_contract import cdr, samples
+from stack_contract.freshness import PlantClock
 from stack_contract.names import (
     CLOCK,
     COMMANDS,
@@ -19,6 +26,7 @@ from stack_contract.names import (
     JOINT_STATES,
     REFERENCE,
 )
+from stack_contract.rules import REFERENCE_WINDOW_SAMPLES
 from stack_contract.topics import TOPIC_TYPES
 
 from .bag import BagError, ChunkMessages
@@ -61,6 +69,12 @@ class Rejections:
                          for key, n in sorted(self.counts.items()))
 
 
+class TopicBatch(NamedTuple):
+    topic: str
+    batch: samples.Batch
+    times_s: np.ndarray  # (m,) log time of each valid row, s
+
+
 class TopicDecoder:
     """Turns chunks into (topic, batch) pairs of valid samples; counts every message.
 
@@ -75,7 +89,7 @@ class TopicDecoder:
         self.diagnostics: dict[str, dict] = {}  # node -> {level, message, key: value} of its last status
         self._checked: set[str] = set()
 
-    def decode(self, chunk: ChunkMessages) -> list[tuple[str, samples.Batch]]:
+    def decode(self, chunk: ChunkMessages) -> list[TopicBatch]:
         out = []
         for channel in chunk.channels:
             name = channel.topic.name
@@ -90,7 +104,7 @@ class TopicDecoder:
             for _, exc in batch.rejected:
                 self.rejections.add(name, exc.reason, exc.detail)
             if name not in (CLOCK, COMMANDS):  # validated and counted; nothing more of them is used
-                out.append((name, batch))
+                out.append(TopicBatch(name, batch, channel.log_times[batch.index] * 1e-9))
         return out
 
     def _check_type(self, topic) -> None:
@@ -115,3 +129,37 @@ class TopicDecoder:
             for status in msg.status:
                 self.diagnostics[status.name] = {"level": status.level, "message": status.message,
                                                  **dict(status.values)}
+
+
+class FutureStamps:
+    """The controller's future-stamp rule on a bag's batches: /joint_states is the plant's
+    clock (offered in log-time order), a /grf or /controller/state more than FUTURE_BOUND_S
+    ahead of it, a /reference more than REFERENCE_WINDOW_SAMPLES ahead, is rejected
+    (``future_stamp``, counted in ``rejections``) and dropped before pairing: it moves
+    nothing, as in the nodes. A chunk's states are offered before its other topics."""
+
+    def __init__(self, rejections: Rejections, rate_hz: float) -> None:
+        self.rejections = rejections
+        self.clock = PlantClock()
+        self.reference_window_s = REFERENCE_WINDOW_SAMPLES / rate_hz
+
+    def filter(self, batches: list[TopicBatch]) -> list[TopicBatch]:
+        ordered = sorted(batches, key=lambda b: b.topic != JOINT_STATES)  # stable: states first
+        out = []
+        for topic, batch, times in ordered:
+            if topic == JOINT_STATES:
+                ok, rejected = self.clock.offer_many(batch.stamp_ns, times, topic)
+            elif topic == CONTROLLER_STATE:  # t_s, the sample it answers
+                stamps = np.rint(batch.values[:, 0] * 1e9).astype(np.int64)
+                ok, rejected = self.clock.check_many(stamps, times, topic)
+            else:
+                bound = self.reference_window_s if topic == REFERENCE else None
+                ok, rejected = self.clock.check_many(batch.stamp_ns, times, topic, bound)
+            for _, exc in rejected:
+                self.rejections.add(topic, exc.reason, exc.detail)
+            if rejected:
+                batch = samples.Batch(batch.index[ok], batch.stamp_ns[ok], batch.values[ok],
+                                      batch.present[ok], batch.rejected)
+                times = times[ok]
+            out.append(TopicBatch(topic, batch, times))
+        return out

@@ -40,7 +40,7 @@ from stack_contract.names import (
 )
 
 from .bag import Bag, parse_custom_value
-from .decode import CONTRACT, Rejections, TopicDecoder, TrialError
+from .decode import CONTRACT, FutureStamps, Rejections, TopicDecoder, TrialError
 from .pairing import COLUMNS, PAIRING_WINDOW, ROW, Completeness, SamplePairer
 from .settings import SETTING_KEYS, SettingsReader, rate_from_stamps, usable_rate
 
@@ -242,10 +242,11 @@ class TrialAnalyser:
                              f"or /reference samples, and no rate_hz in the bag's metadata){cut}")
         rate = float(rate)
         pairer = SamplePairer(rate, self.accumulator.add, self.expects, applied=self.applied)
+        future = FutureStamps(self.decoder.rejections, rate)
         for batches in lookahead:
-            self._pair(pairer, batches, rate)
+            self._pair(pairer, future.filter(batches), rate)
         for batches in chunks:
-            self._pair(pairer, batches, rate)
+            self._pair(pairer, future.filter(batches), rate)
         completeness = pairer.finish()
         return self._result(settings, rate, pairer, completeness)
 
@@ -261,7 +262,7 @@ class TrialAnalyser:
         lookahead, messages = [], 0
         for batches in chunks:
             lookahead.append(batches)
-            for topic, batch in batches:
+            for topic, batch, _ in batches:
                 messages += len(batch.index) + len(batch.rejected)
                 if topic in stamps:
                     stamps[topic].extend(batch.stamp_ns.tolist())
@@ -274,7 +275,7 @@ class TrialAnalyser:
         return None, lookahead
 
     def _pair(self, pairer: SamplePairer, batches, rate: float) -> None:
-        for topic, batch in batches:
+        for topic, batch, _ in batches:
             if topic == CONTROLLER_STATE:
                 pairer.add_controller_states(samples_from_seconds(batch.values[:, 0], rate), batch.values)
                 continue

@@ -257,7 +257,7 @@ def test_the_decoder_counts_every_topic_and_keeps_each_nodes_last_report(message
     assert decoder.topic_counts["/joint_states"] == 301 and decoder.topic_counts["/clock"] == 300
     assert decoder.rejections.counts == {"/joint_states: non_finite": 1}
     assert decoder.diagnostics["sim_node"] == {"level": 1, "message": "b"}
-    assert {topic for topic, _ in batches} == {"/joint_states", "/grf", "/reference", "/controller/state"}
+    assert {b.topic for b in batches} == {"/joint_states", "/grf", "/reference", "/controller/state"}
 
 
 def test_the_decoder_refuses_a_contract_topic_of_another_type(tmp_path):
