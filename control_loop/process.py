@@ -219,7 +219,7 @@ class ComposedLoop:
             if self.options.profile is not None and self.loop.profile is not None:
                 np.savez(self.options.profile, points=np.array(PROFILE_POINTS),
                          ticks=self.loop.profiled_ticks())
-            self.controller.publish_diagnostics()
+            self.controller.report_final()  # the run's whole record, before the plant's last word
             self.sim.finish(code)
 
 

@@ -57,19 +57,18 @@ class LoopController:
         rate = session.rate_hz
         ns = stamp_ns(k, rate)
         reference = self.references.get(k)
-        if reference is not None:
-            session.on_reference(ReferenceSample(k, reference))
+        if reference is not None:  # sample k's own: within the window the executor checked
+            session.on_reference(ReferenceSample(k, reference), now)
         state = sample.state
-        session.on_grf(GrfSample(k, ns, sample.grf[0], sample.grf[1]))
-        answer, rejected = session.on_state(JointSample(k, ns, state[0:3], state[3:6], sample.effort), now)
+        rejected = session.on_grf(GrfSample(k, ns, sample.grf[0], sample.grf[1]), now)
+        answer, more = session.on_state(JointSample(k, ns, state[0:3], state[3:6], sample.effort), now)
+        rejected += more
         if rejected:
             self.counters.report(rejected)
         while answer is None and wait and session.pending is not None and not self._should_stop():
             answer = self._wait_for_reference(k)
         if answer is None:
             answer = self._watchdog(self._clock())
-        if answer is not None and answer.stepped:
-            self.counters.stepped()
         return answer
 
     def _wait_for_reference(self, k: int) -> Answer | None:
@@ -80,7 +79,7 @@ class LoopController:
         reference = self.references.wait_for(k, min(remaining, _WAIT_SLICE_S))
         if reference is None:
             return self._watchdog(self._clock())  # zero effort, counted, once the wait is over
-        session.on_reference(ReferenceSample(k, reference))
+        session.on_reference(ReferenceSample(k, reference), self._clock())
         return session.try_step(self._clock())
 
     def _watchdog(self, now: float) -> Answer | None:

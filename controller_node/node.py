@@ -124,6 +124,7 @@ class ControllerNode(Node):
         self.references = ReferenceWindow() if composed else None
         if composed:
             self.counters.separate_reference_rejects()  # the executor thread takes references
+        self._reported_final = False
 
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
@@ -170,25 +171,33 @@ class ControllerNode(Node):
             sample = joint_state_from_cdr(data, self.session.rate_hz)
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
+            self.session.state_rejected()
             return
+        now = time.monotonic()
         if sample.k not in self.session.references:
-            self._take_references()
-        answer, rejected = self.session.on_state(sample, time.monotonic(), self._is_ready())
+            self._take_references(now)
+        answer, rejected = self.session.on_state(sample, now, self._is_ready())
         self._report(rejected)
         self._answer(answer, t0)
 
     def _on_grf(self, data: bytes) -> None:
         t0 = time.perf_counter()
+        now = time.monotonic()
         try:
-            self.session.on_grf(grf_from_cdr(data, self.session.rate_hz))
+            rejected = self.session.on_grf(grf_from_cdr(data, self.session.rate_hz), now)
         except MessageRejected as exc:
             self.rejects.reject(exc.reason, exc.detail)
             return
-        self._answer(self.session.try_step(time.monotonic(), self._is_ready()), t0)
+        if rejected:
+            self._report(rejected)
+            return
+        self._answer(self.session.try_step(now, self._is_ready()), t0)
 
-    def _take_references(self) -> None:
+    def _take_references(self, now: float | None = None) -> None:
         """Every /reference message waiting, into the session, or composed into the loop's
-        window (a bad one counted)."""
+        window (a bad one counted, one from the future too: composed, a reference far
+        ahead would take the slot of a near one)."""
+        now = time.monotonic() if now is None else now
         rate = self.session.rate_hz
         while (taken := self.sub_reference.take()) is not None:
             try:
@@ -197,9 +206,13 @@ class ControllerNode(Node):
                 self.counters.reference_rejects.reject("reference_" + exc.reason, exc.detail)
                 continue
             if self.references is not None:
-                self.references.put(sample.k, sample.reference)
+                rejected = self.session.reference_rejected(sample, now)
+                if not rejected:
+                    self.references.put(sample.k, sample.reference)
             else:
-                self.session.on_reference(sample)
+                rejected = self.session.on_reference(sample, now)
+            for reason, detail in rejected:
+                self.counters.reference_rejects.reject("reference_" + reason, detail)
 
     def is_ready(self) -> bool:
         """Its readers (the plant and the recorder on the commands, the recorder on
@@ -233,7 +246,6 @@ class ControllerNode(Node):
         self.counters.latency.add(time.perf_counter() - t0)
         self.counters.commands.tick()
         if answer.stepped:
-            self.counters.stepped()
             self.pub_state.publish(controller_state_cdr(sample_time(answer.k, self.session.rate_hz),
                                                         answer.monitor, answer.effort, answer.te_hat))
 
@@ -246,8 +258,8 @@ class ControllerNode(Node):
                                                         answer.monitor, answer.effort, answer.te_hat))
 
     def _on_watchdog(self) -> None:
-        self._take_references()
         now = time.monotonic()
+        self._take_references(now)
         if self.session.pending is not None and self._is_ready():
             self._answer(self.session.try_step(now), time.perf_counter())
         answer, rejected, message = self.session.watchdog(now)
@@ -257,15 +269,30 @@ class ControllerNode(Node):
         if answer is not None:
             self.pub_cmd.publish(command_cdr(answer.effort))
 
-    def publish_diagnostics(self) -> None:
-        self._publish_diagnostics()
+    def publish_diagnostics(self, final: bool = False) -> None:
+        self._publish_diagnostics(final)
 
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, final: bool = False) -> None:
         level, message = self.counters.status(self.session, OK, WARN, ERROR)
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,
-                                               level, message, self.counters.values(self.session)))
+                                               level, message, self.counters.values(self.session, final)))
+
+    def report_final(self) -> None:
+        """The last word on /diagnostics (and in the bag) is the run's whole record: the
+        periodic report may be up to 0.5 s older (a zero-effort episode near the end)."""
+        if self._reported_final:
+            return
+        self._reported_final = True
+        from rclpy.duration import Duration
+
+        try:
+            self._publish_diagnostics(final=True)
+            self.pub_diag.wait_for_all_acked(Duration(seconds=1.0))
+        except Exception:  # noqa: BLE001 - a context already shut down: nothing to publish into
+            pass
 
     def destroy_node(self) -> None:
+        self.report_final()
         self._polled.destroy()
         super().destroy_node()
 

@@ -19,7 +19,6 @@ class ControllerCounters:
         self.commands = RateMeter()
         self.duplicates = 0
         self.watchdog_events = 0
-        self.watchdog_message: str | None = None
         self._log_warning = log_warning
         self._watchdog_logged = -1e9
 
@@ -44,14 +43,10 @@ class ControllerCounters:
     def watchdog_said(self, message: str) -> None:
         """The watchdog acted (zero effort); logged at most once a second."""
         self.watchdog_events += 1
-        self.watchdog_message = message
         now = time.monotonic()
         if now - self._watchdog_logged >= 1.0:
             self._watchdog_logged = now
             self._log_warning(message)
-
-    def stepped(self) -> None:
-        self.watchdog_message = None
 
     def rejected_total(self) -> int:
         extra = self.reference_rejects.total if self.reference_rejects is not self.rejects else 0
@@ -70,21 +65,31 @@ class ControllerCounters:
         total = self.rejected_total()
         if total:
             level, message = warn, f"{total} message(s) rejected"
-        if self.watchdog_message:
-            level, message = warn, self.watchdog_message
-        if session.faulted:
-            level, message = error, "controller produced a non-finite effort: zero effort"
+        if session.zero_effort_events:
+            level, message = warn, (f"zero effort {sum(session.zero_effort_events.values())} time(s), "
+                                    f"recovered {session.recoveries}; last: {session.zero_effort_last}")
+        if session.zeroed is not None:
+            level, message = error, session.zeroed + (
+                f" (valid samples in a row {session.valid_in_a_row} of the {session.hold_off_samples} "
+                "before the effort resumes)")
         return level, message
 
-    def values(self, session: ControllerSession) -> dict:
-        steps = session.controller.steps
-        return {"rate_hz": f"{session.rate_hz:g}", "command_rate_hz": f"{self.commands.rate():.1f}",
-                "samples_answered": steps, "last_sample": session.last_answered,
+    def values(self, session: ControllerSession, final: bool = False) -> dict:
+        s = session
+        steps = s.controller.steps
+        return {"rate_hz": f"{s.rate_hz:g}", "command_rate_hz": f"{self.commands.rate():.1f}",
+                "samples_answered": steps, "last_sample": s.last_answered,
                 "duplicates_resent": self.duplicates, "watchdog_events": self.watchdog_events,
-                "zero_effort": str(bool(self.watchdog_message) or session.faulted).lower(),
-                "adaptation_active": str(steps > 0 and session.adaptation_active_samples > 0
-                                         and session.adapting_now()).lower(),
+                "zero_effort": str(s.zeroed is not None).lower(),
+                "zero_effort_events": sum(s.zero_effort_events.values()),
+                **{f"zero_effort_events.{cause}": n for cause, n in sorted(s.zero_effort_events.items())},
+                "zero_effort_samples": s.zero_effort_samples, "zero_effort_recoveries": s.recoveries,
+                "zero_effort_last": s.zero_effort_last or "none",
+                "zero_effort_hold_off_samples": s.hold_off_samples,
+                "adaptation_active": str(steps > 0 and s.adaptation_active_samples > 0
+                                         and s.adapting_now()).lower(),
                 "adaptation_active_fraction":
-                    f"{session.adaptation_active_samples / steps:.4f}" if steps else "0",
-                "effort_clamped_samples": session.clamped_samples,
-                **self.latency.values("state_to_command_latency"), **self.rejected_values()}
+                    f"{s.adaptation_active_samples / steps:.4f}" if steps else "0",
+                "effort_clamped_samples": s.clamped_samples,
+                **self.latency.values("state_to_command_latency"), **self.rejected_values(),
+                "final": str(final).lower()}

@@ -208,6 +208,17 @@ class AdaptiveImpedanceController:
         self.p_hat = self.config.initial_parameter_estimate()
         self.steps = 0
 
+    def preview(self, q, dq, grf, qd, dqd, ddqd) -> np.ndarray:
+        """The effort ``step`` would give for this sample (and ``monitor`` for it), the
+        controller's state (ε, ε̇, p̂, steps) left as it was."""
+        controller_step(q, dq, float(grf[0]), float(grf[1]), qd, dqd, ddqd,
+                        self.deviation.copy(), self.p_hat.copy(),
+                        self._kd, self._lam, self._inv_mu, self._phi,
+                        self._imp_mass, self._imp_damping, self._imp_stiffness,
+                        self._ref_phi, self._ref_gamma, self._geometry,
+                        self.config.period_s, self._effort, self.monitor)
+        return self._effort.copy()
+
     def step(self, q, dq, grf, qd, dqd, ddqd) -> np.ndarray:
         """Effort u for this sample (a new array); advances the controller state."""
         controller_step(q, dq, float(grf[0]), float(grf[1]), qd, dqd, ddqd,

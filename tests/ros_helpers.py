@@ -1,4 +1,5 @@
-"""Shared helpers of the tests/test_ros_*.py files: private contexts, bounded spinning."""
+"""Shared helpers of the tests/test_ros_*.py files: private contexts, bounded spinning, and
+test nodes playing the plant and reference (for a controller) or the controller (for a plant)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,23 @@ import contextlib
 import time
 from pathlib import Path
 
+import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
 from rclpy.context import Context
+from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
 
+from prosthesis_core.gait import load_gait
+from stack_common import contract as c
+from stack_common.conversions import command_from_msg, grf_msg, joint_state_msg, reference_msg
 from stack_common.node_main import make_executor
+
+RATE = 1000.0
 
 
 @contextlib.contextmanager
@@ -65,3 +78,51 @@ def processes_on_domain(domain_id: int, module: str) -> list[int]:
         if module.encode() in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
             found.append(int(entry.name))
     return found
+
+
+class FakePlant(Node):
+    def __init__(self, context) -> None:
+        super().__init__("fake_plant", context=context)
+        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
+        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
+        self.pub_ref = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
+        self.commands: list[np.ndarray] = []
+        self.raw_commands: list[list[float]] = []
+        self.diagnostics: dict = {}
+        self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command, c.COMMAND_QOS)
+        self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self._on_diag, c.DIAGNOSTICS_QOS)
+        self.gait = load_gait()
+
+    def _on_command(self, msg) -> None:
+        self.raw_commands.append(list(msg.data))
+        self.commands.append(command_from_msg(msg))
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if status.name == c.CONTROLLER_NODE:
+                self.diagnostics = {"message": status.message, **{kv.key: kv.value for kv in status.values}}
+
+    def references(self, first: int, last: int) -> None:
+        for k in range(first, last + 1):
+            self.pub_ref.publish(reference_msg(k, RATE, self.gait.sample(k / RATE)))
+
+    def state(self, k: int, grf: bool = True, msg: JointState | None = None) -> None:
+        x = self.gait.sample(k / RATE)[:6]
+        if grf:
+            self.pub_grf.publish(grf_msg(k, RATE, 10.0, 50.0))
+        self.pub_state.publish(msg if msg is not None else joint_state_msg(k, RATE, x, np.zeros(3)))
+
+    def bad_state(self, k: int, **changes) -> JointState:
+        msg = joint_state_msg(k, RATE, self.gait.sample(k / RATE)[:6], np.zeros(3))
+        for name, value in changes.items():
+            setattr(msg, name, value)
+        return msg
+
+
+class FakeController(Node):
+    def __init__(self, context) -> None:
+        super().__init__("fake_controller", context=context)
+        self.pub = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
+        self.states: list[JointState] = []
+        self.create_subscription(JointState, c.JOINT_STATES, self.states.append, c.STATE_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, lambda m: None, c.STATE_QOS)

@@ -12,62 +12,16 @@ import math
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from trajectory_msgs.msg import JointTrajectory
 
 from controller_node.node import ControllerNode
-from prosthesis_core.gait import load_gait
-from stack_common import contract as c
-from stack_common.conversions import command_from_msg, grf_msg, joint_state_msg, reference_msg
-from tests.ros_helpers import executor_for, ros_context, spin_for, spin_until
+from stack_common.conversions import grf_msg, joint_state_msg
+from tests.ros_helpers import RATE, FakeController, FakePlant, executor_for, ros_context, spin_for, spin_until
 
-RATE = 1000.0
 TIMEOUT_S = 1.0
-
-
-class FakePlant(Node):
-    def __init__(self, context) -> None:
-        super().__init__("fake_plant", context=context)
-        self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
-        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
-        self.pub_ref = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
-        self.commands: list[np.ndarray] = []
-        self.raw_commands: list[list[float]] = []
-        self.diagnostics: dict = {}
-        self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command, c.COMMAND_QOS)
-        self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self._on_diag, c.DIAGNOSTICS_QOS)
-        self.gait = load_gait()
-
-    def _on_command(self, msg) -> None:
-        self.raw_commands.append(list(msg.data))
-        self.commands.append(command_from_msg(msg))
-
-    def _on_diag(self, msg) -> None:
-        for status in msg.status:
-            if status.name == c.CONTROLLER_NODE:
-                self.diagnostics = {"message": status.message, **{kv.key: kv.value for kv in status.values}}
-
-    def references(self, first: int, last: int) -> None:
-        for k in range(first, last + 1):
-            self.pub_ref.publish(reference_msg(k, RATE, self.gait.sample(k / RATE)))
-
-    def state(self, k: int, grf: bool = True, msg: JointState | None = None) -> None:
-        x = self.gait.sample(k / RATE)[:6]
-        if grf:
-            self.pub_grf.publish(grf_msg(k, RATE, 10.0, 50.0))
-        self.pub_state.publish(msg if msg is not None else joint_state_msg(k, RATE, x, np.zeros(3)))
-
-    def bad_state(self, k: int, **changes) -> JointState:
-        msg = joint_state_msg(k, RATE, self.gait.sample(k / RATE)[:6], np.zeros(3))
-        for name, value in changes.items():
-            setattr(msg, name, value)
-        return msg
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +114,10 @@ def test_out_of_order_and_stale_states_are_rejected(rig):
     steps = controller.session.controller.steps
     plant.state(1)
     assert spin_until(executor, lambda: rejected(controller, "out_of_order") == 1)
-    plant.pub_grf.publish(grf_msg(200, RATE, 10.0, 50.0))  # the newest stamp is now 0.2 s
+    # The plant's clock may have moved on by the wall time since its newest state (0.3 s):
+    # a GRF 0.2 s ahead is within the bound, and the newest stamp is now 0.2 s.
+    settle(executor, 0.3)
+    plant.pub_grf.publish(grf_msg(200, RATE, 10.0, 50.0))
     settle(executor, 0.05)
     plant.state(3)  # 0.197 s older than the newest stamp
     assert spin_until(executor, lambda: rejected(controller, "stale") == 1)
@@ -228,26 +185,22 @@ def test_valid_parameter_set_applies_and_limits_the_effort(rig):
     assert all(r.successful for r in result)
     assert controller.session.params.gains.Kd == (90.0, 110.0, 100.0)
     np.testing.assert_array_equal(controller.session.controller.p_hat, p_hat)  # state kept
+    # The watchdog zeroed the effort (the test before): the first hold_off_samples valid
+    # samples are answered with zero effort, then the controller's effort resumes.
+    hold_off = controller.session.hold_off_samples
     n = len(plant.commands)
-    plant.state(300)
-    assert spin_until(executor, lambda: len(plant.commands) > n)
-    assert np.all(np.abs(plant.commands[-1]) <= 1.0)
-    assert controller.session.clamped_samples >= 1
+    for k in range(300, 301 + hold_off):
+        plant.state(k)
+        assert spin_until(executor, lambda k=k: len(plant.commands) > n + k - 300)
+    assert all(np.all(cmd == 0.0) for cmd in plant.commands[n:n + hold_off])
+    assert np.all(np.abs(plant.commands[-1]) <= 1.0) and np.any(plant.commands[-1] != 0.0)
+    assert controller.session.clamped_samples >= 1 and controller.session.recoveries == 1
 
 
 def test_every_command_was_finite_and_within_the_limit(rig):
     _, plant, _ = rig
     data = np.array(plant.raw_commands)
     assert data.shape[1] == 3 and np.all(np.isfinite(data)) and np.all(np.abs(data) <= 1e4)
-
-
-class FakeController(Node):
-    def __init__(self, context) -> None:
-        super().__init__("fake_controller", context=context)
-        self.pub = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
-        self.states: list[JointState] = []
-        self.create_subscription(JointState, c.JOINT_STATES, self.states.append, c.STATE_QOS)
-        self.create_subscription(WrenchStamped, c.GRF, lambda m: None, c.STATE_QOS)
 
 
 def test_sim_rejects_a_bad_command_and_applies_zero_effort():

@@ -46,15 +46,15 @@ def test_first_sample_waits_startup_timeout_later_samples_reference_timeout():
     session = ControllerSession(ControllerParameters())
     reference_timeout = session.params.node["reference_timeout_s"]
     session.startup_timeout_s = 10 * reference_timeout
-    session.on_grf(GrfSample(0, 0, 0.0, 0.0))
+    session.on_grf(GrfSample(0, 0, 0.0, 0.0), now=0.0)
     assert session.on_state(_state(0), now=0.0) == (None, [])  # no reference yet
     answer, rejected, _ = session.watchdog(now=2 * reference_timeout)
     assert answer is None and rejected == []  # still coming up: keep waiting
-    session.on_reference(ReferenceSample(0, np.zeros(9)))
+    session.on_reference(ReferenceSample(0, np.zeros(9)), now=3 * reference_timeout)
     answer = session.try_step(now=3 * reference_timeout)
     assert answer is not None and answer.stepped and answer.k == 0
     # Once running, a state without its reference is dropped after reference_timeout_s.
-    session.on_grf(GrfSample(1, 1_000_000, 0.0, 0.0))
+    session.on_grf(GrfSample(1, 1_000_000, 0.0, 0.0), now=4 * reference_timeout)
     t1 = 4 * reference_timeout
     assert session.on_state(_state(1), now=t1) == (None, [])
     answer, rejected, message = session.watchdog(now=t1 + 1.5 * reference_timeout)
@@ -65,7 +65,7 @@ def test_first_sample_waits_startup_timeout_later_samples_reference_timeout():
 def test_first_sample_is_dropped_after_startup_timeout():
     session = ControllerSession(ControllerParameters())
     session.startup_timeout_s = 0.5
-    session.on_grf(GrfSample(0, 0, 0.0, 0.0))
+    session.on_grf(GrfSample(0, 0, 0.0, 0.0), now=0.0)
     session.on_state(_state(0), now=0.0)
     answer, rejected, _ = session.watchdog(now=0.6)
     assert answer is not None and answer.k == 0 and [r for r, _ in rejected] == [MISSING_REFERENCE]
