@@ -206,6 +206,9 @@ class ComposedLoop:
         code = 0
         try:
             self.loop.run(should_stop=lambda: self.stopping)
+            if self.sim.session.left_bounds is not None:  # the leg ran away: the trial ended there
+                self.sim.left_bounds(self.sim.session.left_bounds)
+                code = 1
         except Exception as exc:  # noqa: BLE001 - the process must end, and say why
             self.sim.get_logger().error(f"the loop failed: {exc!r}")
             code = 1

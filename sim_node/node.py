@@ -15,6 +15,12 @@ in one process (``control_loop``, ``composed=True``), it subscribes to no comman
 loop steps the plant and the controller in one thread and the node publishes for
 observers only.
 
+Commands are read by the contract's rules (``stack_contract.rules``): one that is not
+three finite efforts within the effort bound (1e4 N, N·m) is rejected, counted, and zero
+effort is applied over that period instead; the plant never integrates it. A state that
+leaves the contract's bounds (a leg that ran away) is never published: the trial ends
+there, exit status 1, ``sim_node: error: ...`` saying which value.
+
 The latency statistics are the loop's, samples 1 on: sample 0 waits for the controller
 to come up (``first_answer_ms`` reports that hand-shake on its own).
 """
@@ -63,7 +69,7 @@ from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publi
 from stack_common.plant_run import START, TIMED_OUT, PlantRun, PlantSample, StartGate
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
-from .session import SimSession
+from .session import STATE_RULE, SimSession
 
 MODES = ("lockstep", "realtime")
 # Realtime: a stall of up to 50 periods is caught up (each period still one sample); a longer
@@ -154,6 +160,9 @@ class SimConfig:
             self.x0 = self.settings.initial_state(gait)
         else:
             raise ValueError(f"initial_state must have 6 entries, got {initial.size}")
+        outside = STATE_RULE.violation(self.x0.tolist())
+        if outside is not None:
+            raise ValueError(f"initial state outside the contract's bounds: {outside.detail}")
 
     @property
     def rate_hz(self) -> float:
@@ -260,6 +269,22 @@ class SimNode(Node):
         for pub, data in clock:
             pub.publish(data)
 
+    def left_bounds(self, why: str) -> None:
+        """The plant left the contract's bounds (SimSession.advance): said on the log and
+        on stderr; the caller ends the run with exit status 1."""
+        self.get_logger().error(why)
+        print(f"sim_node: error: {why}", file=sys.stderr, flush=True)
+
+    def _advance(self, effort: np.ndarray) -> bool:
+        """One period integrated; False when the leg left the contract's bounds: the trial
+        has ended, the new state unpublished."""
+        why = self.session.advance(effort)
+        if why is None:
+            return True
+        self.left_bounds(why)
+        self.finish(1)
+        return False
+
     # --- commands -------------------------------------------------------------------
     def _on_command(self, data: bytes) -> None:
         now = time.perf_counter()
@@ -278,7 +303,8 @@ class SimNode(Node):
                 threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
             return
         if advance:
-            self.session.advance(effort)
+            if not self._advance(effort):
+                return
             if self.session.complete:
                 self.finish(0)
             else:
@@ -300,7 +326,8 @@ class SimNode(Node):
             tick = loop.next()
             self.run.missed_periods = loop.missed_periods
             self.run.tick_was_late(tick.wake_lateness_ns * 1e-9)
-            self.session.advance(self.session.realtime_effort())
+            if not self._advance(self.session.realtime_effort()):
+                return
             if self.session.complete:
                 self.finish(0)
                 return

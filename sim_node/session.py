@@ -14,6 +14,10 @@ mode's:
 * realtime or lockstep, the controller in the same thread (``control_loop``): the loop
   hands the effort for sample k to :meth:`advance` itself.
 
+A state that leaves the contract's bounds (``stack_contract.rules``, a leg that ran away)
+is never a sample: :meth:`advance` says why and the trial ends there (exit status 1).
+Commands beyond the effort bound never reach it: the contract refuses them first.
+
 The counters, clocks and pairing are the plant's common ones (:class:`PlantRun`).
 """
 
@@ -25,6 +29,9 @@ import numpy as np
 
 from prosthesis_core.plant import PlantSimulator
 from stack_common.plant_run import PlantRun, PlantSample
+from stack_contract.rules import VALUE_RULES
+
+STATE_RULE = VALUE_RULES["joint_state"]  # a state and the effort applied over its period
 
 
 class SimSession:
@@ -37,6 +44,7 @@ class SimSession:
         self._newest_command = np.zeros(3)
         self._commands_at_last_tick = 0
         self.last_command_time = 0.0
+        self.left_bounds: str | None = None  # why the trial ended early (advance)
 
     @property
     def k(self) -> int:
@@ -45,18 +53,29 @@ class SimSession:
 
     @property
     def complete(self) -> bool:
-        return self.n_samples is not None and self.k >= self.n_samples
+        """The trial's samples are all taken, or the leg left the contract's bounds."""
+        return self.left_bounds is not None or (self.n_samples is not None and self.k >= self.n_samples)
 
     def sample(self) -> PlantSample:
         grf = self.plant.grf
         # A copy: the plant integrates into the array it swaps out (PlantSimulator.step).
         return PlantSample(self.k, self.plant.state.copy(), self.effort, (float(grf[0]), float(grf[1])))
 
-    def advance(self, effort: np.ndarray) -> None:
-        """Integrate one period with ``effort`` held: sample k → k + 1."""
+    def advance(self, effort: np.ndarray) -> str | None:
+        """Integrate one period with ``effort`` held: sample k → k + 1. None, or why the new
+        state is no sample (it left the contract's bounds: the trial has ended, and
+        ``left_bounds`` keeps why)."""
         self.plant.step(effort)
         self.effort = effort
         self.run.stepped()
+        left = STATE_RULE.violation([*self.plant.state.tolist(), *effort.tolist()])
+        if left is None:
+            return None
+        k = self.k
+        t = k / self.run.rate_hz
+        self.left_bounds = (f"the leg left the contract's bounds at sample {k} (t = {t:.3f} s): "
+                            f"{left.detail}; the trial ends here, the state unpublished")
+        return self.left_bounds
 
     # --- commands from the topic -----------------------------------------------------------
     def on_command(self, effort: np.ndarray, now: float) -> bool:
