@@ -9,6 +9,11 @@ bit-identical to the offline loop's grid. The gait is loaded by the core's rules
 (``prosthesis_core.gait``): a file covering the trial (``duration_s``) is followed as
 given and published up to its last row; a shorter one, or one with ``gait_period_s``,
 is looped. The log and /diagnostics say which.
+
+A followed stamp more than ``lookahead`` samples (plus the wall time since the newest one)
+ahead of the newest is from the future (``stack_contract.freshness``): rejected, counted
+in /diagnostics, it does not move what is published. A plant cannot honestly be that far
+ahead in one message: its controller would already be short of references.
 """
 
 from __future__ import annotations
@@ -28,10 +33,13 @@ from prosthesis_core.gait import GAIT_PERIOD_S, GaitFileError, load_gait
 from prosthesis_core.plant import last_sample_time, sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
-from stack_common.diagnostics import OK, RateMeter, diagnostic_array
+from stack_common.diagnostics import OK, WARN, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 from stack_contract.cdr import CdrError, read_clock, read_joint_state
+from stack_contract.freshness import PlantClock
+from stack_contract.names import stamp_ns
+from stack_contract.rules import MALFORMED
 
 FOLLOW_TOPICS = (c.CLOCK, c.JOINT_STATES)
 BURST_PERIOD_S = 0.002  # catching up on the look-ahead: max_burst samples this often
@@ -104,6 +112,8 @@ class ReferenceNode(Node):
         self.next_k = 0
         self.target_k = -1  # publish up to this sample, max_burst at a time
         self.newest_plant_k = -1
+        self.plant_clock = PlantClock(self.config.lookahead / self.config.rate_hz)
+        self.rejects = RejectCounter(self.get_logger().warning)
         self.published = RateMeter()
         self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
@@ -140,9 +150,15 @@ class ReferenceNode(Node):
 
     def _follow(self, data: bytes, read_stamp_ns) -> None:
         try:
-            k = sample_from_ns(read_stamp_ns(data), self.config.rate_hz)
+            ns = read_stamp_ns(data)
         except CdrError as exc:
-            self.get_logger().warning(f"{self.config.follow_topic}: {exc}", throttle_duration_sec=1.0)
+            self.rejects.reject(MALFORMED, f"{self.config.follow_topic}: {exc}")
+            return
+        k = sample_from_ns(ns, self.config.rate_hz)
+        future = self.plant_clock.offer(stamp_ns(k, self.config.rate_hz), time.monotonic(),
+                                        f"{self.config.follow_topic} of sample {k}")
+        if future is not None:
+            self.rejects.reject(future.reason, future.detail)
             return
         if k > self.newest_plant_k:
             self.newest_plant_k = k
@@ -176,9 +192,13 @@ class ReferenceNode(Node):
         values = {"rate_hz": f"{self.published.rate():.1f}", "published": self.published.count,
                   "next_sample": self.next_k, "plant_sample": self.newest_plant_k,
                   "lookahead": self.config.lookahead,
-                  "gait": json.dumps(self.config.gait.provenance.to_dict())}
-        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.REFERENCE_NODE, OK,
-                                               "publishing ahead", values))
+                  "gait": json.dumps(self.config.gait.provenance.to_dict()),
+                  **self.rejects.values()}
+        level, message = OK, "publishing ahead"
+        if self.rejects.total:
+            level, message = WARN, f"{self.rejects.total} followed message(s) rejected"
+        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.REFERENCE_NODE, level,
+                                               message, values))
 
 
 def main(args=None) -> int:
