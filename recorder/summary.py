@@ -5,9 +5,11 @@ completeness, and Table II, all from the offline analysis (:mod:`analysis`).
 
 Exit status: 0; 3 for a lockstep bag that lacks a sample (launch.sh fails the run: in
 lockstep nothing is dropped or skipped by construction, so a gap is data lost between
-the nodes and the bag); 1 for a bag the analysis cannot read (the reason on stderr); 2
-for a bad command line or a directory without metadata.yaml. A message the contract
-rejects (a NaN state, a malformed command) is counted, never fatal.
+the nodes and the bag); 4 for a run in which the controller zeroed its effort or the
+plant's safety layer latched (the last /diagnostics of each say so: launch.sh fails the
+run, naming why); 1 for a bag the analysis cannot read (the reason on stderr); 2 for a
+bad command line or a directory without metadata.yaml. A message the contract rejects
+(a NaN state, a malformed command) is counted, never fatal.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from prosthesis_core.cost import table_ii_lines
 from stack_contract.names import CONTROLLER_NODE, PLANT_NODES
 
 INCOMPLETE_LOCKSTEP_BAG = 3  # exit status: launch.sh fails the run
+SAFETY_EVENT = 4  # exit status: zero effort or a safety latch during the run; launch.sh fails it
 UNREADABLE_BAG = 1
 
 
@@ -94,6 +97,38 @@ def completeness_problem(s: dict) -> tuple[str, str] | None:
                     "answers the newest state, and one that arrived while it was busy was skipped")
 
 
+def _count(report: dict, key: str) -> int:
+    try:
+        return int(report.get(key, 0))
+    except (TypeError, ValueError):
+        return 0
+
+
+def safety_problems(s: dict) -> list[str]:
+    """Why the run did not leave the leg to its controller throughout, from the last
+    /diagnostics of the controller (zero-effort episodes while the plant was sending) and
+    of the plant (a hardware bridge's latched safety faults). [] for a run without."""
+    problems = []
+    ctrl = s["controller"]
+    episodes = _count(ctrl, "zero_effort_events")
+    if episodes:
+        causes = ", ".join(f"{key.split('.', 1)[1]} ×{value}" for key, value in sorted(ctrl.items())
+                           if key.startswith("zero_effort_events."))
+        problems.append(f"the controller zeroed its effort {episodes} time(s) ({causes}): "
+                        f"{_count(ctrl, 'zero_effort_samples')} sample(s) at zero effort, "
+                        f"{_count(ctrl, 'zero_effort_recoveries')} recovery(ies) after "
+                        f"{ctrl.get('zero_effort_hold_off_samples', '?')} valid samples each; "
+                        f"last: {ctrl.get('zero_effort_last', '?')}")
+    plant = s["sim"]
+    latches = _count(plant, "position_faults") + _count(plant, "other_faults")
+    latched = plant.get("latched_fault", "none")
+    if latches or latched not in ("none", ""):
+        problems.append(f"the safety layer latched {max(latches, 1)} time(s) "
+                        f"({_count(plant, 'fault_resets')} reset(s)): "
+                        + (latched if latched not in ("none", "") else plant.get("last_events", "?")))
+    return problems
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m recorder.summary", description=__doc__.splitlines()[0])
     parser.add_argument("bag", type=Path)
@@ -106,14 +141,20 @@ def main(argv=None) -> int:
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return UNREADABLE_BAG
+    s["safety"] = safety_problems(s)
     print(json.dumps(s) if args.json else format_summary(s))
+    status = 0
     problem = completeness_problem(s)
     if problem is not None:
         level, why = problem
         print(f"{level}: {args.bag}: {why}", file=sys.stderr)
         if level == "error":
-            return INCOMPLETE_LOCKSTEP_BAG
-    return 0
+            status = INCOMPLETE_LOCKSTEP_BAG
+    for why in s["safety"]:
+        print(f"error: {args.bag}: {why}", file=sys.stderr)
+    if s["safety"] and not status:
+        status = SAFETY_EVENT
+    return status
 
 
 if __name__ == "__main__":

@@ -29,8 +29,9 @@
 # --tf: /robot_description and /tf from /joint_states (leg_description). --live [PORT]: a
 # Foxglove WebSocket server at ws://127.0.0.1:PORT (default 8765; 0: any free port) with
 # the topics, the URDF and TF, implies --tf; both run at SCHED_IDLE, below the recorder (docs/ros2.md).
-# A node that dies makes this script exit 1 naming it; a bad option exits 2 before
-# anything starts. See docs/ros_stack.md.
+# A node that dies makes this script exit 1 naming it, and so does a run in which the
+# controller zeroed its effort or the safety layer latched (the summary says why); a bad
+# option exits 2 before anything starts. See docs/ros_stack.md.
 set -u
 set -m  # each node in its own process group: Ctrl-C reaches this script, which stops them in order
 
@@ -60,7 +61,7 @@ LIVE=0
 LIVE_PORT=8765
 
 usage() {
-    sed -n '2,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,34p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -486,6 +487,9 @@ elif [[ -f "$BAG/metadata.yaml" ]]; then
     "$PY" -m recorder.summary "$BAG"; SUMMARY_STATUS=$?
     if (( SUMMARY_STATUS == 3 )); then
         echo "launch.sh: error: the lockstep bag is incomplete (above): it does not equal the offline run" >&2
+        STATUS=1
+    elif (( SUMMARY_STATUS == 4 )); then
+        echo "launch.sh: error: the leg was not under its controller throughout (above: zero effort or a safety latch)" >&2
         STATUS=1
     elif (( SUMMARY_STATUS != 0 )); then
         echo "launch.sh: the bag could not be read back" >&2; STATUS=1

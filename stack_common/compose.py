@@ -82,6 +82,8 @@ def spin_stack(executor, nodes: dict, *, timeout_s: float = 600.0, stop=lambda: 
         executor.spin_until_future_complete(sim.done, timeout_sec=0.1)
     for name, node in nodes.items():  # as launch.sh: the others stop, then the recorder drains
         if name != "recorder":
+            if hasattr(node, "report_final"):  # its last /diagnostics, into the bag
+                node.report_final()
             executor.remove_node(node)
     recorder = nodes.get("recorder")
     if recorder is not None:
