@@ -60,6 +60,7 @@ from stack_common.parameters import (
 )
 from stack_common.polled import PolledSubscriptions
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
+from stack_contract.topics import Qos
 
 from .report import ControllerCounters
 from .session import STARTUP_TIMEOUT_S, ControllerSession
@@ -80,6 +81,8 @@ _DESCRIPTIONS = {
     "reference_timeout_s": "a state waiting this long for its GRF or reference: zero effort",
 }
 _DEFAULTS = ControllerParameters().to_ros_parameters()
+INPUT_DEPTH = Bound(1, 1024, "messages", "a reader's history; a lockstep run has one real sample in "
+                    "flight, 1024 hold a second of a 1 kHz plant", integer=True)
 # Settable while running, except the rate (every stamp depends on it).
 GAIN_SPECS = tuple(Spec(k, _DEFAULTS[k], _DESCRIPTIONS[k], PARAMETER_BOUNDS[k], read_only=k == "rate_hz")
                    for k in GAIN_PARAMETERS)
@@ -94,6 +97,13 @@ NODE_SPECS = (
          "real-time run)", FIFO_PRIORITY, read_only=True),
     Spec("startup_timeout_s", STARTUP_TIMEOUT_S, "sample 0's wait for its GRF and reference "
          "(session.py): discovery can be slow", WAIT_TIMEOUT_S, read_only=True),
+    # 1: a controller that fell behind answers the newest sample, not a backlog (realtime). In
+    # lockstep at most one real sample is in flight, and a deeper history (launch.sh: 16) keeps
+    # a stray message on the topic from displacing it (with 1, one displaced state stalled the
+    # lockstep run for state_timeout_s).
+    Spec("input_depth", 1, "history of the /joint_states and /grf readers (1: the newest only; "
+         "launch.sh gives 16 in lockstep; composed with the plant there are none)", INPUT_DEPTH,
+         read_only=True),
 )
 
 
@@ -141,9 +151,9 @@ class ControllerNode(Node):
         else:
             # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth
             # of this node's time on the lockstep critical path.
-            self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.CONTROLLER_INPUT_QOS, raw=True)
-            self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.CONTROLLER_INPUT_QOS,
-                                     raw=True)
+            inputs = c.qos_profile(Qos(values["input_depth"]))
+            self.create_subscription(WrenchStamped, c.GRF, self._on_grf, inputs, raw=True)
+            self.create_subscription(JointState, c.JOINT_STATES, self._on_state, inputs, raw=True)
             self.create_timer(period, self._on_watchdog, clock=clock)
             set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)

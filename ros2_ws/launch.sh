@@ -238,8 +238,10 @@ GAIT_PATH=""
 [[ -n "$GAIT_PERIOD" ]] && GAIT_ARG+=(-p "gait_period_s:=$GAIT_PERIOD")
 # In lockstep the plant waits for the controller, so its watchdogs must not fire on a busy
 # machine (they would inject zero effort and break the equality with tuner evaluate).
+# At most one sample is in flight: a deeper input history keeps a stray message on /joint_states
+# or /grf from displacing the real one (controller_node's input_depth).
 WATCHDOG=()
-[[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0)
+[[ "$MODE" == lockstep ]] && WATCHDOG=(-p state_timeout_s:=2.0 -p reference_timeout_s:=2.0 -p input_depth:=16)
 
 # Each node's parameters (without --ros-args: the composed process takes them per node).
 # Readers before the first sample: the plant's and controller's are each other and the

@@ -51,7 +51,8 @@ def build_stack(context, *, mode: str = "lockstep", duration_s: float = 4.0, sca
     rate = controller.node["rate_hz"]
     readers = (2 if bag else 1) - (1 if loop else 0)  # composed, the plant reads no topic
     gains = {k: v for k, v in controller.to_ros_parameters().items() if k in GAIN_PARAMETERS}
-    watchdog = {"state_timeout_s": 2.0, "reference_timeout_s": 2.0} if mode == "lockstep" else {}
+    watchdog = {"state_timeout_s": 2.0, "reference_timeout_s": 2.0, "input_depth": 16} \
+        if mode == "lockstep" else {}
     nodes = {}
     where = {"context": context, "namespace": namespace}
     if bag:
