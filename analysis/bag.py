@@ -29,6 +29,7 @@ import numpy as np
 import yaml
 from numba import njit
 
+from prosthesis_core.text_file import read_text, yaml_problem
 from stack_contract.names import bag_namespace, namespace_of, root_name
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -362,11 +363,9 @@ def _scan_records(buffer, others, messages):  # pragma: no cover (compiled)
 
 def _read_metadata(path: Path) -> dict:
     try:
-        document = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BagError(f"{path}: cannot read ({exc})") from None
+        document = yaml.safe_load(read_text(path, BagError))
     except yaml.YAMLError as exc:
-        raise BagError(f"{path}: not valid YAML ({exc})") from None
+        raise BagError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
     if not isinstance(info, dict):
         raise BagError(f"{path}: no 'rosbag2_bagfile_information' mapping; not a rosbag2 metadata file")

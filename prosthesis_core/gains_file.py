@@ -14,6 +14,7 @@ import yaml
 from .bounds import RATE_HZ, Bound, bound_of, bounded, check_fields
 from .controller import PAPER_GAINS, ControllerGains
 from .impedance import ImpedanceModel
+from .text_file import read_text, yaml_problem
 
 NODE_KEY = "controller_node"  # rcl matches it at the root namespace only
 ANY_NAMESPACE_KEY = "/**/controller_node"  # the controller in any namespace
@@ -112,11 +113,9 @@ def parameters_from_mapping(values: dict, origin: str = "parameters") -> Control
 def load_parameters(path) -> ControllerParameters:
     path = Path(path)
     try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ParameterFileError(f"{path}: cannot read ({exc.strerror})") from None
+        document = yaml.safe_load(read_text(path, ParameterFileError))
     except yaml.YAMLError as exc:
-        raise ParameterFileError(f"{path}: not valid YAML ({exc})") from None
+        raise ParameterFileError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(document, dict):
         raise ParameterFileError(f"{path}: expected a mapping with a 'controller_node' key")
     # The controller's section: controller_node, /**/controller_node, /<namespace>/controller_node

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .text_file import decode_text
+
 POSITION_COLUMNS = ("q1", "q2", "q3")
 VELOCITY_COLUMNS = ("dq1", "dq2", "dq3")
 ACCELERATION_COLUMNS = ("ddq1", "ddq2", "ddq3")
@@ -93,19 +95,6 @@ def _fail(path: Path, text: str):
     raise GaitFileError(f"{path}: {text}")
 
 
-def _decode(path: Path, data: bytes) -> str:
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        row = data[:exc.start].count(b"\n") + 1
-        _fail(path, f"row {row}: byte 0x{data[exc.start]:02x} at offset {exc.start} is not UTF-8 text "
-                    f"(a binary file, or another encoding such as Latin-1: save the file as UTF-8 CSV)")
-    nul = text.find("\x00")
-    if nul >= 0:
-        _fail(path, f"row {text[:nul].count(chr(10)) + 1}: a NUL character: a binary file, not CSV text")
-    return text
-
-
 def _read_table(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
     if not path.is_file():
         _fail(path, "no such file" if not path.exists() else "not a regular file")
@@ -113,7 +102,7 @@ def _read_table(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
         data = path.read_bytes()
     except OSError as exc:
         _fail(path, f"cannot be read ({exc.strerror or exc})")
-    reader = csv.reader(io.StringIO(_decode(path, data), newline=""))
+    reader = csv.reader(io.StringIO(decode_text(path, data, GaitFileError, "row"), newline=""))
     try:
         header = [h.strip() for h in next(reader, [])]
         if not header:

@@ -53,6 +53,7 @@ from prosthesis_core.gait import GaitFileError, GaitReference, load_gait
 from prosthesis_core.impedance import ImpedanceModel
 from prosthesis_core.params import UNCERTAIN_FIELDS
 from prosthesis_core.plant import last_sample_time
+from prosthesis_core.text_file import read_text, yaml_problem
 
 FACTOR_AXES = UNCERTAIN_FIELDS  # m1 m2 m3 c2 c3 I2z I3z f b
 AXES = FACTOR_AXES + ("scale", "command_delay", "rate_hz", "duration_s", "gait")
@@ -377,11 +378,9 @@ def load_spec(path) -> StudySpec:
     """Read and check a spec file; StudySpecError names what is wrong."""
     path = Path(path)
     try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise StudySpecError(f"{path}: cannot read ({exc.strerror})") from None
+        document = yaml.safe_load(read_text(path, StudySpecError))
     except yaml.YAMLError as exc:
-        raise StudySpecError(f"{path}: not valid YAML ({exc})") from None
+        raise StudySpecError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     return spec_from_mapping(document, path)
 
 
