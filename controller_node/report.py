@@ -70,7 +70,7 @@ class ControllerCounters:
                                     f"recovered {session.recoveries}; last: {session.zero_effort_last}")
         if session.zeroed is not None:
             level, message = error, session.zeroed + (
-                f" (valid samples in a row {session.valid_in_a_row} of the {session.hold_off_samples} "
+                f" (valid samples in a row {session.valid_in_a_row} of the {session.hold_off_now} "
                 "before the effort resumes)")
         return level, message
 

@@ -21,11 +21,17 @@ guarantees the effort it returns is finite and within ``effort_limit``:
 * a non-finite effort (the core's state went non-finite): zero effort, and the reference
   model and p̂ restart from their initial values (qr = qd, p̂ = p̂(0)).
 
-Zero effort, whatever its cause, is never latched: the session resumes by itself once
-``hold_off_samples`` valid samples in a row have been answered (``RECOVERY_HOLD_OFF_S`` of
-samples: 50 at 1 kHz), each of them with zero effort. A zero-effort episode is counted
-(``zero_effort_events``, by cause) once the plant is seen still sending during it: the
-watchdog that fires after the plant's last sample, at the end of every run, is not one.
+Zero effort, whatever its cause, is never latched: the session resumes by itself once valid
+input returns. After a plant that went silent (the watchdog, a sample left unanswerable) the
+next valid sample is answered by the controller again; after input the session rejected
+during the episode, or a non-finite effort, only once ``hold_off_samples`` valid samples in
+a row have come (``RECOVERY_HOLD_OFF_S`` of samples: 10 at 1 kHz), each answered with zero
+effort. The hold-off is short on purpose: zero effort is itself a disturbance this
+controller does not ride out for long (measured with the paper's gains on the nominal
+plant: two samples of zero effort at t = 0.313 s or 1.5 s made the leg run away ~0.2 s
+later, one did not). A zero-effort episode is counted (``zero_effort_events``, by cause)
+once the plant is seen still sending during it: the watchdog that fires after the plant's
+last sample, at the end of every run, is not one.
 """
 
 from __future__ import annotations
@@ -56,9 +62,9 @@ NON_FINITE_EFFORT = "non_finite_effort"
 
 KEEP_SAMPLES = REFERENCE_WINDOW_SAMPLES  # GRFs and references kept ahead of the current sample
 STARTUP_TIMEOUT_S = 30.0  # the first sample's wait for its GRF and reference
-# Zero effort ends after this long of valid samples in a row (sample time): as long as the
-# default watchdog (state_timeout_s 0.05 s) waits before it zeroes the effort.
-RECOVERY_HOLD_OFF_S = 0.05
+# After rejected input or a fault, zero effort ends after this long of valid samples in a row
+# (sample time; see the module docstring for why it is short).
+RECOVERY_HOLD_OFF_S = 0.01
 
 
 def controller_config(params: ControllerParameters, model: LegParams) -> ControllerConfig:
@@ -106,6 +112,7 @@ class ControllerSession:
         self.zeroed: str | None = None
         self._zero_cause = ""
         self._episode_counted = False
+        self._distrust = False  # the episode saw rejected input or a fault: hold off before resuming
         self._valid_run = 0  # valid samples answered in a row since the effort went to zero
         self.hold_off_samples = max(1, round(RECOVERY_HOLD_OFF_S * self.rate_hz))
         self.zero_effort_events: dict[str, int] = {}
@@ -146,13 +153,13 @@ class ControllerSession:
             return Answer(sample.k, self.last_effort.copy()), [(DUPLICATE, f"sample {sample.k} again: "
                                                                 "last command re-sent")]
         if sample.k < self.last_answered or (self.pending is not None and sample.k < self.pending.k):
-            self._valid_run = 0
+            self._input_rejected()
             return None, [(OUT_OF_ORDER, f"state of sample {sample.k} after sample "
                            f"{max(self.last_answered, self.pending.k if self.pending else -1)}")]
         self._saw_stamp(sample.stamp_ns)
         age = (self.newest_ns - sample.stamp_ns) * 1e-9
         if age > self.params.node["max_state_age_s"]:
-            self._valid_run = 0
+            self._input_rejected()
             return None, [(STALE, f"state of sample {sample.k} is {age:.4f} s older than the newest "
                            f"stamp (max_state_age_s {self.params.node['max_state_age_s']:g})")]
         if self.pending is not None and self.pending.k != sample.k:
@@ -166,7 +173,12 @@ class ControllerSession:
         """A state the contract (or this session) rejected: the plant is still sending, and
         the valid samples in a row start over."""
         self._plant_sending()
+        self._input_rejected()
+
+    def _input_rejected(self) -> None:
         self._valid_run = 0
+        if self.zeroed is not None:
+            self._distrust = True
 
     def on_grf(self, sample, now: float) -> list:
         """Keep a GRF for its state; the rejections (a stamp from the future)."""
@@ -222,7 +234,7 @@ class ControllerSession:
         grf_joint_torque(sample.q, grf[0], grf[1], self._geometry[0], self._geometry[1], te_hat)
         if self.zeroed is not None:
             self._valid_run += 1
-            if self._valid_run <= self.hold_off_samples:  # still holding off: zero effort
+            if self._valid_run <= self.hold_off_now:  # still holding off: zero effort
                 self.controller.preview(sample.q, sample.dq, grf, ref[0:3], ref[3:6], ref[6:9])
                 return self._zero_answer(sample.k, now, self.controller.monitor.copy(), te_hat)
             self.zeroed = None
@@ -234,6 +246,7 @@ class ControllerSession:
             self._restart_controller()
             self._zero(NON_FINITE_EFFORT, f"non-finite effort at sample {sample.k}: zero effort, the "
                                           "reference model and p̂ restart from their initial values")
+            self._distrust = True
             self._plant_sending()
             # What /controller/state shows for the sample: the restarted controller's view.
             self.controller.preview(sample.q, sample.dq, grf, ref[0:3], ref[3:6], ref[6:9])
@@ -266,7 +279,7 @@ class ControllerSession:
         """The effort is zero from now until the hold-off after valid input has passed."""
         self._valid_run = 0
         if self.zeroed is None:
-            self.zeroed, self._zero_cause, self._episode_counted = why, cause, False
+            self.zeroed, self._zero_cause, self._episode_counted, self._distrust = why, cause, False, False
 
     def _plant_sending(self) -> None:
         """A state came: an episode of zero effort while the plant is sending is counted."""
@@ -278,6 +291,12 @@ class ControllerSession:
     @property
     def valid_in_a_row(self) -> int:
         return self._valid_run
+
+    @property
+    def hold_off_now(self) -> int:
+        """Valid samples in a row the current episode waits for: 0 after silence, else the
+        hold-off."""
+        return self.hold_off_samples if self._distrust else 0
 
     def adapting_now(self) -> bool:
         """s∆ ≠ 0 at the last sample: outside the dead zone, p̂ adapting (Eq. 27)."""

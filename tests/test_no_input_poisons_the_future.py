@@ -176,19 +176,32 @@ def hold_off(session) -> int:
     return max(1, round(RECOVERY_HOLD_OFF_S * session.rate_hz))
 
 
-def test_zero_effort_recovers_after_the_hold_off_of_valid_samples(plant):
+def test_after_a_silent_plant_the_first_valid_state_is_answered_again(plant):
     s = plant.session
     for k in range(20):
         plant.state(k)
-    plant.now += 1.0  # no valid state for 1 s: the watchdog
+    plant.now += 1.0  # no state at all for 1 s: the watchdog
     answer, _, message = s.watchdog(plant.now)
     assert np.all(answer.effort == 0) and "no valid state" in message and s.zeroed
     assert s.zero_effort_events == {}  # not yet: it counts once the plant is seen sending
-    efforts = [plant.state(k)[0] for k in range(20, 20 + hold_off(s) + 5)]
+    answer = plant.state(20)[0]
+    assert not answer.zeroed and np.any(answer.effort != 0) and s.zeroed is None
+    assert s.zero_effort_events == {WATCHDOG: 1} and s.recoveries == 1 and s.zero_effort_samples == 0
+
+
+def test_after_rejected_input_zero_effort_holds_off_for_valid_samples_in_a_row(plant):
+    s = plant.session
+    for k in range(20):
+        plant.state(k)
+    plant.now += 1.0
+    s.watchdog(plant.now)
+    for _ in range(20, 30):  # the plant sends, but nothing valid (the probe's q̇ = 1e200)
+        s.state_rejected()
+    efforts = [plant.state(k)[0] for k in range(30, 30 + hold_off(s) + 5)]
     assert all(a.zeroed and np.all(a.effort == 0) and a.stepped for a in efforts[:hold_off(s)])
     assert all(not a.zeroed and np.any(a.effort != 0) for a in efforts[hold_off(s):])
     assert s.zero_effort_events == {WATCHDOG: 1} and s.recoveries == 1
-    assert s.zero_effort_samples == hold_off(s) and s.hold_off_samples == 50
+    assert s.zero_effort_samples == hold_off(s) == s.hold_off_samples == 10
 
 
 def test_a_rejected_state_during_the_hold_off_starts_it_over(plant):
@@ -196,10 +209,11 @@ def test_a_rejected_state_during_the_hold_off_starts_it_over(plant):
     plant.state(0)
     plant.now += 1.0
     s.watchdog(plant.now)
-    for k in range(1, 30):
+    s.state_rejected()
+    for k in range(1, 6):
         plant.state(k)
     s.state_rejected()  # e.g. out_of_range: the count of valid samples in a row restarts
-    answers = [plant.state(k)[0] for k in range(30, 30 + hold_off(s) + 1)]
+    answers = [plant.state(k)[0] for k in range(6, 6 + hold_off(s) + 1)]
     assert all(a.zeroed for a in answers[:-1]) and not answers[-1].zeroed
 
 
@@ -276,7 +290,8 @@ def test_the_analysis_drops_future_stamps_and_keeps_table_ii(tmp_path):
 
 def _bag_with_reports(path, reports: dict[str, dict]) -> None:
     bag = BagWriter(path)
-    topics = {name: bag.add_topic(name, msg_type, []) for name, msg_type, _ in c.TOPICS}
+    # The bag's topics by their resolved names, as the recorder stores them.
+    topics = {name: bag.add_topic(names.resolve(name), msg_type, []) for name, msg_type, _ in c.TOPICS}
     for k in range(20):
         t = k * MS
         bag.write(topics[c.REFERENCE], samples.reference_cdr(k, RATE, np.zeros(9)), t, t)
