@@ -4,25 +4,25 @@
     python -m analysis robustness NOMINAL MINUS30 PLUS30 --out DIR
 
 Exit status: 0 done, 1 a bag that cannot be analysed (message on stderr), 2 a bad
-command line. Warnings (a truncated file, skipped samples) go to stderr, and so does a
-progress line per bag when stderr is a terminal (not with --json).
+command line: a flag, an output directory that cannot be written, or a path that is no
+bag (no such file, no metadata.yaml or .mcap in it, not MCAP, unreadable metadata).
+Warnings (a truncated file, skipped samples) go to stderr, and so does a progress line per
+bag when stderr is a terminal (not with --json).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 
-from stack_common.cli_args import positive_float
+from stack_common.cli_args import CommandLine, json_text, positive_float, unwritable_directory
 from stack_common.progress import progress_line
 
 from .bag import BagError, open_bag
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__.splitlines()[0])
+def build_parser() -> CommandLine:
+    parser = CommandLine(prog="python -m analysis", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser("report", help="Table II (and figures) of one bag, or several compared")
     rep.add_argument("bag", type=Path, metavar="BAG", help="bag directory or .mcap file")
@@ -48,16 +48,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _analyse(paths, scale=None, scale_geometry=None, assumed_scales=None, effort="command",
+def open_bags(parser, paths) -> list:
+    """Each path opened as a bag, before any work: one that is no bag exits 2 naming it."""
+    bags = []
+    for path in paths:
+        try:
+            bags.append(open_bag(path))
+        except BagError as exc:
+            parser.error(str(exc))
+    return bags
+
+
+def check_out_dir(parser, flag: str, out) -> None:
+    if out is not None and (problem := unwritable_directory(out)) is not None:
+        parser.error(f"{flag} {out}: {problem}")
+
+
+def _analyse(bags, scale=None, scale_geometry=None, assumed_scales=None, effort="command",
              show_progress=True):
     """Each bag analysed, its warnings on stderr; a progress line per bag on a terminal."""
     from .trial import analyse
 
     trials = []
-    for n, path in enumerate(paths):
-        bag = open_bag(path)
+    for n, bag in enumerate(bags):
+        path = bag.path
         assumed = {"scale": assumed_scales[n]} if assumed_scales else None
-        label = f"analysis [{n + 1}/{len(paths)}] {Path(path).name}" if len(paths) > 1 else \
+        label = f"analysis [{n + 1}/{len(bags)}] {Path(path).name}" if len(bags) > 1 else \
             f"analysis {Path(path).name}"
         line = progress_line(sys.stderr, bag.size_bytes, label, enabled=show_progress)
         try:
@@ -81,10 +97,9 @@ def run_report(args, parser) -> int:
         parser.error(f"--label given {len(args.label)} time(s) for {len(paths)} bag(s)")
     if args.plots is not None and args.plots.exists() and not args.plots.is_dir():
         parser.error(f"--plots {args.plots}: exists and is not a directory")
-    for path in paths:
-        if not path.exists():
-            parser.error(f"{path}: no such file or directory")
-    trials = _analyse(paths, args.scale, args.scale_geometry, effort=args.effort, show_progress=not args.json)
+    check_out_dir(parser, "--plots", args.plots)
+    bags = open_bags(parser, paths)
+    trials = _analyse(bags, args.scale, args.scale_geometry, effort=args.effort, show_progress=not args.json)
     if args.plots is not None:
         from .figures import write_figures
         from .report import write_markdown
@@ -94,7 +109,7 @@ def run_report(args, parser) -> int:
         print(f"figures and {report} written", file=sys.stderr)
     if args.json:
         summaries = [t.summary() for t in trials]
-        print(json.dumps(summaries[0] if len(summaries) == 1 else summaries))
+        print(json_text(summaries[0] if len(summaries) == 1 else summaries))
     else:
         from .report import format_text
 
@@ -105,10 +120,10 @@ def run_report(args, parser) -> int:
 def run_robustness(args, parser) -> int:
     from .robustness import EXPECTED_SCALES, write_study
 
-    for path in args.bags:
-        if not path.exists():
-            parser.error(f"{path}: no such file or directory")
-    trials = _analyse(args.bags, assumed_scales=EXPECTED_SCALES)
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out}: exists and is not a directory")
+    check_out_dir(parser, "--out", args.out)
+    trials = _analyse(open_bags(parser, args.bags), assumed_scales=EXPECTED_SCALES)
     report = write_study(trials, args.out, command=args.made_with)
     print(report.read_text())
     return 0

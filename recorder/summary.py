@@ -14,14 +14,13 @@ bad command line or a directory without metadata.yaml. A message the contract re
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 
 from analysis.bag import BagError, open_bag
 from analysis.trial import TrialAnalysis, analyse
 from prosthesis_core.cost import table_ii_lines
+from stack_common.cli_args import CommandLine, json_text
 from stack_contract.names import CONTROLLER_NODE, PLANT_NODES
 
 INCOMPLETE_LOCKSTEP_BAG = 3  # exit status: launch.sh fails the run
@@ -130,7 +129,7 @@ def safety_problems(s: dict) -> list[str]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m recorder.summary", description=__doc__.splitlines()[0])
+    parser = CommandLine(prog="python -m recorder.summary", description=__doc__.splitlines()[0])
     parser.add_argument("bag", type=Path)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -142,7 +141,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return UNREADABLE_BAG
     s["safety"] = safety_problems(s)
-    print(json.dumps(s) if args.json else format_summary(s))
+    print(json_text(s) if args.json else format_summary(s))
     status = 0
     problem = completeness_problem(s)
     if problem is not None:

@@ -1,13 +1,98 @@
-"""Argument types shared by every command-line entry point (tuner, analysis, rig emulator).
+"""What every command-line entry point (tuner, analysis, recorder, rig emulator) shares:
+its parser, its argument types, its checks of output paths and its JSON.
 
-Pure Python (no rclpy). Each raises ``argparse.ArgumentTypeError`` with a message naming
-the bad text, so argparse exits 2 before any work starts.
+Pure Python (no rclpy). Every bad argument exits 2 before any work, with one line on
+stderr naming the flag or file and the value (:class:`CommandLine`); the types raise
+``argparse.ArgumentTypeError`` naming the bad text.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import tempfile
+from pathlib import Path
+
+
+class CommandLine(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line: ``prog: error: what (--help: usage)``,
+    exit 2 (argparse prints the whole usage first). Its subcommands' parsers are of this
+    class too."""
+
+    def error(self, message: str):
+        one_line = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {one_line} (--help: usage)\n")
+
+
+def unwritable_directory(directory) -> str | None:
+    """None if ``directory`` exists and takes a new file, or can be created where it is
+    missing; else why not. Tried by creating (and removing) a file in the nearest existing
+    directory: permission bits alone say nothing to root, and a read-only file system or
+    /proc refuses even root."""
+    path = Path(directory)
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        return f"cannot write in {existing} ({exc.strerror or exc})"
+    return None
+
+
+def unwritable_file(path) -> str | None:
+    """None if a file can be written at ``path`` (its directory as above); else why not."""
+    path = Path(path)
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with path.open("ab"):
+                pass
+        except OSError as exc:
+            return f"cannot write {path} ({exc.strerror or exc})"
+        return None
+    return unwritable_directory(path.parent)
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the kernel says a new allocation can get (MemAvailable), or None."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def size_text(n_bytes: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if n_bytes < 1000 or unit == "TB":
+            return f"{n_bytes:.3g} {unit}"
+        n_bytes /= 1000
+    raise AssertionError
+
+
+def finite_or_none(value):
+    """A JSON-safe copy: every non-finite float (NaN, ±inf) as None, recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    return value
+
+
+def json_text(value) -> str:
+    """JSON with no NaN (which JSON does not have): a missing number is null, and the
+    object carries a flag saying why (``diverged``, ``..._infinite``...)."""
+    return json.dumps(finite_or_none(value), allow_nan=False)
 
 
 def finite_float(text: str) -> float:

@@ -250,9 +250,9 @@ def test_missing_path(tmp_path):
 def test_not_a_bag(tmp_path):
     (tmp_path / "notes.txt").write_text("hello")
     proc = run_cli("report", tmp_path)
-    assert proc.returncode == 1 and "not a bag" in proc.stderr
+    assert proc.returncode == 2 and "not a bag" in proc.stderr
     proc = run_cli("report", tmp_path / "notes.txt")
-    assert proc.returncode == 1 and "not an MCAP file" in proc.stderr
+    assert proc.returncode == 2 and "not an MCAP file" in proc.stderr
     (tmp_path / "fake.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 100)
     proc = run_cli("report", tmp_path / "fake.mcap")
     assert proc.returncode == 1 and "error:" in proc.stderr
@@ -263,10 +263,10 @@ def test_bad_metadata(tmp_path, nominal_bag):
     shutil.copytree(nominal_bag, bag)
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [1, 2")
     proc = run_cli("report", bag)
-    assert proc.returncode == 1 and "not valid YAML" in proc.stderr
+    assert proc.returncode == 2 and "not valid YAML" in proc.stderr
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  relative_file_paths: [gone.mcap]\n")
     proc = run_cli("report", bag)
-    assert proc.returncode == 1 and "gone.mcap" in proc.stderr
+    assert proc.returncode == 2 and "gone.mcap" in proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -346,7 +346,7 @@ def test_bad_flags_exit_2(nominal_bag):
     for args in (["report", nominal_bag, "--scale", "-1"], ["report"], ["frobnicate"],
                  ["report", nominal_bag, "--label", "a", "--label", "b"]):
         proc = run_cli(*args)
-        assert proc.returncode == 2 and "usage:" in proc.stderr
+        assert proc.returncode == 2 and "error:" in proc.stderr and proc.stderr.count("\n") == 1
 
 
 # --- streaming: memory does not grow with the bag --------------------------------------

@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from stack_common.cli_args import CommandLine
+
 from . import evaluate, pso_cli, study
 
 SUBCOMMANDS = [evaluate, pso_cli, study]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m tuner", description=__doc__)
+    parser = CommandLine(prog="python -m tuner", description=__doc__)
     subparsers = parser.add_subparsers(dest="command", required=True)
     for module in SUBCOMMANDS:
         module.add_parser(subparsers)
