@@ -22,9 +22,9 @@ PAPER_SCALES = (1.0, 0.7, 1.3)
 
 
 def table_rows(summary: dict) -> list[tuple[str, str, float]]:
-    """(key, unit, value) in Table II order."""
-    rmse = zip(summary["RMSE"], STATE_UNITS, strict=True)
-    rmsu = zip(summary["RMSU"], EFFORT_UNITS, strict=True)
+    """(key, unit, value) in Table II order (None throughout for a trial that diverged)."""
+    rmse = zip(summary["RMSE"] or [None] * 6, STATE_UNITS, strict=True)
+    rmsu = zip(summary["RMSU"] or [None] * 3, EFFORT_UNITS, strict=True)
     rows = [(f"RMSE{i}", unit, v) for i, (v, unit) in enumerate(rmse, 1)]
     rows += [(f"RMSU{j}", unit, v) for j, (v, unit) in enumerate(rmsu, 1)]
     rows += [(key, "", summary[key]) for key in ("CostE", "CostU", "Cost")]
@@ -134,8 +134,8 @@ def write_markdown(trials: list[TrialAnalysis], out_dir, labels=None, *, title="
     if intro:
         lines += [intro, ""]
     lines += ["## Table II (Eqs. 30–34)", "",
-              "RMSE against the desired gait r = [qd, q̇d], RMSU of the efforts, and the normalised costs "
-              "over the samples before any divergence.", "",
+              "RMSE against the desired gait r = [qd, q̇d], RMSU of the efforts, and the normalised costs; "
+              "none for a trial that diverged (it did not run to its end).", "",
               markdown_table(trials, labels, paper=paper, change=change), ""]
     lines += ["## Runs", ""]
     for trial, label in zip(trials, labels, strict=False):

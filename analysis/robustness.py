@@ -2,8 +2,8 @@
 
 Writes ``robustness.md`` (Table II in three columns, each cost's change against the
 nominal run, the paper's Table II and its changes beside it) and the overlaid
-Figs. 5–10. A run that diverged is reported with when and which state, and its
-change column says so instead of a number.
+Figs. 5–10. A run that diverged is reported with when and which state; it has no Table
+II, and its change column says so instead of a number.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def write_study(trials: list[TrialAnalysis], out_dir, command: str = "") -> Path
     intro = ("The plant's uncertain parameters (m1, m2, m3, c2, c3, I2z, I3z, f, b) scaled by 0.7, 1.0 "
              "and 1.3 (docs/equations.md reading), the controller unchanged, each run through the ROS stack "
              "in lockstep and recorded. Δ columns: change against the nominal run. The paper reports "
-             "+7.7 % (−30 %) and +10 % (+30 %) in Cost. The column of a run that diverged holds "
-             "its samples before the divergence only.")
+             "+7.7 % (−30 %) and +10 % (+30 %) in Cost. A run that diverged has no Table II (it did "
+             "not run to its end): its column is empty and its label says when.")
     if command:
         intro += f"\n\nMade with:\n\n```sh\n{command}\n```"
     if warnings:

@@ -194,7 +194,7 @@ class TrialAnalysis:
         node reported of where its reference came from, None if it did not)."""
         div = self.divergence
         gait = parse_custom_value(self.diagnostics.get(REFERENCE_NODE, {}).get("gait"))
-        return {**self.table.to_dict(), "diverged": div is not None,
+        return {**self.table.result_dict(div is not None), "diverged": div is not None,
                 "diverged_at": None if div is None else div.t, **self.settings,
                 "gait": gait if isinstance(gait, dict) else None}
 

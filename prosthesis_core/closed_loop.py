@@ -189,7 +189,7 @@ class ClosedLoopResult:
 
     def summary(self) -> dict:
         """The keys of ``tuner evaluate --json``."""
-        return {**self.table.to_dict(), "diverged": self.diverged,
+        return {**self.table.result_dict(self.diverged), "diverged": self.diverged,
                 "diverged_at": self.diverged_at, **self.settings.to_dict(),
                 "gait": self.gait.to_dict() if self.gait is not None else None}
 

@@ -90,9 +90,22 @@ class TableII:
         return {"RMSE": list(self.rmse), "RMSU": list(self.rmsu), "CostE": self.cost_e,
                 "CostU": self.cost_u, "Cost": self.cost}
 
+    def result_dict(self, diverged: bool) -> dict:
+        """The keys of ``to_dict`` as a trial's result: all None (null in JSON) for a trial
+        that diverged. A trial that did not run to its end has no Table II: its numbers
+        over the samples before the divergence are no cost (the probe's diverged run
+        showed Cost 3.0, better than a good run)."""
+        if not diverged:
+            return self.to_dict()
+        return {"RMSE": None, "RMSU": None, "CostE": None, "CostU": None, "Cost": None}
+
 
 def table_ii_lines(summary: dict) -> list[str]:
-    """Table II as aligned text lines, from a dict with RMSE, RMSU, CostE, CostU, Cost."""
+    """Table II as aligned text lines, from a dict with RMSE, RMSU, CostE, CostU, Cost (and
+    ``diverged``, ``diverged_at``: a diverged trial's is one line saying it has none)."""
+    if summary.get("diverged"):
+        return [f"  DIVERGED at t = {summary['diverged_at']:.3f} s: no Table II, no Cost "
+                "(the trial did not run to its end)"]
     lines = [f"  RMSE{i} ({unit:5s}) {value:12.5g}"
              for i, (value, unit) in enumerate(zip(summary["RMSE"], STATE_UNITS, strict=True), start=1)]
     lines += [f"  RMSU{j} ({unit:5s}) {value:12.5g}"

@@ -41,7 +41,7 @@ def summary_of(trial: TrialAnalysis, bag) -> dict:
             "rejected_total": trial.rejections.total, "rejected": dict(trial.rejections.counts),
             "sim": plant, "controller": trial.diagnostics.get(CONTROLLER_NODE, {}),
             "table_samples": trial.samples, "diverged": div is not None,
-            "diverged_at": None if div is None else div.t, **trial.table.to_dict()}
+            "diverged_at": None if div is None else div.t, **trial.table.result_dict(div is not None)}
 
 
 def summary(bag_dir) -> dict:
@@ -75,7 +75,7 @@ def format_summary(s: dict) -> str:
                      + "; ".join(f"{key} ×{n}" for key, n in sorted(s["rejected"].items())))
     head = f"Table II from the bag ({s['samples']} samples, {s['missing_samples']} missing"
     if s["diverged"]:
-        head += f"; diverged at t = {s['diverged_at']:.3f} s, {s['table_samples']} samples before it counted"
+        head += f"; {s['table_samples']} before the divergence"
     lines.append(head + "):")
     lines += table_ii_lines(s)
     return "\n".join(lines)
@@ -114,9 +114,8 @@ def safety_problems(s: dict) -> list[str]:
         causes = ", ".join(f"{key.split('.', 1)[1]} ×{value}" for key, value in sorted(ctrl.items())
                            if key.startswith("zero_effort_events."))
         problems.append(f"the controller zeroed its effort {episodes} time(s) ({causes}): "
-                        f"{_count(ctrl, 'zero_effort_samples')} sample(s) at zero effort, "
-                        f"{_count(ctrl, 'zero_effort_recoveries')} recovery(ies) after "
-                        f"{ctrl.get('zero_effort_hold_off_samples', '?')} valid samples each; "
+                        f"{_count(ctrl, 'zero_effort_samples')} sample(s) answered with zero effort, "
+                        f"{_count(ctrl, 'zero_effort_recoveries')} recovery(ies); "
                         f"last: {ctrl.get('zero_effort_last', '?')}")
     plant = s["sim"]
     latches = _count(plant, "position_faults") + _count(plant, "other_faults")

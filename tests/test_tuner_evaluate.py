@@ -65,9 +65,9 @@ def test_rate_substeps_and_x0_flags_reach_the_trial(csu_gait):
     assert out["rate_hz"] == 2000.0 and out["duration_s"] == 0.05
     settings = ClosedLoopSettings(duration_s=0.05, rate_hz=2000.0, x0="paper", substeps=2)
     core = simulate(settings=settings, gait=csu_gait)
-    assert out["Cost"] == pytest.approx(core.table.cost, rel=1e-12)
+    assert out == json.loads(json.dumps(core.summary()))  # the paper's x0 diverges: the same nulls
     default = simulate(settings=ClosedLoopSettings(duration_s=0.05, rate_hz=2000.0), gait=csu_gait)
-    assert default.table.cost != core.table.cost
+    assert default.summary() != core.summary()
 
 
 def test_readable_table_prints():

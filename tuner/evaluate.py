@@ -51,6 +51,6 @@ def format_table(summary: dict, gait: str) -> str:
                 if summary["command_delay"] else ""),
              f"  gait: {gait}"]
     lines += table_ii_lines(summary)
-    status = f"DIVERGED at t = {summary['diverged_at']:.3f} s" if summary["diverged"] else "stable"
-    lines.append(f"  {status}")
+    if not summary["diverged"]:
+        lines.append("  stable")
     return "\n".join(lines)
