@@ -76,6 +76,9 @@ class ClosedLoopSettings:
             raise ValueError(f"command_delay must be an integer >= 0, got {self.command_delay!r}")
         if self.n_samples < 1:
             raise ValueError("duration_s * rate_hz must give at least one sample")
+        if self.command_delay >= self.n_samples:
+            raise ValueError(f"command_delay must be shorter than the trial's {self.n_samples} samples, got "
+                             f"{self.command_delay} (a delay that long applies no command at all)")
 
     @property
     def n_samples(self) -> int:
@@ -89,6 +92,11 @@ class ClosedLoopSettings:
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    def memory_bytes(self, recorded: bool) -> int:
+        """What one trial holds in memory: the reference grid (9 floats a sample), and for
+        a recorded trial (``simulate``) its logs and result (32 floats a sample)."""
+        return self.n_samples * 8 * (9 + (32 if recorded else 0))
 
     def initial_state(self, gait: GaitReference) -> np.ndarray:
         return np.array(PAPER_X0) if self.x0 == "paper" else gait.sample(0.0)[:6]

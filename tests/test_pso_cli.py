@@ -127,8 +127,12 @@ def test_robust_run_covers_every_scale(tmp_path, capsys):
     summary, _ = run_json([*SMALL, "--robust", "--out", str(tmp_path / "r.yaml")], capsys)
     assert summary["scales"] == [0.7, 1.0, 1.3] and summary["aggregate"] == "worst"
     assert summary["rollouts"] == 4 * 2 * 3
-    worst = max(row["cost"] for row in summary["best_per_scale"])
-    assert worst == pytest.approx(summary["best_cost"], rel=1e-12)
+    # a diverged case has no Cost: the search weighed it by its penalty
+    worst = max(row["penalty"] if row["diverged"] else row["cost"] for row in summary["best_per_scale"])
+    assert worst == pytest.approx(summary["best_objective"], rel=1e-12)
+    for row in summary["best_per_scale"]:
+        assert (row["cost"] is None) == row["diverged"] == (row["penalty"] is not None)
+    assert (summary["best_cost"] is None) == summary["best_diverged"]
 
 
 def test_command_delays_are_each_part_of_the_objective(tmp_path, capsys):
@@ -138,7 +142,8 @@ def test_command_delays_are_each_part_of_the_objective(tmp_path, capsys):
     assert summary["rollouts"] == 4 * 2 * 2
     rows = summary["best_per_scale"]
     assert [(r["scale"], r["command_delay"]) for r in rows] == [(1.0, 0), (1.0, 1)]
-    assert max(r["cost"] for r in rows) == pytest.approx(summary["best_cost"], rel=1e-12)
+    worst = max(r["penalty"] if r["diverged"] else r["cost"] for r in rows)
+    assert worst == pytest.approx(summary["best_objective"], rel=1e-12)
     assert "--command-delay 0,1" in out.read_text()  # the reproduce line
 
 

@@ -6,14 +6,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from prosthesis_core.closed_loop import X0_CHOICES
+from prosthesis_core.closed_loop import X0_CHOICES, ClosedLoopSettings
 from prosthesis_core.controller import PAPER_GAINS
 from prosthesis_core.gains_file import ParameterFileError, load_parameters
 from prosthesis_core.gait import GaitFileError, load_gait
-from stack_common.cli_args import non_negative_int, positive_float, positive_int
+from stack_common.cli_args import (
+    available_memory_bytes,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    size_text,
+)
 
 __all__ = ["add_trial_arguments", "fail", "given_options", "positive_float", "positive_int", "resolve_gait",
-           "resolve_gains"]
+           "resolve_gains", "trial_settings"]
 
 
 def delay_list(text: str) -> tuple[int, ...]:
@@ -64,6 +70,54 @@ def given_options(parser: argparse.ArgumentParser, argv, dests) -> set[str]:
     namespace = argparse.Namespace(**{d: marker for d in dests})
     parser.parse_args(argv, namespace=namespace)
     return {d for d in dests if getattr(namespace, d) is not marker}
+
+
+# The flag that sets each ClosedLoopSettings field: an error from the core's checks names it.
+SETTING_FLAGS = {"rate_hz": "--rate", "duration_s": "--duration", "substeps": "--substeps",
+                 "scale": "--scale", "command_delay": "--command-delay", "x0": "--x0"}
+
+
+def refuse_naming_the_flag(parser: argparse.ArgumentParser, exc: Exception, flags: dict) -> None:
+    """Exit 2 with the core's message ``exc``, led by the flag (and its value) of the field
+    the message names first. ``flags``: field name -> (flag, value)."""
+    message = str(exc)
+    found = sorted((message.find(field), flag, value) for field, (flag, value) in flags.items()
+                   if field in message)
+    lead = f"{found[0][1]} {_shown(found[0][2])}: " if found else ""
+    parser.error(f"{lead}{message}")
+
+
+def trial_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, *, recorded: bool,
+                   **fields) -> ClosedLoopSettings:
+    """The trial of the command line, checked before any work: every field by the core's own
+    rules (an error names the flag and its value), and its memory against what is available
+    (``recorded``: the trial keeps its trajectories, as ``tuner evaluate`` does)."""
+    values = {"rate_hz": args.rate, "duration_s": args.duration, "substeps": args.substeps, "x0": args.x0,
+              **fields}
+    try:
+        settings = ClosedLoopSettings(**values)
+    except (TypeError, ValueError) as exc:
+        refuse_naming_the_flag(parser, exc, {field: (flag, values.get(field))
+                                             for field, flag in SETTING_FLAGS.items()})
+    problem = memory_problem(settings, recorded)
+    if problem is not None:
+        parser.error(f"--duration {args.duration:g} at --rate {args.rate:g}: {problem}")
+    return settings
+
+
+def memory_problem(settings: ClosedLoopSettings, recorded: bool) -> str | None:
+    """None if this machine has the memory the trial holds, else how much is missing."""
+    needed, available = settings.memory_bytes(recorded), available_memory_bytes()
+    if available is None or needed <= available:
+        return None
+    return (f"the trial's {settings.n_samples} samples need {size_text(needed)} of memory, "
+            f"{size_text(available)} are available")
+
+
+def _shown(value) -> str:
+    if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, float) for v in value):
+        return f"{value[0]:g},{value[1]:g}"
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def fail(parser: argparse.ArgumentParser, message: str):

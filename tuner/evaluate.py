@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 
-from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from prosthesis_core.closed_loop import simulate
 from prosthesis_core.cost import table_ii_lines
 from prosthesis_core.impedance import ImpedanceModel
+from stack_common.cli_args import json_text
 
-from .cli_common import add_trial_arguments, positive_float, resolve_gains, resolve_gait
+from .cli_common import add_trial_arguments, positive_float, resolve_gains, resolve_gait, trial_settings
 
 
 def add_parser(subparsers) -> None:
@@ -27,18 +27,13 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     gains, impedance = resolve_gains(parser, args.gains)
-    try:
-        settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
-                                      substeps=args.substeps, scale=args.scale,
-                                      scale_geometry=args.scale_geometry, x0=args.x0,
-                                      command_delay=args.command_delay)
-    except ValueError as exc:
-        parser.error(str(exc))
+    settings = trial_settings(parser, args, recorded=True, scale=args.scale,
+                              scale_geometry=args.scale_geometry, command_delay=args.command_delay)
     gait = resolve_gait(parser, args, settings)
     result = simulate(gains, settings, gait, impedance=impedance or ImpedanceModel())
     summary = result.summary()
     if args.json:
-        print(json.dumps(summary))
+        print(json_text(summary))
     else:
         print(format_table(summary, gait.provenance.describe()))
     return 0

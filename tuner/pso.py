@@ -53,6 +53,11 @@ def _default_upper() -> tuple[float, ...]:
     return tuple(paper_bounds()[1])
 
 
+MAX_PARTICLES = 10_000
+MAX_GENERATIONS = 10_000
+MAX_RATE = 10.0  # phi1, phi2: chi = 2 / |2 - phi - sqrt(phi² - 4 phi)| >= 0.05 for phi1 + phi2 <= 20
+
+
 @dataclass(frozen=True)
 class PSOOptions:
     """The optimiser's settings; the defaults are the paper's."""
@@ -74,17 +79,32 @@ class PSOOptions:
             object.__setattr__(self, name, int(value))
         if self.population < 2:
             raise ValueError(f"population must be >= 2 (a swarm needs neighbours), got {self.population}")
+        if self.population > MAX_PARTICLES:
+            raise ValueError(f"population must be <= {MAX_PARTICLES} ({MAX_PARTICLES} rollouts of each case "
+                             f"a generation already take minutes here), got {self.population}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if self.iterations > MAX_GENERATIONS:
+            raise ValueError(f"iterations must be <= {MAX_GENERATIONS} (the paper's converges in 20), "
+                             f"got {self.iterations}")
         for name in ("phi1", "phi2", "inertia_damping", "velocity_fraction"):
             value = float(getattr(self, name))
             if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
             object.__setattr__(self, name, value)
+        for name in ("phi1", "phi2"):
+            if getattr(self, name) > MAX_RATE:
+                raise ValueError(f"{name} must be <= {MAX_RATE:g} (beyond, the constriction factor chi "
+                                 f"falls below 0.05 and the swarm stops where it starts), got "
+                                 f"{getattr(self, name):g}")
         if self.phi1 + self.phi2 <= 4.0:
             raise ValueError(f"constriction needs phi1 + phi2 > 4, got {self.phi1 + self.phi2:g}")
         if self.inertia_damping > 1.0:
             raise ValueError(f"inertia_damping must be in (0, 1], got {self.inertia_damping:g}")
+        if self.velocity_fraction > 1.0:
+            raise ValueError(f"velocity_fraction must be in (0, 1] (a fraction of each bound's range: "
+                             f"above 1 a particle crosses the whole box in one step), got "
+                             f"{self.velocity_fraction:g}")
         lower = np.asarray(self.lower, dtype=np.float64)
         upper = np.asarray(self.upper, dtype=np.float64)
         if lower.ndim != 1 or lower.shape != upper.shape or lower.size == 0:

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
-import os
 import shlex
 import sys
 import time
@@ -35,10 +33,24 @@ import numpy as np
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.controller import ControllerGains
 from prosthesis_core.gains_file import NODE_PARAMETER_DEFAULTS, ControllerParameters, dump_parameters
-from stack_common.cli_args import positive_float, whole_number
+from stack_common.cli_args import (
+    finite_or_none,
+    json_text,
+    non_negative_int,
+    positive_float,
+    unwritable_file,
+    whole_number,
+)
 from stack_common.progress import progress_line
 
-from .cli_common import add_trial_arguments, given_options, positive_int, resolve_gait
+from .cli_common import (
+    add_trial_arguments,
+    given_options,
+    positive_int,
+    refuse_naming_the_flag,
+    resolve_gait,
+    trial_settings,
+)
 from .objective import AGGREGATES, ROBUST_SCALES, RolloutObjective
 from .pso import KD_BOUNDS, LAMBDA_BOUNDS, MU_BOUNDS, Generation, PSOOptions, optimise, paper_bounds
 from .study import open_backend_or_exit, scheduler_arg
@@ -60,7 +72,11 @@ def bounds_pair(text: str) -> tuple[float, float]:
 
 
 def scale_list(text: str) -> tuple[float, ...]:
+    """'0.7,1.0,1.3': distinct plant scales, each > 0 (and within the plant's range, checked
+    with the trial)."""
     values = tuple(positive_float(p.strip()) for p in text.split(","))
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"{text!r} repeats a scale (each would be run, and weighed, twice)")
     return values
 
 
@@ -76,8 +92,8 @@ def add_parser(subparsers) -> None:
                        help="particles, >= 2 (default 72)")
     swarm.add_argument("--iterations", type=whole_number, default=20, metavar="N",
                        help="evaluated generations including the initial one, >= 1 (default 20)")
-    swarm.add_argument("--seed", type=whole_number, default=0, metavar="N",
-                       help="seed of the numpy Generator (default 0)")
+    swarm.add_argument("--seed", type=non_negative_int, default=0, metavar="N",
+                       help="seed of the numpy Generator, >= 0 (default 0)")
     swarm.add_argument("--phi1", type=positive_float, default=2.05, help="cognitive rate (default 2.05)")
     swarm.add_argument("--phi2", type=positive_float, default=2.05, help="social rate (default 2.05)")
     swarm.add_argument("--inertia-damping", type=positive_float, default=0.9, metavar="D",
@@ -145,13 +161,10 @@ def check_output(parser: argparse.ArgumentParser, out: Path) -> None:
     parent = out.parent
     if not parent.is_dir():
         parser.error(f"--out {out}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        parser.error(f"--out {out}: directory {parent} is not writable")
     for path in (out, *sidecar_paths(out)):
-        if path.is_dir():
-            parser.error(f"--out {out}: {path} is a directory")
-        if path.exists() and not os.access(path, os.W_OK):
-            parser.error(f"--out {out}: {path} exists and is not writable")
+        problem = unwritable_file(path)
+        if problem is not None:
+            parser.error(f"--out {out}: {problem}")
 
 
 def build_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> PSOOptions:
@@ -161,8 +174,12 @@ def build_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
                           phi2=args.phi2, inertia_damping=args.inertia_damping,
                           velocity_fraction=args.velocity_fraction, lower=tuple(lower),
                           upper=tuple(upper))
-    except ValueError as exc:
-        parser.error(str(exc))
+    except (TypeError, ValueError) as exc:
+        refuse_naming_the_flag(parser, exc, {
+            "population": ("--population", args.population), "iterations": ("--iterations", args.iterations),
+            "phi1": ("--phi1", args.phi1), "phi2": ("--phi2", args.phi2),
+            "inertia_damping": ("--inertia-damping", args.inertia_damping),
+            "velocity_fraction": ("--velocity-fraction", args.velocity_fraction)})
 
 
 def set_workers(parser: argparse.ArgumentParser, workers: int | None) -> int:
@@ -280,27 +297,27 @@ def check_scenario_flags(parser: argparse.ArgumentParser, args: argparse.Namespa
         parser.error(f"--scenarios: {exc}")
 
 
-def _finite(value: float):
-    return float(value) if math.isfinite(value) else None
-
-
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     options = build_options(parser, args)
     check_output(parser, args.out)
     spec = check_scenario_flags(parser, args)
     phi = (args.boundary_layer,) * 3
-    try:
-        settings = ClosedLoopSettings(rate_hz=args.rate, duration_s=args.duration,
-                                      substeps=args.substeps, scale_geometry=args.scale_geometry,
-                                      x0=args.x0, command_delay=args.command_delay[0])
-    except ValueError as exc:
-        parser.error(str(exc))
+    scales = tuple(args.robust_scales) if args.robust else (1.0,)
+    settings = trial_settings(parser, args, recorded=False, scale_geometry=args.scale_geometry,
+                              command_delay=args.command_delay[0])
+    if spec is None:
+        for delay in args.command_delay:  # each delay and each scale a trial by the core's rules
+            trial_settings(parser, args, recorded=False, command_delay=delay)
+        for scale in scales:
+            try:
+                ClosedLoopSettings(scale=scale)
+            except ValueError as exc:
+                parser.error(f"--robust-scales {scale:g}: {exc}")
     gait = resolve_gait(parser, args, settings) if spec is None else None
     try:
         # The search box inside the gains' physical ranges (and phi valid), before any work.
         ControllerGains.from_vector(np.array(options.lower), phi=phi)
         ControllerGains.from_vector(np.array(options.upper), phi=phi)
-        scales = tuple(args.robust_scales) if args.robust else (1.0,)
         if spec is None:
             RolloutObjective(settings, gait, scales, args.aggregate, phi, command_delays=args.command_delay)
     except ValueError as exc:
@@ -343,7 +360,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         trial = f"scenarios {args.scenarios}"
         per_case = None
         best_scenarios = {"scenarios": spec.scenarios, "stable": int(np.count_nonzero(~best_diverged)),
-                          "worst_cost": _finite(np.max(best_costs)),
+                          "worst_cost": finite_or_none(float(np.max(best_costs))),
                           "diverged_somewhere": bool(best_diverged.any())}
     else:
         mode = f"robust ({args.aggregate} of scales {','.join(f'{s:g}' for s in scales)})" \
@@ -351,7 +368,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         delays = ",".join(str(d) for d in args.command_delay)
         trial = (f"{settings.rate_hz:g} Hz, {settings.duration_s:g} s, gait: {gait.source}"
                  + (f", commands applied {delays} period(s) late" if args.command_delay != (0,) else ""))
-        per_case = [{"scale": s, "command_delay": delay, "cost": float(c), "diverged": bool(d)}
+        # A diverged case has no Cost: the search weighed it by its penalty (tuner.objective).
+        per_case = [{"scale": s, "command_delay": delay, "cost": None if d else float(c), "diverged": bool(d),
+                     "penalty": float(c) if d else None}
                     for (s, delay), c, d in zip(check.cases, best_costs, best_diverged, strict=True)]
         best_scenarios = None
     comment = (f"Tuned by the paper's PSO (tuner pso), {mode}, seed {args.seed}\n"
@@ -370,11 +389,15 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
 
     summary = {
-        "initial_best_cost": _finite(result.initial_best_cost),
-        "best_cost": _finite(result.best_cost),
-        # null where no particle was stable on every scenario (+inf, see tuner.study_objective)
+        "initial_best_cost": finite_or_none(float(result.initial_best_cost)),
+        "best_cost": None if spec is None and best_diverged.any()
+        else finite_or_none(float(result.best_cost)),
+        # null where no particle was stable on every scenario (+inf, see tuner.study_objective),
+        # or where the best diverged somewhere: its objective is a penalty, not a Cost
         "best_cost_infinite": not math.isfinite(result.best_cost),
-        "history": [_finite(g.best_cost) for g in result.history],
+        "best_diverged": spec is None and bool(best_diverged.any()),
+        "best_objective": finite_or_none(float(result.best_cost)),
+        "history": [finite_or_none(float(g.best_cost)) for g in result.history],
         "gains": gains.to_dict(),
         "rollouts": objective.rollouts,
         "wall_s": wall_s,
@@ -396,7 +419,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         "gait": gait.provenance.to_dict() if gait is not None else None,
     }
     if args.json:
-        print(json.dumps(summary, allow_nan=False))
+        print(json_text(summary))
     else:
         print(format_summary(summary, gait.provenance.describe() if gait is not None else None))
     return 0
@@ -406,14 +429,17 @@ def format_summary(summary: dict, gait: str | None) -> str:
     first, best = summary["initial_best_cost"], summary["best_cost"]
     gains = summary["gains"]
     kind = "scenarios" if summary["scenarios"] else "robust" if summary["robust"] else "nominal"
-    if best is None:
+    if summary["best_diverged"] and summary["best_objective"] is not None:
+        progress = (f"no result: the best particle diverged (search penalty {summary['best_objective']:.4f}, "
+                    "tuner.objective): these gains are no tuning")
+    elif best is None:
         progress = "inf: no particle was stable on every scenario"
     elif first is None:
         progress = f"inf (first generation) -> {best:.4f}"
     else:
         progress = f"{first:.4f} (first generation) -> {best:.4f}, {100 * (first - best) / first:.1f}% lower"
     where = f"{summary['workers']} thread(s)" if summary["workers"] else summary["backend"]
-    lines = [f"PSO {kind}: cost {progress}",
+    lines = [f"PSO {kind}: " + (progress if progress.startswith("no result") else f"cost {progress}"),
              f"  {summary['rollouts']} rollouts ({summary['diverged_rollouts']} diverged) "
              f"in {summary['wall_s']:.1f} s on {where}",
              "  Kd     " + " ".join(f"{v:9.3f}" for v in gains["Kd"]),
@@ -427,8 +453,9 @@ def format_summary(summary: dict, gait: str | None) -> str:
         lines.append(f"  best gains stable on {scenarios['stable']} of {scenarios['scenarios']} "
                      f"scenarios, worst Cost {worst}")
     for row in summary["best_per_scale"] or ():
-        status = "DIVERGED" if row["diverged"] else "stable"
         delay = f", commands {row['command_delay']} period(s) late" if row["command_delay"] else ""
-        lines.append(f"  scale {row['scale']:g}{delay}: cost {row['cost']:.4f} {status}")
+        result = f"DIVERGED, no Cost (search penalty {row['penalty']:.4f})" if row["diverged"] \
+            else f"cost {row['cost']:.4f} stable"
+        lines.append(f"  scale {row['scale']:g}{delay}: {result}")
     lines.append(f"  wrote {summary['out']}, {summary['history_csv']}, {summary['plot_png']}")
     return "\n".join(lines)

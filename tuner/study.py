@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
 import os
@@ -39,8 +40,9 @@ import numpy as np
 
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.params import FACTOR_FIELDS, GEOMETRY_FIELDS
-from stack_common.cli_args import positive_int
+from stack_common.cli_args import positive_int, unwritable_directory
 
+from .cli_common import memory_problem
 from .study_backend import (
     DEFAULT_CHUNK_ROLLOUTS,
     ChunkResult,
@@ -309,12 +311,13 @@ def write_outputs(result: StudyResult, out: Path, command: str | None = None) ->
 def check_out_dir(parser: argparse.ArgumentParser, out: Path) -> None:
     if out.exists() and not out.is_dir():
         parser.error(f"--out {out}: exists and is not a directory")
+    problem = unwritable_directory(out)
+    if problem is not None:
+        parser.error(f"--out {out}: {problem}")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         parser.error(f"--out {out}: cannot create the directory ({exc.strerror})")
-    if not os.access(out, os.W_OK | os.X_OK):
-        parser.error(f"--out {out}: directory is not writable")
     for name in OUTPUT_FILES:
         if (out / name).is_dir():
             parser.error(f"--out {out}: {out / name} is a directory")
@@ -347,6 +350,10 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         spec = load_spec(args.spec)
     except StudySpecError as exc:
         parser.error(str(exc))
+    for rate, duration in itertools.product(spec.axes["rate_hz"].values, spec.axes["duration_s"].values):
+        problem = memory_problem(spec.settings(rate, duration), recorded=False)
+        if problem is not None:
+            parser.error(f"{args.spec}: axes: rate_hz {rate:g}, duration_s {duration:g}: {problem}")
     check_out_dir(parser, args.out)
     show = not args.json and sys.stderr.isatty()
     backend = open_backend_or_exit(parser, args.scheduler)
