@@ -83,8 +83,9 @@ def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
     bad = Float64MultiArray(data=[math.nan, 0.0, 0.0])
     bad.layout.dim = [MultiArrayDimension(label="hip_vertical,thigh,knee", size=3, stride=3)]
     # One at a time: the bridge reads commands with history 1 (the newest only).
-    for msg in (command_msg([1e6, -1e6, 3.0]), bad, Float64MultiArray(data=[1.0, 2.0])):
-        pub.publish(msg)  # clamped to the limits, non-finite, wrong length
+    for msg in (command_msg([1e3, -1e3, 3.0]), bad, Float64MultiArray(data=[1.0, 2.0]),
+                command_msg([1e300, 0.0, 0.0])):
+        pub.publish(msg)  # clamped to the limits, non-finite, wrong length, beyond the contract's bound
         spin(0.03)
     sent = rig.since(t1)
     assert any(cmd.effort == (100.0, -10.0, 3.0) for cmd in sent)
@@ -93,6 +94,7 @@ def test_commands_pass_clamped_and_bad_ones_never_reach_the_rig(bridge):
     spin(0.6)
     st = _status(diags)
     assert st["commands_rejected.non_finite"] == "1" and st["commands_rejected.wrong_length"] == "1"
+    assert st["commands_rejected.out_of_range"] == "1"  # never clamped into an effort
     assert st["effort_clamped.hip_vertical"] == "1"
 
 
