@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from prosthesis_core.bounds import SCALE
 from prosthesis_core.closed_loop import X0_CHOICES, ClosedLoopSettings
 from prosthesis_core.controller import PAPER_GAINS, ControllerGains
 from prosthesis_core.gains_file import ParameterFileError, load_parameters
@@ -290,6 +291,18 @@ def _axis_value(check: _Checker, name: str, key: str, value, base: Path):
     return check.number(key, value)
 
 
+def _check_scale_range(check: _Checker, axis: Axis) -> None:
+    """Every scale a study can run within the plant's range (ClosedLoopSettings.scale, the
+    same as ``tuner evaluate --scale``): a grid's values, a distribution's support."""
+    reach = {None: axis.values, "choice": axis.values, "normal": axis.within or ()}.get(
+        axis.distribution, axis.parameters)
+    for value in reach:
+        try:
+            SCALE.check_scalar("scale", value)
+        except ValueError as exc:
+            check.fail("axes.scale", str(exc))
+
+
 def _parse_axis(check: _Checker, name: str, raw, base: Path) -> Axis:
     key = f"axes.{name}"
     if isinstance(raw, dict):
@@ -406,6 +419,7 @@ def spec_from_mapping(document, path: Path) -> StudySpec:
         check.fail("axes", f"unknown axis/axes {unknown_axes}; known: {', '.join(AXES)}")
     axes = {name: _parse_axis(check, name, raw_axes[name], base) if name in raw_axes
             else Axis(name, (AXIS_DEFAULTS[name],)) for name in AXES}
+    _check_scale_range(check, axes["scale"])
 
     drawn = [a.name for a in axes.values() if a.drawn]
     if "draws" in document:
