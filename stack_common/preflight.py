@@ -58,7 +58,10 @@ def main(argv=None) -> int:
     except GaitFileError as exc:
         print(f"launch.sh: --gait: {exc}", file=sys.stderr)
         return 2
-    except (ParameterFileError, ValueError) as exc:
+    except ParameterFileError as exc:
+        print(f"launch.sh: --params: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
         print(f"launch.sh: {exc}", file=sys.stderr)
         return 2
     problem = bag_directory_problem(args.bag) if args.bag is not None else None
