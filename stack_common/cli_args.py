@@ -16,13 +16,13 @@ from pathlib import Path
 
 
 class CommandLine(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line: ``prog: error: what (--help: usage)``,
-    exit 2 (argparse prints the whole usage first). Its subcommands' parsers are of this
-    class too."""
+    """An ArgumentParser whose errors are one line, ``prog: error: what``, exit 2 (argparse
+    prints the whole usage first; ``--help`` still does). Its subcommands' parsers are of
+    this class too."""
 
     def error(self, message: str):
         one_line = " ".join(str(message).split())
-        self.exit(2, f"{self.prog}: error: {one_line} (--help: usage)\n")
+        self.exit(2, f"{self.prog}: error: {one_line}\n")
 
 
 def unwritable_directory(directory) -> str | None:

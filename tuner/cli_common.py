@@ -143,5 +143,5 @@ def resolve_gains(parser: argparse.ArgumentParser, value: str):
     try:
         params = load_parameters(value)
     except ParameterFileError as exc:
-        parser.error(str(exc))
+        parser.error(f"--gains: {exc}")
     return params.gains, params.impedance
