@@ -224,6 +224,7 @@ class Poisoner(Node):
 
 
 @pytest.mark.processes
+@pytest.mark.processes
 def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_path, monkeypatch):
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     bag = tmp_path / "bag"
