@@ -195,3 +195,24 @@ def test_interrupt_writes_nothing(tmp_path, capsys, monkeypatch):
     assert main(["pso", *SMALL, "--out", str(tmp_path / "i.yaml")]) == 130
     assert "interrupted" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_best_that_diverged_is_no_result_anywhere(tmp_path, capsys):
+    """At scale 0.1 every particle diverges: the best's objective is a penalty, never a Cost."""
+    argv = ["--population", "4", "--iterations", "1", "--duration", "0.2", "--robust", "--robust-scales",
+            "0.1,1", "--out", str(tmp_path / "g.yaml")]
+    assert main(["pso", *argv, "--json"]) == 0
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} is not JSON")
+    summary = json.loads(capsys.readouterr().out, parse_constant=refuse)
+    assert summary["best_diverged"] is True and summary["best_cost"] is None
+    assert summary["best_objective"] > 0
+    diverged = [row for row in summary["best_per_scale"] if row["diverged"]]
+    assert [row["scale"] for row in diverged] == [0.1] and diverged[0]["cost"] is None
+    assert "no result: the best particle diverged" in (tmp_path / "g.yaml").read_text()
+    assert main(["pso", *argv]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("PSO robust: no result: the best particle diverged (search penalty")
+    assert "scale 0.1: DIVERGED, no Cost" in text
+    assert "cost" not in text.splitlines()[0].lower().replace("no cost", "")

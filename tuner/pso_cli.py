@@ -375,8 +375,10 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         best_scenarios = None
     comment = (f"Tuned by the paper's PSO (tuner pso), {mode}, seed {args.seed}\n"
                f"{options.population} particles x {options.iterations} generations, {trial}\n"
-               f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f}), "
-               f"{objective.rollouts} rollouts\nreproduce: {command}")
+               + (f"no result: the best particle diverged (search penalty {result.best_cost:.6f}, no Cost): "
+                  "these gains are no tuning" if spec is None and best_diverged.any() else
+                  f"best cost {result.best_cost:.6f} (first generation {result.initial_best_cost:.6f})")
+               + f", {objective.rollouts} rollouts\nreproduce: {command}")
     rate = settings.rate_hz if spec is None else float(spec.axes["rate_hz"].values[0])
     node = {**NODE_PARAMETER_DEFAULTS, "rate_hz": rate}  # the rate it was tuned for
     try:
