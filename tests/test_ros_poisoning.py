@@ -100,8 +100,11 @@ def test_absurd_velocities_are_rejected_and_zero_effort_recovers_after_the_hold_
     after = answer_each(executor, plant, range(30, 30 + hold_off + 20))
     assert all(np.all(cmd == 0.0) for cmd in after[:hold_off])
     assert all(np.any(cmd != 0.0) for cmd in after[hold_off:])  # recovered by itself
+    assert controller.session.zeroed is None
+    # (Not /diagnostics' zero_effort now: waiting for the report leaves the plant silent for
+    # longer than the watchdog's timeout, which zeroes the effort again, uncounted.)
     d = diagnostics(controller, plant, executor)
-    assert d["zero_effort"] == "false" and d["zero_effort_events.watchdog"] == "1"
+    assert d["zero_effort_events.watchdog"] == "1"
     assert d["zero_effort_recoveries"] == "1" and d["zero_effort_samples"] == str(hold_off)
 
 
