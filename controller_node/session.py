@@ -28,8 +28,9 @@ during the episode, or a non-finite effort, only once ``hold_off_samples`` valid
 a row have come (``RECOVERY_HOLD_OFF_S`` of samples: 10 at 1 kHz), each answered with zero
 effort. The hold-off is short on purpose: zero effort is itself a disturbance this
 controller does not ride out for long (measured with the paper's gains on the nominal
-plant: two samples of zero effort at t = 0.313 s or 1.5 s made the leg run away ~0.2 s
-later, one did not). A zero-effort episode is counted (``zero_effort_events``, by cause)
+plant, the effort clamped to effort_limit: two samples of zero effort at t = 0.313 s or
+1.5 s made the hip run beyond ±0.5 m ~0.25 s later, one did not; a test in
+``test_no_input_poisons_the_future.py``). A zero-effort episode is counted (``zero_effort_events``, by cause)
 once the plant is seen still sending during it: the watchdog that fires after the plant's
 last sample, at the end of every run, is not one.
 """

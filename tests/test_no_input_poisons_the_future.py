@@ -25,8 +25,12 @@ from controller_node.session import (
     ControllerSession,
 )
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
+from prosthesis_core.controller import PAPER_GAINS, AdaptiveImpedanceController, ControllerConfig
 from prosthesis_core.gains_file import ControllerParameters
 from prosthesis_core.gait import csu_gait
+from prosthesis_core.impedance import ImpedanceModel
+from prosthesis_core.params import LegParams, TreadmillParams
+from prosthesis_core.plant import PlantConfig, PlantSimulator
 from recorder import summary
 from recorder.bag import BagWriter
 from stack_common import contract as c
@@ -329,3 +333,32 @@ def test_the_summary_passes_a_run_without_either(tmp_path):
     _bag_with_reports(tmp_path / "bag", {c.SIM_NODE: {"mode": "realtime", "steps": 20},
                                          c.CONTROLLER_NODE: {"zero_effort_events": 0}})
     assert summary.main([str(tmp_path / "bag")]) == 0
+
+
+def _hip_after_zero_effort(start: int, n: int, samples: int) -> float:
+    """The largest |q1| (m) over ``samples`` of the paper's closed loop with the effort zero
+    for ``n`` samples from ``start`` (the controller not stepped then, as during an episode),
+    the effort clamped to the controller's default effort_limit as the session does."""
+    gait = csu_gait()
+    limit = np.array(ControllerParameters().node["effort_limit"])
+    leg = LegParams()
+    plant = PlantSimulator(leg, TreadmillParams(), PlantConfig(RATE, 4), gait.sample(0.0)[:6])
+    ctrl = AdaptiveImpedanceController(ControllerConfig(gains=PAPER_GAINS, impedance=ImpedanceModel(),
+                                                        model=leg, rate_hz=RATE))
+    hip = 0.0
+    for k in range(samples):
+        x, r = plant.state, gait.sample(k / RATE)
+        u = np.zeros(3) if start <= k < start + n else ctrl.step(x[:3], x[3:], plant.grf, r[0:3], r[3:6],
+                                                                  r[6:9])
+        plant.step(np.clip(u, -limit, limit))
+        hip = max(hip, abs(plant.state[0]))
+        if hip > 0.5:
+            break
+    return hip
+
+
+def test_zero_effort_is_a_disturbance_one_sample_is_ridden_out_two_are_not():
+    """Why the hold-off is short (session.py): with the paper's gains two samples of zero
+    effort at t = 0.313 s make the hip run beyond the offline loop's ±0.5 m ~0.25 s later."""
+    assert _hip_after_zero_effort(313, 1, 900) < 0.1
+    assert _hip_after_zero_effort(313, 2, 900) > 0.5
