@@ -30,6 +30,7 @@ from stack_contract.rules import REFERENCE_WINDOW_SAMPLES
 from stack_contract.topics import TOPIC_TYPES
 
 from .bag import BagError, ChunkMessages
+from .pairing import PAIRING_WINDOW
 
 CONTRACT = TOPIC_TYPES  # topic -> message type
 BATCH_READERS = {
@@ -132,16 +133,23 @@ class TopicDecoder:
 
 
 class FutureStamps:
-    """The controller's future-stamp rule on a bag's batches: /joint_states is the plant's
-    clock (offered in log-time order), a /grf or /controller/state more than FUTURE_BOUND_S
-    ahead of it, a /reference more than REFERENCE_WINDOW_SAMPLES ahead, is rejected
+    """The future-stamp rule (``stack_contract.freshness``) on a bag's batches: /joint_states
+    is the plant's clock (offered in log-time order); a message stamped more than
+    :data:`PAIRING_WINDOW` samples ahead of it (plus the log time since) is rejected
     (``future_stamp``, counted in ``rejections``) and dropped before pairing: it moves
-    nothing, as in the nodes. A chunk's states are offered before its other topics."""
+    nothing. A chunk's states are offered before its other topics.
+
+    The bound is the pairer's window, not the nodes' FUTURE_BOUND_S: the recorder reads each
+    topic on its own, so in a bag one topic's messages can run far ahead of another's (a
+    lockstep run faster than real time, a niced recorder: 540 real GRFs and controller
+    states of one run were beyond 50 ms by log time). Within the window the pairer puts
+    every message with its sample whatever the order; beyond it a stamp would close every
+    pending sample (a GRF stamped 100 s ahead made the rest of the bag late)."""
 
     def __init__(self, rejections: Rejections, rate_hz: float) -> None:
         self.rejections = rejections
-        self.clock = PlantClock()
-        self.reference_window_s = REFERENCE_WINDOW_SAMPLES / rate_hz
+        self.clock = PlantClock(PAIRING_WINDOW / rate_hz)
+        self.reference_window_s = max(REFERENCE_WINDOW_SAMPLES, PAIRING_WINDOW) / rate_hz
 
     def filter(self, batches: list[TopicBatch]) -> list[TopicBatch]:
         ordered = sorted(batches, key=lambda b: b.topic != JOINT_STATES)  # stable: states first
