@@ -96,7 +96,7 @@ def test_the_descriptors_ranges_are_the_cores(tmp_path):
                 sim["mode"].additional_constraints
             read_only = {name for name, d in controller.items() if d.read_only}
             assert read_only == {"rate_hz", "wait_for_subscribers", "watchdog_period_s", "fifo_priority",
-                                 "startup_timeout_s"}
+                                 "startup_timeout_s", "input_depth"}
             assert all(d.read_only for d in sim.values()) and all(d.read_only for d in bridge.values())
         finally:
             for node in nodes:
@@ -183,7 +183,7 @@ def test_after_the_probes_every_effort_stays_within_the_limit(loop):
     assert np.all(limit == 1e4)
     for k in range(60):  # a leg moving fast: the efforts the probe once saw were 8.2e17
         n = len(plant.commands)
-        plant.sample(k, dq_offset=20.0)
+        plant.sample(k, dq_offset=15.0)  # within the contract's 20 m/s
         assert spin_until(executor, lambda n=n: len(plant.commands) > n)
     efforts = np.array(plant.commands)
     assert np.all(np.isfinite(efforts)) and np.all(np.abs(efforts) <= limit)
