@@ -67,9 +67,13 @@ def answer_each(executor, plant, ks) -> list[np.ndarray]:
 
 
 def diagnostics(controller, plant, executor) -> dict:
+    """The controller's report as of now (an earlier one of its 2 Hz timer may still be in
+    flight: wait for the one that has seen the last answer and every rejection)."""
     controller._publish_diagnostics()  # noqa: SLF001 - the 2 Hz report, now
-    total = str(controller.rejects.total)
-    assert spin_until(executor, lambda: plant.diagnostics.get("rejected_total") == total, timeout_s=3)
+    want = {"rejected_total": str(controller.rejects.total),
+            "last_sample": str(controller.session.last_answered)}
+    assert spin_until(executor, lambda: all(plant.diagnostics.get(k) == v for k, v in want.items()),
+                      timeout_s=3)
     return plant.diagnostics
 
 
