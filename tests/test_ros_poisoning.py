@@ -231,32 +231,35 @@ class Poisoner(Node):
 
 
 @pytest.mark.processes
-@pytest.mark.processes
 def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_path, monkeypatch):
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     bag = tmp_path / "bag"
-    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "1", "--domain-id", "49", "--bag", str(bag)],
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "2", "--domain-id", "49", "--bag", str(bag)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHON": sys.executable})
     try:
         with ros_context(49) as context:
             poisoner = Poisoner(context)
             with executor_for(context, poisoner) as executor:
-                started = spin_until(executor, lambda: poisoner.newest >= 200, timeout_s=120)
-                assert started, "the run never started"
+                # The probes once the recorder has matched them too (the controller and the
+                # recorder read /grf): a probe sent before discovery reaches nobody.
+                started = spin_until(executor, lambda: poisoner.newest >= 200
+                                     and poisoner.pub_grf.get_subscription_count() >= 2, timeout_s=120)
+                assert started, "the run never started, or its readers never matched the probes"
+                spin_for(executor, 0.1)  # the same participant's /joint_states reader
                 poisoner.poison(executor)
         stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, stdout + stderr
-    assert "Table II from the bag (1000 samples, 0 missing)" in stdout
+    assert "Table II from the bag (2000 samples, 0 missing)" in stdout
     trial = analyse(open_bag(bag))
     assert trial.rejections.counts == {"/grf: future_stamp": 3, "/joint_states: out_of_range": 10}
     ctrl = trial.diagnostics[c.CONTROLLER_NODE]
     assert int(ctrl["rejected.future_stamp"]) + int(ctrl.get("rejected.out_of_range", 0)) >= 1
     assert ctrl["zero_effort_events"] == "0"
-    offline = simulate(settings=ClosedLoopSettings(duration_s=1.0))
+    offline = simulate(settings=ClosedLoopSettings(duration_s=2.0))
     np.testing.assert_array_equal(trial.series["x"], offline.x)
 
 
