@@ -342,9 +342,13 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, stdout + stderr
+    # The plant silent for 0.3 s trips the controller's state watchdog: the run says so and
+    # fails (the leg was not under its controller throughout), its bag complete.
+    assert proc.returncode == 1, stdout + stderr
+    assert "the controller zeroed its effort" in stderr and "no valid state" in stderr, stderr
     read = subprocess.run([sys.executable, "-m", "recorder.summary", str(tmp_path / "bag"), "--json"],
-                          capture_output=True, text=True, cwd=ROOT, check=True)
+                          capture_output=True, text=True, cwd=ROOT)
+    assert read.returncode == 4, read.stderr  # the summary's exit for a zeroed effort
     summary = json.loads(read.stdout)["sim"]
     assert int(summary["missed_periods"]) >= 290
     assert float(summary["max_tick_lateness_us"]) >= 290_000
