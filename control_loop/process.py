@@ -146,10 +146,19 @@ class ComposedLoop:
 
     def _log_off_the_loop(self, text: str) -> None:
         # A log line is a /rosout publish too: never on the loop's thread in realtime.
-        self.outbox.put(self.sim.get_logger().warning, text)
+        self.outbox.put(self._warn, text)
 
     def _log_off_the_loop_info(self, text: str) -> None:
-        self.outbox.put(self.sim.get_logger().info, text)
+        self.outbox.put(self._info, text)
+
+    # One call site per severity: rclpy keys a logger's severity by its caller and refuses
+    # another from the same line (the outbox's one call for every item raised ValueError, so
+    # every warning after the first info line was lost).
+    def _warn(self, text: str) -> None:
+        self.sim.get_logger().warning(text)
+
+    def _info(self, text: str) -> None:
+        self.sim.get_logger().info(text)
 
     def _observer_failed(self, exc: Exception) -> None:
         self.sim.get_logger().error(f"publishing for observers failed: {exc!r}",
