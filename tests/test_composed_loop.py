@@ -176,3 +176,36 @@ def test_a_stalled_reference_node_never_delays_a_command():
     zeroed = [k for k in range(last_ref + 100, n) if np.all(observer.states[k].effort == 0.0)]
     assert len(zeroed) == n - (last_ref + 100)
     assert int(observer.diagnostics[c.CONTROLLER_NODE][f"rejected.{MISSING_REFERENCE}"]) == missing
+
+
+def test_a_reference_from_the_future_never_enters_the_loops_window():
+    """Composed, the executor thread fills the loop's reference window: a /reference stamped
+    beyond the window's bound is rejected there (``reference_future_stamp``), before it can
+    take the slot of a near sample's reference (the window is a ring: k + 4096·n shares the
+    slot of k). The near sample keeps its own reference and is answered with it; the run's
+    last /diagnostics is the controller's final report."""
+    from trajectory_msgs.msg import JointTrajectory
+
+    from stack_common.conversions import reference_msg
+    from stack_common.handover import WINDOW_SIZE
+
+    forged = {}
+
+    def during(executor, nodes, loop):
+        observer, sim = nodes["observer"], nodes["sim"]
+        if "pub" not in forged:
+            forged["pub"] = observer.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
+        elif "near" not in forged and sim.k >= 100 and forged["pub"].get_subscription_count() >= 1:
+            near = sim.k + 200  # its reference is in the window already (look-ahead 500)
+            forged["near"] = near
+            for k in (near + 10 * WINDOW_SIZE, near + 100_000 * WINDOW_SIZE):
+                forged["pub"].publish(reference_msg(k, RATE, np.full(9, 0.25)))
+        return False
+
+    observer, sim, controller, _ = run_composed(62, 0.6, during=during)
+    near = forged["near"]
+    assert controller.counters.reference_rejects.counts["reference_future_stamp"] == 2
+    np.testing.assert_array_equal(controller.references.get(near), load_gait().sample(near / RATE))
+    assert near in observer.cstates  # answered, with its own reference
+    final = observer.diagnostics[c.CONTROLLER_NODE]
+    assert final["final"] == "true" and final["rejected.reference_future_stamp"] == "2"

@@ -19,7 +19,7 @@ from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 from sim_node.node import SIM_OVERRUN
-from sim_node.session import SimSession
+from sim_node.session import STATE_RULE, SimSession
 from stack_common.handover import LatestValue, ObserverOutbox, ReferenceWindow
 from stack_common.plant_run import PlantRun
 from tests.fake_clock import FakeClock
@@ -159,3 +159,28 @@ def test_a_malformed_per_node_parameter_exits_2_naming_it(bad, capsys):
         parse_options(["--sim", bad])
     assert exc.value.code == 2
     assert repr(bad) in capsys.readouterr().err
+
+
+def test_a_leg_driven_beyond_the_contracts_bounds_ends_the_composed_run_there():
+    """From sample 50 the 'controller' answers with the contract's largest effort: the leg
+    leaves the contract's bounds within a few periods, the loop stops at the first state
+    beyond them, and no observer ever sees that state (as the standalone sim never
+    publishes it)."""
+    loop, observed, _, _ = build("lockstep", 300, None)
+    answer = loop.controller.answer
+
+    def runaway(sample, wait):
+        a = answer(sample, wait)
+        if sample.k >= 50:
+            a.effort = np.full(3, 1e4)
+        return a
+
+    loop.controller.answer = runaway
+    loop.run()
+    sim = loop.plant
+    assert sim.left_bounds is not None and "left the contract's bounds at sample" in sim.left_bounds
+    assert sim.complete and 50 < sim.k < 300
+    assert [s.k for s in observed.samples] == list(range(sim.k))
+    assert all(STATE_RULE.violation([*s.state.tolist(), *s.effort.tolist()]) is None
+               for s in observed.samples)
+    assert STATE_RULE.violation([*sim.plant.state.tolist(), *sim.effort.tolist()]) is not None
