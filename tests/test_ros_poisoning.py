@@ -231,20 +231,28 @@ class Poisoner(Node):
 
 
 @pytest.mark.processes
-def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_path, monkeypatch):
+@pytest.mark.parametrize(("topology", "grf_readers"), [("distributed", 2), ("composed", 1)])
+def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_path, monkeypatch, topology,
+                                                                            grf_readers):
+    """Distributed, the controller reads the probes and rejects them; composed it reads no
+    /joint_states or /grf (the loop hands it the plant's samples), so only the recorder
+    (and the reference node, on /joint_states) sees them: either way the bag equals the
+    offline run and the analysis drops the probes."""
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     bag = tmp_path / "bag"
-    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "2", "--domain-id", "49", "--bag", str(bag)],
+    proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "2", "--domain-id", "49", "--bag", str(bag),
+                             "--topology", topology],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHON": sys.executable})
     try:
         with ros_context(49) as context:
             poisoner = Poisoner(context)
             with executor_for(context, poisoner) as executor:
-                # The probes once the recorder has matched them too (the controller and the
-                # recorder read /grf): a probe sent before discovery reaches nobody.
+                # The probes once every reader of /grf has matched them (the recorder, and
+                # distributed the controller): a probe sent before discovery reaches nobody.
                 started = spin_until(executor, lambda: poisoner.newest >= 200
-                                     and poisoner.pub_grf.get_subscription_count() >= 2, timeout_s=120)
+                                     and poisoner.pub_grf.get_subscription_count() >= grf_readers,
+                                     timeout_s=120)
                 assert started, "the run never started, or its readers never matched the probes"
                 spin_for(executor, 0.1)  # the same participant's /joint_states reader
                 poisoner.poison(executor)
@@ -257,8 +265,9 @@ def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_
     trial = analyse(open_bag(bag))
     assert trial.rejections.counts == {"/grf: future_stamp": 3, "/joint_states: out_of_range": 10}
     ctrl = trial.diagnostics[c.CONTROLLER_NODE]
-    assert int(ctrl["rejected.future_stamp"]) + int(ctrl.get("rejected.out_of_range", 0)) >= 1
-    assert ctrl["zero_effort_events"] == "0"
+    probes_met = int(ctrl.get("rejected.future_stamp", 0)) + int(ctrl.get("rejected.out_of_range", 0))
+    assert probes_met >= 1 if topology == "distributed" else probes_met == 0
+    assert ctrl["zero_effort_events"] == "0" and ctrl["final"] == "true"
     offline = simulate(settings=ClosedLoopSettings(duration_s=2.0))
     np.testing.assert_array_equal(trial.series["x"], offline.x)
 
@@ -269,8 +278,10 @@ def test_a_run_whose_controller_zeroed_its_effort_fails_naming_why(tmp_path):
     gains = yaml.safe_load((ROOT / "ros2_ws" / "config" / "paper_gains.yaml").read_text())
     gains["controller_node"]["ros__parameters"]["state_timeout_s"] = 1.0e-6  # tighter than any loop
     params.write_text(yaml.safe_dump(gains))
+    # Distributed: composed, the loop answers each sample in the tick that read it, so no
+    # state is ever older than the loop's own period and this watchdog has nothing to trip on.
     out = launch("--mode", "realtime", "--duration", "1", "--domain-id", "49", "--params", params,
-                 "--bag", tmp_path / "bag")
+                 "--bag", tmp_path / "bag", "--topology", "distributed")
     assert out.returncode == 1, out.stdout + out.stderr
     assert "the controller zeroed its effort" in out.stderr and "watchdog" in out.stderr
     assert "launch.sh: error: the leg was not under its controller throughout" in out.stderr
