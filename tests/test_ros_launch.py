@@ -320,7 +320,10 @@ def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
 def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology, module, domain):
     """SIGSTOP the plant's process for 0.3 s: its 1 kHz loop skips the periods that went by
     (it does not replay them) and counts each one as missed, and reports the stall as its
-    worst tick."""
+    worst tick. Distributed, the controller meanwhile had no state for 0.3 s: its watchdog
+    zeroed the effort and the run fails saying so. Composed, the controller stopped with the
+    plant (one process, one loop): no sample went unanswered, the leg never left its
+    controller, and the run passes."""
     proc = subprocess.Popen(["bash", str(LAUNCH), "--mode", "realtime", "--duration", "3",
                              "--domain-id", str(domain), "--bag", str(tmp_path / "bag"),
                              "--topology", topology],
@@ -342,13 +345,18 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
     finally:
         if proc.poll() is None:
             proc.kill()
-    # The plant silent for 0.3 s trips the controller's state watchdog: the run says so and
-    # fails (the leg was not under its controller throughout), its bag complete.
-    assert proc.returncode == 1, stdout + stderr
-    assert "the controller zeroed its effort" in stderr and "no valid state" in stderr, stderr
     read = subprocess.run([sys.executable, "-m", "recorder.summary", str(tmp_path / "bag"), "--json"],
                           capture_output=True, text=True, cwd=ROOT)
-    assert read.returncode == 4, read.stderr  # the summary's exit for a zeroed effort
+    if topology == "distributed":
+        # The plant silent for 0.3 s trips the controller's state watchdog: the run says so
+        # and fails (the leg was not under its controller throughout), its bag complete.
+        assert proc.returncode == 1, stdout + stderr
+        assert "the controller zeroed its effort" in stderr and "no valid state" in stderr, stderr
+        assert read.returncode == 4, read.stderr  # the summary's exit for a zeroed effort
+    else:
+        assert proc.returncode == 0, stdout + stderr
+        assert read.returncode == 0, read.stderr
+        assert json.loads(read.stdout)["controller"]["zero_effort_events"] == "0"
     summary = json.loads(read.stdout)["sim"]
     assert int(summary["missed_periods"]) >= 290
     assert float(summary["max_tick_lateness_us"]) >= 290_000
