@@ -21,6 +21,7 @@ handed to the loop's next tick, and the node publishes for observers only.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -135,6 +136,8 @@ class ControllerNode(Node):
         if composed:
             self.counters.separate_reference_rejects()  # the executor thread takes references
         self._reported_final = False
+        # Composed, the loop thread makes the final report while the executor's timer goes on.
+        self._diagnostics_lock = threading.Lock()
 
         self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
         self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
@@ -283,9 +286,12 @@ class ControllerNode(Node):
         self._publish_diagnostics(final)
 
     def _publish_diagnostics(self, final: bool = False) -> None:
-        level, message = self.counters.status(self.session, OK, WARN, ERROR)
-        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE,
-                                               level, message, self.counters.values(self.session, final)))
+        with self._diagnostics_lock:
+            if self._reported_final and not final:
+                return  # the final report is the last one
+            level, message = self.counters.status(self.session, OK, WARN, ERROR)
+            self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE, level,
+                                                   message, self.counters.values(self.session, final)))
 
     def report_final(self) -> None:
         """The last word on /diagnostics (and in the bag) is the run's whole record: the
