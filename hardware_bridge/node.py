@@ -20,7 +20,6 @@ at once), the reset service and diagnostics. The safety layer is shared under a 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import select
@@ -37,6 +36,7 @@ from std_srvs.srv import Trigger
 
 from prosthesis_core.bounds import RATE_HZ, TRIAL_DURATION_S, Bound, bound_of
 from stack_common import contract as c
+from stack_common.cli_args import json_text
 from stack_common.conversions import (
     MessageRejected,
     clock_cdr,
@@ -605,7 +605,7 @@ class HardwareBridge(Node):
             pub.wait_for_all_acked(Duration(seconds=2.0))
         with self._lock:  # the UDP thread still adds latency samples
             summary = self.summary()
-        print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
+        print("BRIDGE_SUMMARY " + json_text(summary), flush=True)
         self.get_logger().info(f"done: {summary}")
         if not self.done.done():
             self.done.set_result(code)
@@ -619,7 +619,7 @@ class HardwareBridge(Node):
         if not self.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
             with self._lock:
                 summary = self.summary()
-            print("BRIDGE_SUMMARY " + json.dumps(summary), flush=True)
+            print("BRIDGE_SUMMARY " + json_text(summary), flush=True)
             # The last word in the bag is the state at the stop, not a periodic report up
             # to 0.5 s older (a watchdog trip just before the stop was missing from it).
             from rclpy.duration import Duration

@@ -10,7 +10,6 @@ process boundary is gone. ``python -m stack_common.compose --bag DIR [...]``.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -22,7 +21,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
-from .cli_args import positive_int
+from .cli_args import json_text, positive_int
 from .gc_policy import freeze_startup_heap
 from .node_main import die_with_parent, make_executor
 
@@ -132,7 +131,7 @@ def main(argv=None) -> int:
             executor.add_node(node)
         freeze_startup_heap()
         code = spin_stack(executor, nodes, stop=lambda: bool(signals))
-        print("SIM_SUMMARY " + json.dumps(nodes["sim_node"].summary()), flush=True)
+        print("SIM_SUMMARY " + json_text(nodes["sim_node"].summary()), flush=True)
         return code
     finally:
         for node in nodes.values():

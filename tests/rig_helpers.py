@@ -319,12 +319,15 @@ def start_bridge(log: Path, domain_id: int, rig_port: int, key: Path, *params: s
 
 
 def bridge_summary(log: Path) -> dict:
-    """The BRIDGE_SUMMARY line a bridge prints when it stops."""
+    """The BRIDGE_SUMMARY line a bridge prints when it stops (JSON: a NaN in it fails)."""
     import json
+
+    def no_constant(name: str):
+        raise AssertionError(f"BRIDGE_SUMMARY holds {name}, which is not JSON")
 
     lines = [x for x in log.read_text().splitlines() if x.startswith("BRIDGE_SUMMARY ")]
     assert lines, "no BRIDGE_SUMMARY in the bridge's log:\n" + log.read_text()[-3000:]
-    return json.loads(lines[-1].split(" ", 1)[1])
+    return json.loads(lines[-1].split(" ", 1)[1], parse_constant=no_constant)
 
 
 def interrupt(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
