@@ -507,6 +507,11 @@ def test_forged_states_from_another_socket_are_never_published(trial):
     attacker.close()
     assert node.done.result() == 0
     assert all(q[:3] != forged_q for q in positions)
-    rejected = node.summary()["rejected_packets"]
+    summary = node.summary()
+    rejected = summary["rejected_packets"]
     assert rejected.get("wrong_source", 0) >= 0.8 * len(forged) + 1, rejected
-    assert rejected.get("bad_mac", 0) >= 0.8 * len(forged), rejected
+    # From the rig's address: a bad tag; or, once a starved bridge re-established its session,
+    # a session no longer current (checked before the tag).
+    resession = rejected.get("wrong_session", 0) if summary["rig_sessions"] > 1 else 0
+    spoofed = rejected.get("bad_mac", 0) + resession
+    assert spoofed >= 0.8 * len(forged), rejected
