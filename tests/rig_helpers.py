@@ -340,3 +340,12 @@ def interrupt(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
             proc.kill()
             proc.wait(timeout_s)
     return proc.returncode
+
+
+def leg_lost_naming_why(returncode: int, stderr: str) -> bool:
+    """A hardware run that failed only because the leg was lost, and said so: through the
+    distributed bridge stack the leg is often lost within tens of milliseconds (the loop's
+    timing, docs/hardware.md); a test of a hardware run's wiring accepts that outcome."""
+    named = "the safety layer latched" in stderr or "the controller zeroed its effort" in stderr
+    return returncode == 1 and named and \
+        "launch.sh: error: the leg was not under its controller throughout" in stderr

@@ -18,6 +18,7 @@ from rosbags.typesys import Stores, get_typestore
 from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, write_new_key
 from rig_emulator.process import REPO
 from stack_common.plant_endpoints import publishes_clock
+from tests.rig_helpers import leg_lost_naming_why
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
@@ -34,9 +35,7 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
     # The wiring of a hardware run. Its outcome is the loop's timing: through the distributed
     # bridge stack the leg is often lost within tens of milliseconds (docs/hardware.md), and the
     # run then fails naming why; any other failure is the launch's.
-    lost = ("the safety layer latched" in r.stderr or "the controller zeroed its effort" in r.stderr) and \
-        "launch.sh: error: the leg was not under its controller throughout" in r.stderr
-    assert r.returncode == 0 or (r.returncode == 1 and lost), r.stdout[-3000:] + r.stderr[-3000:]
+    assert r.returncode == 0 or leg_lost_naming_why(r.returncode, r.stderr), r.stderr[-3000:]
     assert "realtime, plant hardware" in r.stdout and "(emulator)" in r.stdout
     assert "rig_emulator: stopped after" in r.stdout  # stopped by the script, its stats written
     # A fresh key for the run: a 0600 file in the run's own directory, found by both ends.
