@@ -214,14 +214,8 @@ class Stack:
 
     def _interrupt(self, name: str, timeout_s: float = 10.0) -> None:
         proc = self.procs.get(name)
-        if proc is None or proc.poll() is not None:
-            return
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
+        if proc is not None:
+            interrupt(proc, timeout_s)
 
 
 def read_bag(bag: Path) -> dict:
