@@ -114,6 +114,12 @@ is_positive_number "$SCALE" || die_usage "--scale must be a number > 0, got '$SC
 [[ -z "$GAIT_PERIOD" ]] || is_positive_number "$GAIT_PERIOD" \
     || die_usage "--gait-period must be a number of seconds > 0, got '$GAIT_PERIOD'"
 [[ -z "$GAIT_PERIOD" || -n "$GAIT" ]] || die_usage "--gait-period needs --gait FILE.csv"
+# PLANT_EXTRA_READERS=N: the plant also waits for N more readers of /joint_states and /grf
+# (a tool of one's own that must see the trial from sample 0, e.g. the tests' probes;
+# not with --topology single-process, whose one process counts its own readers).
+EXTRA_READERS="${PLANT_EXTRA_READERS:-0}"
+{ [[ "$EXTRA_READERS" =~ ^[0-9]+$ ]] && (( EXTRA_READERS <= 32 )); } \
+    || die_usage "PLANT_EXTRA_READERS must be an integer 0..32, got '$EXTRA_READERS'"
 PLANT_CMD=()
 case "$PLANT" in
     sim) PLANT_CMD=("$PY" -m sim_node) ;;
@@ -250,8 +256,8 @@ READERS=2
 [[ "$TOPOLOGY" == composed ]] && READERS=1
 plant_params() {  # after the real-time settings are known (a refused priority is 0)
     PLANT_PARAMS=(-p "rate_hz:=$RATE" -p "mode:=$MODE" -p "duration_s:=$DURATION" -p "scale:=$SCALE"
-                  "${GAIT_ARG[@]}" -p "wait_for_subscribers:=$READERS" -p "fifo_priority:=$RT_PRIORITY"
-                  -p "clock_every:=$CLOCK_EVERY")
+                  "${GAIT_ARG[@]}" -p "wait_for_subscribers:=$((READERS + EXTRA_READERS))"
+                  -p "fifo_priority:=$RT_PRIORITY" -p "clock_every:=$CLOCK_EVERY")
     CONTROLLER_SETS=(-p use_sim_time:=true -p "wait_for_subscribers:=$READERS" "${WATCHDOG[@]}"
                      -p "fifo_priority:=$RT_PRIORITY")
 }

@@ -246,6 +246,15 @@ def test_bad_options_exit_2_before_starting(tmp_path, args, words):
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.parametrize("value", ["x", "-1", "33"])
+def test_a_bad_plant_extra_readers_exits_2_before_starting(tmp_path, value):
+    out = subprocess.run(["bash", str(LAUNCH), "--bag", str(tmp_path / "never")], capture_output=True,
+                         text=True, timeout=60, env={**ENV, "PLANT_EXTRA_READERS": value}, cwd=ROOT)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"PLANT_EXTRA_READERS must be an integer 0..32, got '{value}'" in out.stderr
+    assert not (tmp_path / "never").exists()
+
+
 def unusable_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "old_0.mcap").write_bytes(b"")

@@ -206,34 +206,43 @@ def launch(*args, timeout=300):
 
 
 class Poisoner(Node):
-    """Once the run is at sample 200: the probes' messages, among the real ones."""
+    """Once the run is at sample 200: the probes' messages, among the real ones.
+
+    It reads /joint_states and /grf, and the launch's plant waits for it as one more reader
+    (PLANT_EXTRA_READERS=1): sample 0 goes out only once it is matched, so it sees the run
+    however slowly its discovery goes (a lockstep run is over in a fraction of a second)."""
 
     def __init__(self, context) -> None:
         super().__init__("poisoner", context=context)
         self.pub_grf = self.create_publisher(type(grf_msg(0, RATE, 0, 0)), c.GRF, c.STATE_QOS)
         self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
         self.newest = -1
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.STATE_QOS)
+        self.create_subscription(JointState, c.JOINT_STATES, self._on_sample, c.STATE_QOS)
+        self.create_subscription(type(grf_msg(0, RATE, 0, 0)), c.GRF, self._on_sample, c.STATE_QOS)
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_sample(self, msg) -> None:
         self.newest = max(self.newest, round((msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec) / 1e6))
 
-    def poison(self, executor) -> None:
+    def matched(self, readers: int) -> bool:
+        """Both probe writers matched with ``readers`` readers (this node's own among them)."""
+        return min(self.pub_grf.get_subscription_count(), self.pub_state.get_subscription_count()) >= readers
+
+    def poison(self) -> None:
+        """All at once: the run may be over soon after sample 200 (the recorder's history
+        holds 1000 and the controller's input 16, so none displaces a real sample)."""
         for i in range(3):
             self.pub_grf.publish(grf_msg(self.newest + 100_000 + i, RATE, 10.0, 50.0))
-            spin_for(executor, 0.03)
         for _ in range(10):
             bad = joint_state_msg(self.newest + 1, RATE, np.zeros(6), np.zeros(3))
             bad.position = [0.0, 1.2, 0.3]
             bad.velocity = [0.0, 1e200, 0.0]
             self.pub_state.publish(bad)
-            spin_for(executor, 0.03)
 
 
 @pytest.mark.processes
-@pytest.mark.parametrize(("topology", "grf_readers"), [("distributed", 2), ("composed", 1)])
+@pytest.mark.parametrize(("topology", "stack_readers"), [("distributed", 2), ("composed", 1)])
 def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_path, monkeypatch, topology,
-                                                                            grf_readers):
+                                                                            stack_readers):
     """Distributed, the controller reads the probes and rejects them; composed it reads no
     /joint_states or /grf (the loop hands it the plant's samples), so only the recorder
     (and the reference node, on /joint_states) sees them: either way the bag equals the
@@ -243,19 +252,21 @@ def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_
     proc = subprocess.Popen(["bash", str(LAUNCH), "--duration", "2", "--domain-id", "49", "--bag", str(bag),
                              "--topology", topology],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env={**os.environ, "PYTHON": sys.executable})
+                            env={**os.environ, "PYTHON": sys.executable, "PLANT_EXTRA_READERS": "1"})
     try:
         with ros_context(49) as context:
             poisoner = Poisoner(context)
             with executor_for(context, poisoner) as executor:
-                # The probes once every reader of /grf has matched them (the recorder, and
-                # distributed the controller): a probe sent before discovery reaches nobody.
+                # The probes once the stack's readers of /joint_states and /grf (the recorder,
+                # distributed the controller too) have matched them: a probe sent before
+                # discovery reaches nobody.
                 started = spin_until(executor, lambda: poisoner.newest >= 200
-                                     and poisoner.pub_grf.get_subscription_count() >= grf_readers,
-                                     timeout_s=120)
-                assert started, "the run never started, or its readers never matched the probes"
-                spin_for(executor, 0.1)  # the same participant's /joint_states reader
-                poisoner.poison(executor)
+                                     and poisoner.matched(stack_readers + 1), timeout_s=120)
+                readers = [pub.get_subscription_count() for pub in (poisoner.pub_grf, poisoner.pub_state)]
+                assert started, (f"the run never reached sample 200 (newest {poisoner.newest}), or its "
+                                 f"readers never matched the probes (/grf, /joint_states: {readers})")
+                poisoner.poison()
+                spin_for(executor, 0.1)
         stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
