@@ -286,9 +286,11 @@ class DiagnosticsWatch:
         rclpy.shutdown(context=self.context)
 
 
-def driving(d: dict) -> bool:
-    """The controller's commands have been reaching the rig (whatever the leg did since)."""
-    return int(d.get("commands_sent", "0")) > 50
+def released(d: dict) -> bool:
+    """The controller's first command went to the rig: the leg is off its stand, so the rig
+    is bound to this bridge whatever the leg does next (on a loaded machine a posture hold
+    behind a slow link may drop it onto an end stop within a few dozen commands)."""
+    return int(d.get("commands_sent", "0")) >= 1
 
 
 def rig_record(stack: Stack) -> dict:

@@ -36,9 +36,9 @@ from rig_helpers import (
     DiagnosticsWatch,
     Stack,
     assert_nothing_unsafe,
-    driving,
     free_udp_port,
     read_bag,
+    released,
     rig_record,
 )
 from std_srvs.srv import Trigger
@@ -86,7 +86,7 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
     watch = DiagnosticsWatch(131)
     client = watch.node.create_client(Trigger, "/hardware_bridge/reset_fault")
     try:
-        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        watch.wait_for(released, 40.0, "the leg released by a command")
         stack.rig.proc.kill()  # the rig controller crashes ...
         stack.rig.stop()
         watch.wait_for(lambda d: d["rig_stale"] == "true", 10.0, "the rig silent")
@@ -267,7 +267,7 @@ def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
     stack = stack_factory(134, 3.0, controller="hold")
     watch = DiagnosticsWatch(134)
     try:
-        running = watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        running = watch.wait_for(released, 40.0, "the leg released by a command")
     finally:
         watch.close()
     flooder = _rig_socket()

@@ -38,9 +38,9 @@ from rig_helpers import (
     FakeRig,
     Stack,
     bridge_summary,
-    driving,
     hold,
     interrupt,
+    released,
     rig_record,
     start_bridge,
 )
@@ -201,7 +201,7 @@ def test_forged_commands_during_a_run_are_never_applied(tmp_path):
     stack = Stack(tmp_path, 160, 4.0, controller="hold").start()
     watch = DiagnosticsWatch(160)
     try:
-        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        watch.wait_for(released, 40.0, "the leg released by a command")
         attacker = _socket()
         session = None  # the forger does not know it: guessed, and the header of a real one
         forged = _forgeries(np.random.default_rng(2), 432, session)
@@ -328,7 +328,7 @@ def test_a_second_stack_pointed_at_a_rig_in_use_is_refused_and_the_run_goes_on(t
     watch = DiagnosticsWatch(161)
     second_log = tmp_path / "second_bridge.log"
     try:
-        watch.wait_for(driving, 40.0, "commands flowing to the rig")
+        watch.wait_for(released, 40.0, "the leg released by a command")
         # The same rig (and so the same key), another stack: its bridge gives up with the reason.
         second = start_bridge(second_log, 162, stack.rig.port, stack.key, "wait_for_subscribers:=0",
                               "wait_timeout_s:=3.0")
@@ -369,7 +369,7 @@ def test_a_stale_bridge_cannot_take_the_rig_back_from_the_new_run(tmp_path):
             hold = _start_hold(hold_log, 164)
             # (The posture hold reads /joint_states only, and there is no recorder to read /grf.)
             b = start_bridge(b_log, 164, rig.port, key, "wait_for_subscribers:=0", "duration_s:=3.0")
-            watch_b.wait_for(driving, 40.0, "bridge B driving the rig")
+            watch_b.wait_for(released, 40.0, "bridge B's command releasing the leg")
             a.send_signal(signal.SIGCONT)
             refused = watch_a.wait_for(lambda d: int(d.get("refusals.busy", "0")) >= 1, 20.0,
                                        "bridge A refused")
