@@ -139,16 +139,18 @@ def rig_table(record: dict, rate_hz: float, n_samples: int | None = None) -> dic
     flags: dict[str, dict] = {}
     end_stop_row = None
     for row in np.flatnonzero(faults[start + 1:end] & ~protocol.RIG_HELD) + start + 1:
-        for name in protocol.fault_names(int(faults[row])):
+        for name in protocol.fault_names(int(faults[row]) & ~protocol.RIG_HELD):
             seen = flags.setdefault(name, {"first_at_s": float(k[row] / rate_hz), "states": 0})
             seen["states"] += 1
         if end_stop_row is None and faults[row] & protocol.FAULT_END_STOP:
             end_stop_row = int(row)
-    stop = end  # the first row not in the table: its state is outside, or ran into the stop
+    held_again = np.flatnonzero(faults[start + 1:end] & protocol.RIG_HELD)  # the bridge closed its session
+    stop = end  # the first row not in the table: its state is outside the limits, or its effort is the stop's
     if limit_row is not None:
         stop = min(stop, limit_row)
-    if end_stop_row is not None:
-        stop = min(stop, end_stop_row - 1)
+    for row in (end_stop_row, int(held_again[0]) + start + 1 if held_again.size else None):
+        if row is not None:
+            stop = min(stop, row - 1)
     gait = load_gait()
     acc = new_accumulator()
     n = 0
@@ -361,7 +363,9 @@ class RssLog:
                 self.samples.setdefault(self._names[pid], []).append((t_s, kb))
 
     def report(self, warm_up_s: float) -> dict:
-        return {name: rss_growth(s, warm_up_s) for name, s in sorted(self.samples.items())}
+        """Per process seen in two samples or more (one seen once is a launch helper in
+        passing: the preflight, the key generator, the bag's summary)."""
+        return {name: rss_growth(s, warm_up_s) for name, s in sorted(self.samples.items()) if len(s) >= 2}
 
 
 # --- one trial -------------------------------------------------------------------------------------

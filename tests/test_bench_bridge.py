@@ -158,3 +158,12 @@ def test_memory_growth_is_the_slope_after_the_warm_up():
     assert r["growth_kb_per_min"] == pytest.approx(600.0)  # 10 kB/s, the start-up's jump left out
     assert (r["start_kb"], r["end_kb"], r["max_kb"]) == (1000, 51_200, 51_200)
     assert rss_growth([(1.0, 5), (2.0, 6)], warm_up_s=60.0)["growth_kb_per_min"] is None
+
+
+def test_a_bridge_that_closed_early_ends_the_table_where_the_leg_is_held_again():
+    held = 2
+    steps = np.arange(held + 60)
+    faults = np.where(steps < held, protocol.RIG_HELD, 0)
+    faults[held + 30:] |= protocol.RIG_HELD
+    t = rig_table(record_of(steps, steps * PERIOD_NS, faults), RATE, n_samples=1000)
+    assert t["samples"] == 30 and t["rig_flags"] == {}
