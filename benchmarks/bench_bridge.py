@@ -24,13 +24,15 @@ Per trial:
   launch's exit status and the reason it printed, and from the rig's record the first state
   outside the bridge's position limits (what latches it; after it the leg is at zero effort)
   or at the rig's end stop;
-* a stop is *preceded by a rig stall/fault* when, before it, the rig's record shows a stall
-  longer than the rig's 10 ms watchdog (ticks that far apart on the rig's own clock,
-  whether the emulator catches the periods up or freezes over them), a ``bad_packet`` or
-  ``end_stop`` flag, or the bridge counted a rig restart; otherwise it was *stopped by the
-  stack*. The rig's watchdog flag is not a rig fault: it is the rig answering the stack's
-  silence. The emulator's own stall counters (``rig_stalls``, ``rig_stall_periods`` in its
-  ``--stats``) are printed where it has them;
+* a stop is *preceded by a rig stall/fault* when, in the ``PRECEDES_S`` before it, the rig's
+  record shows a stall longer than the rig's 10 ms watchdog (ticks that far apart on the
+  rig's own clock, whether the emulator catches the periods up or freezes over them) or a
+  ``bad_packet`` flag, or the bridge counted a rig restart; otherwise it was *stopped by the
+  stack*. Neither the rig's watchdog flag (the rig answering the stack's silence) nor its end
+  stop (the leg falling, which is the stop itself) is a rig fault, and a stall whose time is
+  not recorded (the soak keeps no record) explains nothing. The emulator's own stall
+  counters (``rig_stalls``, ``rig_stall_periods`` in its ``--stats``) are printed where it
+  has them;
 * at the rig (its clock, its record, its stats): missed periods, the command round trip
   (state sent → the command answering it received) p50/p99, and Table II of what the leg
   did — samples x_k with the effort applied over [t_k, t_k+1] against the gait at t_k,
@@ -93,8 +95,10 @@ TOPOLOGIES = ("composed", "distributed", "single-process")  # launch.sh --topolo
 RATE_HZ = 1000.0  # the gains files' rate_hz
 FLOOR_MAX_S = 60.0  # the timer floor: 60 s, or the trial if shorter
 STALL_S = EmulatorConfig.watchdog_s  # a rig stall: longer than the rig's own watchdog (zero effort)
-RIG_FAULTS = ("bad_packet", "end_stop")  # the rig's flags that explain a stop (not "watchdog": the
-# rig's watchdog answers the stack's silence; "overrun" is a missed period, a stall when > STALL_S)
+RIG_FAULTS = ("bad_packet",)  # the rig's flags that explain a stop (not "watchdog": the rig's
+# watchdog answers the stack's silence; not "end_stop": the leg falling is the stop itself;
+# "overrun" is a missed period, a stall when > STALL_S)
+PRECEDES_S = 1.0  # a stall or fault this long before a stop explains it (the leg falls within it)
 TARGET_ROUND_TRIP_P99_US = 300.0
 TARGET_TABLE_II_PERCENT = 5.0
 
@@ -183,7 +187,7 @@ def stop_time(launch_exit: int, bridge: dict, table: dict, n_samples: int,
     return walked, (None if walked or not stops else min(stops))
 
 
-def rig_events(table: dict, bridge: dict, stats: dict) -> list[tuple[float | None, str]]:
+def rig_events(table: dict, bridge: dict) -> list[tuple[float | None, str]]:
     """The rig's stalls and faults over a trial, (trial seconds or None if unknown, what)."""
     events: list[tuple[float | None, str]] = [
         (s["at_s"], f"rig stall {s['ms']:.0f} ms at {s['at_s']:.3f} s") for s in table.get("rig_stalls", [])]
@@ -193,18 +197,17 @@ def rig_events(table: dict, bridge: dict, stats: dict) -> list[tuple[float | Non
             events.append((seen["first_at_s"], f"rig {name} at {seen['first_at_s']:.3f} s"))
     if bridge.get("rig_restarts"):
         events.append((None, f"{bridge['rig_restarts']} rig restart(s)"))
-    if "rig_stalls" not in table and stats.get("rig_stalls"):  # no record: the emulator's count
-        events.append((None, f"{stats['rig_stalls']} rig stall(s) (emulator's count, time not recorded)"))
     return events
 
 
 def classify_stop(walked: bool, stop_s: float | None,
                   events: list[tuple[float | None, str]]) -> tuple[str, list[str]]:
-    """WALKED, RIG_STOP (a rig stall or fault came before the stop; one of unknown time, or
-    a run that failed with no stop time, counts) or STACK_STOP; and the events before it."""
+    """WALKED, RIG_STOP (a rig stall or fault within ``PRECEDES_S`` before the stop, or a rig
+    restart, whose time the bridge does not give) or STACK_STOP; and those events."""
     if walked:
         return WALKED, []
-    before = [what for at, what in events if at is None or stop_s is None or at <= stop_s]
+    before = [what for at, what in events
+              if at is None or (stop_s is not None and stop_s - PRECEDES_S <= at <= stop_s)]
     return (RIG_STOP if before else STACK_STOP), before
 
 
@@ -469,7 +472,7 @@ def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, numb
     stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
     table = rig_table(dict(np.load(record)), RATE_HZ, n_samples) if record.exists() else {}
     walked, stop_s = stop_time(code, bridge, table, n_samples, RATE_HZ)
-    outcome, before = classify_stop(walked, stop_s, rig_events(table, bridge, stats))
+    outcome, before = classify_stop(walked, stop_s, rig_events(table, bridge))
     reason = None
     if not walked:
         why = [f"timed out after {wall:.0f} s, interrupted"] if timed_out else []

@@ -9,6 +9,7 @@ import pytest
 
 from benchmarks.bench_bridge import (
     NOT_RUN,
+    PRECEDES_S,
     RIG_STOP,
     STACK_STOP,
     WALKED,
@@ -100,26 +101,28 @@ def test_a_trial_walked_only_with_every_step_no_latch_no_stop_and_exit_0():
     assert stop_time(0, {}, {}, 5000, RATE) == (False, None)  # no BRIDGE_SUMMARY at all
 
 
-def test_a_stop_is_the_rigs_only_after_a_rig_stall_or_fault_before_it():
+def test_a_stop_is_the_rigs_only_after_a_rig_stall_or_fault_just_before_it():
     assert classify_stop(True, None, [(1.0, "stall")]) == (WALKED, [])
     assert classify_stop(False, 2.0, [(1.5, "stall"), (2.5, "later")]) == (RIG_STOP, ["stall"])
     assert classify_stop(False, 2.0, [(2.5, "later")]) == (STACK_STOP, [])
     assert classify_stop(False, 2.0, []) == (STACK_STOP, [])
     assert classify_stop(False, 2.0, [(None, "a rig restart")]) == (RIG_STOP, ["a rig restart"])
-    assert classify_stop(False, None, [(9.0, "stall")]) == (RIG_STOP, ["stall"])
+    # long before the stop: the leg walked on after it, the stall did not stop it
+    assert classify_stop(False, 30.0, [(30.0 - PRECEDES_S - 0.5, "stall")]) == (STACK_STOP, [])
+    # a run that failed with no stop time: only a restart explains it
+    assert classify_stop(False, None, [(9.0, "stall")]) == (STACK_STOP, [])
 
 
-def test_rig_events_are_stalls_bad_packets_end_stops_and_restarts_not_the_rigs_watchdog():
+def test_rig_events_are_stalls_bad_packets_and_restarts_not_the_rigs_watchdog_or_end_stop():
     table = {"rig_stalls": [{"at_s": 1.0, "ms": 23.0, "periods": 23}],
              "rig_flags": {"watchdog": {"first_at_s": 0.5, "states": 3},
                            "overrun": {"first_at_s": 0.2, "states": 9},
+                           "end_stop": {"first_at_s": 2.5, "states": 9},
                            "bad_packet": {"first_at_s": 2.0, "states": 1}}}
-    events = rig_events(table, {"rig_restarts": 0}, {"rig_stalls": 4})
-    assert [at for at, _ in events] == [1.0, 2.0]  # the record's stalls: not the stats' count again
-    assert rig_events({**table, "rig_stalls": []}, {"rig_restarts": 1}, {})[-1][0] is None
-    # without a record (a soak): the emulator's own count, time unknown
-    assert [at for at, _ in rig_events({}, {}, {"rig_stalls": 2})] == [None]
-    assert rig_events({}, {}, {}) == []
+    events = rig_events(table, {"rig_restarts": 0})
+    assert [at for at, _ in events] == [1.0, 2.0]
+    assert rig_events({**table, "rig_stalls": []}, {"rig_restarts": 1})[-1][0] is None
+    assert rig_events({}, {}) == []
 
 
 def trial(outcome: str, p99_us: float | None = 200.0, worst_percent: float | None = None) -> dict:
