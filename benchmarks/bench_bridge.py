@@ -623,8 +623,9 @@ def parse_args(argv=None):
                    default=("composed", "distributed"),
                    help="comma-separated launch.sh topologies, alternated trial by trial "
                         "(default composed,distributed)")
-    p.add_argument("--gains", type=choices_list(GAIN_SETS, "gain set"), default=("paper",),
-                   help=f"comma-separated, of {','.join(GAIN_SETS)} (default paper)")
+    p.add_argument("--gains", type=choices_list(GAIN_SETS, "gain set"), default=("delay_tuned",),
+                   help=f"comma-separated, of {','.join(GAIN_SETS)} (default delay_tuned: the "
+                        "delay-tolerant gains, --plant hardware's default)")
     p.add_argument("--soak", type=positive_float, default=None, metavar="S",
                    help="instead of the trials: one trial of S seconds per topology, with the stack's memory")
     p.add_argument("--rss-every", type=positive_float, default=None, metavar="S",
