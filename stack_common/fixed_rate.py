@@ -18,6 +18,11 @@ Missed periods are counted the same way under every policy: a deadline whose tic
 not start within one period of it, because its tick ran late or because it was
 skipped, is one missed period. A stall of L seconds therefore costs floor(L / period)
 missed periods whichever the policy, and a 300 ms stall at 1 kHz counts 300, not one.
+
+A stall is one event however many periods it covers: the loop, on schedule (its previous
+tick started within a period of its deadline), finds the deadline due a period or more
+past. ``stalls`` counts them, the same under every policy; a caller that must tell its own
+stalls from other delays (the rig emulator) reads them off ``Tick.behind``.
 """
 
 from __future__ import annotations
@@ -60,6 +65,12 @@ class Tick:
     start_ns: int  # when next() returned it
     skipped: int  # deadlines just before this one that got no tick (each a missed period)
     period_ns: int
+    stall: bool = False  # this tick found the loop, on schedule until now, a period or more behind
+
+    @property
+    def behind(self) -> int:
+        """Whole periods the loop woke after the deadline that was due (0: on schedule)."""
+        return self.wake_lateness_ns // self.period_ns
 
     @property
     def lateness_ns(self) -> int:
@@ -82,7 +93,7 @@ class FixedRateLoop:
     ``sleep(seconds)`` waits (default ``time.sleep``; a test passes a fake clock's). The
     first :meth:`next` serves deadline 0 = the time of :meth:`start` (or of the first
     call). Counters: ``ticks``, ``missed_periods``, ``skipped_periods``, ``late_ticks``,
-    ``max_lateness_ns`` (the worst wake-up against the deadline that was due).
+    ``stalls``, ``max_lateness_ns`` (the worst wake-up against the deadline that was due).
     """
 
     def __init__(self, rate_hz: float, overrun: Overrun = CATCH_UP, *, clock_ns=time.monotonic_ns,
@@ -104,7 +115,9 @@ class FixedRateLoop:
         self.missed_periods = 0
         self.skipped_periods = 0
         self.late_ticks = 0
+        self.stalls = 0
         self.max_lateness_ns = 0
+        self._on_schedule = True  # the previous tick started within a period of its deadline
 
     @property
     def started(self) -> bool:
@@ -114,6 +127,7 @@ class FixedRateLoop:
         """Deadline 0 at ``at_ns`` (default: now). Restarting re-phases the schedule."""
         self._origin_ns = self._clock_ns() if at_ns is None else int(at_ns)
         self._next_index = 0
+        self._on_schedule = True
 
     def deadline_ns(self, index: int) -> int:
         return self._origin_ns + index * self.period_ns
@@ -136,9 +150,12 @@ class FixedRateLoop:
             skipped = behind  # serve the latest deadline that has passed, on its phase
             index += skipped
             deadline = self.deadline_ns(index)
-        tick = Tick(index, deadline, now, skipped, self.period_ns)
+        stall = behind >= 1 and self._on_schedule
+        tick = Tick(index, deadline, now, skipped, self.period_ns, stall)
         self._next_index = index + 1
+        self._on_schedule = not tick.late
         self.ticks += 1
+        self.stalls += stall
         self.skipped_periods += skipped
         self.missed_periods += skipped
         if tick.late:
@@ -151,4 +168,5 @@ class FixedRateLoop:
     def stats(self) -> dict:
         return {"ticks": self.ticks, "missed_periods": self.missed_periods,
                 "skipped_periods": self.skipped_periods, "late_ticks": self.late_ticks,
-                "max_lateness_us": self.max_lateness_ns * 1e-3, "overrun": self.overrun.describe()}
+                "stalls": self.stalls, "max_lateness_us": self.max_lateness_ns * 1e-3,
+                "overrun": self.overrun.describe()}

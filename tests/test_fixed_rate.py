@@ -111,6 +111,54 @@ def test_missed_periods_are_the_deadlines_not_started_within_a_period(stalls, li
     assert loop.missed_periods == (last + 1) - served_on_time
 
 
+@pytest.mark.parametrize("overrun", [CATCH_UP, SKIP, Overrun(catch_up_limit=50)])
+def test_a_stall_is_one_event_however_many_periods_under_every_policy(overrun):
+    clock = FakeClock()
+    loop = loop_on(clock, overrun)
+    loop.next()
+    clock.advance(0.0515)  # tick 1 is due at 1 ms: 50 periods behind at the next wake-up
+    first = loop.next()
+    assert first.stall and first.behind == 50
+    while loop.next().index < 100:  # caught up (or skipped): on schedule again
+        pass
+    assert loop.stalls == 1
+    clock.stall_next_sleep_s = 0.0031  # a second stall, by oversleeping
+    tick = loop.next()
+    assert tick.stall and tick.behind == 3 and loop.stalls == 2
+    assert loop.stats()["stalls"] == 2
+
+
+def test_a_late_tick_within_its_period_is_no_stall():
+    clock = FakeClock()
+    loop = loop_on(clock, SKIP)
+    loop.next()
+    clock.advance(0.0019)  # due at 1 ms, wakes at 1.9 ms: late, but within its period
+    tick = loop.next()
+    assert not tick.stall and tick.behind == 0 and loop.stalls == 0 and loop.missed_periods == 0
+
+
+@given(stalls=st.lists(st.tuples(st.integers(1, 500), st.integers(0, 30_000_000)), min_size=1, max_size=8),
+       limit=st.sampled_from([None, 0, 1, 50]))
+def test_stalls_are_the_falls_from_schedule(stalls, limit):
+    """Whatever the policy: a stall is counted each time a tick finds the loop, on schedule
+    until then, a period or more behind; a stall of under a period is none."""
+    clock = FakeClock()
+    loop = loop_on(clock, Overrun(catch_up_limit=limit))
+    expected = 0
+    for ticks_before, stall_ns in stalls:
+        for _ in range(ticks_before):
+            tick = loop.next()
+        on_schedule = tick.start_ns - tick.deadline_ns < MS
+        clock.now_ns += stall_ns
+        due_ns = tick.deadline_ns + MS  # the deadline after the last tick's
+        behind = max(0, (clock.now_ns - due_ns) // MS)
+        tick = loop.next()
+        assert tick.behind == behind
+        assert tick.stall == (on_schedule and behind >= 1)
+        expected += tick.stall
+    assert loop.stalls == expected
+
+
 def test_the_worst_wake_up_is_kept():
     clock = FakeClock()
     loop = loop_on(clock, SKIP)
