@@ -18,7 +18,7 @@ from prosthesis_core.gait import GaitFileError
 from stack_common.cli_args import non_negative_float, port, positive_float, positive_int, probability
 from stack_common.gc_policy import freeze_startup_heap
 
-from .emulator import EmulatorConfig, RigEmulator
+from .emulator import ON_OWN_STALL, EmulatorConfig, RigEmulator
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter-ms", type=non_negative_float, default=0.0, metavar="J",
                    help="plus a uniform random 0..J ms (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the loss/delay generator (default 0)")
+    p.add_argument("--on-own-stall", choices=ON_OWN_STALL, default="freeze",
+                   help="when the emulator itself wakes a period or more late: freeze the leg "
+                        "through the stalled time (default) or catch-up (integrate it)")
     p.add_argument("--duration", type=non_negative_float, default=0.0, metavar="S",
                    help="stop after S s (0: run until stopped)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
@@ -80,7 +83,8 @@ def main(argv=None) -> int:
             watchdog_s=args.watchdog_ms / 1e3, scale=args.scale, x0=args.x0, gait=args.gait,
             gait_period_s=args.gait_period, trial_duration_s=args.trial_duration,
             loss=args.loss, delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, seed=args.seed,
-            duration_s=args.duration, record=args.record, stats=args.stats, key_file=args.key_file)
+            duration_s=args.duration, record=args.record, stats=args.stats, key_file=args.key_file,
+            on_own_stall=args.on_own_stall)
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     try:
@@ -102,7 +106,8 @@ def main(argv=None) -> int:
     freeze_startup_heap()
     stats = rig.run()
     rejected = sum(stats.commands_rejected.values())
-    print(f"rig_emulator: stopped after {stats.steps} steps, {stats.missed_periods} missed periods, "
+    print(f"rig_emulator: stopped after {stats.steps} steps, {stats.rig_stalls} own stalls "
+          f"({stats.rig_stall_periods} periods, {stats.on_own_stall}), "
           f"{stats.watchdog_trips} watchdog trips, {stats.sessions} sessions, {rejected} packets rejected, "
           f"{sum(stats.handshakes_refused.values())} hellos refused", flush=True)
     return 0

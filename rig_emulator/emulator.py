@@ -22,8 +22,28 @@ non-finite one, is caught at the last good state, at rest, flagged FAULT_END_STO
 stays there until the emulator is restarted. The bridge's position limits are tighter.
 
 Its own watchdog applies zero effort when no valid command arrived for ``watchdog_s``
-and resumes on the next fresh command. A late tick is caught up (the plant is stepped
-once per missed period, so rig time stays wall time) and counted as missed periods.
+and resumes on the next fresh command.
+
+Its period is the stack's one fixed-rate loop (:class:`stack_common.fixed_rate.FixedRateLoop`,
+sleeping in ``select()`` on its socket). When the emulator itself wakes a period or more
+late (its own stall: the machine it runs on stalled, not the stack), ``on_own_stall``
+decides, since a real rig's controller would not have stalled with it:
+
+* ``freeze`` (default): the leg is not integrated through the stalled time. The missed
+  deadlines are skipped (the loop keeps its phase on the wall clock) and the rig's time
+  stands still: ``step`` counts the periods the leg was integrated, so the next state is
+  the next step, one period on from the state before the stall. The bridge sees no gap
+  in ``step`` (no missed rig periods) and none in ``seq`` (no lost packets); it sees the
+  state come late, flagged FAULT_OVERRUN. The watchdog measures a command's age on the
+  rig's time too: a stalled process could not have received commands, so the stalled
+  time does not count towards it.
+* ``catch-up``: the stalled periods are integrated at once with the effort in force (rig
+  time stays wall time), ``step`` jumps by them (the bridge counts them as missed rig
+  periods), the state is flagged FAULT_OVERRUN and the watchdog runs on the wall clock.
+
+Either way each stall is counted (``rig_stalls``) with the periods it covered
+(``rig_stall_periods``); a late or missing command while the emulator is on time trips
+its watchdog the same under both.
 
 Fault injection, seeded: each datagram in either direction is dropped with probability
 ``loss`` and held ``delay_s`` (+ uniform ``jitter_s``) before it is sent or handled. Whether
@@ -51,10 +71,12 @@ from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator, last_sample_time
+from stack_common.fixed_rate import SKIP, FixedRateLoop
 
 END_STOPS = ((-0.5, 0.5), (0.0, 3.1), (-0.5, 2.8))  # m, rad, rad: hip, thigh, knee travel
 MAX_DRAIN_PER_WAKE = 256  # datagrams handled per wake-up, so a flood cannot starve the tick
 LATENCY_RING = 4096  # state send times kept to measure command round trips
+ON_OWN_STALL = ("freeze", "catch-up")  # what a stall of the emulator's own loop does (module doc)
 
 
 @dataclass(frozen=True)
@@ -80,6 +102,7 @@ class EmulatorConfig:
     record: str | None = None
     stats: str | None = None
     key_file: str | None = None  # else $PROSTHESIS_RIG_KEY_FILE / $PROSTHESIS_RIG_KEY (hardware_bridge.link)
+    on_own_stall: str = "freeze"  # one of ON_OWN_STALL
 
     def __post_init__(self) -> None:
         if not (isinstance(self.port, int) and 0 <= self.port < 65536):
@@ -92,6 +115,9 @@ class EmulatorConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s > 0):
             raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
+        if self.on_own_stall not in ON_OWN_STALL:
+            raise ValueError(f"on_own_stall must be one of {', '.join(ON_OWN_STALL)}, "
+                             f"got {self.on_own_stall!r}")
         # Validates rate, sub-steps, scale and x0 with the core's own rules.
         ClosedLoopSettings(rate_hz=self.rate_hz, substeps=self.substeps, scale=self.scale, x0=self.x0)
 
@@ -103,8 +129,9 @@ class EmulatorStats:
     steps: int = 0
     plant_steps: int = 0
     ticks: int = 0
-    missed_periods: int = 0
-    overruns: int = 0
+    on_own_stall: str = ""
+    rig_stalls: int = 0  # the emulator's own loop woke a period or more late (events)
+    rig_stall_periods: int = 0  # the deadlines those stalls covered (frozen or caught up)
     states_sent: int = 0
     replies_sent: int = 0
     datagrams_received: int = 0
@@ -163,6 +190,19 @@ class Impairment:
         return now_ns + self.delay_ns + int(jitter * self.jitter_ns)
 
 
+def command_age_on_rig_time_ns(record) -> np.ndarray:
+    """From a ``--record`` file's columns: for each sample, how long before it the newest
+    command the rig had applied arrived, less the time the rig froze since (its own stalls
+    under ``freeze``; none under ``catch-up``), i.e. the age its watchdog judges.
+
+    A command received between samples j-1 and j arrived when the frozen time was that of
+    sample j-1 (a stall is frozen at the tick that ends it). 0 before any command."""
+    t, rx, frozen = record["rig_time_ns"], record["cmd_rx_ns"], record["frozen_ns"]
+    before = np.clip(np.searchsorted(t, rx, side="right") - 1, 0, None)
+    newest = np.maximum.accumulate(np.where(rx > 0, rx - frozen[before], 0))
+    return np.where(newest > 0, (t - frozen) - newest, 0)
+
+
 class RigEmulator:
     """The emulated rig; ``run()`` blocks until the duration ends or ``stop()`` is called."""
 
@@ -188,7 +228,10 @@ class RigEmulator:
         key = resolve_key(config.key_file, os.environ, config.host)
         self.link = RigSideLink(key, watchdog_s=config.watchdog_s, peer=config.peer)
         self.run_id = self.link.run_id
-        self.stats = EmulatorStats(run=self.run_id, auth=key.describe())
+        self.stats = EmulatorStats(run=self.run_id, auth=key.describe(), on_own_stall=config.on_own_stall)
+        self._freeze = config.on_own_stall == "freeze"
+        self._frozen_ns = 0  # stalled time the leg was not integrated through (freeze)
+        self._cmd_frozen_ns = 0  # _frozen_ns when the newest command arrived
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.sock.bind((config.host, config.port))
@@ -213,7 +256,7 @@ class RigEmulator:
         self._stops_hi = np.array([hi for _, hi in END_STOPS])
         self._step = 0  # rig tick index (time), not the plant's step count
         self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
-                                      "cmd_seq": [], "cmd_rx_ns": [], "faults": []}
+                                      "cmd_seq": [], "cmd_rx_ns": [], "faults": [], "frozen_ns": []}
 
     def stop(self) -> None:
         self._stop = True
@@ -233,6 +276,7 @@ class RigEmulator:
         self._last_cmd_seq = packet.seq
         self._effort = np.array(packet.effort)
         self._cmd_rx_ns = now_ns
+        self._cmd_frozen_ns = self._frozen_ns
         if not packet.flags & protocol.COMMAND_SAFE:
             self._held = False
         self._tripped = False
@@ -314,10 +358,22 @@ class RigEmulator:
             self._push(due, "out" if state else "reply", data, addr)
 
     # --- the period -----------------------------------------------------------------------
-    def _tick(self, now_ns: int, periods: int) -> None:
-        """Integrate ``periods`` periods with the effort in force, then send the new state."""
+    def _command_age_ns(self, now_ns: int) -> int:
+        """How long ago the newest command arrived, on the rig's time (stalled time frozen)."""
+        return now_ns - self._cmd_rx_ns - (self._frozen_ns - self._cmd_frozen_ns)
+
+    def _tick(self, now_ns: int, stalled: int) -> None:
+        """Integrate the period that just ended with the effort in force (and, under catch-up,
+        the ``stalled`` periods the loop missed before it), then send the new state."""
         faults = 0
-        if self._cmd_rx_ns is None or now_ns - self._cmd_rx_ns > self.config.watchdog_s * 1e9:
+        periods = 1
+        if stalled:
+            faults |= protocol.FAULT_OVERRUN
+            if self._freeze:
+                self._frozen_ns += stalled * self.period_ns
+            else:
+                periods += stalled
+        if self._cmd_rx_ns is None or self._command_age_ns(now_ns) > self.config.watchdog_s * 1e9:
             if self._cmd_rx_ns is not None and not self._tripped:
                 self.stats.watchdog_trips += 1
             self._tripped = self._cmd_rx_ns is not None
@@ -328,10 +384,6 @@ class RigEmulator:
         else:
             effort = self._effort
             applied_seq = self._last_cmd_seq
-        if periods > 1:
-            faults |= protocol.FAULT_OVERRUN
-            self.stats.overruns += 1
-            self.stats.missed_periods += periods - 1
         if self._bad_since_state:
             faults |= protocol.FAULT_BAD_PACKET
             self._bad_since_state = False
@@ -384,6 +436,7 @@ class RigEmulator:
             log["cmd_seq"].append(applied_seq)
             log["cmd_rx_ns"].append(self._cmd_rx_ns if applied_seq and self._cmd_rx_ns else 0)
             log["faults"].append(faults)
+            log["frozen_ns"].append(self._frozen_ns)
         sealed = self.link.seal_state(packet)
         if sealed is None:
             return  # no session: states go to nobody
@@ -393,28 +446,31 @@ class RigEmulator:
         self._sent_seq[slot] = seq
         self._send_out(data, self.link.peer, now_ns, key=seq, state=True)
 
+    def _wait(self, seconds: float) -> None:
+        """The loop's sleep: until the next deadline, a datagram, or the next held one is due."""
+        now = time.monotonic_ns()
+        self._release(now)
+        if self._queue:
+            seconds = min(seconds, max(0.0, (self._queue[0][0] - now) / 1e9))
+        # select() sleeps with µs resolution; epoll and socket timeouts round up to 1 ms.
+        if select.select((self.sock,), (), (), seconds)[0]:
+            self._receive(time.monotonic_ns())
+
     def run(self) -> EmulatorStats:
-        period = self.period_ns
-        t0 = time.monotonic_ns()
-        end = t0 + int(self.config.duration_s * 1e9) if self.config.duration_s > 0 else None
-        self._send_state(t0, np.zeros(3), protocol.RIG_HELD, 0)  # sample 0
-        next_tick = t0 + period
+        # SKIP: a tick after a stall serves the latest deadline and says how many went by;
+        # _tick freezes them or integrates them (on_own_stall).
+        loop = FixedRateLoop(self.config.rate_hz, SKIP, sleep=self._wait)
         try:
+            start = loop.next().start_ns  # deadline 0: sample 0
+            end = start + int(self.config.duration_s * 1e9) if self.config.duration_s > 0 else None
+            self._send_state(start, np.zeros(3), protocol.RIG_HELD, 0)
             while not self._stop:
-                now = time.monotonic_ns()
-                self._release(now)
-                if now >= next_tick:
-                    periods = 1 + (now - next_tick) // period
-                    next_tick += periods * period
-                    self._tick(now, periods)
-                    if end is not None and now >= end:
-                        break
-                    continue
-                wake = next_tick if not self._queue else min(next_tick, self._queue[0][0])
-                timeout = max(0.0, (wake - now) / 1e9)
-                # select() sleeps with µs resolution; epoll and socket timeouts round up to 1 ms.
-                if select.select((self.sock,), (), (), timeout)[0]:
-                    self._receive(time.monotonic_ns())
+                tick = loop.next()
+                self._release(tick.start_ns)
+                self._tick(tick.start_ns, tick.skipped)
+                self.stats.rig_stalls, self.stats.rig_stall_periods = loop.stalls, loop.missed_periods
+                if end is not None and tick.start_ns >= end:
+                    break
         finally:
             self._finish()
         return self.stats

@@ -5,6 +5,7 @@ import json
 import math
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -16,7 +17,9 @@ from rig_helpers import hold
 
 from hardware_bridge import protocol as P
 from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, RigLink, Session, resolve_key
-from rig_emulator.emulator import Impairment
+from prosthesis_core.params import LegParams, TreadmillParams
+from prosthesis_core.plant import PlantConfig, PlantSimulator
+from rig_emulator.emulator import Impairment, command_age_on_rig_time_ns
 from rig_emulator.process import REPO, EmulatorProcess
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
@@ -147,15 +150,95 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
     last = resumed[-1]
     assert last.effort == c.sent[last.cmd_seq]
     log = np.load(rec)
-    t, rx = log["rig_time_ns"], log["cmd_rx_ns"]
+    rx = log["cmd_rx_ns"]
     # The rig's own record: once its watchdog time (+ one period) has passed since the newest
-    # command it received, the effort is exactly zero; before that, the command's.
-    newest_rx = np.maximum.accumulate(rx)
-    expired = (newest_rx > 0) & (t - newest_rx > 11_000_000)
+    # command it received, on the rig's time (its own stalls frozen), the effort is exactly
+    # zero; before that, the command's.
+    expired = command_age_on_rig_time_ns(log) > 11_000_000
     assert expired.sum() >= 25 and np.all(log["effort"][expired] == 0.0)
     assert np.all(log["faults"][expired] & P.FAULT_WATCHDOG)
     fresh = (rx > 0) & ((log["faults"] & (P.RIG_HELD | P.FAULT_END_STOP)) == 0)
     assert fresh.sum() > 100 and np.all(np.any(log["effort"][fresh] != 0.0, axis=1))
+
+
+STALL_S = 0.25  # the emulator's own stall, injected: SIGSTOP, then SIGCONT this much later
+STALL_WATCHDOG_MS = 80  # shorter than the stall, longer than the test's own answer
+
+
+def stalled_run(tmp_path, policy: str):
+    """Drive the leg with the posture hold, stop the emulator process (SIGSTOP) for STALL_S
+    right after it applied the newest command, the test silent meanwhile (as the whole
+    machine would be), then drive on. Returns the states received, the rig's record, its
+    stats and the index of the first state after the stall."""
+    rec, stats = tmp_path / "rec.npz", tmp_path / "stats.json"
+    with EmulatorProcess("--on-own-stall", policy, "--watchdog-ms", str(STALL_WATCHDOG_MS),
+                         "--record", str(rec), "--stats", str(stats)) as rig:
+        c = Client(rig)
+        c.connect()
+        states = c.states(0.2, answer=hold)
+        states += c.until(lambda s: s.cmd_seq == c.link.command_seq and not s.faults & P.RIG_HELD,
+                          answer=hold)
+        lost_before = c.link.lost
+        os.kill(rig.proc.pid, signal.SIGSTOP)
+        time.sleep(STALL_S)
+        os.kill(rig.proc.pid, signal.SIGCONT)
+        states += c.states(0.2, answer=hold)
+        lost = c.link.lost - lost_before
+        c.close()
+    gaps = np.diff([s.rig_time_ns for s in states])
+    after = int(np.argmax(gaps)) + 1
+    assert gaps[after - 1] >= 0.9 * STALL_S * 1e9  # the stall, seen on the rig's clock
+    assert lost == 0, f"{lost} states lost on loopback"
+    return states, dict(np.load(rec)), json.loads(stats.read_text()), after
+
+
+def integrated(x, effort, periods: int) -> np.ndarray:
+    """The emulator's plant (default leg, 1 kHz, 4 RK4 sub-steps) from state x, ``periods``
+    periods with ``effort``."""
+    plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(1000.0, 4), np.array(x))
+    for _ in range(periods):
+        plant.step(np.array(effort))
+    return plant.state
+
+
+def test_own_stall_frozen_the_leg_continues_from_before_it(tmp_path):
+    states, log, stats, after = stalled_run(tmp_path, "freeze")
+    before, first = states[after - 1], states[after]
+    # Neither lost packets nor missed rig periods: the next state, one step on ...
+    assert first.seq == before.seq + 1 and first.step == before.step + 1
+    assert first.faults & P.FAULT_OVERRUN and not first.faults & (P.FAULT_END_STOP | P.RIG_HELD)
+    # ... one period's integration from the state before the stall, with the command in force:
+    # the watchdog did not trip for the stalled time.
+    assert not first.faults & P.FAULT_WATCHDOG and first.cmd_seq == before.cmd_seq
+    np.testing.assert_allclose(integrated(before.q + before.dq, first.effort, 1), first.q + first.dq,
+                               rtol=0, atol=1e-12)
+    assert stats["on_own_stall"] == "freeze" and stats["rig_stalls"] >= 1
+    assert stats["rig_stall_periods"] >= 0.9 * STALL_S * 1000
+    # The record: the stalled time frozen, the command's age on the rig's time within the watchdog.
+    i = int(np.flatnonzero(log["step"] == first.step)[0])
+    assert log["frozen_ns"][i] - log["frozen_ns"][i - 1] >= 0.9 * STALL_S * 1e9
+    assert command_age_on_rig_time_ns(log)[i] <= STALL_WATCHDOG_MS * 1e6
+    assert stats["steps"] == stats["ticks"]  # every step a tick: none caught up
+
+
+def test_own_stall_caught_up_is_integrated_through(tmp_path):
+    states, log, stats, after = stalled_run(tmp_path, "catch-up")
+    before, first = states[after - 1], states[after]
+    periods = first.step - before.step  # the stalled periods and the period after them
+    assert first.seq == before.seq + 1 and periods >= 0.9 * STALL_S * 1000
+    assert first.faults & P.FAULT_OVERRUN and not first.faults & (P.FAULT_END_STOP | P.RIG_HELD)
+    # Every stalled period integrated with one effort: the command's, or zero if the watchdog,
+    # on the wall clock, found it older than its time (a command that waited in the socket
+    # through the stall is received fresh).
+    i = int(np.flatnonzero(log["step"] == first.step)[0])
+    assert log["frozen_ns"][i] == 0
+    age = command_age_on_rig_time_ns(log)[i]
+    assert bool(first.faults & P.FAULT_WATCHDOG) == (age > STALL_WATCHDOG_MS * 1e6), age
+    np.testing.assert_allclose(integrated(before.q + before.dq, first.effort, periods), first.q + first.dq,
+                               rtol=0, atol=1e-12)
+    assert stats["on_own_stall"] == "catch-up" and stats["rig_stalls"] >= 1
+    assert stats["rig_stall_periods"] >= periods - 1
+    assert stats["steps"] == stats["ticks"] + stats["rig_stall_periods"]
 
 
 def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
@@ -230,6 +313,8 @@ def test_impairment_decisions_depend_on_seed_and_packet_only():
     (["--port", "0", "--delay-ms", "-1"], ">= 0"), (["--port", "0", "--rate", "0"], "> 0"),
     (["--port", "0", "--x0", "sideways"], "x0"), (["--port", "0", "--peer", "nohost"], "HOST:PORT"),
     (["--port", "0", "--substeps", "0"], ">= 1"), ([], "--port"),
+    (["--port", "0", "--on-own-stall", "thaw"], "--on-own-stall"),
+    (["--port", "0", "--on-own-stall"], "--on-own-stall"),
     (["--port", "0", "--host", "0.0.0.0"], "no rig key"),  # every interface, without a key
     (["--port", "0", "--key-file", "/no/such/rig.key"], "No such file"),
 ])
