@@ -483,13 +483,13 @@ def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, numb
         why += [str(bridge[key]) for key in ("latched_fault", "end_reason")
                 if bridge.get(key) and str(bridge[key]) != table.get("limit")]
         reason = "; ".join(why) or "; ".join(result["launch_errors"][:2]) or f"launch exit {code}"
-    ticks = max(stats.get("ticks", 0) + stats.get("missed_periods", 0), 1)
+    missed = stats.get("rig_stall_periods")  # the deadlines the rig's own stalls covered
+    ticks = max(stats.get("ticks", 0) + (missed or 0), 1)
     lat = stats.get("latency_ns", {})
     result.update({
         "outcome": outcome, "walked": walked, "stop_at_s": stop_s, "stop_reason": reason,
         "rig_events_before_stop": before,
-        "rig": {"periods": ticks, "missed_periods": stats.get("missed_periods"),
-                "missed_fraction": stats.get("missed_periods", 0) / ticks,
+        "rig": {"periods": ticks, "missed_periods": missed, "missed_fraction": (missed or 0) / ticks,
                 "round_trip_us": {k: lat[k] / 1e3 for k in ("p50", "p99", "max") if k in lat},
                 "watchdog_trips": stats.get("watchdog_trips"), "end_stops": stats.get("end_stops"),
                 "rig_stalls": stats.get("rig_stalls"), "rig_stall_periods": stats.get("rig_stall_periods"),
