@@ -254,7 +254,7 @@ class RigEmulator:
         self._end_stop = False
         self._stops_lo = np.array([lo for lo, _ in END_STOPS])
         self._stops_hi = np.array([hi for _, hi in END_STOPS])
-        self._step = 0  # rig tick index (time), not the plant's step count
+        self._step = 0  # rig time in periods (the states' step): one per tick, + the caught-up ones
         self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
                                       "cmd_seq": [], "cmd_rx_ns": [], "faults": [], "frozen_ns": []}
 

@@ -67,7 +67,8 @@ class Client:
         self.sent_at = time.monotonic()
 
     def states(self, duration_s, answer=None):
-        """Receive states for ``duration_s``; ``answer(state)`` gives an effort to send back."""
+        """Receive states for ``duration_s``; ``answer(state)`` gives an effort to send back
+        (None: no answer)."""
         out = []
         end = time.monotonic() + duration_s
         while time.monotonic() < end:
@@ -77,8 +78,9 @@ class Client:
                 if not isinstance(state, P.StatePacket):
                     continue
                 out.append(state)
-                if answer is not None:
-                    self.send(answer(state))
+                effort = None if answer is None else answer(state)
+                if effort is not None:
+                    self.send(effort)
         return out
 
     def until(self, predicate, answer=None, timeout_s: float = 30.0):
@@ -94,8 +96,9 @@ class Client:
                 out.append(state)
                 if predicate(state):
                     return out
-                if answer is not None:
-                    self.send(answer(state))
+                effort = None if answer is None else answer(state)
+                if effort is not None:
+                    self.send(effort)
         pytest.fail(f"no such state in {timeout_s:g} s; the last: {out[-1:]}")
 
     def close(self):
@@ -168,8 +171,9 @@ STALL_WATCHDOG_MS = 80  # shorter than the stall, longer than the test's own ans
 def stalled_run(tmp_path, policy: str):
     """Drive the leg with the posture hold, stop the emulator process (SIGSTOP) for STALL_S
     right after it applied the newest command, the test silent meanwhile (as the whole
-    machine would be), then drive on. Returns the states received, the rig's record, its
-    stats and the index of the first state after the stall."""
+    machine would be), then drive on, answering only the states sent after the stall (so
+    no command reaches the rig before its first tick after it). Returns the states
+    received, the rig's record, its stats and the index of the first state after the stall."""
     rec, stats = tmp_path / "rec.npz", tmp_path / "stats.json"
     with EmulatorProcess("--on-own-stall", policy, "--watchdog-ms", str(STALL_WATCHDOG_MS),
                          "--record", str(rec), "--stats", str(stats)) as rig:
@@ -181,8 +185,9 @@ def stalled_run(tmp_path, policy: str):
         lost_before = c.link.lost
         os.kill(rig.proc.pid, signal.SIGSTOP)
         time.sleep(STALL_S)
+        resumed_ns = time.monotonic_ns()  # the rig's clock is this one: a state after it is new
         os.kill(rig.proc.pid, signal.SIGCONT)
-        states += c.states(0.2, answer=hold)
+        states += c.states(0.2, answer=lambda s: hold(s) if s.rig_time_ns > resumed_ns else None)
         lost = c.link.lost - lost_before
         c.close()
     gaps = np.diff([s.rig_time_ns for s in states])
@@ -227,13 +232,11 @@ def test_own_stall_caught_up_is_integrated_through(tmp_path):
     periods = first.step - before.step  # the stalled periods and the period after them
     assert first.seq == before.seq + 1 and periods >= 0.9 * STALL_S * 1000
     assert first.faults & P.FAULT_OVERRUN and not first.faults & (P.FAULT_END_STOP | P.RIG_HELD)
-    # Every stalled period integrated with one effort: the command's, or zero if the watchdog,
-    # on the wall clock, found it older than its time (a command that waited in the socket
-    # through the stall is received fresh).
+    # The watchdog on the wall clock: the command is older than its time, the effort zero ...
+    assert first.faults & P.FAULT_WATCHDOG and first.cmd_seq == 0 and first.effort == (0.0, 0.0, 0.0)
     i = int(np.flatnonzero(log["step"] == first.step)[0])
-    assert log["frozen_ns"][i] == 0
-    age = command_age_on_rig_time_ns(log)[i]
-    assert bool(first.faults & P.FAULT_WATCHDOG) == (age > STALL_WATCHDOG_MS * 1e6), age
+    assert log["frozen_ns"][i] == 0 and command_age_on_rig_time_ns(log)[i] > STALL_S * 1e9
+    # ... and every stalled period integrated with it.
     np.testing.assert_allclose(integrated(before.q + before.dq, first.effort, periods), first.q + first.dq,
                                rtol=0, atol=1e-12)
     assert stats["on_own_stall"] == "catch-up" and stats["rig_stalls"] >= 1
