@@ -134,7 +134,14 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
     with EmulatorProcess("--watchdog-ms", "10", "--record", str(rec)) as rig:
         c = Client(rig)
         c.connect()
-        c.states(0.2, answer=hold)
+        driven = []  # 150 states with a command applied, however long a loaded machine takes
+
+        def driven_150(state) -> bool:
+            if state.cmd_seq and not state.faults & (P.RIG_HELD | P.FAULT_WATCHDOG):
+                driven.append(state)
+            return len(driven) >= 150
+
+        c.until(driven_150, answer=hold)
         # Silent until the rig has said for 30 states that its watchdog holds (however late the
         # states come in) ...
         tripped = []
