@@ -45,6 +45,7 @@ from std_srvs.srv import Trigger
 
 from hardware_bridge import protocol as P
 from hardware_bridge.link import KEY_FILE_ENV, RigSideLink, read_key_file, write_new_key
+from rig_emulator.emulator import command_age_on_rig_time_ns
 from rig_emulator.process import REPO, EmulatorProcess
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
@@ -161,8 +162,11 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
     last_active = int(t[after].max()) if np.any(after) else killed_at
     print(f"controller killed; its last command reached the rig {(last_rx - killed_at) / 1e6:.2f} ms later, "
           f"the rig's effort was zero from {(last_active - killed_at) / 1e6:.2f} ms after the kill")
-    assert last_active - last_rx <= (WATCHDOG_S + 0.003) * 1e9, (
-        f"effort {(last_active - last_rx) / 1e6:.2f} ms after the last command reached the rig")
+    # On the rig's time: an emulator stall it froze over (its default, --on-own-stall freeze)
+    # is time in which a real rig would not have stalled, and its watchdog does not count it.
+    worst = int(command_age_on_rig_time_ns(rec)[after].max()) if np.any(after) else 0
+    assert worst <= (WATCHDOG_S + 0.003) * 1e9, (
+        f"effort {worst / 1e6:.2f} ms (rig time) after the last command reached the rig")
     # The bridge forwards no backlog (history 1), so the last command is at most one
     # scheduling delay of the bridge late (a loaded machine: bounded loosely).
     assert last_rx - killed_at < 0.1e9
