@@ -77,12 +77,17 @@ def test_a_stall_caught_up_or_frozen_over_is_found_on_the_rigs_clock_and_the_tab
     assert t["samples"] == (out_row - (held - 1)) - 1
 
 
-def test_the_end_stop_ends_the_table_at_the_state_before_it():
+def table_with_flag_from(flag: int, sample: int) -> dict:
+    """60 samples after 2 on the stand, ``flag`` set from sample ``sample`` on."""
     held = 2
     steps = np.arange(held + 60)
     faults = np.where(steps < held, protocol.RIG_HELD, 0)
-    faults[held + 40:] |= protocol.FAULT_END_STOP
-    t = rig_table(record_of(steps, steps * PERIOD_NS, faults), RATE, n_samples=1000)
+    faults[held + sample:] |= flag
+    return rig_table(record_of(steps, steps * PERIOD_NS, faults), RATE, n_samples=1000)
+
+
+def test_the_end_stop_ends_the_table_at_the_state_before_it():
+    t = table_with_flag_from(protocol.FAULT_END_STOP, 40)
     assert t["end_stop_at_s"] == pytest.approx(40 / RATE)  # sample 40: k of the row before the flag
     assert t["samples"] == 40
     assert t["rig_flags"]["end_stop"]["states"] == 20
@@ -164,9 +169,5 @@ def test_memory_growth_is_the_slope_after_the_warm_up():
 
 
 def test_a_bridge_that_closed_early_ends_the_table_where_the_leg_is_held_again():
-    held = 2
-    steps = np.arange(held + 60)
-    faults = np.where(steps < held, protocol.RIG_HELD, 0)
-    faults[held + 30:] |= protocol.RIG_HELD
-    t = rig_table(record_of(steps, steps * PERIOD_NS, faults), RATE, n_samples=1000)
+    t = table_with_flag_from(protocol.RIG_HELD, 30)
     assert t["samples"] == 30 and t["rig_flags"] == {}
