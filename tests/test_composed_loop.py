@@ -151,22 +151,40 @@ def test_both_nodes_report_on_diagnostics(blocked_executor_run):
 
 
 def test_a_stalled_reference_node_never_delays_a_command():
-    """The reference node stops publishing at sample 100 (removed from the executor; its
-    look-ahead is 50): every sample still gets its tick and its command (held, then the
-    watchdog's zero), the samples without a reference are counted."""
-    state = {"stopped": False}
+    """The reference node stalls after sample 150's reference (its publisher goes silent):
+    every sample still gets its tick and its command (held, then the watchdog's zero), the
+    samples without a reference are counted. The stall is at a sample, not at a moment, so
+    it falls the same however late the node's own look-ahead runs on a loaded machine (with
+    the default look-ahead the first 150 are out long before the loop needs them); 500
+    samples: the leg leaves the contract's bounds only after ~495 samples of zero effort."""
+    last_sent = 150
+
+    class StallsAfter:
+        """The reference node's publisher until sample ``last_sent``'s reference (it
+        publishes k = 0, 1, 2, ... in order), then silence."""
+
+        def __init__(self, pub) -> None:
+            self.pub, self.sent = pub, 0
+
+        def publish(self, msg) -> None:
+            if self.sent <= last_sent:
+                self.pub.publish(msg)
+            self.sent += 1
+
+        def get_subscription_count(self) -> int:
+            return self.pub.get_subscription_count()
 
     def during(executor, nodes, loop):
-        if not state["stopped"] and nodes["sim"].k >= 100:
-            state["stopped"] = True
-            executor.remove_node(nodes["reference"])
+        reference = nodes["reference"]
+        if not isinstance(reference.pub, StallsAfter):  # the first call: before it publishes
+            reference.pub = StallsAfter(reference.pub)
         return False
 
-    n = 700
-    observer, sim, controller, loop = run_composed(61, n / RATE, lookahead=50, during=during)
+    n = 500
+    observer, sim, controller, loop = run_composed(61, n / RATE, during=during)
     assert sim.k == n and sorted(observer.states) == list(range(n))  # every tick, every sample
     last_ref = controller.references.newest
-    assert 100 <= last_ref < 450  # the node stopped at ~100, its last reference 50 ahead
+    assert last_ref == last_sent
     missing = controller.counters.rejects.counts[MISSING_REFERENCE]
     assert missing >= n - last_ref - 2
     assert sim.run.late_commands + controller.counters.watchdog_events >= n - last_ref - 1
