@@ -1,24 +1,31 @@
-"""The real-time loop process: sim_node and controller_node in one process, the critical
-path (state k → control law → command k) in one thread of its own.
+"""The real-time loop process: a plant node and controller_node in one process, the
+critical path (state k → control law → command k) in one thread of its own.
 
-    python -m control_loop [--sim NAME=VALUE ...] [--controller NAME=VALUE ...]
+    python -m control_loop [--plant sim|hardware] [--sim NAME=VALUE ... | --bridge NAME=VALUE ...]
+                           [--controller NAME=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
                            [--observer-priority below|normal] [--profile FILE.npz]
                            --ros-args --params-file FILE ...
 
+The plant is sim_node (``--plant sim``, the default: :class:`ComposedLoop`) or the
+hardware bridge in front of a rig (``--plant hardware``: :class:`ComposedBridge`, as
+ros2_control's read() → update() → write() in one real-time thread: the rig's state k,
+the controller's answer, the bridge's safety layer, the command datagram to the rig).
 Both nodes keep their names, parameters (``--sim mode=realtime`` sets sim_node's,
-``--controller NAME=VALUE`` and the ``--params-file`` the controller's; a value is read
-as YAML, as ``-p`` reads it; these win over the file; not ``NAME:=VALUE``, which rcl takes
-for a remap rule and removes from the arguments) and topics: /joint_states, /grf,
-/clock and /diagnostics from the sim, /effort_controller/commands, /controller/state and
-/diagnostics from the controller, on the contract of ros2_ws/INTERFACES.md, so the
-recorder, the reference node and the analysis are unchanged. What changes is the path
-between them: no topic, no process hop (:mod:`control_loop.loop`).
+``--bridge rig_port=5005`` the bridge's, ``--controller NAME=VALUE`` and the
+``--params-file`` the controller's; a value is read as YAML, as ``-p`` reads it; these
+win over the file; not ``NAME:=VALUE``, which rcl takes for a remap rule and removes from
+the arguments) and topics: /joint_states, /grf, /clock and /diagnostics from the plant,
+/effort_controller/commands, /controller/state and /diagnostics from the controller, on
+the contract of ros2_ws/INTERFACES.md, so the recorder, the reference node and the
+analysis are unchanged. What changes is the path between them: no topic, no process hop
+(:mod:`control_loop.loop`; the bridge's UDP thread, :mod:`hardware_bridge.node`).
 
 Threads (docs/ros_stack.md has the measurements behind each choice):
 
-* ``control_loop``: the loop, SCHED_FIFO at the sim's ``fifo_priority`` where the process
-  may (a refusal is one warning line and the loop runs at normal priority);
+* ``control_loop`` (the sim's fixed-rate loop) or ``rig_loop`` (the bridge's UDP thread,
+  paced by the rig's states): the loop, SCHED_FIFO at the plant's ``fifo_priority`` where
+  the process may (a refusal is one warning line and the loop runs at normal priority);
 * ``observers``: publishes what the loop hands over, SCHED_FIFO one below the loop
   (``--observer-priority``): a thread holding the GIL must not be descheduled by the
   machine's other processes while the loop waits for it;
@@ -47,6 +54,7 @@ from rclpy.utilities import remove_ros_args
 
 from controller_node.composed import LoopController
 from controller_node.node import ControllerNode
+from hardware_bridge.node import HardwareBridge
 from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
 from stack_common.handover import ObserverOutbox
@@ -79,10 +87,17 @@ def overrides(pairs) -> list[Parameter]:
     return [Parameter(name, value=value) for name, value in pairs]
 
 
+PLANTS = ("sim", "hardware")
+
+
 def parse_options(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m control_loop", description=__doc__.splitlines()[0])
+    parser.add_argument("--plant", choices=PLANTS, default="sim",
+                        help="sim_node (default), or the hardware bridge in front of a rig")
     parser.add_argument("--sim", type=assignment, action="append", default=[], metavar="NAME=VALUE",
-                        help="a sim_node parameter (repeatable)")
+                        help="a sim_node parameter (repeatable; --plant sim)")
+    parser.add_argument("--bridge", type=assignment, action="append", default=[], metavar="NAME=VALUE",
+                        help="a hardware_bridge parameter (repeatable; --plant hardware)")
     parser.add_argument("--controller", type=assignment, action="append", default=[],
                         metavar="NAME=VALUE", help="a controller_node parameter (repeatable)")
     parser.add_argument("--switch-interval-us", type=int, default=SWITCH_INTERVAL_US,
@@ -102,48 +117,47 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not 1 <= args.switch_interval_us <= 100_000:
         parser.error(f"--switch-interval-us must be in 1..100000, got {args.switch_interval_us}")
+    if args.plant == "hardware" and args.sim:
+        parser.error("--sim sets sim_node's parameters: with --plant hardware the plant is the bridge "
+                     "(--bridge NAME=VALUE)")
+    if args.plant == "sim" and args.bridge:
+        parser.error("--bridge sets the hardware bridge's parameters: it needs --plant hardware")
+    if args.plant == "hardware" and args.profile is not None:
+        parser.error("--profile records the sim's loop ticks: not with --plant hardware")
     return args
 
 
-class ComposedLoop:
-    """Wires the two nodes to one :class:`ControlLoop` and runs it in its thread."""
+class Composition:
+    """What a composed process shares, whatever its plant: the controller's part of each
+    tick (:class:`LoopController`), the observers' outbox and the log lines sent through it,
+    the threads' priorities, the start gate's controller half, and the end.
 
-    def __init__(self, sim: SimNode, controller: ControllerNode, options: argparse.Namespace) -> None:
-        self.sim = sim
+    ``plant``: the plant node (its logger); ``extra``: its summary entries, where the
+    composition says how it ran (topology, priorities, observer drops)."""
+
+    loop_name = "control_loop"
+
+    def __init__(self, plant, controller: ControllerNode, options: argparse.Namespace, *, realtime: bool,
+                 priority: int, extra: dict) -> None:
+        self.plant_node = plant
         self.controller = controller
         self.options = options
-        self.realtime = sim.config.mode == "realtime"
-        self.priority = sim.config.fifo_priority
+        self.realtime = realtime
+        self.priority = priority
+        self.extra = extra
         self.loop_priority = "normal"
         self.stopping = False
-        self._started = False
-        inline = not self.realtime or options.observers == "inline"
-        self.outbox = ObserverOutbox(synchronous=inline, ack_every=250 if not self.realtime else 0,
+        self._finished_observing = False
+        inline = not realtime or options.observers == "inline"
+        self.outbox = ObserverOutbox(synchronous=inline, ack_every=250 if not realtime else 0,
                                      wait_for_acks=self._wait_for_acks, on_error=self._observer_failed)
-        log = self._log_off_the_loop
-        sim.run.log_with(log)
-        controller.counters.log_with(log)
-        self.loop = ControlLoop(
-            sim.session,
-            LoopController(controller.session, controller.counters, controller.references,
-                           controller.parameter_sets, should_stop=lambda: self.stopping),
-            self.outbox, self._publish_sample, controller.publish_answer,
-            realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
-        if options.profile is not None:
-            self.loop.record_profile(sim.config.n_samples or 600_000)
-        self.loop.on_realtime_start = lambda: self._log_off_the_loop_info(
-            "sample 0 answered: the 1 kHz loop starts")
-        sim.run.extra.update({"topology": "composed"})
-        self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
-        self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
-        sim.composed_loop = self  # the plant node knows what drives it (tests reach the loop so)
+        self.loop_controller = LoopController(controller.session, controller.counters, controller.references,
+                                              controller.parameter_sets, should_stop=lambda: self.stopping)
+        controller.counters.log_with(self._log_off_the_loop)
+        extra["topology"] = "composed"
         self.executor_tid = threading.get_native_id()  # built on the thread that spins
 
     # --- observers ---------------------------------------------------------------------------
-    def _publish_sample(self, sample) -> None:
-        for pub, data in self.sim.sample_messages(sample):
-            pub.publish(data)
-
     def _log_off_the_loop(self, text: str) -> None:
         # A log line is a /rosout publish too: never on the loop's thread in realtime.
         self.outbox.put(self._warn, text)
@@ -155,14 +169,81 @@ class ComposedLoop:
     # another from the same line (the outbox's one call for every item raised ValueError, so
     # every warning after the first info line was lost).
     def _warn(self, text: str) -> None:
-        self.sim.get_logger().warning(text)
+        self.plant_node.get_logger().warning(text)
 
     def _info(self, text: str) -> None:
-        self.sim.get_logger().info(text)
+        self.plant_node.get_logger().info(text)
 
     def _observer_failed(self, exc: Exception) -> None:
-        self.sim.get_logger().error(f"publishing for observers failed: {exc!r}",
-                                    throttle_duration_sec=1.0)
+        self.plant_node.get_logger().error(f"publishing for observers failed: {exc!r}",
+                                           throttle_duration_sec=1.0)
+
+    def _wait_for_acks(self) -> None:
+        """Lockstep: every reader has what was published (the sim's; never in realtime)."""
+
+    # --- the loop thread ----------------------------------------------------------------------
+    def loop_thread_starts(self) -> None:
+        """First thing in the loop's thread: its name and SCHED_FIFO, the observers' thread
+        one below it, the executor's thread likewise (``--observer-priority``,
+        ``--executor-priority``)."""
+        name_this_thread(self.loop_name)
+        if self.priority > 0 and set_fifo_priority(self.priority, self.plant_node.get_logger().warning):
+            self.loop_priority = f"SCHED_FIFO {self.priority}"
+        self.extra["loop_priority"] = self.loop_priority
+        observer_priority = self.priority - 1 if (self.options.observer_priority == "below"
+                                                  and self.loop_priority != "normal") else 0
+
+        def observer_thread_starts() -> None:
+            name_this_thread("observers")
+            set_fifo_priority(observer_priority, lambda _text: None)
+
+        self.outbox.start(on_start=observer_thread_starts)
+        if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
+            try:
+                os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
+            except OSError as exc:
+                self.plant_node.get_logger().warning(
+                    f"the executor's thread stays at normal priority ({exc})")
+
+    def finishing(self) -> None:
+        """The loop is over: what it handed over published (its counters in the summary),
+        then the controller's last report, before the plant's last word (once)."""
+        if self._finished_observing:
+            return
+        self._finished_observing = True
+        self.stopping = True
+        if not self.outbox.close():
+            self.plant_node.get_logger().warning("observers' thread did not drain in time")
+        self.extra["observer_drops"] = self.outbox.dropped
+        self.extra["observer_max_backlog"] = self.outbox.max_backlog
+        self.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
+        self.controller.report_final()  # the run's whole record, before the plant's last word
+
+
+class ComposedLoop(Composition):
+    """sim_node and the controller wired to one :class:`ControlLoop`, run in its thread."""
+
+    def __init__(self, sim: SimNode, controller: ControllerNode, options: argparse.Namespace) -> None:
+        self.sim = sim
+        super().__init__(sim, controller, options, realtime=sim.config.mode == "realtime",
+                         priority=sim.config.fifo_priority, extra=sim.run.extra)
+        self._started = False
+        sim.run.log_with(self._log_off_the_loop)
+        self.loop = ControlLoop(
+            sim.session, self.loop_controller, self.outbox, self._publish_sample, controller.publish_answer,
+            realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
+        if options.profile is not None:
+            self.loop.record_profile(sim.config.n_samples or 600_000)
+        self.loop.on_realtime_start = lambda: self._log_off_the_loop_info(
+            "sample 0 answered: the 1 kHz loop starts")
+        self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
+        self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
+        sim.composed_loop = self  # the plant node knows what drives it (tests reach the loop so)
+
+    # --- observers ---------------------------------------------------------------------------
+    def _publish_sample(self, sample) -> None:
+        for pub, data in self.sim.sample_messages(sample):
+            pub.publish(data)
 
     def _wait_for_acks(self) -> None:
         """Lockstep: every reader has what was published (a writer's history never overwrites
@@ -196,22 +277,7 @@ class ComposedLoop:
 
     # --- the loop thread ----------------------------------------------------------------------
     def _run(self) -> None:
-        name_this_thread("control_loop")
-        if self.priority > 0 and set_fifo_priority(self.priority, self.sim.get_logger().warning):
-            self.loop_priority = f"SCHED_FIFO {self.priority}"
-        self.sim.run.extra["loop_priority"] = self.loop_priority
-        observer_priority = self.priority - 1 if (self.options.observer_priority == "below"
-                                                  and self.loop_priority != "normal") else 0
-        def observer_thread_starts() -> None:
-            name_this_thread("observers")
-            set_fifo_priority(observer_priority, lambda _text: None)
-
-        self.outbox.start(on_start=observer_thread_starts)
-        if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
-            try:
-                os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
-            except OSError as exc:
-                self.sim.get_logger().warning(f"the executor's thread stays at normal priority ({exc})")
+        self.loop_thread_starts()
         code = 0
         try:
             self.loop.run(should_stop=lambda: self.stopping)
@@ -222,17 +288,59 @@ class ComposedLoop:
             self.sim.get_logger().error(f"the loop failed: {exc!r}")
             code = 1
         finally:
-            self.stopping = True
-            if not self.outbox.close():
-                self.sim.get_logger().warning("observers' thread did not drain in time")
-            self.sim.run.extra["observer_drops"] = self.outbox.dropped
-            self.sim.run.extra["observer_max_backlog"] = self.outbox.max_backlog
-            self.sim.run.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
+            self.finishing()
             if self.options.profile is not None and self.loop.profile is not None:
                 np.savez(self.options.profile, points=np.array(PROFILE_POINTS),
                          ticks=self.loop.profiled_ticks())
-            self.controller.report_final()  # the run's whole record, before the plant's last word
             self.sim.finish(code)
+
+
+class ComposedBridge(Composition):
+    """The hardware bridge and the controller: the bridge's UDP thread is the loop.
+
+    Paced by the rig (it wakes on each state datagram, select() with a period's timeout as
+    the standalone bridge), each rig state k is answered on that thread: the controller's
+    answer to sample k (:meth:`LoopController.answer`, never waiting for a reference;
+    sample 0, the hand-shake, asked again at every rig state until answered), the answer
+    through the bridge's safety layer (clamp or reject, watchdog, position latch: the
+    rules of a command from the topic) and the command datagram to the rig; then the
+    sample and the answer go to the observers' outbox (/joint_states, /grf, /clock,
+    /effort_controller/commands, /controller/state). A sample without an answer (its
+    reference missing) sends nothing: the rig holds the newest command, the bridge counts
+    a late command and the safety layer's watchdog holds the leg after ``watchdog_s``.
+    """
+
+    loop_name = "rig_loop"
+
+    def __init__(self, bridge: HardwareBridge, controller: ControllerNode,
+                 options: argparse.Namespace) -> None:
+        self.bridge = bridge
+        super().__init__(bridge, controller, options, realtime=True, priority=bridge.config.fifo_priority,
+                         extra=bridge.extra)
+        bridge.log_with(self._log_off_the_loop, self._log_off_the_loop_info)
+        bridge.composed_loop = self
+        bridge.start_io(on_start=self.loop_thread_starts)
+
+    def may_start(self) -> bool:
+        """The start gate's controller half: its readers and a reference node matched."""
+        return self.controller.is_ready()
+
+    def answer(self, sample):
+        """On the loop's thread: the controller's answer to sample k, or None."""
+        t0 = time.perf_counter()
+        answer = self.loop_controller.answer(sample, wait=False)
+        if answer is not None:
+            self.controller.counters.latency.add(time.perf_counter() - t0)
+            self.controller.counters.commands.tick()
+        return answer
+
+    def observe(self, sample, answer) -> None:
+        """On the loop's thread, after the command went out: the sample and the answer to
+        the observers (either may be None)."""
+        if sample is not None:
+            self.outbox.put(self.bridge.publish_sample, sample)
+        if answer is not None:
+            self.outbox.put(self.controller.publish_answer, answer)
 
 
 def main(args=None) -> int:
@@ -244,34 +352,40 @@ def main(args=None) -> int:
         os.environ["RMW_FASTRTPS_PUBLICATION_MODE"] = options.publication.upper()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     sys.setswitchinterval(options.switch_interval_us * 1e-6)
-    sim = controller = composed = None
+    plant = controller = composed = None
     code = 0
     try:
         try:
             controller = ControllerNode(composed=True, parameter_overrides=overrides(options.controller))
-            sim = SimNode(composed=True, parameter_overrides=overrides(options.sim))
-            composed = ComposedLoop(sim, controller, options)
+            if options.plant == "hardware":
+                plant = HardwareBridge(composed=True, parameter_overrides=overrides(options.bridge))
+                composed = ComposedBridge(plant, controller, options)
+            else:
+                plant = SimNode(composed=True, parameter_overrides=overrides(options.sim))
+                composed = ComposedLoop(plant, controller, options)
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         executor = make_executor()
-        executor.add_node(sim)
+        executor.add_node(plant)
         executor.add_node(controller)
         freeze_startup_heap()
-        while not sim.done.done() and not stop.received:
-            executor.spin_until_future_complete(sim.done, timeout_sec=0.1)
-        if not sim.done.done():  # a signal: the loop stops after its tick, the run is finalised
+        while not plant.done.done() and not stop.received:
+            executor.spin_until_future_complete(plant.done, timeout_sec=0.1)
+        if not plant.done.done() and isinstance(composed, ComposedLoop):
+            # A signal: the loop stops after its tick, the run is finalised. (The bridge's
+            # run is finalised as it is destroyed, as the standalone bridge's.)
             composed.stopping = True
             if not composed.started:
-                sim.finish(0)
+                plant.finish(0)
             deadline = time.monotonic() + 5.0
-            while not sim.done.done() and time.monotonic() < deadline:
-                executor.spin_until_future_complete(sim.done, timeout_sec=0.1)
-        code = sim.exit_code
+            while not plant.done.done() and time.monotonic() < deadline:
+                executor.spin_until_future_complete(plant.done, timeout_sec=0.1)
+        code = plant.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = sim.exit_code if sim is not None else 0
+        code = plant.exit_code if plant is not None else 0
     finally:
-        for node in (sim, controller):
+        for node in (plant, controller):  # the plant first: its last word follows the controller's
             if node is not None:
                 flush_publishers(node)
                 node.destroy_node()

@@ -16,10 +16,19 @@ missed rig period is a gap in k, never a shifted sample.
 Threads: a UDP thread receives states (select() with µs timeouts), publishes them and
 enforces the watchdog at every rig period; the executor thread handles commands (sent
 at once), the reset service and diagnostics. The safety layer is shared under a lock.
+
+Composed with the controller in one process (``python -m control_loop --plant hardware``,
+``composed=True``), the bridge subscribes to no command: its UDP thread is the real-time
+loop (``control_loop.process.ComposedBridge``), which answers each rig state with the
+controller's effort, puts it through the same safety layer and sends it to the rig, then
+hands the sample and the answer to the observers' thread to publish. That thread owns
+the link and the safety layer alone (no lock): its log lines and event reports go out
+through the observers' thread, and a reset request from the service is handed to it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import select
@@ -29,6 +38,7 @@ import threading
 import time
 from collections import Counter
 
+import numpy as np
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
@@ -39,14 +49,12 @@ from stack_common import contract as c
 from stack_common.cli_args import json_text
 from stack_common.conversions import (
     MessageRejected,
-    clock_cdr,
     command_from_cdr,
     controller_state_time_from_cdr,
-    grf_cdr,
-    joint_state_cdr,
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, SentStates, diagnostic_array
+from stack_common.handover import LatestValue
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -57,7 +65,8 @@ from stack_common.parameters import (
     integer_at_least,
     positive_number,
 )
-from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
+from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, sample_messages
+from stack_common.plant_run import PlantSample
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
@@ -168,9 +177,16 @@ def _port(name: str, value, *, allow_zero: bool) -> int:
 
 class HardwareBridge(Node):
     RESEND_SAMPLE0_S = 0.2
-    def __init__(self, **kwargs) -> None:
+    RESET_WAIT_S = 1.0  # composed: how long the reset service waits for the loop to take it
+
+    def __init__(self, *, composed: bool = False, **kwargs) -> None:
         super().__init__(NODE_NAME, **c.with_own_clock(kwargs))
         self.config = cfg = BridgeConfig(declare(self, BRIDGE_SPECS))
+        self.composed = composed
+        # Composed: the control_loop.process.ComposedBridge whose loop is this UDP thread.
+        self.composed_loop = None
+        self._warning = self.get_logger().warning  # the UDP thread's log lines (composed: off it)
+        self._info = self.get_logger().info
         for problem in tune_process():
             self.get_logger().warning(f"realtime tuning: {problem}")
         self.safety = SafetyLayer(cfg.safety)
@@ -182,7 +198,11 @@ class HardwareBridge(Node):
         self.started = False
         self.finished = False
         self._ending = False  # _finish is on its way (from the UDP thread)
-        self._lock = threading.RLock()  # _event publishes diagnostics from under the lock
+        # _event publishes diagnostics from under the lock. Composed, the UDP thread alone
+        # touches the link and the safety layer: no lock it could wait on.
+        self._lock = contextlib.nullcontext() if composed else threading.RLock()
+        self._resets = LatestValue()  # composed: reset requests, taken by the UDP thread
+        self._reset_done: tuple[object, tuple[bool, str]] | None = None
         self.k = -1  # the newest published sample
         self._k_offset: int | None = None  # k = rig step + offset, once the trial clock runs
         self._rebase = False  # a restarted rig: the next state re-bases the offset
@@ -195,7 +215,8 @@ class HardwareBridge(Node):
         self._last_command_time = -math.inf
         self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
         self.rig_faults: Counter[str] = Counter()
-        self.latency = LatencyStats()  # bridge: /joint_states published -> command received
+        # /joint_states published -> command received; composed: rig state in -> command out
+        self.latency = LatencyStats()
         self.round_trip = LatencyStats()  # rig clock: state sent -> command received
         self.rate = RateMeter()
         self.commands_sent = 0
@@ -203,6 +224,7 @@ class HardwareBridge(Node):
         self.missed_periods = 0
         self.late_commands = 0
         self.held_samples = 0
+        self.extra: dict = {}  # summary entries of how the bridge runs (composed: its loop's)
         self._last_hold_hello = 0.0
         self._trips_seen = 0
         self._held_for: protocol.StatePacket | None = None
@@ -223,22 +245,26 @@ class HardwareBridge(Node):
                              f"{exc.strerror or exc}") from None
         self.sock.setblocking(False)
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
-        # History 1: a bridge that fell behind forwards the newest command, never a backlog
-        # of old ones (which would look fresh to the watchdog).
-        # Serialized in and out (stack_contract.cdr), as the sim.
-        self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
-                                                c.CONTROLLER_INPUT_QOS, raw=True)
-        # The command has no stamp; /controller/state (t_s) says which sample it answered.
-        self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
-                                 c.CONTROLLER_STATE_QOS, raw=True)
+        self.sub_cmd = None
+        if not composed:
+            # History 1: a bridge that fell behind forwards the newest command, never a backlog
+            # of old ones (which would look fresh to the watchdog).
+            # Serialized in and out (stack_contract.cdr), as the sim.
+            self.sub_cmd = self.create_subscription(Float64MultiArray, c.COMMANDS, self._on_command,
+                                                    c.CONTROLLER_INPUT_QOS, raw=True)
+            # The command has no stamp; /controller/state (t_s) says which sample it answered.
+            self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
+                                     c.CONTROLLER_STATE_QOS, raw=True)
         self.create_service(Trigger, "~/reset_fault", self._on_reset)
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
         self._stop_io = threading.Event()
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
-        self._io.start()
-        set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, whole_process=True)
+        self._io_starts = lambda: None
+        if not composed:  # composed: started by the loop's process, which sets the priorities
+            self.start_io()
+            set_fifo_priority(cfg.fifo_priority, self.get_logger().warning, whole_process=True)
         if not cfg.key.authenticated:
             self.get_logger().warning(f"rig link: {cfg.key.describe()}; any local process can open a "
                                       "session while the leg is held (docs/hardware.md, Rig keys)")
@@ -248,11 +274,22 @@ class HardwareBridge(Node):
             f"{cfg.key.describe()}, "
             f"{cfg.rate_hz:g} Hz, watchdog {cfg.safety.watchdog_s * 1e3:g} ms ({cfg.safety.watchdog_mode}), "
             f"effort {cfg.safety.effort_mode} at {list(cfg.safety.effort_limit)}, "
-            + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped"))
+            + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped")
+            + (", composed with the controller" if composed else ""))
 
     @property
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
+
+    def start_io(self, on_start=None) -> None:
+        """Start the UDP thread; ``on_start()`` runs first in it (the composed loop's priorities)."""
+        if on_start is not None:
+            self._io_starts = on_start
+        self._io.start()
+
+    def log_with(self, warning, info) -> None:
+        """The UDP thread's log lines through these from now on (composed: off its thread)."""
+        self._warning, self._info = warning, info
 
     # --- start-up ---------------------------------------------------------------------------
     def _try_start(self) -> None:
@@ -261,8 +298,11 @@ class HardwareBridge(Node):
         need = self.config.wait_for_subscribers
         # As sim_node: /joint_states and /grf readers (controller + recorder), /clock one fewer.
         ready = matched({"state": self.pub_state, "grf": self.pub_grf, "clock": self.pub_clock},
-                        {"state": need, "grf": need, "clock": max(need - 1, 0)}) \
-            and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
+                        {"state": need, "grf": need, "clock": max(need - 1, 0)})
+        if self.composed_loop is not None:  # composed: the controller's own readers, no command topic
+            ready = ready and self.composed_loop.may_start()
+        elif self.sub_cmd is not None:
+            ready = ready and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
         if not ready:
             if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
                 self._finish(1, f"no controller after {self.config.wait_timeout_s:g} s")
@@ -274,6 +314,7 @@ class HardwareBridge(Node):
     # --- the UDP thread ----------------------------------------------------------------------
     def _io_loop(self) -> None:
         try:
+            self._io_starts()
             self._io_periods()
         except Exception as exc:  # noqa: BLE001 - the bridge must not go on without its UDP thread
             self._finish(1, f"UDP thread failed, stopping (the rig's watchdog holds it safe): {exc!r}")
@@ -317,8 +358,8 @@ class HardwareBridge(Node):
                 self.safety.latch(f"rig restarted (run {s.rig_run:#010x}); reset to resume")
             self._event(f"rig restarted (run {s.rig_run:#010x}), new session {s.session:#010x}")
         else:
-            self.get_logger().info(f"session {s.session:#010x} with rig run {s.rig_run:#010x}"
-                                   + (" (leg held)" if s.held else ""))
+            self._info(f"session {s.session:#010x} with rig run {s.rig_run:#010x}"
+                       + (" (leg held)" if s.held else ""))
         self._refusal_seen = None
         self._answers.clear()  # command numbers start over in every session
         if self._k_offset is None:  # not started yet: start-up begins again in this session
@@ -366,7 +407,7 @@ class HardwareBridge(Node):
             answered = self._answers.get(p.cmd_seq)
             if answered is None or answered < self.k:
                 self.late_commands += 1
-        self._publish(k, p)
+        self._publish(k, p, now)
         if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
             self._end(0, None)
 
@@ -381,34 +422,81 @@ class HardwareBridge(Node):
         """
         if self._sample0 is None:
             self._sample0, self._sample0_s = p, now
-            self._publish(0, p)
+            self._publish(0, p, now)
             return False
         first = self._first_command_seq
         if first is None or not p.cmd_seq or protocol.seq_delta(p.cmd_seq, first) < 0:
-            if first is None and now - self._sample0_s >= self.RESEND_SAMPLE0_S:
+            if first is None and self.composed_loop is not None:
+                # Composed: sample 0 asked again at every rig state until the controller has
+                # its reference (the hand-shake never blocks the rig's link).
+                self._answer(self._sample_of(0, self._sample0), now, publish=False)
+            elif first is None and now - self._sample0_s >= self.RESEND_SAMPLE0_S:
                 self._sample0_s = now
-                self._publish(0, self._sample0)
+                self._publish(0, self._sample0, now)
             return False
         # Sample 1, or later if the rig caught up missed periods while applying the answer.
         jump = p.step - prev.step if prev is not None and prev.session == p.session else 1
         self._k_offset = max(1, jump) - p.step
         return True
 
-    def _publish(self, k: int, p: protocol.StatePacket) -> None:
-        rate = self.config.rate_hz
+    def _sample_of(self, k: int, p: protocol.StatePacket) -> PlantSample:
+        return PlantSample(k, np.array(p.q + p.dq), np.array(p.effort), p.grf)
+
+    def sample_messages(self, sample: PlantSample) -> list:
+        """(publisher, serialized message) pairs of sample k, as sim_node's."""
+        cfg = self.config
+        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock, sample, cfg.rate_hz,
+                               cfg.clock_every, cfg.n_samples)
+
+    def publish_sample(self, sample: PlantSample) -> None:
+        for pub, data in self.sample_messages(sample):
+            pub.publish(data)
+
+    def _publish(self, k: int, p: protocol.StatePacket, now: float) -> None:
+        """Sample k: to the controller's topics, or composed, answered here and handed to
+        the observers."""
         self.k = k
         self._newest_k = k
-        self._sent_states.published(k, time.perf_counter())
-        self.pub_grf.publish(grf_cdr(k, rate, p.grf[0], p.grf[1]))
-        self.pub_state.publish(joint_state_cdr(k, rate, p.q + p.dq, p.effort))
-        if publishes_clock(k, self.config.clock_every, self.config.n_samples):
-            self.pub_clock.publish(clock_cdr(k, rate))
+        sample = self._sample_of(k, p)
+        if self.composed_loop is not None:
+            self._answer(sample, now)
+        else:
+            self._sent_states.published(k, time.perf_counter())
+            self.publish_sample(sample)
         self.rate.tick()
+
+    def _answer(self, sample: PlantSample, now: float, publish: bool = True) -> None:
+        """Composed, on the UDP thread: the controller's answer to sample k through the safety
+        layer to the rig at once, then the sample and the answer to the observers."""
+        t_in = time.perf_counter()
+        answer = self.composed_loop.answer(sample)
+        if answer is not None:
+            self._command(answer.effort, now)
+            if sample.k > 0:  # (sample 0's is the start-up hand-shake)
+                self.latency.add(time.perf_counter() - t_in)
+        if publish:
+            self.composed_loop.observe(sample, answer)
+        elif answer is not None:
+            self.composed_loop.observe(None, answer)
+
+    def _command(self, values, now: float) -> None:
+        """A command from the controller: through the safety layer (clamped, or rejected and
+        counted), and what may go to the rig sent at once. Caller holds the lock."""
+        if self.finished:
+            return  # after the run nothing but zero goes to the rig
+        verdict = self.safety.on_command(values, now)
+        if verdict not in ("ok", "clamped"):
+            return
+        out = self.safety.output(now)
+        self._send(out.effort, safe=out.safe_hold)
 
     def _guard(self, now: float) -> None:
         """Every rig period: a safe hold goes to the rig at once; a silent rig gets hellos;
         a run that cannot start ends with its reason."""
         with self._lock:
+            request = self._resets.take()
+            if request is not None:  # composed: the reset service's request
+                self._reset_done = request, self._reset_now()
             stale = self.link.stale(now)
             out = self.safety.output(now)
             if self.finished:  # the run is over: the rig is held at zero until the bridge exits
@@ -479,14 +567,9 @@ class HardwareBridge(Node):
             if values is None:
                 self.safety.reject(reason)
                 return
-            if self.finished:
-                return  # after the run nothing but zero goes to the rig
-            self._last_command_time = time.perf_counter()
-            verdict = self.safety.on_command(values, now)
-            if verdict not in ("ok", "clamped"):
-                return
-            out = self.safety.output(now)
-            self._send(out.effort, safe=out.safe_hold)
+            if not self.finished:
+                self._last_command_time = time.perf_counter()
+            self._command(values, now)
 
     def _on_controller_state(self, data: bytes) -> None:
         """Latency of sample k: its state published -> the command that answered it arrived."""
@@ -500,18 +583,45 @@ class HardwareBridge(Node):
                 self.latency.add(latency)
 
     def _on_reset(self, request, response):
-        with self._lock:
-            q = self._newest.q if self._newest is not None else (math.nan,) * 3
-            ok, message = self.safety.reset(q)
+        if self.composed:
+            ok, message = self._reset_by_the_loop()
+        else:
+            with self._lock:
+                ok, message = self._reset_now()
         response.success, response.message = ok, message
-        self._event(f"reset_fault: {message}")
         return response
 
+    def _reset_now(self) -> tuple[bool, str]:
+        q = self._newest.q if self._newest is not None else (math.nan,) * 3
+        ok, message = self.safety.reset(q)
+        self._event(f"reset_fault: {message}")
+        return ok, message
+
+    def _reset_by_the_loop(self) -> tuple[bool, str]:
+        """Composed: the UDP thread owns the safety layer; it takes the request at its next
+        period (within a rig period) while this, the executor's thread, waits for it."""
+        token = object()
+        self._resets.put(token)
+        deadline = time.monotonic() + self.RESET_WAIT_S
+        while time.monotonic() < deadline and self._io.is_alive():
+            done = self._reset_done
+            if done is not None and done[0] is token:
+                return done[1]
+            time.sleep(0.001)
+        return False, f"refused: the rig loop did not take the request within {self.RESET_WAIT_S:g} s"
+
     def _event(self, text: str) -> None:
-        """A safety event: logged, and in /diagnostics at once (so it is in the bag)."""
-        self.get_logger().warning(text)
+        """A safety event: logged, and in /diagnostics at once (so it is in the bag);
+        composed, both by the observers' thread."""
         self._events.append(text)
         self._events = self._events[-5:]
+        if self.composed_loop is not None:
+            self.composed_loop.outbox.put(self._report_event, text)
+        else:
+            self._report_event(text)
+
+    def _report_event(self, text: str) -> None:
+        self.get_logger().warning(text)
         if self.started:
             self._publish_diagnostics()
 
@@ -531,7 +641,8 @@ class HardwareBridge(Node):
                 "rejected_packets": dict(self.link.rejected),
                 "rejected_commands": dict(self.safety.rejected),
                 **self.latency.percentiles_us(),
-                **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}}
+                **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()},
+                **self.extra}
 
     def _publish_diagnostics(self, final: bool = False) -> None:
         if self.finished and not final:
@@ -574,7 +685,9 @@ class HardwareBridge(Node):
                   "rejected_packets_total": sum(self.link.rejected.values()),
                   **{f"rejected_packets.{k}": v for k, v in sorted(self.link.rejected.items())},
                   **{f"rig_flags.{k}": v for k, v in sorted(self.rig_faults.items())},
-                  "last_events": " | ".join(self._events) or "none", "final": str(final).lower()}
+                  "last_events": " | ".join(self._events) or "none",
+                  **{k: (f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in self.extra.items()},
+                  "final": str(final).lower()}
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(max(self.k, 0), self.config.rate_hz),
                                                NODE_NAME, level, state, values))
 
@@ -582,6 +695,8 @@ class HardwareBridge(Node):
         """End the run from the UDP thread (_finish blocks on acknowledgements)."""
         if not self._ending:
             self._ending = True
+            if self.composed:  # the UDP thread owns the link: zero now, from here
+                self._send((0.0, 0.0, 0.0), safe=True)
             threading.Thread(target=self._finish, args=(code, reason), daemon=True).start()
 
     def _finish(self, code: int, reason: str | None = None) -> None:
@@ -596,8 +711,12 @@ class HardwareBridge(Node):
             self.get_logger().error(reason)
             print(f"hardware_bridge: error: {reason}", file=sys.stderr, flush=True)
         # Leave the rig safe: zero effort now (its own watchdog would do it within its timeout).
-        with self._lock:
-            self._send((0.0, 0.0, 0.0), safe=True)
+        # Composed, the UDP thread sent it (_end) and sends it at every rig state from now on.
+        if not self.composed or threading.current_thread() is self._io:
+            with self._lock:
+                self._send((0.0, 0.0, 0.0), safe=True)
+        if self.composed_loop is not None:
+            self.composed_loop.finishing()  # the observers drained, the controller's last report
         self._publish_diagnostics(final=True)
         from rclpy.duration import Duration
 
@@ -617,6 +736,8 @@ class HardwareBridge(Node):
         with self._lock:  # end the session: the rig holds the leg and may take the next one
             self._send((0.0, 0.0, 0.0), safe=True, close=True)
         if not self.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
+            if self.composed_loop is not None:
+                self.composed_loop.finishing()
             with self._lock:
                 summary = self.summary()
             print("BRIDGE_SUMMARY " + json_text(summary), flush=True)

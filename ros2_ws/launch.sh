@@ -10,12 +10,15 @@
 #                     [--tf] [--live [PORT]]
 #
 # The run ends when the plant exits (the sim after --duration). Ctrl-C stops all nodes and
-# still leaves a finalised bag. --topology (sim only): composed (default) runs the sim and
-# the controller in one process, the loop in one thread; distributed, every node its own
-# process; single-process, every node in one process. --rt-priority N: the loop SCHED_FIFO
-# at N; --cpu-latency US: hold /dev/cpu_dma_latency at US (0: idle CPUs poll, not halt).
-# In realtime with the sim both default on (50, 0) where the process may, and a refusal
-# is one warning line; --rt-priority 0 and --cpu-latency off turn them off.
+# still leaves a finalised bag. --topology: composed (default) runs the plant (the sim, or
+# the hardware bridge) and the controller in one process, the loop in one thread;
+# distributed, every node its own process; single-process (sim only), every node in one
+# process. --rt-priority N: the loop SCHED_FIFO at N; --cpu-latency US: hold
+# /dev/cpu_dma_latency at US (0: idle CPUs poll, not halt). In realtime with the sim, and
+# composed with the hardware bridge, both default on (50, 0) where the process may, and a
+# refusal is one warning line; --rt-priority 0 and --cpu-latency off turn them off.
+# --plant hardware without --params runs the delay-tolerant gains
+# (config/delay_tolerant_gains.yaml; the paper's: --params ros2_ws/config/paper_gains.yaml).
 # --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
 # --background-nice N: the recorder runs at this niceness (default 10; 0 = not niced).
 # On a terminal, one line of progress a second (sim time, missed periods, latency p99,
@@ -51,6 +54,7 @@ DOMAIN_ID=0
 TOPOLOGY=""
 RT_PRIORITY=""
 MODE_SET=0  # --plant hardware defaults to realtime
+PARAMS_SET=0  # --plant hardware defaults to the delay-tolerant gains
 RIG=""
 CLOCK_EVERY=10
 BACKGROUND_NICE=10
@@ -61,7 +65,7 @@ LIVE=0
 LIVE_PORT=8765
 
 usage() {
-    sed -n '2,34p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,37p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -72,7 +76,7 @@ while [[ $# -gt 0 ]]; do
         --duration) need_value "$@"; DURATION="$2"; shift 2 ;;
         --mode) need_value "$@"; MODE="$2"; MODE_SET=1; shift 2 ;;
         --plant) need_value "$@"; PLANT="$2"; shift 2 ;;
-        --params) need_value "$@"; PARAMS="$2"; shift 2 ;;
+        --params) need_value "$@"; PARAMS="$2"; PARAMS_SET=1; shift 2 ;;
         --scale) need_value "$@"; SCALE="$2"; shift 2 ;;
         --gait) need_value "$@"; GAIT="$2"; shift 2 ;;
         --gait-period) need_value "$@"; GAIT_PERIOD="$2"; shift 2 ;;
@@ -134,6 +138,10 @@ RIG_HOST=""
 RIG_PORT=""
 if [[ "$PLANT" == hardware ]]; then
     (( MODE_SET )) || MODE=realtime
+    if (( ! PARAMS_SET )); then  # the paper's gains do not survive one period of delay (docs/hardware.md)
+        PARAMS="$HERE/config/delay_tolerant_gains.yaml"
+        echo "launch.sh: --plant hardware: the delay-tolerant gains $PARAMS (the paper's: --params ros2_ws/config/paper_gains.yaml)"
+    fi
     [[ "$MODE" == realtime ]] || die_usage "--plant hardware is realtime only (a rig has wall time), got --mode $MODE"
     [[ -n "$RIG" ]] || RIG=emulator
     if [[ "$RIG" != emulator ]]; then
@@ -177,19 +185,22 @@ rig_report() {  # after the run: what the emulator saw (its counters are in its 
     grep -h "rig_emulator: stopped" "$LOGS/rig_emulator.log" || true
 }
 # --- end of --plant hardware ---------------------------------------------------------------------
-# --- topology: the sim and the controller in one process unless asked otherwise ---------------------
+# --- topology: the plant and the controller in one process unless asked otherwise -----------------
 if [[ -z "$TOPOLOGY" ]]; then
     TOPOLOGY=distributed
-    [[ "$PLANT" == sim ]] && TOPOLOGY=composed
+    [[ "$PLANT" == sim || "$PLANT" == hardware ]] && TOPOLOGY=composed
 fi
 case "$TOPOLOGY" in
-    composed|single-process)
-        [[ "$PLANT" == sim ]] || die_usage "--topology $TOPOLOGY runs the sim in-process; --plant $PLANT runs as its own process (--topology distributed)" ;;
+    composed)
+        [[ "$PLANT" == sim || "$PLANT" == hardware ]] \
+            || die_usage "--topology composed runs the sim or the hardware bridge in-process; --plant $PLANT runs as its own process (--topology distributed)" ;;
+    single-process)
+        [[ "$PLANT" == sim ]] || die_usage "--topology single-process runs the sim in-process; --plant $PLANT runs as its own process (--topology composed or distributed)" ;;
     distributed) ;;
     *) die_usage "--topology must be composed, distributed or single-process, got '$TOPOLOGY'" ;;
 esac
-# --- real-time settings: on by default in realtime with the sim, where the process may -----------
-if [[ "$MODE" == realtime && "$PLANT" == sim ]]; then
+# --- real-time settings: on by default in realtime with the sim, and composed with the bridge, where the process may
+if [[ "$MODE" == realtime && ( "$PLANT" == sim || "$TOPOLOGY" == composed ) ]]; then
     [[ -n "$RT_PRIORITY" ]] || RT_PRIORITY=50
     [[ -n "$CPU_LATENCY" ]] || CPU_LATENCY=0
 fi
@@ -434,24 +445,25 @@ if [[ "$TOPOLOGY" == single-process ]]; then
 else
     start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
     start_node reference_node "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
+    if [[ "$PLANT" == hardware ]]; then start_rig || { stop_all; exit 1; }; fi
     if [[ "$TOPOLOGY" == composed ]]; then
-        # The sim and the controller in one process (control_loop), each node's parameters its
+        # The plant and the controller in one process (control_loop), each node's parameters its
         # own; CONTROL_LOOP_ARGS: the process's options (the benchmarks' thread-layout runs).
-        per_node --sim "${PLANT_PARAMS[@]}"; LOOP_SIM=("${PER_NODE[@]}")
-        per_node --controller "${CONTROLLER_SETS[@]}"; LOOP_CONTROLLER=("${PER_NODE[@]}")
+        # The composed bridge's process keeps the bridge's name (its log, its error line).
         PLANT_NAME=control_loop
+        LOOP_FLAG=--sim
+        [[ "$PLANT" == hardware ]] && PLANT_NAME=hardware_bridge && LOOP_FLAG=--bridge
+        per_node "$LOOP_FLAG" "${PLANT_PARAMS[@]}"; LOOP_PLANT=("${PER_NODE[@]}")
+        per_node --controller "${CONTROLLER_SETS[@]}"; LOOP_CONTROLLER=("${PER_NODE[@]}")
         # shellcheck disable=SC2086  # CONTROL_LOOP_ARGS is split into flags on purpose
-        start_node control_loop "$PY" -m control_loop ${CONTROL_LOOP_ARGS:-} "${LOOP_SIM[@]}" \
+        start_node "$PLANT_NAME" "$PY" -m control_loop --plant "$PLANT" ${CONTROL_LOOP_ARGS:-} "${LOOP_PLANT[@]}" \
             "${LOOP_CONTROLLER[@]}" --ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS"
     else
         start_node controller_node "$PY" -m controller_node --ros-args "${NS_ARGS[@]}" \
             --params-file "$CONTROLLER_PARAMS" "${CONTROLLER_SETS[@]}"
         PLANT_NAME=plant
         [[ "$PLANT" == sim ]] && PLANT_NAME=sim_node
-        if [[ "$PLANT" == hardware ]]; then
-            PLANT_NAME=hardware_bridge
-            start_rig || { stop_all; exit 1; }
-        fi
+        [[ "$PLANT" == hardware ]] && PLANT_NAME=hardware_bridge
         start_node "$PLANT_NAME" "${PLANT_CMD[@]}" --ros-args "${NS_ARGS[@]}" "${PLANT_PARAMS[@]}"
     fi
 fi

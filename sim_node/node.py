@@ -47,11 +47,8 @@ from stack_common import contract as c
 from stack_common.cli_args import json_text
 from stack_common.conversions import (
     MessageRejected,
-    clock_cdr,
     command_from_cdr,
     controller_state_time_from_cdr,
-    grf_cdr,
-    joint_state_cdr,
     stamp_for_sample,
 )
 from stack_common.diagnostics import diagnostic_array
@@ -65,7 +62,7 @@ from stack_common.parameters import (
     declare,
     integer_at_least,
 )
-from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, publishes_clock
+from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, sample_messages
 from stack_common.plant_run import START, TIMED_OUT, PlantRun, PlantSample, StartGate
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 
@@ -254,12 +251,9 @@ class SimNode(Node):
     def sample_messages(self, sample: PlantSample) -> list:
         """(publisher, serialized message) pairs of sample k: /grf, /joint_states, and /clock
         on its decimation; the GRF first, so a controller has it when the state arrives."""
-        k, rate = sample.k, self.config.rate_hz
-        out = [(self.pub_grf, grf_cdr(k, rate, sample.grf[0], sample.grf[1])),
-               (self.pub_state, joint_state_cdr(k, rate, sample.state, sample.effort))]
-        if publishes_clock(k, self.config.clock_every, self.config.n_samples):
-            out.append((self.pub_clock, clock_cdr(k, rate)))
-        return out
+        cfg = self.config
+        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock, sample, cfg.rate_hz,
+                               cfg.clock_every, cfg.n_samples)
 
     def _publish(self, sample: PlantSample) -> None:
         (grf_pub, grf), (state_pub, state), *clock = self.sample_messages(sample)

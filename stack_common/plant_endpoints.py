@@ -19,6 +19,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from . import contract as c
+from .conversions import clock_cdr, grf_cdr, joint_state_cdr
 
 CLOCK_EVERY_DEFAULT = 1
 
@@ -42,3 +43,16 @@ def create_plant_publishers(node: Node) -> PlantPublishers:
         node.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS),
         node.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS),
         node.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS))
+
+
+def sample_messages(state: Publisher, grf: Publisher, clock: Publisher, sample, rate_hz: float,
+                    clock_every: int, n_samples: int | None) -> list:
+    """(publisher, serialized message) pairs of sample k (a ``stack_common.plant_run.PlantSample``):
+    /grf, /joint_states, and /clock on its decimation; the GRF first, so a controller has it
+    when the state arrives."""
+    k = sample.k
+    out = [(grf, grf_cdr(k, rate_hz, sample.grf[0], sample.grf[1])),
+           (state, joint_state_cdr(k, rate_hz, sample.state, sample.effort))]
+    if publishes_clock(k, clock_every, n_samples):
+        out.append((clock, clock_cdr(k, rate_hz)))
+    return out
