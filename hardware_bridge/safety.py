@@ -20,6 +20,7 @@ publishes on /diagnostics.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -91,17 +92,19 @@ class SafetyLayer:
     """Command validation, effort and position limits, and the command watchdog.
 
     Times are seconds on one monotonic clock, passed in by the caller (so tests are exact).
+    Three joints in plain floats: it runs twice a rig period on the composed loop's thread,
+    and NumPy's per-call overhead on 3-vectors was ~50 µs of each period there.
     """
 
     def __init__(self, config: SafetyConfig = SafetyConfig()) -> None:
         self.config = config
-        self._limit = np.array(config.effort_limit)
-        self._lower = np.array(config.position_lower)
-        self._upper = np.array(config.position_upper)
-        self._damping = np.array(config.damping)
-        self._command = np.zeros(3)
+        self._limit = tuple(float(v) for v in config.effort_limit)
+        self._lower = tuple(float(v) for v in config.position_lower)
+        self._upper = tuple(float(v) for v in config.position_upper)
+        self._damping = tuple(float(v) for v in config.damping)
+        self._command = (0.0, 0.0, 0.0)
         self._last_command_s: float | None = None
-        self._dq = np.zeros(3)
+        self._dq = (0.0, 0.0, 0.0)
         self.latched: str | None = None  # description of the latched fault, None if clear
         self.watchdog_tripped = False
         self.rejected: Counter[str] = Counter()
@@ -115,39 +118,49 @@ class SafetyLayer:
     # --- inputs -------------------------------------------------------------------------
     def on_command(self, values, now_s: float) -> str:
         """A command from the controller. Returns "ok", "clamped" or the rejection reason."""
-        arr = np.asarray(values, dtype=np.float64) if _is_numeric(values) else None
-        if arr is None or arr.ndim != 1:
+        try:
+            arr = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError):
+            return self._reject("not_numeric")
+        if arr.ndim != 1:
             return self._reject("not_numeric")
         if arr.shape != (3,):
             return self._reject("wrong_length")
-        if not np.all(np.isfinite(arr)):
+        u = arr.tolist()
+        if not all(map(math.isfinite, u)):
             return self._reject("non_finite")
-        over = np.abs(arr) > self._limit
-        if np.any(over):
+        over = [abs(x) > limit for x, limit in zip(u, self._limit, strict=True)]
+        if any(over):
             if self.config.effort_mode == "reject":
                 return self._reject("over_limit")
-            for j in np.flatnonzero(over):
-                self.clamped[j] += 1
-            arr = np.clip(arr, -self._limit, self._limit)
-        self._command = arr.copy()
+            for j, beyond in enumerate(over):
+                if beyond:
+                    self.clamped[j] += 1
+            u = [min(max(x, -limit), limit) for x, limit in zip(u, self._limit, strict=True)]
+        self._command = tuple(u)
         self._last_command_s = now_s
         self.watchdog_tripped = False
         self.accepted += 1
-        return "clamped" if np.any(over) else "ok"
+        return "clamped" if any(over) else "ok"
 
     def on_state(self, q, dq) -> bool:
         """A rig state; returns False (and latches a fault) if a joint is outside its limits."""
-        q = np.asarray(q, dtype=np.float64)
-        self._dq = np.asarray(dq, dtype=np.float64).copy()
-        outside = (q < self._lower) | (q > self._upper) | ~np.isfinite(q)
-        if np.any(outside):
+        self._dq = tuple(float(v) for v in dq)
+        j = self._outside(q)
+        if j is not None:
             if self.latched is None:
                 self.position_faults += 1
-                j = int(np.flatnonzero(outside)[0])
-                self.latched = (f"{JOINTS[j]} at {q[j]:.4g} outside "
+                self.latched = (f"{JOINTS[j]} at {float(q[j]):.4g} outside "
                                 f"[{self._lower[j]:.4g}, {self._upper[j]:.4g}]")
             return False
         return True
+
+    def _outside(self, q) -> int | None:
+        """The first joint outside its limits (a non-finite position is), or None."""
+        for j, (x, lower, upper) in enumerate(zip(q, self._lower, self._upper, strict=True)):
+            if not lower <= x <= upper:  # False for NaN too
+                return j
+        return None
 
     # --- output -------------------------------------------------------------------------
     def output(self, now_s: float) -> SafeOutput:
@@ -161,10 +174,11 @@ class SafetyLayer:
                 self.watchdog_trips += 1
                 self.watchdog_tripped = True
             if self.config.watchdog_mode == "damping":
-                u = np.clip(-self._damping * self._dq, -self._limit, self._limit)
-                return SafeOutput(tuple(float(v) for v in u), "watchdog")
+                u = tuple(min(max(-d * v, -limit), limit)
+                          for d, v, limit in zip(self._damping, self._dq, self._limit, strict=True))
+                return SafeOutput(u, "watchdog")
             return SafeOutput((0.0, 0.0, 0.0), "watchdog")
-        return SafeOutput(tuple(float(v) for v in self._command), "ok")
+        return SafeOutput(self._command, "ok")
 
     def reject(self, reason: str) -> str:
         """Count a command refused before it got here (e.g. bad joint labels)."""
@@ -180,17 +194,15 @@ class SafetyLayer:
         """Clear a latched position fault, if every joint is back inside its limits."""
         if self.latched is None:
             return True, "no latched fault"
-        q = np.asarray(q, dtype=np.float64)
-        outside = (q < self._lower) | (q > self._upper) | ~np.isfinite(q)
-        if np.any(outside):
-            j = int(np.flatnonzero(outside)[0])
-            return False, (f"refused: {JOINTS[j]} still at {q[j]:.4g}, outside "
+        j = self._outside(q)
+        if j is not None:
+            return False, (f"refused: {JOINTS[j]} still at {float(q[j]):.4g}, outside "
                            f"[{self._lower[j]:.4g}, {self._upper[j]:.4g}]")
         cleared = self.latched
         self.latched = None
         # A reset never re-arms an old command: the output resumes on a fresh one.
         self._last_command_s = None
-        self._command = np.zeros(3)
+        self._command = (0.0, 0.0, 0.0)
         self.resets += 1
         return True, f"cleared: {cleared}"
 
@@ -213,11 +225,3 @@ class SafetyLayer:
     def _reject(self, reason: str) -> str:
         self.rejected[reason] += 1
         return reason
-
-
-def _is_numeric(values) -> bool:
-    try:
-        np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError):
-        return False
-    return True
