@@ -3,7 +3,8 @@
 :class:`FakeRig`, a scripted rig for the bridge's in-process tests: the rig's side of the
 link (``RigSideLink``, the emulator's own) on a loopback socket, states at ~1 kHz, every
 command it applies recorded, bad states injected on request. :class:`Stack`: recorder,
-reference, controller, bridge and emulator as processes with their own rig key;
+reference, controller, bridge and emulator as processes with their own rig key (or the
+bridge and the controller composed in one process, ``topology="composed"``);
 :class:`DiagnosticsWatch` reads the bridge's /diagnostics."""
 
 from __future__ import annotations
@@ -144,11 +145,21 @@ def delay_tolerant_params(tmp_path: Path) -> Path:
     return out
 
 
+TOPOLOGIES = ("distributed", "composed")
+
+
 class Stack:
-    """recorder, reference_node, controller_node, the bridge and the emulator as processes."""
+    """recorder, reference_node, controller_node, the bridge and the emulator as processes.
+
+    ``topology="composed"``: the bridge and the controller in one process
+    (``python -m control_loop --plant hardware``, named ``hardware_bridge`` as the bridge's
+    process is); its controller is the composed one whatever ``controller`` says."""
 
     def __init__(self, tmp_path: Path, domain_id: int, duration_s: float, *, emulator_args=(),
-                 bridge_params=(), controller=True, rig_port: int | None = None) -> None:
+                 bridge_params=(), controller=True, rig_port: int | None = None,
+                 topology: str = "distributed") -> None:
+        assert topology in TOPOLOGIES, topology
+        self.topology = topology
         self.tmp, self.domain_id, self.duration_s = tmp_path, domain_id, duration_s
         self.bag = tmp_path / "bag"
         self.record = tmp_path / "rig.npz"
@@ -175,6 +186,8 @@ class Stack:
         self._start("recorder", "recorder", "--ros-args", "-p", f"bag:={self.bag}")
         self._start("reference_node", "reference_node", "--ros-args", "-p", "rate_hz:=1000.0",
                     "-p", "use_sim_time:=true")
+        if self.topology == "composed":
+            return self._start_composed()
         if self.controller == "hold":  # a PD posture hold: survives any delay (hardware_bridge.hold)
             self._start("controller_node", "hardware_bridge.hold")
         elif self.controller:
@@ -190,6 +203,19 @@ class Stack:
         for p in self.bridge_params:
             bridge += ["-p", p]
         self._start("hardware_bridge", *bridge)
+        return self
+
+    def _start_composed(self) -> Stack:
+        self.rig.start()
+        # Readers of /joint_states and /grf before sample 0: the recorder only (the loop reads no topic).
+        bridge = [f"rig_port={self.rig.port}", f"duration_s={self.duration_s}", "wait_for_subscribers=1",
+                  *(p.replace(":=", "=", 1) for p in self.bridge_params)]
+        argv = ["control_loop", "--plant", "hardware"]
+        for p in bridge:
+            argv += ["--bridge", p]
+        argv += ["--controller", "use_sim_time=true", "--controller", "wait_for_subscribers=1",
+                 "--ros-args", "--params-file", str(self.params_file)]
+        self._start("hardware_bridge", *argv)
         return self
 
     def log(self, name: str) -> str:
@@ -340,8 +366,9 @@ def interrupt(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 def leg_lost_naming_why(returncode: int, stderr: str) -> bool:
     """A hardware run that failed only because the leg was lost, and said so: through the
-    distributed bridge stack the leg is often lost within tens of milliseconds (the loop's
-    timing, docs/hardware.md); a test of a hardware run's wiring accepts that outcome."""
+    distributed bridge stack (``--topology distributed``) the leg is often lost within tens
+    of milliseconds (the loop's timing, docs/hardware.md); a test of such a run's wiring
+    accepts that outcome. Composed (the default) the leg must not be lost: never accept it there."""
     named = "the safety layer latched" in stderr or "the controller zeroed its effort" in stderr
     return returncode == 1 and named and \
         "launch.sh: error: the leg was not under its controller throughout" in stderr

@@ -7,10 +7,15 @@ stack has its own rig key (a fresh 0600 file, handed over in the environment). E
 waits on what the processes report (/diagnostics, the commands on the wire), never on a
 fixed sleep.
 
-The controller is the real controller_node where the loop's stability does not matter
-(loss and delay), and the PD posture hold (``hardware_bridge.hold``) where the test needs
-the rig driven for seconds on a loaded machine (the adaptive 1 kHz controller does not
-survive repeated late commands, see docs/hardware.md).
+Each stack runs in both topologies: distributed, the controller is the real
+controller_node where the loop's stability does not matter (loss and delay), and the PD
+posture hold (``hardware_bridge.hold``) where the test needs the rig driven for seconds on
+a loaded machine (the adaptive 1 kHz controller does not survive repeated late commands
+through topics, see docs/hardware.md); composed (``control_loop --plant hardware``), the
+adaptive controller answers each rig state in the bridge's own loop. Where the distributed
+test kills the controller, the composed one kills the reference node: the controller runs
+out of references and its commands stop just the same. ROS domain ids 130–134, and 190–194
+for the composed stacks, are this file's.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import numpy as np
 import pytest
 from rig_helpers import (
     LIMITS,
+    TOPOLOGIES,
     WATCHDOG_S,
     DiagnosticsWatch,
     Stack,
@@ -45,18 +51,31 @@ from std_srvs.srv import Trigger
 
 from hardware_bridge import protocol as P
 from hardware_bridge.link import KEY_FILE_ENV, RigSideLink, read_key_file, write_new_key
+from reference_node.node import REFERENCE_SPECS
 from rig_emulator.emulator import command_age_on_rig_time_ns
 from rig_emulator.process import REPO, EmulatorProcess
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
+COMPOSED_DOMAIN_OFFSET = 60  # a composed stack's domain: the distributed one's + 60
+# The references the reference node publishes ahead (s at 1 kHz): a composed controller
+# answers this long after the node is gone.
+LOOKAHEAD_S = next(spec.default for spec in REFERENCE_SPECS if spec.name == "lookahead") / 1000.0
+
+
+@pytest.fixture(params=TOPOLOGIES)
+def topology(request) -> str:
+    return request.param
+
 
 @pytest.fixture
-def stack_factory(tmp_path):
+def stack_factory(tmp_path, topology):
     stacks = []
 
-    def make(*args, **kwargs) -> Stack:
-        stack = Stack(tmp_path, *args, **kwargs)
+    def make(domain_id: int, *args, **kwargs) -> Stack:
+        if topology == "composed":
+            domain_id += COMPOSED_DOMAIN_OFFSET
+        stack = Stack(tmp_path, domain_id, *args, topology=topology, **kwargs)
         stacks.append(stack)
         return stack.start()
 
@@ -84,7 +103,7 @@ def test_packet_loss_5_percent_and_delay(stack_factory):
 def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
     port = free_udp_port()
     stack = stack_factory(131, 30.0, rig_port=port, controller="hold")
-    watch = DiagnosticsWatch(131)
+    watch = DiagnosticsWatch(stack.domain_id)
     client = watch.node.create_client(Trigger, "/hardware_bridge/reset_fault")
     try:
         watch.wait_for(released, 40.0, "the leg released by a command")
@@ -129,19 +148,21 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
     assert any(event.startswith("rig restarted") for event in bag["events"]), bag["events"]
 
 
-def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
+def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory, topology):
     # The bridge's position limits just inside the emulator's end stops: on a loaded machine
     # the posture hold lets the leg drift (a latch 0.45 s in, at the earliest seen, with the
     # default limits, and at 50 commands with a 38 ms round trip), and a latched bridge sends
     # zero already, so its watchdog would have nothing to do.
     stack = stack_factory(132, 30.0, controller="hold", bridge_params=(
         "safety.position_lower:=[-0.49, 0.01, -0.49]", "safety.position_upper:=[0.49, 3.09, 2.79]"))
-    watch = DiagnosticsWatch(132)
+    watch = DiagnosticsWatch(stack.domain_id)
+    # Composed, the controller is in the bridge's process: its references go instead.
+    victim = "controller_node" if topology == "distributed" else "reference_node"
     try:
         watch.wait_for_commands(50, 40.0)  # killed 50 commands in
         killed_at = time.monotonic_ns()
-        stack.procs["controller_node"].kill()
-        stack.procs["controller_node"].wait(10)
+        stack.procs[victim].kill()
+        stack.procs[victim].wait(10)
         # The bridge reports the trip, then 100 more rig states: the rig's record covers the hold.
         tripped = watch.wait_for(lambda d: int(d["watchdog_trips"]) >= 1, 20.0, "a watchdog trip")
         watch.wait_for(lambda d: int(d["states_received"]) >= int(tripped["states_received"]) + 100, 10.0,
@@ -160,7 +181,7 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
     after = active & (t >= killed_at)
     last_rx = int(rec["cmd_rx_ns"][after].max()) if np.any(after) else killed_at
     last_active = int(t[after].max()) if np.any(after) else killed_at
-    print(f"controller killed; its last command reached the rig {(last_rx - killed_at) / 1e6:.2f} ms later, "
+    print(f"{victim} killed; the last command reached the rig {(last_rx - killed_at) / 1e6:.2f} ms later, "
           f"the rig's effort was zero from {(last_active - killed_at) / 1e6:.2f} ms after the kill")
     # On the rig's time: an emulator stall it froze over (its default, --on-own-stall freeze)
     # is time in which a real rig would not have stalled, and its watchdog does not count it.
@@ -168,8 +189,9 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory):
     assert worst <= (WATCHDOG_S + 0.003) * 1e9, (
         f"effort {worst / 1e6:.2f} ms (rig time) after the last command reached the rig")
     # The bridge forwards no backlog (history 1), so the last command is at most one
-    # scheduling delay of the bridge late (a loaded machine: bounded loosely).
-    assert last_rx - killed_at < 0.1e9
+    # scheduling delay of the bridge late (a loaded machine: bounded loosely); composed, the
+    # controller answers until the references it holds run out.
+    assert last_rx - killed_at < (0.1 + (LOOKAHEAD_S if topology == "composed" else 0.0)) * 1e9
     bag = read_bag(stack.bag)
     assert int(bag["bridge"]["watchdog_trips"]) >= 1
 
@@ -180,7 +202,7 @@ def _rig_socket() -> socket.socket:
     return s
 
 
-def test_random_and_malformed_packets_to_the_bridge(tmp_path):
+def test_random_and_malformed_packets_to_the_bridge(tmp_path, topology):
     """The test plays the rig through the rig's own link (RigSideLink, the key in a file):
     1500 valid states, each followed by 2 seeded bad datagrams (3000 in all), counted."""
     key = tmp_path / "rig.key"
@@ -188,10 +210,16 @@ def test_random_and_malformed_packets_to_the_bridge(tmp_path):
     rig = _rig_socket()
     link = RigSideLink(read_key_file(key), watchdog_s=0.010)
     bridge_log = open(tmp_path / "bridge.log", "w")  # noqa: SIM115
-    env = dict(os.environ, ROS_DOMAIN_ID="133", PYTHONUNBUFFERED="1", **{KEY_FILE_ENV: str(key)})
-    proc = subprocess.Popen([sys.executable, "-m", "hardware_bridge", "--ros-args",
-                             "-p", f"rig_port:={rig.getsockname()[1]}", "-p", "wait_for_subscribers:=0"],
-                            cwd=REPO, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
+    domain = 133 + (COMPOSED_DOMAIN_OFFSET if topology == "composed" else 0)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1", **{KEY_FILE_ENV: str(key)})
+    params = [f"rig_port={rig.getsockname()[1]}", "wait_for_subscribers=0"]
+    if topology == "composed":
+        argv = ["control_loop", "--plant", "hardware", *(a for p in params for a in ("--bridge", p)),
+                "--controller", "wait_for_subscribers=0"]
+    else:
+        argv = ["hardware_bridge", "--ros-args", *(a for p in params for a in ("-p", p.replace("=", ":=")))]
+    proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=REPO, env=env, stdout=bridge_log,
+                            stderr=subprocess.STDOUT)
     rng = np.random.default_rng(1234)
     commands, sent_states, sent_garbage = [], 0, 0
     valid = P.StatePacket(session=0, seq=0, step=0, rig_time_ns=0, q=(0.0, 1.2, 0.3), dq=(0.0, 0.0, 0.0),
@@ -269,7 +297,7 @@ def _garbage(rng: np.random.Generator, valid: bytes, link: RigSideLink) -> bytes
 
 def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
     stack = stack_factory(134, 3.0, controller="hold")
-    watch = DiagnosticsWatch(134)
+    watch = DiagnosticsWatch(stack.domain_id)
     try:
         running = watch.wait_for(released, 40.0, "the leg released by a command")
     finally:

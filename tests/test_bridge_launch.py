@@ -1,10 +1,13 @@
 """``ros2_ws/launch.sh --plant hardware``: the whole stack against the rig emulator, which the
-script starts and stops with a fresh key; the bag read back with rosbags; a latch before
-sample 1 ends the run with its reason; bad options and missing keys exit 2 before any start."""
+script starts and stops with a fresh key; the bag read back with rosbags; composed (the
+default) the leg walks the whole trial; a latch before sample 1 ends the run with its
+reason; bad options and missing keys exit 2 before any start. ROS domain ids 135–139 are
+this file's."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import stat
@@ -16,9 +19,10 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, write_new_key
+from recorder.summary import summary as bag_summary
 from rig_emulator.process import REPO
 from stack_common.plant_endpoints import publishes_clock
-from tests.rig_helpers import leg_lost_naming_why
+from tests.rig_helpers import bridge_summary, leg_lost_naming_why
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
@@ -26,20 +30,32 @@ LAUNCH = REPO / "ros2_ws" / "launch.sh"
 NO_KEY_ENV = {k: v for k, v in os.environ.items() if k not in (KEY_FILE_ENV, KEY_ENV)}
 
 
-def test_launch_plant_hardware_with_the_emulator(tmp_path):
+def launch_hardware(*args, env=NO_KEY_ENV) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", *map(str, args)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def logs_of(r: subprocess.CompletedProcess) -> Path:
+    return Path(re.search(r"logs (\S+)", r.stdout)[1])
+
+
+@pytest.mark.parametrize("topology,domain", [("composed", 135), ("distributed", 137)])
+def test_launch_plant_hardware_with_the_emulator(tmp_path, topology, domain):
     bag = tmp_path / "bag"
     stats = tmp_path / "rig.json"
     env = dict(NO_KEY_ENV, RIG_EMULATOR_ARGS=f"--stats {stats}")
-    r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--duration", "1", "--domain-id", "135",
-                        "--bag", str(bag)], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
-    # The wiring of a hardware run. Its outcome is the loop's timing: through the distributed
-    # bridge stack the leg is often lost within tens of milliseconds (docs/hardware.md), and the
-    # run then fails naming why; any other failure is the launch's.
-    assert r.returncode == 0 or leg_lost_naming_why(r.returncode, r.stderr), r.stderr[-3000:]
-    assert "realtime, plant hardware" in r.stdout and "(emulator)" in r.stdout
+    flags = () if topology == "composed" else ("--topology", "distributed")  # composed: the default
+    r = launch_hardware("--duration", 1, "--domain-id", domain, "--bag", bag, *flags, env=env)
+    # The wiring of a hardware run. Composed, the leg is under its controller throughout.
+    # Through the distributed bridge stack the leg is often lost within tens of milliseconds
+    # (docs/hardware.md), and the run then fails naming why; any other failure is the launch's.
+    lost = topology == "distributed" and leg_lost_naming_why(r.returncode, r.stderr)
+    assert r.returncode == 0 or lost, r.stdout[-3000:] + r.stderr[-3000:]
+    assert f"realtime, plant hardware, {topology}" in r.stdout and "(emulator)" in r.stdout
+    assert "the delay-tolerant gains" in r.stdout and "delay_tolerant_gains.yaml" in r.stdout
     assert "rig_emulator: stopped after" in r.stdout  # stopped by the script, its stats written
     # A fresh key for the run: a 0600 file in the run's own directory, found by both ends.
-    logs = Path(re.search(r"logs (\S+)", r.stdout)[1])
+    logs = logs_of(r)
     key = logs / "rig.key"
     assert stat.S_IMODE(key.stat().st_mode) == 0o600 and stat.S_IMODE(logs.stat().st_mode) == 0o700
     rig = json.loads(stats.read_text())
@@ -64,9 +80,29 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path):
     assert samples["/clock"] == {k for k in samples["/joint_states"] if publishes_clock(k, 10, 1000)}
     assert counts["/effort_controller/commands"] > 0
     assert {"hardware_bridge", "controller_node"} <= names
+    assert bridge_summary(logs / "hardware_bridge.log").get("topology", "distributed") == topology
 
 
-def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path):
+def test_the_composed_hardware_run_walks_the_whole_trial(tmp_path):
+    """``launch.sh --plant hardware --duration 3``, composed by default, from a fresh
+    emulator and bridge: the bridge ends the run itself after 3000 rig periods, the leg
+    under its controller throughout (exit 0: no safety latch, no zero effort), and the
+    bag's Table II is a result."""
+    bag = tmp_path / "bag"
+    r = launch_hardware("--rig", "emulator", "--duration", 3, "--domain-id", 138, "--bag", bag)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    bridge = bridge_summary(logs_of(r) / "hardware_bridge.log")
+    assert bridge["topology"] == "composed" and bridge["end_reason"] is None, bridge
+    assert bridge["latched_fault"] is None and bridge["rig_sessions"] == 1, bridge
+    assert 3000 <= bridge["steps"] <= 3000 + bridge["missed_periods"] + 1, bridge  # k counts rig periods
+    s = bag_summary(bag)
+    assert not s["diverged"] and s["sim"]["topology"] == "composed", s
+    for key in ("CostE", "CostU", "Cost"):
+        assert math.isfinite(s[key]), (key, s[key])
+
+
+@pytest.mark.parametrize("topology,domain", [("composed", 136), ("distributed", 139)])
+def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path, topology, domain):
     """The leg on its stand outside the bridge's limits (hip at 0.2 m, limit 0.15 m): the
     safety layer latches before sample 1. The run ends at once, exit 1, saying why (instead
     of waiting for sample 1 until SIGINT)."""
@@ -74,9 +110,8 @@ def test_a_latch_before_sample_1_ends_the_launch_with_its_reason(tmp_path):
     rows = ["t,q1,q2,q3"] + [f"{k * 0.01:.2f},0.200,1.3,0.5" for k in range(100)]
     gait.write_text("\n".join(rows) + "\n")
     env = dict(NO_KEY_ENV, RIG_EMULATOR_ARGS=f"--gait {gait}")
-    r = subprocess.run(["bash", str(LAUNCH), "--plant", "hardware", "--duration", "5", "--domain-id", "136",
-                        "--bag", str(tmp_path / "bag")], cwd=REPO, env=env, capture_output=True, text=True,
-                       timeout=180)
+    r = launch_hardware("--duration", 5, "--domain-id", domain, "--bag", tmp_path / "bag",
+                        "--topology", topology, env=env)
     assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
     assert ("launch.sh: the run ended: the safety layer latched before the trial started: "
             "hip_vertical at 0.2") in r.stderr, r.stderr[-3000:]

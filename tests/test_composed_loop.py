@@ -17,12 +17,7 @@ import threading
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
-from rclpy.node import Node
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
 from control_loop.process import ComposedLoop, parse_options
 from controller_node.node import ControllerNode
@@ -32,42 +27,9 @@ from prosthesis_core.gait import load_gait
 from reference_node.node import ReferenceNode
 from sim_node.node import SimNode
 from stack_common import contract as c
-from stack_common.conversions import controller_state_from_msg, grf_from_msg, joint_state_from_msg
-from stack_common.diagnostics import values_from_status
-from tests.ros_helpers import executor_for, ros_context, spin_until
+from tests.ros_helpers import Observer, executor_for, ros_context, spin_until
 
 RATE = 1000.0
-
-
-class Observer(Node):
-    """Plays the recorder: every sample's state, GRF, command and controller state."""
-
-    def __init__(self, context) -> None:
-        super().__init__("observer", context=context)
-        self.states, self.grf, self.cstates, self.commands, self.diagnostics = {}, {}, {}, [], {}
-        self.create_subscription(JointState, c.JOINT_STATES, self._on_state, c.STATE_QOS)
-        self.create_subscription(WrenchStamped, c.GRF, self._on_grf, c.STATE_QOS)
-        self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_cstate,
-                                 c.CONTROLLER_STATE_QOS)
-        self.create_subscription(Float64MultiArray, c.COMMANDS, lambda m: self.commands.append(list(m.data)),
-                                 c.COMMAND_QOS)
-        self.create_subscription(DiagnosticArray, c.DIAGNOSTICS, self._on_diag, c.DIAGNOSTICS_QOS)
-
-    def _on_state(self, msg) -> None:
-        s = joint_state_from_msg(msg, RATE)
-        self.states[s.k] = s
-
-    def _on_grf(self, msg) -> None:
-        g = grf_from_msg(msg, RATE)
-        self.grf[g.k] = (g.fx, g.fz)
-
-    def _on_cstate(self, msg) -> None:
-        v = controller_state_from_msg(msg)
-        self.cstates[int(round(v[0] * RATE))] = v
-
-    def _on_diag(self, msg) -> None:
-        for status in msg.status:
-            self.diagnostics[status.name] = values_from_status(status)
 
 
 def run_composed(domain_id: int, duration_s: float, *, lookahead: int = 500, during=None):
