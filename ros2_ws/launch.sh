@@ -138,10 +138,8 @@ RIG_HOST=""
 RIG_PORT=""
 if [[ "$PLANT" == hardware ]]; then
     (( MODE_SET )) || MODE=realtime
-    if (( ! PARAMS_SET )); then  # the paper's gains do not survive one period of delay (docs/hardware.md)
-        PARAMS="$HERE/config/delay_tolerant_gains.yaml"
-        echo "launch.sh: --plant hardware: the delay-tolerant gains $PARAMS (the paper's: --params ros2_ws/config/paper_gains.yaml)"
-    fi
+    # The paper's gains do not survive one period of delay (docs/hardware.md); said once it starts.
+    (( PARAMS_SET )) || PARAMS="$HERE/config/delay_tolerant_gains.yaml"
     [[ "$MODE" == realtime ]] || die_usage "--plant hardware is realtime only (a rig has wall time), got --mode $MODE"
     [[ -n "$RIG" ]] || RIG=emulator
     if [[ "$RIG" != emulator ]]; then
@@ -429,6 +427,8 @@ trap 'INTERRUPTED=1' INT TERM
 trap '' PIPE
 trap 'stop_all' EXIT
 
+[[ "$PLANT" == hardware ]] && (( ! PARAMS_SET )) \
+    && echo "launch.sh: --plant hardware: the delay-tolerant gains $PARAMS (the paper's: --params ros2_ws/config/paper_gains.yaml)"
 echo "launch.sh: $MODE, plant $PLANT, $TOPOLOGY, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
