@@ -61,6 +61,10 @@ COMPOSED_DOMAIN_OFFSET = 60  # a composed stack's domain: the distributed one's 
 # The references the reference node publishes ahead (s at 1 kHz): a composed controller
 # answers this long after the node is gone.
 LOOKAHEAD_S = next(spec.default for spec in REFERENCE_SPECS if spec.name == "lookahead") / 1000.0
+# The bridge's position limits just inside the emulator's end stops, for the tests that need
+# the rig driven for a while: on a loaded machine the posture hold (and the composed adaptive
+# controller) lets the leg drift beyond the default limits within tens of commands.
+END_STOP_LIMITS = ("safety.position_lower:=[-0.49, 0.01, -0.49]", "safety.position_upper:=[0.49, 3.09, 2.79]")
 
 
 @pytest.fixture(params=TOPOLOGIES)
@@ -102,7 +106,7 @@ def test_packet_loss_5_percent_and_delay(stack_factory):
 
 def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
     port = free_udp_port()
-    stack = stack_factory(131, 30.0, rig_port=port, controller="hold")
+    stack = stack_factory(131, 30.0, rig_port=port, controller="hold", bridge_params=END_STOP_LIMITS)
     watch = DiagnosticsWatch(stack.domain_id)
     client = watch.node.create_client(Trigger, "/hardware_bridge/reset_fault")
     try:
@@ -153,8 +157,7 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory, topo
     # the posture hold lets the leg drift (a latch 0.45 s in, at the earliest seen, with the
     # default limits, and at 50 commands with a 38 ms round trip), and a latched bridge sends
     # zero already, so its watchdog would have nothing to do.
-    stack = stack_factory(132, 30.0, controller="hold", bridge_params=(
-        "safety.position_lower:=[-0.49, 0.01, -0.49]", "safety.position_upper:=[0.49, 3.09, 2.79]"))
+    stack = stack_factory(132, 30.0, controller="hold", bridge_params=END_STOP_LIMITS)
     watch = DiagnosticsWatch(stack.domain_id)
     # Composed, the controller is in the bridge's process: its references go instead.
     victim = "controller_node" if topology == "distributed" else "reference_node"
@@ -296,7 +299,7 @@ def _garbage(rng: np.random.Generator, valid: bytes, link: RigSideLink) -> bytes
 
 
 def test_flood_of_packets_to_the_bridge_and_the_rig(stack_factory):
-    stack = stack_factory(134, 3.0, controller="hold")
+    stack = stack_factory(134, 3.0, controller="hold", bridge_params=END_STOP_LIMITS)
     watch = DiagnosticsWatch(stack.domain_id)
     try:
         running = watch.wait_for(released, 40.0, "the leg released by a command")
