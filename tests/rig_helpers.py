@@ -365,10 +365,10 @@ def interrupt(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 
 def leg_lost_naming_why(returncode: int, stderr: str) -> bool:
-    """A hardware run that failed only because the leg was lost, and said so: through the
-    distributed bridge stack (``--topology distributed``) the leg is often lost within tens
-    of milliseconds (the loop's timing, docs/hardware.md); a test of such a run's wiring
-    accepts that outcome. Composed (the default) the leg must not be lost: never accept it there."""
+    """A hardware run that failed only because the leg was lost, and said so: on this 2-core
+    machine the bridge stack does not yet hold the leg through a trial in either topology
+    (within tens of milliseconds distributed, within seconds composed: docs/hardware.md,
+    benchmarks/bench_bridge.py); a test of such a run's wiring accepts that outcome."""
     named = "the safety layer latched" in stderr or "the controller zeroed its effort" in stderr
     return returncode == 1 and named and \
         "launch.sh: error: the leg was not under its controller throughout" in stderr

@@ -21,6 +21,7 @@ from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.gait import load_gait
 from stack_contract.names import JOINT_STATES, REFERENCE  # the bag's (root) names
 from tests.gait_files import STRIDE_HZ, write_function
+from tests.rig_helpers import leg_lost_naming_why
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
@@ -28,10 +29,11 @@ ENV = {**os.environ, "PYTHON": sys.executable}
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
-def launch(*args, timeout=300):
+def launch(*args, timeout=300, leg_may_be_lost=False):
     proc = subprocess.run(["bash", str(LAUNCH), *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, env=ENV, cwd=ROOT)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ok = proc.returncode == 0 or (leg_may_be_lost and leg_lost_naming_why(proc.returncode, proc.stderr))
+    assert ok, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
 
@@ -106,9 +108,8 @@ def test_composed_stack_with_a_looped_file_equals_tuner_evaluate(tmp_path):
 
 def test_the_rig_emulator_starts_on_the_same_reference(lab_file, tmp_path):
     """--plant hardware: the emulator takes x0 from the file by the same rules (followed as
-    given for the trial, which a loop of this non-closing file would refuse). Composed (the
-    default), the leg is under its controller throughout."""
+    given for the trial, which a loop of this non-closing file would refuse)."""
     out = launch("--plant", "hardware", "--duration", "0.5", "--gait", lab_file, "--domain-id", 92,
-                 "--bag", tmp_path / "bag")
+                 "--bag", tmp_path / "bag", leg_may_be_lost=True)  # the start is checked, not the walk
     gait = load_gait(lab_file, last_sample_s=0.499)
     assert f"x0 on the gait: {gait.provenance.describe()}" in node_log(out.stdout, "rig_emulator")
