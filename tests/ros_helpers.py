@@ -89,6 +89,30 @@ def processes_on_domain(domain_id: int, module: str) -> list[int]:
     return found
 
 
+class StallsAfter:
+    """A publisher that goes silent after its first ``last_k + 1`` messages: put in place of
+    the reference node's (``node.pub``, which publishes k = 0, 1, 2, ... in order) before it
+    publishes, the node stalls after sample ``last_k``'s reference, at a sample and not at a
+    moment, however its look-ahead runs on a loaded machine."""
+
+    def __init__(self, pub, last_k: int) -> None:
+        self.pub, self.last_k, self.sent = pub, last_k, 0
+
+    def publish(self, msg) -> None:
+        if self.sent <= self.last_k:
+            self.pub.publish(msg)
+        self.sent += 1
+
+    def get_subscription_count(self) -> int:
+        return self.pub.get_subscription_count()
+
+
+def stall_reference_after(reference, last_k: int) -> None:
+    """``reference``'s publisher a :class:`StallsAfter` (once; call before it publishes)."""
+    if not isinstance(reference.pub, StallsAfter):
+        reference.pub = StallsAfter(reference.pub, last_k)
+
+
 class FakePlant(Node):
     def __init__(self, context) -> None:
         super().__init__("fake_plant", context=context)

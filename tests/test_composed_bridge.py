@@ -28,7 +28,7 @@ from prosthesis_core.gait import load_gait
 from reference_node.node import ReferenceNode
 from rig_emulator.process import EmulatorProcess
 from stack_common import contract as c
-from tests.ros_helpers import RATE, Observer, executor_for, ros_context, spin_until
+from tests.ros_helpers import RATE, Observer, executor_for, ros_context, spin_until, stall_reference_after
 
 pytestmark = pytest.mark.processes  # starts the rig emulator (make test-fast skips it)
 
@@ -131,16 +131,14 @@ def test_the_composed_bridge_reports_on_the_plant_contract(walked):
 
 
 def test_a_stalled_reference_node_never_delays_a_command(tmp_path):
-    """The reference node stops publishing at sample 100 (removed from the executor; its
-    look-ahead is 50): every rig state is still answered at once, each sample without a
-    reference counted once; the rig holds the newest command, then the safety layer's
-    watchdog holds it at zero effort."""
-    state = {"stopped": False}
+    """The reference node stalls after sample 150's reference (its publisher goes silent, at
+    a sample however its look-ahead runs): every rig state is still answered at once, each
+    sample without a reference counted once; the rig holds the newest command, then the
+    safety layer's watchdog holds it at zero effort."""
+    last_sent = 150
 
     def during(executor, nodes):
-        if not state["stopped"] and nodes["bridge"].k >= 100:
-            state["stopped"] = True
-            executor.remove_node(nodes["reference"])
+        stall_reference_after(nodes["reference"], last_sent)  # the first call: before it publishes
         return False
 
     n = 700
@@ -148,10 +146,10 @@ def test_a_stalled_reference_node_never_delays_a_command(tmp_path):
     # the stall must not latch (a latched bridge sends zero already: no watchdog to see).
     stops = [Parameter("safety.position_lower", value=[-0.49, 0.01, -0.49]),
              Parameter("safety.position_upper", value=[0.49, 3.09, 2.79])]
-    observer, summary, controller, record = run_composed_bridge(tmp_path, 181, n / RATE, lookahead=50,
-                                                                during=during, bridge_params=stops)
+    observer, summary, controller, record = run_composed_bridge(tmp_path, 181, n / RATE, during=during,
+                                                                bridge_params=stops)
     last_ref = controller.references.newest
-    assert 100 <= last_ref < 450, last_ref  # the node stopped at ~100, its last reference 50 ahead
+    assert last_ref == last_sent, last_ref
     # Every sample from then on was offered to the controller on its own rig state, at once:
     # one missing_reference each (a loop that waited for the reference would have answered
     # a few with zero effort instead, one per reference_timeout_s).

@@ -27,7 +27,7 @@ from prosthesis_core.gait import load_gait
 from reference_node.node import ReferenceNode
 from sim_node.node import SimNode
 from stack_common import contract as c
-from tests.ros_helpers import Observer, executor_for, ros_context, spin_until
+from tests.ros_helpers import Observer, executor_for, ros_context, spin_until, stall_reference_after
 
 RATE = 1000.0
 
@@ -121,25 +121,8 @@ def test_a_stalled_reference_node_never_delays_a_command():
     samples: the leg leaves the contract's bounds only after ~495 samples of zero effort."""
     last_sent = 150
 
-    class StallsAfter:
-        """The reference node's publisher until sample ``last_sent``'s reference (it
-        publishes k = 0, 1, 2, ... in order), then silence."""
-
-        def __init__(self, pub) -> None:
-            self.pub, self.sent = pub, 0
-
-        def publish(self, msg) -> None:
-            if self.sent <= last_sent:
-                self.pub.publish(msg)
-            self.sent += 1
-
-        def get_subscription_count(self) -> int:
-            return self.pub.get_subscription_count()
-
     def during(executor, nodes, loop):
-        reference = nodes["reference"]
-        if not isinstance(reference.pub, StallsAfter):  # the first call: before it publishes
-            reference.pub = StallsAfter(reference.pub)
+        stall_reference_after(nodes["reference"], last_sent)  # the first call: before it publishes
         return False
 
     n = 500
