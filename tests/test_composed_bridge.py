@@ -156,7 +156,10 @@ def test_a_stalled_reference_node_never_delays_a_command(tmp_path):
     missing = controller.counters.rejects.counts[MISSING_REFERENCE]
     published_after = [k for k in observer.states if k > last_ref]
     assert missing >= len(published_after) - 2, (missing, len(published_after))
-    assert summary["watchdog_trips"] >= 1  # no command for watchdog_s: the safe hold, as from the topic
+    # No command for watchdog_s: the watchdog's safe hold, as from the topic; unless the leg,
+    # held on the last command, reached a position limit first (a loaded machine's late
+    # answers let it drift): then the latch holds zero already, and the watchdog has nothing to do.
+    assert summary["watchdog_trips"] >= 1 or summary["latched_fault"] is not None, summary
     # The rig at zero effort well before the end (the watchdog: 10 ms; the controller's own
     # zero after state_timeout_s): the last 100 samples all zero.
     tail = [k for k in sorted(observer.states) if k >= n - 100]

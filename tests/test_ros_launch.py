@@ -234,7 +234,7 @@ def check_bag_equals_the_offline_loop(path: Path) -> None:
     (["--cpu-latency", "none"], "--cpu-latency"),
     (["--rt-priority", "100"], "--rt-priority"),
     (["--topology", "ring"], "--topology"),
-    (["--topology", "composed", "--plant", "/bin/true"], "runs the sim in-process"),
+    (["--topology", "composed", "--plant", "/bin/true"], "runs the sim or the hardware bridge in-process"),
     (["--compose"], "--topology single-process"),
     (["--bogus"], "unknown option"),
     (["--duration"], "needs a value"),
