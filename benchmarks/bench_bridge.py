@@ -457,6 +457,8 @@ def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, numb
            "--bag", str(bag), "--rt-priority", str(args.rt_priority)]
     if args.cpu_latency is not None:
         cmd += ["--cpu-latency", str(args.cpu_latency)]
+    else:
+        cmd += ["--cpu-latency", "off"]
     rss = RssLog() if soak else None
     code, out, err, timed_out, wall = run_launch(cmd, env, where, duration_s * 3 + 120, rss, args.rss_every)
     n_samples = int(round(duration_s * RATE_HZ))
@@ -633,9 +635,13 @@ def parse_args(argv=None):
     p.add_argument("--warm-up", type=positive_float, default=None, metavar="S",
                    help="--soak: the growth per minute after S seconds "
                         "(default a quarter of the soak, at most 60)")
-    p.add_argument("--rt-priority", type=int_in(0, 99), default=0)
-    p.add_argument("--cpu-latency", type=int_in(0, cpu_latency.MAX_US), default=None,
-                   help="launch.sh --cpu-latency for every run (and the timer floor); default: not held")
+    # launch.sh --plant hardware's own defaults, so the figures are of the defaults
+    p.add_argument("--rt-priority", type=int_in(0, 99), default=50,
+                   help="launch.sh --rt-priority for every run (and the timer floor); default 50")
+    microseconds = int_in(0, cpu_latency.MAX_US)
+    p.add_argument("--cpu-latency", type=lambda text: None if text == "off" else microseconds(text),
+                   default=0, help="launch.sh --cpu-latency for every run (and the timer floor); "
+                                   "default 0, off: not held")
     p.add_argument("--domain-id", type=int_in(0, 232), default=150)
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (progress on stderr)")
     p.add_argument("--delay-study", action="store_true",
