@@ -25,7 +25,7 @@ from analysis.trial import COLUMNS, analyse
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from stack_contract import cdr, names, samples
 from stack_contract.rules import FINITE_MAX, VALUE_RULES, Field, MessageRejected, ValueRule
-from stack_contract.topics import TOPIC_TYPES
+from tests.mcap_helpers import write_mcap
 
 RATE = 1000.0
 N = 60  # samples in the trial the bad messages are put into
@@ -160,22 +160,6 @@ def node_reason(topic, payload):
     return None
 
 
-def _write_mcap(path, messages):
-    from mcap.writer import CompressionType, Writer
-
-    with path.open("wb") as handle:
-        writer = Writer(handle, chunk_size=16 * 1024, compression=CompressionType.ZSTD)
-        writer.start(profile="ros2")
-        channels = {}
-        for topic, msgtype in TOPIC_TYPES.items():
-            schema = writer.register_schema(msgtype, "ros2msg", b"")
-            channels[topic] = writer.register_channel(topic, "cdr", schema)
-        for topic, log_time, payload in messages:
-            writer.add_message(channels[topic], log_time, payload, log_time)
-        writer.finish()
-    return path
-
-
 @pytest.fixture(scope="module")
 def analysed(tmp_path_factory):
     trial = simulate(settings=ClosedLoopSettings(duration_s=N / RATE))
@@ -184,7 +168,7 @@ def analysed(tmp_path_factory):
     for topic, log_time, payload in trial_messages(trial):
         k = names.sample_from_ns(log_time + (1_000_000 if topic == "/reference" else 0), RATE)
         messages.append((topic, log_time, replaced.get((topic, k), payload)))
-    path = _write_mcap(tmp_path_factory.mktemp("contract") / "bad.mcap", messages)
+    path = write_mcap(tmp_path_factory.mktemp("contract") / "bad.mcap", messages)
     return trial, analyse(open_bag(path), plot_points=None)
 
 

@@ -39,7 +39,7 @@ from stack_common.diagnostics import OK, diagnostic_array
 from stack_contract import cdr, names, samples
 from stack_contract.freshness import ADOPT_AFTER, PlantClock
 from stack_contract.rules import FUTURE_BOUND_S, REFERENCE_WINDOW_SAMPLES
-from stack_contract.topics import TOPIC_TYPES
+from tests.mcap_helpers import write_mcap
 
 RATE = 1000.0
 MS = 1_000_000  # ns
@@ -250,22 +250,6 @@ def test_a_non_finite_effort_zeroes_restarts_the_controller_and_recovers(plant):
 
 # --- the analysis flags what the controller flags -------------------------------------------------
 
-def _write_mcap(path, messages):
-    from mcap.writer import CompressionType, Writer
-
-    with path.open("wb") as handle:
-        writer = Writer(handle, chunk_size=16 * 1024, compression=CompressionType.ZSTD)
-        writer.start(profile="ros2")
-        channels = {}
-        for topic, msgtype in TOPIC_TYPES.items():
-            schema = writer.register_schema(msgtype, "ros2msg", b"")
-            channels[topic] = writer.register_channel(topic, "cdr", schema)
-        for topic, log_time, payload in messages:
-            writer.add_message(channels[topic], log_time, payload, log_time)
-        writer.finish()
-    return path
-
-
 def test_the_analysis_drops_future_stamps_and_keeps_table_ii(tmp_path):
     trial = simulate(settings=ClosedLoopSettings(duration_s=0.3))
     clean = list(trial_messages(trial))
@@ -283,8 +267,8 @@ def test_the_analysis_drops_future_stamps_and_keeps_table_ii(tmp_path):
                              samples.reference_cdr(200_000, RATE, np.zeros(9))))
             poisoned.append(("/joint_states", log_time + 4000,
                              samples.joint_state_cdr(300_000, RATE, np.zeros(6), np.zeros(3))))
-    good = analyse(open_bag(_write_mcap(tmp_path / "clean.mcap", clean)))
-    bad = analyse(open_bag(_write_mcap(tmp_path / "poisoned.mcap", poisoned)))
+    good = analyse(open_bag(write_mcap(tmp_path / "clean.mcap", clean)))
+    bad = analyse(open_bag(write_mcap(tmp_path / "poisoned.mcap", poisoned)))
     assert bad.rejections.counts == {"/grf: future_stamp": 3, "/controller/state: future_stamp": 1,
                                      "/reference: future_stamp": 1, "/joint_states: future_stamp": 1}
     assert bad.table == good.table and bad.completeness.missing == 0 and bad.samples == 300
