@@ -293,7 +293,6 @@ class SimNode(Node):
         if self.config.mode == "realtime":
             if not self._rt_thread_started:  # the controller is up: start the 1 kHz loop
                 self._rt_thread_started = True
-                self.get_logger().info("sample 0 answered: the 1 kHz loop starts")
                 threading.Thread(target=self._realtime_loop, name="plant_1kHz", daemon=True).start()
             return
         if advance:
@@ -316,6 +315,8 @@ class SimNode(Node):
         set_fifo_priority(self.config.fifo_priority, self.get_logger().warning, whole_process=True)
         loop = FixedRateLoop(self.config.rate_hz, SIM_OVERRUN)
         loop.start()  # sample 0 is answered: step now
+        self.get_logger().info("sample 0 answered: the 1 kHz loop starts")  # once, and after start():
+        # a process stopped from here on misses periods of a running loop (its tests rely on it)
         while not self.run.finished:
             tick = loop.next()
             self.run.missed_periods = loop.missed_periods

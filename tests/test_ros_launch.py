@@ -344,8 +344,9 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (
                 sim_log.exists() and "the 1 kHz loop starts" in sim_log.read_text()):
-            time.sleep(0.05)
-        time.sleep(0.5)
+            time.sleep(0.005)
+        # At once: its loop is running (the line is logged after its start), and the leg, however
+        # it is tracked on a loaded machine, has not had the time to leave its bounds.
         (sim,) = processes_on_domain(domain, module)
         os.kill(sim, signal.SIGSTOP)
         time.sleep(0.3)
