@@ -145,12 +145,15 @@ class ProcessPlant(PlantHandle):
     """A plant that runs as its own process (``python -m ...``), as launch.sh starts it."""
 
     def __init__(self, argv: list[str], node_name: str, domain_id: int, *, realtime: bool = True,
-                 on_stop=None) -> None:
+                 nodes=(), answers_itself: bool = False, on_stop=None) -> None:
+        """``nodes``: the test's own nodes the process needs (spun by the test, e.g. the
+        reference node of a process that answers itself); ``on_stop`` ends them."""
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
         self.log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (closed in stop())
         self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=REPO, env=env,
                                      stdout=self.log, stderr=subprocess.STDOUT, text=True)
-        self.node_name, self.realtime, self.nodes, self._on_stop = node_name, realtime, [], on_stop
+        self.node_name, self.realtime, self.nodes, self._on_stop = node_name, realtime, list(nodes), on_stop
+        self.answers_itself = answers_itself
 
     def finished(self) -> bool:
         return self.proc.poll() is not None
