@@ -12,7 +12,8 @@ for each, so their reports mean the same:
   of sample 0 is that hand-shake (``first_answer_ms``), not the loop's; a command pairs
   with its state in arrival order in lockstep (one command per state), and by the sample
   ``/controller/state`` names when commands carry no stamp (realtime); the summary and
-  the /diagnostics values have the keys the launch summary and the analysis read.
+  the /diagnostics values have the keys the launch summary and the analysis read, the
+  plant's own entries (a rig's link and safety layer) added to them.
 """
 
 from __future__ import annotations
@@ -57,16 +58,24 @@ class StartGate:
 class PlantRun:
     """The counters and clocks of one plant's trial. Times are ``time.perf_counter()``
     seconds. Thread-safe where a realtime loop and the executor share it: the loop adds,
-    the executor reads (plain counters, and LatencyStats has its own lock)."""
+    the executor reads (plain counters, and LatencyStats has its own lock).
 
-    def __init__(self, node_name: str, mode: str, rate_hz: float, log_warning) -> None:
+    ``log_warning``: rejected commands are counted here (``rejects``) and logged through
+    it; None: the plant counts its own (the hardware bridge's safety layer). ``ticks``:
+    the plant keeps period deadlines of its own (the sim's loop), whose lateness is
+    reported; a bridge is paced by its rig and has none.
+    """
+
+    def __init__(self, node_name: str, mode: str, rate_hz: float, log_warning=None, *,
+                 ticks: bool = True) -> None:
         self.node_name = node_name
         self.mode = mode
         self.rate_hz = rate_hz
-        self.rejects = RejectCounter(log_warning)
+        self.ticks = ticks
+        self.rejects = RejectCounter(log_warning) if log_warning is not None else None
         self.latency = LatencyStats()  # state → command, samples 1 on
         self.tick_lateness = LatencyStats()  # realtime: each tick's wake-up against its deadline
-        self.steps = 0  # periods the plant has advanced: the current sample's index
+        self.steps = 0  # periods the plant has advanced (a sim: the current sample's index)
         self.step_rate = RateMeter()
         self.missed_periods = 0
         self.late_commands = 0
@@ -118,9 +127,10 @@ class PlantRun:
         return True
 
     # --- pairing states with their answers ------------------------------------------------
-    def stepped(self) -> None:
-        """The plant advanced one period."""
-        self.steps += 1
+    def stepped(self, to: int | None = None) -> None:
+        """The plant advanced one period, or to ``to`` periods (a rig's sample numbers jump
+        over the periods it missed)."""
+        self.steps = self.steps + 1 if to is None else to
         self.step_rate.tick()
 
     def published(self, k: int, now: float) -> None:
@@ -155,41 +165,54 @@ class PlantRun:
             self.max_tick_lateness_s = lateness_s
 
     # --- reports --------------------------------------------------------------------------
-    def summary(self, now: float) -> dict:
+    def _reports_tick_lateness(self) -> bool:
+        return self.ticks and self.mode == "realtime"
+
+    def summary(self, now: float, plant: dict | None = None) -> dict:
+        """The trial's report; ``plant``: the plant's own entries, before ``extra``."""
         wall = ((self._t_end if self._t_end is not None else now) - self._t_start) if self.started else 0.0
         sim_time = self.steps / self.rate_hz
-        return {"node": self.node_name, "mode": self.mode, "steps": self.steps,
-                "sim_time_s": sim_time, "wall_time_s": wall,
-                "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
-                "missed_periods": self.missed_periods, "late_commands": self.late_commands,
-                "max_tick_lateness_us": self.max_tick_lateness_s * 1e6,
-                "first_answer_ms": None if self.first_answer_s is None else self.first_answer_s * 1e3,
-                "rejected": dict(self.rejects.counts), **self.latency.percentiles_us(),
-                **{f"tick_lateness_{key}": value for key, value in self.tick_lateness.percentiles_us().items()
-                   if self.mode == "realtime"},
-                **self.extra}
+        out = {"node": self.node_name, "mode": self.mode, "steps": self.steps,
+               "sim_time_s": sim_time, "wall_time_s": wall,
+               "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
+               "missed_periods": self.missed_periods, "late_commands": self.late_commands}
+        if self.ticks:
+            out["max_tick_lateness_us"] = self.max_tick_lateness_s * 1e6
+        out["first_answer_ms"] = None if self.first_answer_s is None else self.first_answer_s * 1e3
+        if self.rejects is not None:
+            out["rejected"] = dict(self.rejects.counts)
+        out.update(self.latency.percentiles_us())
+        if self._reports_tick_lateness():
+            out.update({f"tick_lateness_{key}": value
+                        for key, value in self.tick_lateness.percentiles_us().items()})
+        return {**out, **(plant or {}), **self.extra}
 
     def status(self) -> tuple[int, str]:
         """(diagnostic level, message) of the run so far."""
-        level = WARN if (self.rejects.total or self.missed_periods or self.late_commands) else OK
+        rejected = self.rejects.total if self.rejects is not None else 0
+        level = WARN if (rejected or self.missed_periods or self.late_commands) else OK
         if self.exit_code:
             level = ERROR
         state = "finished" if self.finished else ("running" if self.started else "waiting for the controller")
         return level, state
 
-    def diagnostic_values(self, now: float, final: bool = False) -> dict:
+    def diagnostic_values(self, now: float, final: bool = False, plant: dict | None = None) -> dict:
+        """The /diagnostics values (strings); ``plant``: the plant's own, before ``extra``."""
         s = self.summary(now)
         values = {"mode": s["mode"], "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
                   "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.step_rate.rate():.1f}",
                   "real_time_factor": f"{s['real_time_factor']:.4f}",
-                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
-                  "max_tick_lateness_us": f"{s['max_tick_lateness_us']:.1f}",
-                  "first_answer_ms": "" if s["first_answer_ms"] is None else f"{s['first_answer_ms']:.3f}",
-                  **self.latency.values("state_to_command_latency")}
-        if self.mode == "realtime":
+                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"]}
+        if self.ticks:
+            values["max_tick_lateness_us"] = f"{s['max_tick_lateness_us']:.1f}"
+        values["first_answer_ms"] = "" if s["first_answer_ms"] is None else f"{s['first_answer_ms']:.3f}"
+        values.update(self.latency.values("state_to_command_latency"))
+        if self._reports_tick_lateness():
             values.update(self.tick_lateness.values("tick_lateness"))
+        values.update(plant or {})
         values.update({k: (f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else str(v))
                        for k, v in self.extra.items()})
-        values.update(self.rejects.values())
+        if self.rejects is not None:
+            values.update(self.rejects.values())
         values["final"] = str(final).lower()
         return values
