@@ -316,7 +316,7 @@ class ComposedBridge(Composition):
                  options: argparse.Namespace) -> None:
         self.bridge = bridge
         super().__init__(bridge, controller, options, realtime=True, priority=bridge.config.fifo_priority,
-                         extra=bridge.extra)
+                         extra=bridge.run.extra)
         bridge.log_with(self._log_off_the_loop, self._log_off_the_loop_info)
         bridge.composed_loop = self
         bridge.start_io(on_start=self.loop_thread_starts)

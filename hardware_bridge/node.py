@@ -11,7 +11,10 @@ publishes /clock = t_k of the rig sample, like sim_node in realtime mode, so the
 of the stack runs unchanged with ``use_sim_time``; the bridge's own watchdog and timers
 run on the steady clock. k counts rig periods since the bridge's first sample and keeps
 counting across a rig restart, so stamps are strictly increasing; a lost packet or a
-missed rig period is a gap in k, never a shifted sample.
+missed rig period is a gap in k, never a shifted sample. The trial's counters, clocks
+and report keys are sim_node's (:class:`stack_common.plant_run.PlantRun`: the wall clock
+starts with the answer to sample 0, whose latency is ``first_answer_ms``), the rig
+link's and the safety layer's entries added to them.
 
 Threads: a UDP thread receives states (select() with µs timeouts), publishes them and
 enforces the watchdog at every rig period; the executor thread handles commands (sent
@@ -53,7 +56,7 @@ from stack_common.conversions import (
     controller_state_time_from_cdr,
     stamp_for_sample,
 )
-from stack_common.diagnostics import ERROR, OK, WARN, LatencyStats, RateMeter, SentStates, diagnostic_array
+from stack_common.diagnostics import ERROR, WARN, LatencyStats, diagnostic_array
 from stack_common.handover import LatestValue
 from stack_common.parameters import (
     CLOCK_EVERY,
@@ -66,7 +69,7 @@ from stack_common.parameters import (
     positive_number,
 )
 from stack_common.plant_endpoints import CLOCK_EVERY_DEFAULT, create_plant_publishers, sample_messages
-from stack_common.plant_run import PlantSample
+from stack_common.plant_run import START, TIMED_OUT, PlantRun, PlantSample, StartGate
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
@@ -193,10 +196,10 @@ class HardwareBridge(Node):
         self.link = RigLink(cfg.key, cfg.rig_addr, rate_hz=cfg.rate_hz, stale_s=cfg.safety.stale_state_s,
                             hello_period_s=cfg.hello_period_s)
         self.done = Future()
-        self.exit_code = 0
+        # The trial's counters, clocks and report (as sim_node's); the safety layer counts
+        # the rejected commands, the rig paces the bridge (no deadlines of its own).
+        self.run = PlantRun(NODE_NAME, "realtime", cfg.rate_hz, ticks=False)
         self.end_reason: str | None = None
-        self.started = False
-        self.finished = False
         self._ending = False  # _finish is on its way (from the UDP thread)
         # _event publishes diagnostics from under the lock. Composed, the UDP thread alone
         # touches the link and the safety layer: no lock it could wait on.
@@ -211,29 +214,23 @@ class HardwareBridge(Node):
         self._first_command_seq: int | None = None
         self._newest: protocol.StatePacket | None = None
         self._newest_k = -1
-        self._sent_states = SentStates()  # paired with /controller/state for the latency
-        self._last_command_time = -math.inf
+        self._last_command_time = -math.inf  # paired with /controller/state for the latency
         self._answers: dict[int, int] = {}  # command seq -> k it answered (recent only)
         self.rig_faults: Counter[str] = Counter()
-        # /joint_states published -> command received; composed: rig state in -> command out
-        self.latency = LatencyStats()
+        # run.latency: /joint_states published -> command received; composed: rig state in ->
+        # command out
         self.round_trip = LatencyStats()  # rig clock: state sent -> command received
-        self.rate = RateMeter()
         self.commands_sent = 0
         self.safe_commands_sent = 0
-        self.missed_periods = 0
-        self.late_commands = 0
         self.held_samples = 0
-        self.extra: dict = {}  # summary entries of how the bridge runs (composed: its loop's)
         self._last_hold_hello = 0.0
         self._trips_seen = 0
         self._held_for: protocol.StatePacket | None = None
         self._refusal_seen: str | None = None
         self._was_stale = True
         self._events: list[str] = []
-        self._t_start = 0.0
-        self._t_end: float | None = None
         self._wait_started = time.monotonic()
+        self._gate = StartGate(self._wait_started, cfg.wait_timeout_s, settle_s=0.0)
 
         local = source_address(cfg.rig_addr)  # on the interface that routes to the rig only
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -278,6 +275,10 @@ class HardwareBridge(Node):
             + (", composed with the controller" if composed else ""))
 
     @property
+    def exit_code(self) -> int:
+        return self.run.exit_code
+
+    @property
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
@@ -293,7 +294,7 @@ class HardwareBridge(Node):
 
     # --- start-up ---------------------------------------------------------------------------
     def _try_start(self) -> None:
-        if self.started or self.finished:
+        if self.run.started or self.run.finished:
             return
         need = self.config.wait_for_subscribers
         # As sim_node: /joint_states and /grf readers (controller + recorder), /clock one fewer.
@@ -303,13 +304,13 @@ class HardwareBridge(Node):
             ready = ready and self.composed_loop.may_start()
         elif self.sub_cmd is not None:
             ready = ready and matched({"cmd": self.sub_cmd}, {"cmd": 1 if need else 0})
-        if not ready:
-            if time.monotonic() - self._wait_started > self.config.wait_timeout_s:
-                self._finish(1, f"no controller after {self.config.wait_timeout_s:g} s")
+        verdict = self._gate.poll(ready, time.monotonic())
+        if verdict == TIMED_OUT:
+            self._finish(1, f"no controller after {self.config.wait_timeout_s:g} s")
+        if verdict != START:
             return
         self._start_timer.cancel()
-        self._t_start = time.perf_counter()
-        self.started = True  # the UDP thread publishes from the next rig sample on
+        self.run.begin(time.perf_counter())  # the UDP thread publishes from the next rig sample on
 
     # --- the UDP thread ----------------------------------------------------------------------
     def _io_loop(self) -> None:
@@ -366,7 +367,7 @@ class HardwareBridge(Node):
             self._sample0, self._first_command_seq = None, None
         # The first command of the session confirms it to the rig (which then sends its states).
         out = self.safety.output(now)
-        self._send(out.effort if out.safe_hold and not self.finished else (0.0, 0.0, 0.0), safe=True)
+        self._send(out.effort if out.safe_hold and not self.run.finished else (0.0, 0.0, 0.0), safe=True)
 
     def _on_refusal(self, r: Refusal) -> None:
         if r.reason != self._refusal_seen:
@@ -390,7 +391,7 @@ class HardwareBridge(Node):
         if p.cmd_seq and p.cmd_latency_ns != protocol.LATENCY_UNKNOWN:
             self.round_trip.add(p.cmd_latency_ns * 1e-9)
         self._newest = p
-        if not self.started or self.finished or self._ending:
+        if not self.run.started or self.run.finished or self._ending:
             return  # (ending: the trial's last sample is out, nothing after it)
         if self._k_offset is None and not self._start_trial_clock(p, now, prev):
             return
@@ -400,13 +401,13 @@ class HardwareBridge(Node):
         if prev is not None and self.k >= 0 and p.session == prev.session:
             jump = p.step - prev.step
             lost_here = protocol.seq_delta(p.seq, prev.seq) - 1
-            self.missed_periods += max(0, jump - 1 - lost_here)
+            self.run.missed_periods += max(0, jump - 1 - lost_here)
         if p.faults & protocol.RIG_HELD:
             self.held_samples += 1
         elif self.k >= 0 and p.cmd_seq:
             answered = self._answers.get(p.cmd_seq)
             if answered is None or answered < self.k:
-                self.late_commands += 1
+                self.run.late_commands += 1
         self._publish(k, p, now)
         if self.config.n_samples is not None and k + 1 >= self.config.n_samples:
             self._end(0, None)
@@ -455,15 +456,17 @@ class HardwareBridge(Node):
     def _publish(self, k: int, p: protocol.StatePacket, now: float) -> None:
         """Sample k: to the controller's topics, or composed, answered here and handed to
         the observers."""
+        resent = k == self.k  # sample 0 again: its hand-shake is timed from its first time out
         self.k = k
         self._newest_k = k
         sample = self._sample_of(k, p)
         if self.composed_loop is not None:
             self._answer(sample, now)
         else:
-            self._sent_states.published(k, time.perf_counter())
+            if not resent:
+                self.run.published(k, time.perf_counter())
             self.publish_sample(sample)
-        self.rate.tick()
+        self.run.stepped(to=k + 1)
 
     def _answer(self, sample: PlantSample, now: float, publish: bool = True) -> None:
         """Composed, on the UDP thread: the controller's answer to sample k through the safety
@@ -472,8 +475,10 @@ class HardwareBridge(Node):
         answer = self.composed_loop.answer(sample)
         if answer is not None:
             self._command(answer.effort, now)
-            if sample.k > 0:  # (sample 0's is the start-up hand-shake)
-                self.latency.add(time.perf_counter() - t_in)
+            t_out = time.perf_counter()
+            # Sample 0's is the start-up hand-shake, from its first time out (as control_loop's).
+            self.run.answered_after(sample.k, t_out - (self.run.started_at if sample.k == 0 else t_in))
+            self.run.command_arrived(t_out)  # (the trial clock starts with sample 0's answer)
         if publish:
             self.composed_loop.observe(sample, answer)
         elif answer is not None:
@@ -482,7 +487,7 @@ class HardwareBridge(Node):
     def _command(self, values, now: float) -> None:
         """A command from the controller: through the safety layer (clamped, or rejected and
         counted), and what may go to the rig sent at once. Caller holds the lock."""
-        if self.finished:
+        if self.run.finished:
             return  # after the run nothing but zero goes to the rig
         verdict = self.safety.on_command(values, now)
         if verdict not in ("ok", "clamped"):
@@ -499,7 +504,7 @@ class HardwareBridge(Node):
                 self._reset_done = request, self._reset_now()
             stale = self.link.stale(now)
             out = self.safety.output(now)
-            if self.finished:  # the run is over: the rig is held at zero until the bridge exits
+            if self.run.finished:  # the run is over: the rig is held at zero until the bridge exits
                 out = SafeOutput((0.0, 0.0, 0.0), "finished")
             elif self._k_offset is None and self.safety.latched:
                 self._end(1, f"the safety layer latched before the trial started: {self.safety.latched}")
@@ -513,10 +518,10 @@ class HardwareBridge(Node):
                 self._trips_seen = self.safety.watchdog_trips
                 self._event(f"watchdog: no valid command for {self.config.safety.watchdog_s * 1e3:g} ms, "
                             f"{self.config.safety.watchdog_mode} effort")
-            if stale and self.started and not self._was_stale:
+            if stale and self.run.started and not self._was_stale:
                 self._event(f"rig silent for {self.config.safety.stale_state_s * 1e3:g} ms")
             self._was_stale = stale
-            if not self.finished:
+            if not self.run.finished:
                 hello = self.link.hello(now)
                 if hello is not None:
                     self._sendto(hello)
@@ -567,8 +572,9 @@ class HardwareBridge(Node):
             if values is None:
                 self.safety.reject(reason)
                 return
-            if not self.finished:
+            if not self.run.finished:
                 self._last_command_time = time.perf_counter()
+                self.run.command_arrived(self._last_command_time)
             self._command(values, now)
 
     def _on_controller_state(self, data: bytes) -> None:
@@ -578,9 +584,7 @@ class HardwareBridge(Node):
             return
         k = int(round(t_s * self.config.rate_hz))
         with self._lock:
-            latency = self._sent_states.answered(k, self._last_command_time)
-            if latency is not None:
-                self.latency.add(latency)
+            self.run.answered(k, self._last_command_time)
 
     def _on_reset(self, request, response):
         if self.composed:
@@ -622,47 +626,52 @@ class HardwareBridge(Node):
 
     def _report_event(self, text: str) -> None:
         self.get_logger().warning(text)
-        if self.started:
+        if self.run.started:
             self._publish_diagnostics()
 
     # --- reports ------------------------------------------------------------------------------
     def summary(self) -> dict:
-        wall = (self._t_end or time.perf_counter()) - self._t_start if self.started else 0.0
-        steps = self.k + 1
-        sim_time = steps / self.config.rate_hz
-        return {"node": NODE_NAME, "mode": "realtime", "steps": steps, "sim_time_s": sim_time,
-                "wall_time_s": wall, "real_time_factor": sim_time / wall if wall > 0 else float("nan"),
-                "missed_periods": self.missed_periods, "late_commands": self.late_commands,
-                "states_received": self.link.received, "states_lost": self.link.lost,
-                "rig_restarts": self.link.restarts, "rig_sessions": self.link.handshakes,
-                "rig_refusals": dict(self.link.refusals),
-                "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
-                "end_reason": self.end_reason,
-                "rejected_packets": dict(self.link.rejected),
-                "rejected_commands": dict(self.safety.rejected),
-                **self.latency.percentiles_us(),
-                **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()},
-                **self.extra}
+        """The trial's report (PlantRun's keys, as sim_node's) with the rig link's and the
+        safety layer's."""
+        return self.run.summary(time.perf_counter(), plant={
+            "states_received": self.link.received, "states_lost": self.link.lost,
+            "rig_restarts": self.link.restarts, "rig_sessions": self.link.handshakes,
+            "rig_refusals": dict(self.link.refusals),
+            "watchdog_trips": self.safety.watchdog_trips, "latched_fault": self.safety.latched,
+            "end_reason": self.end_reason,
+            "rejected_packets": dict(self.link.rejected),
+            "rejected_commands": dict(self.safety.rejected),
+            **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}})
 
     def _publish_diagnostics(self, final: bool = False) -> None:
-        if self.finished and not final:
+        if self.run.finished and not final:
             return  # the final status stays the last one (in the bag too)
+        local = self.sock.getsockname() if self.sock.fileno() >= 0 else ("closed", 0)
         with self._lock:
-            s = self.summary()
             safety = self.safety.status()
             link = self.link.status()
             out = self.safety.output(time.monotonic())
-        level = OK
-        if (out.reason == "watchdog" or self.link.rejected or self.safety.rejected or self.link.lost
-                or self.missed_periods or self.late_commands):
+            values = self.run.diagnostic_values(time.perf_counter(), final, plant={
+                "rig": f"{self.config.rig_addr[0]}:{self.config.rig_addr[1]}",
+                "local": f"{local[0]}:{local[1]}", "output": out.reason,
+                "held_samples": self.held_samples, "commands_sent": self.commands_sent,
+                "safe_commands_sent": self.safe_commands_sent,
+                **self.round_trip.values("rig_round_trip"), **safety, **link,
+                "rejected_packets_total": sum(self.link.rejected.values()),
+                **{f"rejected_packets.{k}": v for k, v in sorted(self.link.rejected.items())},
+                **{f"rig_flags.{k}": v for k, v in sorted(self.rig_faults.items())},
+                "last_events": " | ".join(self._events) or "none"})
+        level, _ = self.run.status()  # WARN: missed periods, late commands; ERROR: a failed run
+        if level != ERROR and (out.reason == "watchdog" or self.link.rejected or self.safety.rejected
+                               or self.link.lost):
             level = WARN
-        if self.safety.latched or (self.started and link["rig_stale"] == "true") or self.exit_code:
+        if self.safety.latched or (self.run.started and link["rig_stale"] == "true"):
             level = ERROR
-        if self.finished:
+        if self.run.finished:
             state = "finished" + (f": {self.end_reason}" if self.end_reason else "")
         elif self.link.session is None:
             state = f"no session with the rig ({link['link']})"
-        elif not self.started:
+        elif not self.run.started:
             state = "waiting for the controller"
         elif self.safety.latched:
             state = f"FAULT latched, zero effort: {self.safety.latched}"
@@ -671,23 +680,6 @@ class HardwareBridge(Node):
         else:
             state = {"ok": "running", "no_command": "running, zero effort until the first command",
                      "watchdog": "WATCHDOG: no valid command, safe effort"}[out.reason]
-        local = self.sock.getsockname() if self.sock.fileno() >= 0 else ("closed", 0)
-        values = {"mode": "realtime", "rig": f"{self.config.rig_addr[0]}:{self.config.rig_addr[1]}",
-                  "local": f"{local[0]}:{local[1]}",
-                  "steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.6f}",
-                  "wall_time_s": f"{s['wall_time_s']:.6f}", "step_rate_hz": f"{self.rate.rate():.1f}",
-                  "real_time_factor": f"{s['real_time_factor']:.4f}", "output": out.reason,
-                  "missed_periods": s["missed_periods"], "late_commands": s["late_commands"],
-                  "held_samples": self.held_samples, "commands_sent": self.commands_sent,
-                  "safe_commands_sent": self.safe_commands_sent,
-                  **self.latency.values("state_to_command_latency"),
-                  **self.round_trip.values("rig_round_trip"), **safety, **link,
-                  "rejected_packets_total": sum(self.link.rejected.values()),
-                  **{f"rejected_packets.{k}": v for k, v in sorted(self.link.rejected.items())},
-                  **{f"rig_flags.{k}": v for k, v in sorted(self.rig_faults.items())},
-                  "last_events": " | ".join(self._events) or "none",
-                  **{k: (f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in self.extra.items()},
-                  "final": str(final).lower()}
         self.pub_diag.publish(diagnostic_array(stamp_for_sample(max(self.k, 0), self.config.rate_hz),
                                                NODE_NAME, level, state, values))
 
@@ -701,12 +693,9 @@ class HardwareBridge(Node):
 
     def _finish(self, code: int, reason: str | None = None) -> None:
         with self._lock:
-            if self.finished:
+            if not self.run.end(code, time.perf_counter()):
                 return
-            self.finished = True
-            self.exit_code = code
             self.end_reason = reason
-            self._t_end = time.perf_counter()
         if reason:
             self.get_logger().error(reason)
             print(f"hardware_bridge: error: {reason}", file=sys.stderr, flush=True)
@@ -735,7 +724,7 @@ class HardwareBridge(Node):
             self._io.join(timeout=1.0)
         with self._lock:  # end the session: the rig holds the leg and may take the next one
             self._send((0.0, 0.0, 0.0), safe=True, close=True)
-        if not self.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
+        if not self.run.finished:  # stopped before the end of its run (Ctrl-C, launch.sh stopping it)
             if self.composed_loop is not None:
                 self.composed_loop.finishing()
             with self._lock:
