@@ -58,9 +58,10 @@ from rig_emulator.process import REPO, EmulatorProcess
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 COMPOSED_DOMAIN_OFFSET = 60  # a composed stack's domain: the distributed one's + 60
-# The references the reference node publishes ahead (s at 1 kHz): a composed controller
-# answers this long after the node is gone.
-LOOKAHEAD_S = next(spec.default for spec in REFERENCE_SPECS if spec.name == "lookahead") / 1000.0
+RATE_HZ = 1000.0  # the stacks' rate (rig_helpers.Stack)
+# The references the reference node publishes ahead (s): a composed controller answers this
+# long after the node is gone.
+LOOKAHEAD_S = next(spec.default for spec in REFERENCE_SPECS if spec.name == "lookahead") / RATE_HZ
 # The bridge's position limits just inside the emulator's end stops, for the tests that need
 # the rig driven for a while: on a loaded machine the posture hold (and the composed adaptive
 # controller) lets the leg drift beyond the default limits within tens of commands.
@@ -192,9 +193,17 @@ def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory, topo
     assert worst <= (WATCHDOG_S + 0.003) * 1e9, (
         f"effort {worst / 1e6:.2f} ms (rig time) after the last command reached the rig")
     # The bridge forwards no backlog (history 1), so the last command is at most one
-    # scheduling delay of the bridge late (a loaded machine: bounded loosely); composed, the
-    # controller answers until the references it holds run out.
-    assert last_rx - killed_at < (0.1 + (LOOKAHEAD_S if topology == "composed" else 0.0)) * 1e9
+    # scheduling delay of the bridge late (a loaded machine: bounded loosely).
+    if topology == "distributed":
+        assert last_rx - killed_at < 0.1e9
+    else:
+        # Composed, the controller answers until the references it holds run out: a look-ahead
+        # of samples, whose sample is the rig's step, so on the rig's steps (a stall of the
+        # bridge's process skips samples, one of the emulator's freezes them; wall time
+        # stretches under either).
+        step = rec["step"]
+        steps = int(step[np.searchsorted(t, last_rx)] - step[np.searchsorted(t, killed_at)])
+        assert steps < (0.1 + LOOKAHEAD_S) * RATE_HZ, f"{steps} rig steps from the kill to the last command"
     bag = read_bag(stack.bag)
     assert int(bag["bridge"]["watchdog_trips"]) >= 1
 
