@@ -49,7 +49,6 @@ import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from controller_node.composed import LoopController
@@ -58,7 +57,7 @@ from hardware_bridge.node import HardwareBridge
 from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
 from stack_common.handover import ObserverOutbox
-from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, make_executor
+from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
 from stack_common.plant_run import START, TIMED_OUT
 from stack_common.ros_time import set_fifo_priority, steady_clock
 from stack_common.rt_thread import name_this_thread
@@ -350,7 +349,7 @@ def main(args=None) -> int:
     die_with_parent()
     if options.publication is not None:
         os.environ["RMW_FASTRTPS_PUBLICATION_MODE"] = options.publication.upper()
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    join_ros(argv)
     sys.setswitchinterval(options.switch_interval_us * 1e-6)
     plant = controller = composed = None
     code = 0

@@ -30,11 +30,10 @@ import time
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.signals import SignalHandlerOptions
 
 from prosthesis_core.bounds import Bound
 from stack_common import contract as c
-from stack_common.node_main import die_with_parent, make_executor
+from stack_common.node_main import die_with_parent, join_ros, make_executor
 from stack_common.parameters import FIFO_PRIORITY, Spec, declare
 from stack_common.polled import PolledSubscription, PolledSubscriptions
 from stack_common.ros_time import set_fifo_priority, steady_clock
@@ -201,7 +200,7 @@ class _Source:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    join_ros(args)
     signals = []
 
     def on_signal(signum, _frame) -> None:

@@ -17,13 +17,12 @@ from pathlib import Path
 
 import rclpy
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
 from .cli_args import json_text, positive_int
 from .gc_policy import freeze_startup_heap
-from .node_main import die_with_parent, make_executor
+from .node_main import die_with_parent, join_ros, make_executor
 
 
 def _overrides(values: dict) -> list[Parameter]:
@@ -112,7 +111,7 @@ def main(argv=None) -> int:
         controller = load_parameters(args.params) if args.params else ControllerParameters()
     except ParameterFileError as exc:
         parser.error(str(exc))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    join_ros()
     signals: list[int] = []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda s, _f: signals.append(s))

@@ -82,10 +82,9 @@ def main(argv=None) -> int:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
-    from rclpy.signals import SignalHandlerOptions
 
     from .contract import DIAGNOSTICS, DIAGNOSTICS_QOS, with_own_clock
-    from .node_main import die_with_parent, make_executor
+    from .node_main import die_with_parent, join_ros, make_executor
 
     argv = sys.argv if argv is None else argv
     parser = argparse.ArgumentParser(prog="python -m stack_common.launch_progress", description=__doc__)
@@ -100,7 +99,7 @@ def main(argv=None) -> int:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda s, _f: stop.append(s))
     die_with_parent()
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    join_ros(argv)
     progress = TrialProgress()
     node = Node("launch_progress", **with_own_clock({}))
 

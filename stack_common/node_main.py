@@ -20,6 +20,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from .fastdds_shm import clean_before_joining
 from .gc_policy import freeze_startup_heap
 
 
@@ -81,6 +82,14 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def join_ros(args=None) -> None:
+    """``rclpy.init`` for a process of the stack: signals are the process's own (rclpy
+    installs no handler), and first the shared-memory files a killed process left go
+    (one of them would hang this process in its first ``Node()``: stack_common.fastdds_shm)."""
+    clean_before_joining()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+
+
 def run_node(factory, args=None) -> int:
     """Build the node with ``factory()``, spin it, return its exit code.
 
@@ -89,7 +98,7 @@ def run_node(factory, args=None) -> int:
     """
     stop = _StopSignals()
     die_with_parent()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    join_ros(args)
     node = None
     code = 0
     try:
