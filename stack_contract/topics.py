@@ -40,7 +40,11 @@ COMMAND_QOS = Qos(1000)
 REFERENCE_QOS = Qos(1000, transient_local=True)
 CONTROLLER_STATE_QOS = Qos(1000)
 DIAGNOSTICS_QOS = Qos(10)
-CLOCK_QOS = Qos(1000)
+# Transient local: a reader that matches after sample 0 went out (the recorder, when
+# discovery finds its /clock reader later than its /joint_states one) still gets it; the
+# plant waits for its readers of /joint_states and /grf, and /clock has more readers (every
+# node with sim time) than it can count on. Once seen here: a lockstep bag with 100 of its 101.
+CLOCK_QOS = Qos(1000, transient_local=True)
 
 
 @dataclass(frozen=True)
