@@ -56,6 +56,10 @@ class LoopController:
         k = sample.k
         rate = session.rate_hz
         ns = stamp_ns(k, rate)
+        # The plant's own sample, in this process: its stamp is the clock. A rig's states lost
+        # in a burst make k jump past the bound a topic's stamp is held to, and the next five
+        # samples were rejected as from the future (and left unanswered).
+        session.clock.follow(ns, now)
         reference = self.references.get(k)
         if reference is not None:  # sample k's own: within the window the executor checked
             session.on_reference(ReferenceSample(k, reference), now)

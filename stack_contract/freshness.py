@@ -98,6 +98,14 @@ class PlantClock:
             return None
         return self._rejection(what, stamp_ns, excess, self.bound_ns)
 
+    def follow(self, stamp_ns: int, now_s: float) -> None:
+        """The plant itself says its clock is at ``stamp_ns`` (composed, in this process: no
+        stamp to doubt, and a jump is the plant's, a rig's lost states among them). It moves
+        the clock there, never back."""
+        if stamp_ns >= self.newest_ns:
+            self.newest_ns, self.at_s = stamp_ns, now_s
+        self._jump = None
+
     def _rejection(self, what: str, stamp_ns: int, excess_ns: int, bound_ns: int) -> MessageRejected:
         return MessageRejected(FUTURE_STAMP, f"{what} stamped {stamp_ns * 1e-9:.6f} s, "
                                f"{excess_ns * 1e-9:.6g} s beyond its bound ({bound_ns * 1e-9:g} s, plus "

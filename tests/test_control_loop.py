@@ -21,7 +21,8 @@ from prosthesis_core.plant import PlantConfig, PlantSimulator
 from sim_node.node import SIM_OVERRUN
 from sim_node.session import STATE_RULE, SimSession
 from stack_common.handover import LatestValue, ObserverOutbox, ReferenceWindow
-from stack_common.plant_run import PlantRun
+from stack_common.plant_run import PlantRun, PlantSample
+from stack_contract.rules import FUTURE_STAMP
 from tests.fake_clock import FakeClock
 
 RATE = 1000.0
@@ -112,6 +113,20 @@ def test_a_missing_reference_holds_the_command_counts_it_then_the_watchdog_zeroe
     assert run.late_commands + counters.watchdog_events == 200
     assert counters.rejects.counts[MISSING_REFERENCE] == 199
     assert all(np.all(s.effort == 0.0) for s in observed.samples[160:])
+
+
+def test_a_jump_in_the_plants_samples_is_answered_not_taken_for_a_future_stamp():
+    """A rig's states lost in a burst: the bridge's next sample is 60 periods on, at once. A
+    topic's stamp that far ahead of the newest would be rejected (future_stamp); the
+    plant's own sample, in the process, is the clock."""
+    clock = FakeClock()
+    loop, _, _, gait = build("realtime", 200, None, clock)
+    controller = loop.controller
+    state = loop.plant.sample().state
+    for k in (0, 1, 2, 62, 63):
+        answer = controller.answer(PlantSample(k, state, np.zeros(3), (0.0, 0.0)), wait=False)
+        assert answer is not None and answer.k == k, k
+    assert FUTURE_STAMP not in controller.counters.rejects.counts
 
 
 def test_a_parameter_set_reaches_the_loop_at_its_next_tick():
