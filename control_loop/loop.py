@@ -15,9 +15,11 @@ State → command latency is 1–3 (the plant's measurement in hand → the comm
 on the same terms as the standalone sim's (its state published → the command arrived).
 Sample 0 is the start-up hand-shake: it waits for its reference (up to the controller's
 ``startup_timeout_s``), and its latency is ``first_answer_ms``. Then, in realtime, the
-fixed-rate loop (:class:`stack_common.fixed_rate.FixedRateLoop`, the sim's overrun
-policy) runs a tick per period; in lockstep the ticks follow one another at once, each
-sample waiting for its reference as the standalone controller does.
+loop waits until the references reach the controller's ``start_lookahead`` samples ahead
+(:meth:`LoopController.wait_for_lookahead`) and the fixed-rate loop
+(:class:`stack_common.fixed_rate.FixedRateLoop`, the sim's overrun policy) runs a tick per
+period; in lockstep the ticks follow one another at once, each sample waiting for its
+reference as the standalone controller does.
 
 A tick whose sample the controller could not answer (its reference missing) applies the
 newest effort again and counts a late command, as the standalone plant does when no
@@ -60,6 +62,8 @@ class ControlLoop:
         self.fixed_rate: FixedRateLoop | None = None
         self.on_tick: Callable[[int], None] | None = None  # a test's probe, after each tick
         self.on_realtime_start: Callable[[], None] | None = None
+        self.lookahead_wait_s = 0.0  # realtime: how long the first period waited for references
+        self.lookahead_in_time = True  # ... and whether they came within startup_timeout_s
         self.profile: np.ndarray | None = None  # (n, len(PROFILE_POINTS)): perf_counter s per tick
 
     def record_profile(self, max_ticks: int) -> None:
@@ -79,6 +83,10 @@ class ControlLoop:
         run.begin(self._perf())
         self.step(wait=True)
         if self.realtime:
+            t_wait = self._perf()
+            last_k = None if self.plant.n_samples is None else self.plant.n_samples - 1
+            self.lookahead_in_time = self.controller.wait_for_lookahead(last_k)
+            self.lookahead_wait_s = self._perf() - t_wait
             self.fixed_rate = FixedRateLoop(self.rate_hz, self.overrun, clock_ns=self._clock_ns,
                                             sleep=self._sleep)
             self.fixed_rate.start()  # sample 0 is answered: sample 1 now

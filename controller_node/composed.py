@@ -14,7 +14,10 @@ samples the same way:
 * lockstep (no deadline) and sample 0 in either mode (the start-up hand-shake) wait for
   the reference up to ``reference_timeout_s`` (``startup_timeout_s`` for sample 0), then
   the sample is answered with zero effort, as the standalone node's watchdog does;
-* a parameter set made on the executor thread is applied at the start of the next tick.
+* a parameter set made on the executor thread is applied at the start of the next tick;
+* realtime, the first period waits until the references reach ``start_lookahead``
+  samples past sample 0 (at most ``startup_timeout_s``): a reference node slow to start
+  would leave the first samples unanswered; from then on it keeps its own look-ahead.
 """
 
 from __future__ import annotations
@@ -43,6 +46,31 @@ class LoopController:
         self.parameter_sets = parameter_sets
         self._clock = clock
         self._should_stop = should_stop  # a wait for a reference ends early when the process stops
+
+    start_lookahead = 0  # samples past sample 0 the first realtime period waits for (0: none)
+
+    def lookahead_target(self, last_k: int | None) -> int:
+        """The sample whose reference the first realtime period waits for (0: none); the
+        trial's last sample at most."""
+        return self.start_lookahead if last_k is None else min(self.start_lookahead, last_k)
+
+    def has_lookahead(self, last_k: int | None) -> bool:
+        """Whether the references reach the target, without waiting (a rig-paced loop asks at
+        each rig state). They arrive in order: with the target's in, every one before it is."""
+        target = self.lookahead_target(last_k)
+        return target <= 0 or self.references.get(target) is not None
+
+    def wait_for_lookahead(self, last_k: int | None) -> bool:
+        """The sim's loop before its first period: until the references reach the target, at
+        most ``startup_timeout_s`` (ends early when the process stops). False: not in time."""
+        target = self.lookahead_target(last_k)
+        deadline = self._clock() + self.session.startup_timeout_s
+        while not self.has_lookahead(last_k):
+            remaining = deadline - self._clock()
+            if remaining <= 0 or self._should_stop():
+                return False
+            self.references.wait_for(target, min(remaining, _WAIT_SLICE_S))
+        return True
 
     def answer(self, sample: PlantSample, wait: bool) -> Answer | None:
         """The answer to sample k (an effort to apply), or None: nothing new to apply.

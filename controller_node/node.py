@@ -98,6 +98,14 @@ NODE_SPECS = (
          "real-time run)", FIFO_PRIORITY, read_only=True),
     Spec("startup_timeout_s", STARTUP_TIMEOUT_S, "sample 0's wait for its GRF and reference "
          "(session.py): discovery can be slow", WAIT_TIMEOUT_S, read_only=True),
+    # A reference node slow at the start (a loaded machine) once left sample 48 without its
+    # reference, and the leg was lost; the reference node keeps its look-ahead (500) from then on.
+    Spec("start_lookahead", 100, "composed, realtime: the first period waits (at most "
+         "startup_timeout_s) until the references reach this many samples past sample 0, so a "
+         "reference node slow to start costs no answers; 0: no wait",
+         Bound(0, c.REFERENCE_QOS.depth - 1, "samples", "below the reference node's look-ahead (500; "
+               "beyond it the wait lasts startup_timeout_s) and the /reference history",
+               integer=True), read_only=True),
     # 1: a controller that fell behind answers the newest sample, not a backlog (realtime). In
     # lockstep at most one real sample is in flight, and a deeper history (launch.sh: 16) keeps
     # a stray message on the topic from displacing it (with 1, one displaced state stalled the
@@ -129,6 +137,7 @@ class ControllerNode(Node):
         wait = values["wait_for_subscribers"]
         self.wait_for_subscribers = wait
         self.session.startup_timeout_s = values["startup_timeout_s"]
+        self.start_lookahead = values["start_lookahead"]
         self.ready = wait == 0
         self._matched_at = None
         self.counters = ControllerCounters(self.get_logger().warning)

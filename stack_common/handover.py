@@ -65,7 +65,8 @@ class ReferenceWindow:
         return value if self._k[i] == k else None
 
     def wait_for(self, k: int, timeout_s: float):
-        """Lockstep only: sample k's reference, waiting up to ``timeout_s``; None if it did not come."""
+        """Sample k's reference, waiting up to ``timeout_s`` (lockstep, and a realtime loop
+        before its first period, never within one); None if it did not come."""
         value = self.get(k)
         if value is not None or timeout_s <= 0:
             return value

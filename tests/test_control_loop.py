@@ -5,6 +5,9 @@ reference (held command, counted, then the watchdog's zero effort)."""
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
 
@@ -113,6 +116,41 @@ def test_a_missing_reference_holds_the_command_counts_it_then_the_watchdog_zeroe
     assert run.late_commands + counters.watchdog_events == 200
     assert counters.rejects.counts[MISSING_REFERENCE] == 199
     assert all(np.all(s.effort == 0.0) for s in observed.samples[160:])
+
+
+def test_the_first_period_waits_until_the_references_reach_the_start_lookahead():
+    """A reference node slow to start: references 0..19 in at sample 0's answer, the rest
+    put by another thread later. The first period starts only once sample 100's is in, and
+    then every sample is answered in its own period."""
+    clock = FakeClock()
+    loop, observed, window, gait = build("realtime", 300, range(20), clock)
+    loop.controller.start_lookahead = 100
+    at_start = []
+    loop.on_realtime_start = lambda: at_start.append(window.newest)
+
+    def late_references() -> None:
+        time.sleep(0.05)
+        for k in range(20, 300):
+            window.put(k, gait.sample(k / RATE))
+
+    writer = threading.Thread(target=late_references)
+    writer.start()
+    loop.run()
+    writer.join()
+    assert at_start[0] >= 100 and loop.lookahead_in_time
+    assert [a.k for a in observed.answers] == list(range(300)) and loop.plant.run.late_commands == 0
+
+
+def test_references_that_never_reach_the_start_lookahead_end_the_wait_at_the_startup_timeout():
+    """On the real clock (the wait's bound is startup_timeout_s): the loop then runs, the
+    samples without a reference counted as ever."""
+    loop, observed, _, _ = build("realtime", 40, range(20))
+    loop.controller.start_lookahead = 100
+    loop.controller.session.startup_timeout_s = 0.2
+    loop.run()
+    assert not loop.lookahead_in_time and loop.lookahead_wait_s >= 0.2
+    assert loop.plant.run.steps == 40 and [a.k for a in observed.answers][:20] == list(range(20))
+    assert loop.controller.counters.rejects.counts[MISSING_REFERENCE] >= 1
 
 
 def test_a_jump_in_the_plants_samples_is_answered_not_taken_for_a_future_stamp():

@@ -96,7 +96,7 @@ def test_the_descriptors_ranges_are_the_cores(tmp_path):
                 sim["mode"].additional_constraints
             read_only = {name for name, d in controller.items() if d.read_only}
             assert read_only == {"rate_hz", "wait_for_subscribers", "watchdog_period_s", "fifo_priority",
-                                 "startup_timeout_s", "input_depth"}
+                                 "startup_timeout_s", "input_depth", "start_lookahead"}
             assert all(d.read_only for d in sim.values()) and all(d.read_only for d in bridge.values())
         finally:
             for node in nodes:
