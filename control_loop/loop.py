@@ -62,8 +62,6 @@ class ControlLoop:
         self.fixed_rate: FixedRateLoop | None = None
         self.on_tick: Callable[[int], None] | None = None  # a test's probe, after each tick
         self.on_realtime_start: Callable[[], None] | None = None
-        self.lookahead_wait_s = 0.0  # realtime: how long the first period waited for references
-        self.lookahead_in_time = True  # ... and whether they came within startup_timeout_s
         self.profile: np.ndarray | None = None  # (n, len(PROFILE_POINTS)): perf_counter s per tick
 
     def record_profile(self, max_ticks: int) -> None:
@@ -83,10 +81,8 @@ class ControlLoop:
         run.begin(self._perf())
         self.step(wait=True)
         if self.realtime:
-            t_wait = self._perf()
-            last_k = None if self.plant.n_samples is None else self.plant.n_samples - 1
-            self.lookahead_in_time = self.controller.wait_for_lookahead(last_k)
-            self.lookahead_wait_s = self._perf() - t_wait
+            n = self.plant.n_samples
+            self.controller.wait_for_lookahead(None if n is None else n - 1)
             self.fixed_rate = FixedRateLoop(self.rate_hz, self.overrun, clock_ns=self._clock_ns,
                                             sleep=self._sleep)
             self.fixed_rate.start()  # sample 0 is answered: sample 1 now

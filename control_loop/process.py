@@ -157,14 +157,15 @@ class Composition:
         extra["topology"] = "composed"
         self.executor_tid = threading.get_native_id()  # built on the thread that spins
 
-    def lookahead_note(self, waited_s: float) -> str:
-        return (f"after {waited_s * 1e3:.1f} ms for the references to sample "
-                f"{self.loop_controller.start_lookahead} ahead")
-
-    def lookahead_missed(self) -> str:
-        ctl = self.controller
-        return (f"the references did not reach {ctl.start_lookahead} samples ahead within startup_timeout_s "
-                f"({ctl.session.startup_timeout_s:g} s; newest {ctl.references.newest}): the loop runs, a "
+    def log_lookahead(self, what: str) -> None:
+        """``what`` happened after the start-up wait for the references (LoopController.lookahead_ready)."""
+        lc = self.loop_controller
+        self._log_off_the_loop_info(f"{what} (after {lc.lookahead_waited_s * 1e3:.1f} ms for the references "
+                                    f"to sample {lc.start_lookahead} ahead)")
+        if not lc.lookahead_in_time:
+            self._log_off_the_loop(
+                f"the references did not reach {lc.start_lookahead} samples ahead within startup_timeout_s "
+                f"({lc.session.startup_timeout_s:g} s; newest {lc.references.newest}): the loop runs, a "
                 f"sample without its reference is counted missing_reference (start_lookahead above the "
                 f"reference node's lookahead?)")
 
@@ -245,16 +246,10 @@ class ComposedLoop(Composition):
             realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
         if options.profile is not None:
             self.loop.record_profile(sim.config.n_samples or 600_000)
-        self.loop.on_realtime_start = self._realtime_starts
+        self.loop.on_realtime_start = lambda: self.log_lookahead("sample 0 answered: the 1 kHz loop starts")
         self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
         self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
         sim.composed_loop = self  # the plant node knows what drives it (tests reach the loop so)
-
-    def _realtime_starts(self) -> None:
-        self._log_off_the_loop_info(f"sample 0 answered: the 1 kHz loop starts "
-                                    f"({self.lookahead_note(self.loop.lookahead_wait_s)})")
-        if not self.loop.lookahead_in_time:
-            self._log_off_the_loop(self.lookahead_missed())
 
     # --- observers ---------------------------------------------------------------------------
     def _publish_sample(self, sample) -> None:
@@ -336,7 +331,6 @@ class ComposedBridge(Composition):
                          extra=bridge.run.extra)
         bridge.log_with(self._log_off_the_loop, self._log_off_the_loop_info)
         bridge.composed_loop = self
-        self._lookahead_asked: float | None = None  # when sample 0 was first asked
         self._lookahead_done = False
         bridge.start_io(on_start=self.loop_thread_starts)
 
@@ -347,29 +341,17 @@ class ComposedBridge(Composition):
     def answer(self, sample):
         """On the loop's thread: the controller's answer to sample k, or None."""
         t0 = time.perf_counter()
-        if sample.k == 0 and not self._lookahead_done and not self._lookahead_ready(t0):
-            return None
+        if sample.k == 0 and not self._lookahead_done:
+            n = self.bridge.config.n_samples
+            if not self.loop_controller.lookahead_ready(None if n is None else n - 1):
+                return None  # the rig held: sample 0 is asked again at its next state
+            self._lookahead_done = True
+            self.log_lookahead("sample 0 goes to the controller")
         answer = self.loop_controller.answer(sample, wait=False)
         if answer is not None:
             self.controller.counters.latency.add(time.perf_counter() - t0)
             self.controller.counters.commands.tick()
         return answer
-
-    def _lookahead_ready(self, now: float) -> bool:
-        """Sample 0 waits (the rig held) until the references reach ``start_lookahead``, at
-        most ``startup_timeout_s`` from its first ask."""
-        if self._lookahead_asked is None:
-            self._lookahead_asked = now
-        waited = now - self._lookahead_asked
-        n = self.bridge.config.n_samples
-        ready = self.loop_controller.has_lookahead(None if n is None else n - 1)
-        if not ready and waited < self.controller.session.startup_timeout_s:
-            return False
-        self._lookahead_done = True
-        self._log_off_the_loop_info(f"sample 0 goes to the controller {self.lookahead_note(waited)}")
-        if not ready:
-            self._log_off_the_loop(self.lookahead_missed())
-        return True
 
     def observe(self, sample, answer) -> None:
         """On the loop's thread, after the command went out: the sample and the answer to

@@ -48,29 +48,30 @@ class LoopController:
         self._should_stop = should_stop  # a wait for a reference ends early when the process stops
 
     start_lookahead = 0  # samples past sample 0 the first realtime period waits for (0: none)
+    lookahead_waited_s = 0.0  # how long it waited, from the first ask
+    lookahead_in_time = True  # whether the references came within startup_timeout_s
+    _lookahead_asked: float | None = None
 
-    def lookahead_target(self, last_k: int | None) -> int:
-        """The sample whose reference the first realtime period waits for (0: none); the
-        trial's last sample at most."""
-        return self.start_lookahead if last_k is None else min(self.start_lookahead, last_k)
+    def lookahead_ready(self, last_k: int | None) -> bool:
+        """Polled before the first realtime period (a rig-paced loop asks at each rig state):
+        True once the references reach ``start_lookahead`` samples past sample 0 (the trial's
+        last at most; they arrive in order, so with the target's in, every one before it is),
+        or once ``startup_timeout_s`` has passed since the first ask (``lookahead_in_time``
+        then False: the loop runs without them, a missing one counted as ever)."""
+        now = self._clock()
+        if self._lookahead_asked is None:
+            self._lookahead_asked = now
+        self.lookahead_waited_s = now - self._lookahead_asked
+        target = self.start_lookahead if last_k is None else min(self.start_lookahead, last_k)
+        if target <= 0 or self.references.get(target) is not None:
+            return True
+        self.lookahead_in_time = self.lookahead_waited_s < self.session.startup_timeout_s
+        return not self.lookahead_in_time
 
-    def has_lookahead(self, last_k: int | None) -> bool:
-        """Whether the references reach the target, without waiting (a rig-paced loop asks at
-        each rig state). They arrive in order: with the target's in, every one before it is."""
-        target = self.lookahead_target(last_k)
-        return target <= 0 or self.references.get(target) is not None
-
-    def wait_for_lookahead(self, last_k: int | None) -> bool:
-        """The sim's loop before its first period: until the references reach the target, at
-        most ``startup_timeout_s`` (ends early when the process stops). False: not in time."""
-        target = self.lookahead_target(last_k)
-        deadline = self._clock() + self.session.startup_timeout_s
-        while not self.has_lookahead(last_k):
-            remaining = deadline - self._clock()
-            if remaining <= 0 or self._should_stop():
-                return False
-            self.references.wait_for(target, min(remaining, _WAIT_SLICE_S))
-        return True
+    def wait_for_lookahead(self, last_k: int | None) -> None:
+        """:meth:`lookahead_ready`, blocking (the sim's loop); ends early when the process stops."""
+        while not self.lookahead_ready(last_k) and not self._should_stop():
+            self.references.wait_for(self.references.newest + 1, _WAIT_SLICE_S)
 
     def answer(self, sample: PlantSample, wait: bool) -> Answer | None:
         """The answer to sample k (an effort to apply), or None: nothing new to apply.

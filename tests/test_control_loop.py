@@ -137,7 +137,7 @@ def test_the_first_period_waits_until_the_references_reach_the_start_lookahead()
     writer.start()
     loop.run()
     writer.join()
-    assert at_start[0] >= 100 and loop.lookahead_in_time
+    assert at_start[0] >= 100 and loop.controller.lookahead_in_time
     assert [a.k for a in observed.answers] == list(range(300)) and loop.plant.run.late_commands == 0
 
 
@@ -148,7 +148,7 @@ def test_references_that_never_reach_the_start_lookahead_end_the_wait_at_the_sta
     loop.controller.start_lookahead = 100
     loop.controller.session.startup_timeout_s = 0.2
     loop.run()
-    assert not loop.lookahead_in_time and loop.lookahead_wait_s >= 0.2
+    assert not loop.controller.lookahead_in_time and loop.controller.lookahead_waited_s >= 0.2
     assert loop.plant.run.steps == 40 and [a.k for a in observed.answers][:20] == list(range(20))
     assert loop.controller.counters.rejects.counts[MISSING_REFERENCE] >= 1
 
