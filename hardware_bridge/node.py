@@ -49,7 +49,7 @@ from std_srvs.srv import Trigger
 
 from prosthesis_core.bounds import RATE_HZ, TRIAL_DURATION_S, Bound, bound_of
 from stack_common import contract as c
-from stack_common.cli_args import json_text
+from stack_common.cli_args import print_report
 from stack_common.conversions import (
     MessageRejected,
     command_from_cdr,
@@ -713,7 +713,7 @@ class HardwareBridge(Node):
             pub.wait_for_all_acked(Duration(seconds=2.0))
         with self._lock:  # the UDP thread still adds latency samples
             summary = self.summary()
-        print("BRIDGE_SUMMARY " + json_text(summary), flush=True)
+        print_report("BRIDGE_SUMMARY", summary)
         self.get_logger().info(f"done: {summary}")
         if not self.done.done():
             self.done.set_result(code)
@@ -729,7 +729,7 @@ class HardwareBridge(Node):
                 self.composed_loop.finishing()
             with self._lock:
                 summary = self.summary()
-            print("BRIDGE_SUMMARY " + json_text(summary), flush=True)
+            print_report("BRIDGE_SUMMARY", summary)
             # The last word in the bag is the state at the stop, not a periodic report up
             # to 0.5 s older (a watchdog trip just before the stop was missing from it).
             from rclpy.duration import Duration

@@ -44,7 +44,7 @@ from prosthesis_core.gait import GAIT_PERIOD_S, GaitFileError, load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator, last_sample_time
 from stack_common import contract as c
-from stack_common.cli_args import json_text
+from stack_common.cli_args import print_report
 from stack_common.conversions import (
     MessageRejected,
     command_from_cdr,
@@ -350,7 +350,7 @@ class SimNode(Node):
 
         for pub in (self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=2.0))
-        print("SIM_SUMMARY " + json_text(self.summary()), flush=True)
+        print_report("SIM_SUMMARY", self.summary())
         self.get_logger().info(f"done: {self.summary()}")
         self.done.set_result(code)
 

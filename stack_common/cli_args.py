@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 from pathlib import Path
 
@@ -93,6 +94,14 @@ def json_text(value) -> str:
     """JSON with no NaN (which JSON does not have): a missing number is null, and the
     object carries a flag saying why (``diverged``, ``..._infinite``...)."""
     return json.dumps(finite_or_none(value), allow_nan=False)
+
+
+def print_report(tag: str, value) -> None:
+    """``TAG {json}`` on a line of its own, written in one call: stdout and stderr often share a
+    log file, and print's text and newline are two writes, between which another thread's log
+    line lands (the JSON then ends in someone else's words)."""
+    sys.stdout.write(f"{tag} {json_text(value)}\n")
+    sys.stdout.flush()
 
 
 def finite_float(text: str) -> float:

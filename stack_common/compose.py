@@ -20,7 +20,7 @@ from rclpy.parameter import Parameter
 
 from prosthesis_core.gains_file import ControllerParameters, ParameterFileError, load_parameters
 
-from .cli_args import json_text, positive_int
+from .cli_args import positive_int, print_report
 from .gc_policy import freeze_startup_heap
 from .node_main import die_with_parent, join_ros, make_executor
 
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
             executor.add_node(node)
         freeze_startup_heap()
         code = spin_stack(executor, nodes, stop=lambda: bool(signals))
-        print("SIM_SUMMARY " + json_text(nodes["sim_node"].summary()), flush=True)
+        print_report("SIM_SUMMARY", nodes["sim_node"].summary())
         return code
     finally:
         for node in nodes.values():
