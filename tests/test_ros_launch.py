@@ -38,6 +38,7 @@ pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fa
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
+DELAY_TOLERANT_GAINS = ROOT / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"
 ENV = {**os.environ, "PYTHON": sys.executable}
 WALL_WINDOW_NS: list[int] = []  # the bag fixture's launch: wall clock before and after
 
@@ -332,10 +333,13 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
     worst tick. Distributed, the controller meanwhile had no state for 0.3 s: its watchdog
     zeroed the effort and the run fails saying so. Composed, the controller stopped with the
     plant (one process, one loop): no sample went unanswered, the leg never left its
-    controller, and the run passes."""
+    controller, and the run passes. The delay-tolerant gains: a machine stall as the loop
+    starts is caught up by the plant with late commands, which the paper's gains do not
+    survive (docs/hardware.md), and the leg must still be in its bounds when the test stops
+    the plant."""
     proc = subprocess.Popen(["bash", str(LAUNCH), "--mode", "realtime", "--duration", "3",
                              "--domain-id", str(domain), "--bag", str(tmp_path / "bag"),
-                             "--topology", topology],
+                             "--topology", topology, "--params", str(DELAY_TOLERANT_GAINS)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         while "logs " not in (line := proc.stdout.readline()):
