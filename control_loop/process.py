@@ -112,7 +112,8 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--publication", choices=("synchronous", "asynchronous"), default=None,
                         help="Fast DDS's publication mode in this process (default: the environment's)")
     parser.add_argument("--profile", type=Path, default=None,
-                        help="write each tick's timestamps (control_loop.loop.PROFILE_POINTS) to this .npz")
+                        help="write each tick's timestamps to this .npz (the sim: control_loop.loop."
+                             "PROFILE_POINTS; the bridge: hardware_bridge.profile.POINTS)")
     args = parser.parse_args(argv)
     if not 1 <= args.switch_interval_us <= 100_000:
         parser.error(f"--switch-interval-us must be in 1..100000, got {args.switch_interval_us}")
@@ -121,8 +122,6 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
                      "(--bridge NAME=VALUE)")
     if args.plant == "sim" and args.bridge:
         parser.error("--bridge sets the hardware bridge's parameters: it needs --plant hardware")
-    if args.plant == "hardware" and args.profile is not None:
-        parser.error("--profile records the sim's loop ticks: not with --plant hardware")
     return args
 
 
@@ -332,6 +331,8 @@ class ComposedBridge(Composition):
         bridge.log_with(self._log_off_the_loop, self._log_off_the_loop_info)
         bridge.composed_loop = self
         self._lookahead_done = False
+        if options.profile is not None:
+            bridge.record_profile(bridge.config.n_samples or 600_000)
         bridge.start_io(on_start=self.loop_thread_starts)
 
     def may_start(self) -> bool:
@@ -352,6 +353,12 @@ class ComposedBridge(Composition):
             self.controller.counters.latency.add(time.perf_counter() - t0)
             self.controller.counters.commands.tick()
         return answer
+
+    def finishing(self) -> None:
+        first = not self._finished_observing
+        super().finishing()
+        if first and self.bridge.profile is not None:
+            self.bridge.profile.save(self.options.profile)
 
     def observe(self, sample, answer) -> None:
         """On the loop's thread, after the command went out: the sample and the answer to

@@ -74,6 +74,15 @@ from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
 from .link import Refusal, RigLink, Session, resolve_key, source_address
+from .profile import (
+    ANCILLARY_SPACE,
+    ANSWERED,
+    CHECKED,
+    SENT,
+    RigLoopProfile,
+    arrival_ns,
+    enable_receive_stamps,
+)
 from .realtime import tune_process
 from .safety import EFFORT_MODES, WATCHDOG_MODES, SafeOutput, SafetyConfig, SafetyLayer
 
@@ -188,6 +197,7 @@ class HardwareBridge(Node):
         self.composed = composed
         # Composed: the control_loop.process.ComposedBridge whose loop is this UDP thread.
         self.composed_loop = None
+        self.profile: RigLoopProfile | None = None  # composed --profile: each sample's stage stamps
         self._warning = self.get_logger().warning  # the UDP thread's log lines (composed: off it)
         self._info = self.get_logger().info
         for problem in tune_process():
@@ -282,6 +292,12 @@ class HardwareBridge(Node):
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
+    def record_profile(self, n_samples: int) -> None:
+        """Stamp each answered sample's stages (:mod:`hardware_bridge.profile`): the kernel's
+        receive stamp on every datagram from now on."""
+        enable_receive_stamps(self.sock)
+        self.profile = RigLoopProfile(n_samples)
+
     def start_io(self, on_start=None) -> None:
         """Start the UDP thread; ``on_start()`` runs first in it (the composed loop's priorities)."""
         if on_start is not None:
@@ -329,20 +345,30 @@ class HardwareBridge(Node):
             except (OSError, ValueError):
                 return  # socket closed at shutdown
             now = time.monotonic()
+            profile = self.profile
+            woke_ns = time.time_ns() if profile is not None else 0
             if ready:
                 for _ in range(256):  # bounded: a flood cannot starve the watchdog
                     try:
-                        data, addr = self.sock.recvfrom(2048)
+                        if profile is None:
+                            data, addr = self.sock.recvfrom(2048)
+                        else:
+                            data, ancillary, _flags, addr = self.sock.recvmsg(2048, ANCILLARY_SPACE)
+                            profile.datagram(arrival_ns(ancillary), woke_ns)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:
                         continue  # ICMP unreachable from a rig that is down
                     self._on_datagram(data, addr, now)
+                    if profile is not None:
+                        woke_ns = time.time_ns()  # the next datagram's turn
             self._guard(now)
 
     def _on_datagram(self, data: bytes, addr, now: float) -> None:
         with self._lock:
             event = self.link.receive(data, addr, now)
+            if self.profile is not None:
+                self.profile.mark(CHECKED)
             if event is None:
                 return  # rejected (counted by reason in the link) or a repeat
             if isinstance(event, protocol.StatePacket):
@@ -390,6 +416,8 @@ class HardwareBridge(Node):
             self.rig_faults[name] += 1
         if p.cmd_seq and p.cmd_latency_ns != protocol.LATENCY_UNKNOWN:
             self.round_trip.add(p.cmd_latency_ns * 1e-9)
+            if self.profile is not None:
+                self.profile.rig_round_trip(self._answers.get(p.cmd_seq), p.cmd_latency_ns)
         self._newest = p
         if not self.run.started or self.run.finished or self._ending:
             return  # (ending: the trial's last sample is out, nothing after it)
@@ -473,8 +501,13 @@ class HardwareBridge(Node):
         layer to the rig at once, then the sample and the answer to the observers."""
         t_in = time.perf_counter()
         answer = self.composed_loop.answer(sample)
+        profile = self.profile
         if answer is not None:
+            if profile is not None:
+                profile.mark(ANSWERED)
             self._command(answer.effort, now)
+            if profile is not None:
+                profile.mark(SENT)
             t_out = time.perf_counter()
             # Sample 0's is the start-up hand-shake, from its first time out (as control_loop's).
             self.run.answered_after(sample.k, t_out - (self.run.started_at if sample.k == 0 else t_in))
@@ -483,6 +516,8 @@ class HardwareBridge(Node):
             self.composed_loop.observe(sample, answer)
         elif answer is not None:
             self.composed_loop.observe(None, answer)
+        if profile is not None and answer is not None:
+            profile.answered(sample.k)
 
     def _command(self, values, now: float) -> None:
         """A command from the controller: through the safety layer (clamped, or rejected and

@@ -14,6 +14,9 @@ ROS domain ids 180–184 are this file's.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -23,6 +26,7 @@ from controller_node.node import ControllerNode
 from controller_node.session import MISSING_REFERENCE
 from hardware_bridge.link import write_new_key
 from hardware_bridge.node import HardwareBridge
+from hardware_bridge.profile import ANSWERED, ARRIVED, POINTS, UNSET, WOKE
 from prosthesis_core.controller import AdaptiveImpedanceController
 from prosthesis_core.gait import load_gait
 from reference_node.node import ReferenceNode
@@ -37,7 +41,7 @@ LIMITS = np.array([3000.0, 150.0, 120.0])
 
 
 def run_composed_bridge(tmp_path, domain_id: int, duration_s: float, *, lookahead: int = 500, during=None,
-                        bridge_params=()):
+                        bridge_params=(), loop_args=()):
     """The emulator, then the composed bridge, the reference node and an observer, to the end of
     the bridge's run; ``during(executor, nodes)`` between spins. Returns (observer, bridge,
     controller, the emulator's record)."""
@@ -57,7 +61,7 @@ def run_composed_bridge(tmp_path, domain_id: int, duration_s: float, *, lookahea
                 Parameter("rig_port", value=rig.port), Parameter("rig_key_file", value=str(key)),
                 Parameter("duration_s", value=duration_s), Parameter("wait_for_subscribers", value=1),
                 Parameter("safety.effort_limit", value=LIMITS.tolist()), *bridge_params])
-            ComposedBridge(bridge, controller, parse_options(["--plant", "hardware"]))
+            ComposedBridge(bridge, controller, parse_options(["--plant", "hardware", *loop_args]))
             nodes = {"observer": observer, "reference": reference, "controller": controller, "bridge": bridge}
             with executor_for(context, *nodes.values()) as executor:
                 finished = spin_until(executor, lambda: bridge.done.done() or (
@@ -128,6 +132,34 @@ def test_the_composed_bridge_reports_on_the_plant_contract(walked):
     # Every sample the rig sent was published; a missed rig period is a gap in k.
     gaps = summary["missed_periods"] + summary["states_lost"] + summary["observer_drops"]
     assert max(observer.states) == summary["steps"] - 1 and len(observer.states) >= summary["steps"] - gaps
+
+
+def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
+    """``--profile``: every answered sample's stamps, from the kernel's receive stamp to the
+    hand-over, in the order of the critical path, and the rig's round trip for its command,
+    which holds the bridge's in → out; ``python -m hardware_bridge.profile`` tabulates them."""
+    path = tmp_path / "profile.npz"
+    _, summary, _, _ = run_composed_bridge(tmp_path, 183, 0.4, loop_args=["--profile", str(path)])
+    with np.load(path) as data:
+        assert tuple(data["points"]) == POINTS
+        rows, round_trip = data["rows"], data["round_trip_ns"]
+    kept = np.all(rows != UNSET, axis=1)
+    assert kept[0] and kept.sum() >= 50 and kept.sum() <= summary["steps"]
+    stamped = rows[kept]
+    assert np.all(np.diff(stamped, axis=1) >= 0), "stages out of order"
+    # The kernel's stamp is the datagram's arrival on the wall clock, within the run.
+    assert np.all(np.abs(stamped[:, ARRIVED] - stamped[:, WOKE]) < 5e9)
+    # The rig times the commands it applies from a leg under control (not a latched hold's,
+    # which may come early in a run on a loaded machine).
+    paired = kept & (round_trip != UNSET)
+    paired[0] = False  # sample 0's answer waited for the references (its hand-shake)
+    assert paired.sum() >= 5
+    # No command reaches the rig before the controller answered. (Its ``sent`` stamp may come
+    # after the rig has the command: the thread takes the GIL back after sendto.)
+    assert np.all(round_trip[paired] >= rows[paired, ANSWERED] - rows[paired, ARRIVED])
+    table = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(path)],
+                           capture_output=True, text=True, check=True).stdout
+    assert "controller's answer" in table and "round trip" in table
 
 
 def test_a_stalled_reference_node_never_delays_a_command(tmp_path):

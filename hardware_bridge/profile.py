@@ -1,0 +1,151 @@
+"""Where a rig period's time goes in the composed bridge: each answered sample's path from
+the rig's state datagram reaching this host to the command answering it leaving, stage by
+stage (``python -m control_loop --plant hardware --profile FILE.npz``).
+
+Per sample k, on CLOCK_REALTIME (the kernel's receive stamp is on it), ns:
+
+* ``arrived``: the state datagram queued on the bridge's socket (the kernel's
+  ``SO_TIMESTAMPNS``);
+* ``woke``: the UDP thread back from ``select()`` with the GIL (Python runs again), or,
+  for a datagram queued behind another, done with that one;
+* ``received``: ``recvmsg`` returned it;
+* ``checked``: the rig link accepted it (HMAC, session, sequence);
+* ``answered``: the controller's answer to it;
+* ``sent``: the command through the safety layer and ``sendto`` (on its way to the rig;
+  the thread takes the GIL back after the call, so the rig may have it before this stamp);
+* ``handed_over``: the sample and the answer in the observers' outbox;
+
+and ``round_trip``: the rig's own figure for that command (its state sent → the command
+received, on the rig's clock, reported in a later state), so the rig's side of the round
+trip (its send, the wire both ways, its wake-up and receive) is at most ``round_trip −
+(answered − arrived)`` and about ``round_trip − (sent − arrived)``.
+
+    python -m hardware_bridge.profile FILE.npz      # the table: each stage's p50 / p99 / max
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+POINTS = ("arrived", "woke", "received", "checked", "answered", "sent", "handed_over")
+ARRIVED, WOKE, RECEIVED, CHECKED, ANSWERED, SENT, HANDED_OVER = range(len(POINTS))
+UNSET = -1
+_TIMESPEC = struct.Struct("@qq")  # struct timespec: tv_sec, tv_nsec
+# Linux's SO_TIMESTAMPNS (asm-generic/socket.h; also the SCM type of its message): Python's
+# socket module does not name it.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+ANCILLARY_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def enable_receive_stamps(sock: socket.socket) -> None:
+    """The kernel stamps each datagram as it queues it (read back by :func:`arrival_ns`)."""
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+
+
+def arrival_ns(ancillary) -> int:
+    """The ``SO_TIMESTAMPNS`` stamp among ``recvmsg``'s ancillary data (UNSET if none)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return UNSET
+
+
+class RigLoopProfile:
+    """The stage stamps of samples 0..n−1 (a row per sample, kept once it is answered)."""
+
+    def __init__(self, n_samples: int, clock_ns=time.time_ns) -> None:
+        self.rows = np.full((n_samples, len(POINTS)), UNSET, dtype=np.int64)
+        self.round_trip_ns = np.full(n_samples, UNSET, dtype=np.int64)
+        self._clock_ns = clock_ns
+        self._pending = [UNSET] * len(POINTS)
+
+    def datagram(self, arrived_ns: int, woke_ns: int) -> None:
+        """A datagram read: its stages start over (a datagram that is no answered state is dropped)."""
+        pending = self._pending
+        pending[:] = (UNSET,) * len(POINTS)
+        pending[ARRIVED], pending[WOKE], pending[RECEIVED] = arrived_ns, woke_ns, self._clock_ns()
+
+    def mark(self, point: int) -> None:
+        self._pending[point] = self._clock_ns()
+
+    def answered(self, k: int) -> None:
+        """Sample k's answer handed over: its row is kept (the first time only: sample 0 is
+        asked again until the controller answers it)."""
+        self.mark(HANDED_OVER)
+        if 0 <= k < len(self.rows) and self.rows[k, SENT] == UNSET:
+            self.rows[k] = self._pending
+
+    def rig_round_trip(self, k: int | None, latency_ns: int) -> None:
+        if k is not None and 0 <= k < len(self.round_trip_ns):
+            self.round_trip_ns[k] = latency_ns
+
+    def save(self, path: Path) -> None:
+        np.savez(path, points=np.array(POINTS), rows=self.rows, round_trip_ns=self.round_trip_ns)
+
+
+# --- the table ----------------------------------------------------------------------------------
+
+STAGES = (  # (name, from, to): each a step of the critical path
+    ("datagram queued → thread turns to it (wake-up, GIL, queue)", ARRIVED, WOKE),
+    ("recvmsg", WOKE, RECEIVED),
+    ("rig link check", RECEIVED, CHECKED),
+    ("controller's answer", CHECKED, ANSWERED),
+    ("safety layer, sendto", ANSWERED, SENT),
+    ("bridge: datagram in → command out", ARRIVED, SENT),
+    ("observers' hand-over (after the command)", SENT, HANDED_OVER),
+)
+
+
+def stage_table(rows: np.ndarray, round_trip_ns: np.ndarray) -> list[tuple[str, int, float, float, float]]:
+    """(stage, samples, p50, p99, max) in µs, over the samples with every stamp (sample 0,
+    the hand-shake, left out), then the rig's round trip and its part outside the bridge."""
+    complete = np.all(rows != UNSET, axis=1)
+    complete[:1] = False
+    table = []
+
+    def add(name: str, values) -> None:
+        values = np.asarray(values, dtype=float) / 1e3
+        if values.size:
+            table.append((name, int(values.size), float(np.percentile(values, 50)),
+                          float(np.percentile(values, 99)), float(values.max())))
+        else:
+            table.append((name, 0, float("nan"), float("nan"), float("nan")))
+
+    for name, start, end in STAGES:
+        add(name, rows[complete, end] - rows[complete, start])
+    paired = complete & (round_trip_ns != UNSET)
+    add("rig: state sent → command received (round trip)", round_trip_ns[paired])
+    add("rig's side: round trip − bridge in → out",
+        round_trip_ns[paired] - (rows[paired, SENT] - rows[paired, ARRIVED]))
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hardware_bridge.profile",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("profile", type=Path, help="the .npz control_loop --plant hardware --profile wrote")
+    args = parser.parse_args(argv)
+    try:
+        with np.load(args.profile) as data:
+            if tuple(data["points"]) != POINTS:
+                raise ValueError(f"its points are {list(data['points'])}, expected {list(POINTS)}")
+            rows, round_trip_ns = data["rows"], data["round_trip_ns"]
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
+        return 2
+    print(f"{'stage':<52} {'samples':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9}")
+    for name, n, p50, p99, peak in stage_table(rows, round_trip_ns):
+        print(f"{name:<52} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

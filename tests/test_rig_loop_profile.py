@@ -1,0 +1,97 @@
+"""hardware_bridge.profile: the composed bridge's stage stamps per sample (pure parts, the
+kernel's receive stamp on a real socket, the table's command line)."""
+
+from __future__ import annotations
+
+import itertools
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from hardware_bridge.profile import (
+    ANCILLARY_SPACE,
+    ANSWERED,
+    CHECKED,
+    POINTS,
+    SENT,
+    UNSET,
+    RigLoopProfile,
+    arrival_ns,
+    enable_receive_stamps,
+    stage_table,
+)
+
+
+def profile_with_clock(n: int) -> RigLoopProfile:
+    ticks = itertools.count(1_000_000, 10)  # after every datagram's arrival here
+    return RigLoopProfile(n, clock_ns=lambda: next(ticks))
+
+
+def answer(profile: RigLoopProfile, k: int, arrived: int, woke: int) -> None:
+    profile.datagram(arrived, woke)
+    for point in (CHECKED, ANSWERED, SENT):
+        profile.mark(point)
+    profile.answered(k)
+
+
+def test_a_row_is_kept_once_per_answered_sample_and_only_then():
+    profile = profile_with_clock(4)
+    answer(profile, 0, 900, 950)
+    first = profile.rows[0].copy()
+    answer(profile, 0, 2000, 2050)  # sample 0 asked again: its first answer's stamps stay
+    np.testing.assert_array_equal(profile.rows[0], first)
+    profile.datagram(3000, 3050)  # a datagram that is no answered state (a hello, a reject)
+    profile.mark(CHECKED)
+    assert np.all(profile.rows[1:] == UNSET)
+    answer(profile, 2, 4000, 4005)
+    assert np.all(profile.rows[2] != UNSET) and np.all(np.diff(profile.rows[2]) >= 0)
+    answer(profile, 9, 5000, 5005)  # beyond the trial's samples: ignored
+    profile.rig_round_trip(None, 123)  # a command the bridge does not know
+    profile.rig_round_trip(2, 456)
+    assert list(profile.round_trip_ns) == [UNSET, UNSET, 456, UNSET]
+
+
+def test_the_table_leaves_sample_0_out_and_names_each_stage():
+    profile = profile_with_clock(3)
+    for k in range(3):
+        answer(profile, k, 10 + k, 20 + k)
+        profile.rig_round_trip(k, 50_000)
+    table = {name: (n, p50) for name, n, p50, _, _ in stage_table(profile.rows, profile.round_trip_ns)}
+    assert all(n == 2 for n, _ in table.values())  # samples 1 and 2
+    assert table["rig: state sent → command received (round trip)"][1] == 50.0
+
+
+def test_the_kernel_stamps_each_datagram_as_it_queues_it():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        rx.bind(("127.0.0.1", 0))
+        enable_receive_stamps(rx)
+        before = time.time_ns()
+        tx.sendto(b"state", rx.getsockname())
+        time.sleep(0.05)
+        data, ancillary, _, _ = rx.recvmsg(64, ANCILLARY_SPACE)
+        after = time.time_ns()
+    assert data == b"state"
+    stamp = arrival_ns(ancillary)
+    assert before <= stamp <= before + (after - before) // 2  # queued at once, read 50 ms later
+    assert arrival_ns([]) == UNSET
+
+
+def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
+    other = tmp_path / "other.npz"
+    np.savez(other, ticks=np.zeros((2, 6)))
+    for path in (other, tmp_path / "missing.npz"):
+        r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(path)],
+                           capture_output=True, text=True)
+        assert r.returncode == 2 and "not a rig loop profile" in r.stderr and "Traceback" not in r.stderr
+    good = tmp_path / "good.npz"
+    profile = profile_with_clock(2)
+    answer(profile, 1, 10, 20)
+    profile.save(good)
+    r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvmsg"))
+    assert len(POINTS) == 7
