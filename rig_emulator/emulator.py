@@ -300,7 +300,7 @@ class RigEmulator:
             self.plant.reset(x)
             self.plant.steps = steps
 
-    def _receive(self, now_ns: int) -> None:
+    def _receive(self) -> None:
         for _ in range(MAX_DRAIN_PER_WAKE):
             try:
                 data, addr = self.sock.recvfrom(2048)
@@ -308,6 +308,9 @@ class RigEmulator:
                 return
             except OSError:  # e.g. ICMP port unreachable surfaced on Linux; not fatal
                 continue
+            # Each datagram's own time: one that came in while the drain ran (this process
+            # may be preempted in it) is not timed from before it arrived.
+            now_ns = time.monotonic_ns()
             if self._in.active:
                 due = self._in.due(now_ns, self._inbound_key(data))
                 if due is None:
@@ -454,7 +457,7 @@ class RigEmulator:
             seconds = min(seconds, max(0.0, (self._queue[0][0] - now) / 1e9))
         # select() sleeps with µs resolution; epoll and socket timeouts round up to 1 ms.
         if select.select((self.sock,), (), (), seconds)[0]:
-            self._receive(time.monotonic_ns())
+            self._receive()
 
     def run(self) -> EmulatorStats:
         # SKIP: a tick after a stall serves the latest deadline and says how many went by;
