@@ -73,16 +73,9 @@ from stack_common.plant_run import START, TIMED_OUT, PlantRun, PlantSample, Star
 from stack_common.ros_time import matched, set_fifo_priority, steady_clock
 
 from . import protocol
+from .held_io import HeldGilSocket
 from .link import Refusal, RigLink, Session, resolve_key, source_address
-from .profile import (
-    ANCILLARY_SPACE,
-    ANSWERED,
-    CHECKED,
-    SENT,
-    RigLoopProfile,
-    arrival_ns,
-    enable_receive_stamps,
-)
+from .profile import ANSWERED, CHECKED, SENT, RigLoopProfile
 from .realtime import tune_process
 from .safety import EFFORT_MODES, WATCHDOG_MODES, SafeOutput, SafetyConfig, SafetyLayer
 
@@ -251,6 +244,7 @@ class HardwareBridge(Node):
             raise ValueError(f"cannot bind {local}:{cfg.local_port} (local_port): "
                              f"{exc.strerror or exc}") from None
         self.sock.setblocking(False)
+        self._held_io = HeldGilSocket(self.sock, cfg.rig_addr)  # the UDP thread's calls, GIL kept
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         self.sub_cmd = None
         if not composed:
@@ -295,7 +289,7 @@ class HardwareBridge(Node):
     def record_profile(self, n_samples: int) -> None:
         """Stamp each answered sample's stages (:mod:`hardware_bridge.profile`): the kernel's
         receive stamp on every datagram from now on."""
-        enable_receive_stamps(self.sock)
+        self._held_io.stamp_arrivals()
         self.profile = RigLoopProfile(n_samples)
 
     def start_io(self, on_start=None) -> None:
@@ -346,22 +340,20 @@ class HardwareBridge(Node):
                 return  # socket closed at shutdown
             now = time.monotonic()
             profile = self.profile
-            woke_ns = time.time_ns() if profile is not None else 0
+            woke_ns = time.monotonic_ns() if profile is not None else 0
             if ready:
                 for _ in range(256):  # bounded: a flood cannot starve the watchdog
                     try:
-                        if profile is None:
-                            data, addr = self.sock.recvfrom(2048)
-                        else:
-                            data, ancillary, _flags, addr = self.sock.recvmsg(2048, ANCILLARY_SPACE)
-                            profile.datagram(arrival_ns(ancillary), woke_ns)
+                        data, addr = self._held_io.recvfrom()
+                        if profile is not None:
+                            profile.datagram(self._held_io.last_arrival_ns(), woke_ns)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:
                         continue  # ICMP unreachable from a rig that is down
                     self._on_datagram(data, addr, now)
                     if profile is not None:
-                        woke_ns = time.time_ns()  # the next datagram's turn
+                        woke_ns = time.monotonic_ns()  # the next datagram's turn
             self._guard(now)
 
     def _on_datagram(self, data: bytes, addr, now: float) -> None:
@@ -572,7 +564,7 @@ class HardwareBridge(Node):
 
     def _sendto(self, data: bytes) -> bool:
         try:
-            self.sock.sendto(data, self.config.rig_addr)
+            self._held_io.sendto(data)
         except OSError:
             return False  # the rig is unreachable: its own watchdog holds it safe
         return True

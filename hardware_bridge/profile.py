@@ -2,13 +2,13 @@
 the rig's state datagram reaching this host to the command answering it leaving, stage by
 stage (``python -m control_loop --plant hardware --profile FILE.npz``).
 
-Per sample k, on CLOCK_REALTIME (the kernel's receive stamp is on it), ns:
+Per sample k, on CLOCK_MONOTONIC (the rig's round trip is on its own), ns:
 
-* ``arrived``: the state datagram queued on the bridge's socket (the kernel's
-  ``SO_TIMESTAMPNS``);
+* ``arrived``: the state datagram queued on the bridge's socket (the kernel's receive
+  stamp: :meth:`hardware_bridge.held_io.HeldGilSocket.last_arrival_ns`);
 * ``woke``: the UDP thread back from ``select()`` with the GIL (Python runs again), or,
   for a datagram queued behind another, done with that one;
-* ``received``: ``recvmsg`` returned it;
+* ``received``: ``recvfrom`` returned it (:mod:`hardware_bridge.held_io`);
 * ``checked``: the rig link accepted it (HMAC, session, sequence);
 * ``answered``: the controller's answer to it;
 * ``sent``: the command through the safety layer and ``sendto`` (on its way to the rig;
@@ -26,8 +26,6 @@ trip (its send, the wire both ways, its wake-up and receive) is at most ``round_
 from __future__ import annotations
 
 import argparse
-import socket
-import struct
 import sys
 import time
 from pathlib import Path
@@ -37,31 +35,12 @@ import numpy as np
 POINTS = ("arrived", "woke", "received", "checked", "answered", "sent", "handed_over")
 ARRIVED, WOKE, RECEIVED, CHECKED, ANSWERED, SENT, HANDED_OVER = range(len(POINTS))
 UNSET = -1
-_TIMESPEC = struct.Struct("@qq")  # struct timespec: tv_sec, tv_nsec
-# Linux's SO_TIMESTAMPNS (asm-generic/socket.h; also the SCM type of its message): Python's
-# socket module does not name it.
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-ANCILLARY_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
-
-
-def enable_receive_stamps(sock: socket.socket) -> None:
-    """The kernel stamps each datagram as it queues it (read back by :func:`arrival_ns`)."""
-    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-
-
-def arrival_ns(ancillary) -> int:
-    """The ``SO_TIMESTAMPNS`` stamp among ``recvmsg``'s ancillary data (UNSET if none)."""
-    for level, kind, data in ancillary:
-        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-            sec, nsec = _TIMESPEC.unpack_from(data)
-            return sec * 1_000_000_000 + nsec
-    return UNSET
 
 
 class RigLoopProfile:
     """The stage stamps of samples 0..n−1 (a row per sample, kept once it is answered)."""
 
-    def __init__(self, n_samples: int, clock_ns=time.time_ns) -> None:
+    def __init__(self, n_samples: int, clock_ns=time.monotonic_ns) -> None:
         self.rows = np.full((n_samples, len(POINTS)), UNSET, dtype=np.int64)
         self.round_trip_ns = np.full(n_samples, UNSET, dtype=np.int64)
         self._clock_ns = clock_ns
@@ -95,7 +74,7 @@ class RigLoopProfile:
 
 STAGES = (  # (name, from, to): each a step of the critical path
     ("datagram queued → thread turns to it (wake-up, GIL, queue)", ARRIVED, WOKE),
-    ("recvmsg", WOKE, RECEIVED),
+    ("recvfrom", WOKE, RECEIVED),
     ("rig link check", RECEIVED, CHECKED),
     ("controller's answer", CHECKED, ANSWERED),
     ("safety layer, sendto", ANSWERED, SENT),

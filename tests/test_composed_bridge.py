@@ -147,7 +147,7 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
     assert kept[0] and kept.sum() >= 50 and kept.sum() <= summary["steps"]
     stamped = rows[kept]
     assert np.all(np.diff(stamped, axis=1) >= 0), "stages out of order"
-    # The kernel's stamp is the datagram's arrival on the wall clock, within the run.
+    # The kernel's stamp is the datagram's arrival, within the run.
     assert np.all(np.abs(stamped[:, ARRIVED] - stamped[:, WOKE]) < 5e9)
     # The rig times the commands it applies from a leg under control (not a latched hold's,
     # which may come early in a run on a loaded machine).

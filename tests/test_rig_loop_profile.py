@@ -11,16 +11,14 @@ import time
 
 import numpy as np
 
+from hardware_bridge.held_io import HeldGilSocket
 from hardware_bridge.profile import (
-    ANCILLARY_SPACE,
     ANSWERED,
     CHECKED,
     POINTS,
     SENT,
     UNSET,
     RigLoopProfile,
-    arrival_ns,
-    enable_receive_stamps,
     stage_table,
 )
 
@@ -68,16 +66,18 @@ def test_the_kernel_stamps_each_datagram_as_it_queues_it():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         rx.bind(("127.0.0.1", 0))
-        enable_receive_stamps(rx)
-        before = time.time_ns()
+        rx.setblocking(False)
+        io = HeldGilSocket(rx, ("127.0.0.1", 9))
+        io.stamp_arrivals()
+        time.sleep(0.1)  # (the kernel turns its stamps on shortly after)
+        before = time.monotonic_ns()
         tx.sendto(b"state", rx.getsockname())
         time.sleep(0.05)
-        data, ancillary, _, _ = rx.recvmsg(64, ANCILLARY_SPACE)
-        after = time.time_ns()
+        data, _ = io.recvfrom()
+        after = time.monotonic_ns()
+        stamp = io.last_arrival_ns()
     assert data == b"state"
-    stamp = arrival_ns(ancillary)
     assert before <= stamp <= before + (after - before) // 2  # queued at once, read 50 ms later
-    assert arrival_ns([]) == UNSET
 
 
 def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
@@ -93,5 +93,5 @@ def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
     profile.save(good)
     r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good)],
                        capture_output=True, text=True)
-    assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvmsg"))
+    assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvfrom"))
     assert len(POINTS) == 7
