@@ -60,7 +60,6 @@ from stack_common.parameters import (
     install_callbacks,
 )
 from stack_common.polled import PolledSubscriptions
-from stack_common.raw_publisher import RawPublisher
 from stack_common.ros_time import DISCOVERY_SETTLE_S, matched, set_fifo_priority, steady_clock
 from stack_contract.topics import Qos
 
@@ -149,10 +148,8 @@ class ControllerNode(Node):
         # Composed, the loop thread makes the final report while the executor's timer goes on.
         self._diagnostics_lock = threading.Lock()
 
-        self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS,
-                                              publisher_class=RawPublisher)
-        self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS,
-                                                publisher_class=RawPublisher)
+        self.pub_cmd = self.create_publisher(Float64MultiArray, c.COMMANDS, c.COMMAND_QOS)
+        self.pub_state = self.create_publisher(Float64MultiArray, c.CONTROLLER_STATE, c.CONTROLLER_STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         # References are published far ahead (the reference node's look-ahead): taken in
         # batches by a timer, or when a state's own is not in yet, instead of a callback

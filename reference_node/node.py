@@ -35,7 +35,6 @@ from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, WARN, RateMeter, RejectCounter, diagnostic_array
 from stack_common.parameters import WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
-from stack_common.raw_publisher import RawPublisher
 from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
 from stack_contract.cdr import CdrError, read_clock, read_joint_state
 from stack_contract.freshness import PlantClock
@@ -116,8 +115,7 @@ class ReferenceNode(Node):
         self.plant_clock = PlantClock(self.config.lookahead / self.config.rate_hz)
         self.rejects = RejectCounter(self.get_logger().warning)
         self.published = RateMeter()
-        self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS,
-                                         publisher_class=RawPublisher)
+        self.pub = self.create_publisher(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS)
         # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
         if self.config.follow_topic == c.CLOCK:

@@ -20,7 +20,6 @@ from sensor_msgs.msg import JointState
 
 from . import contract as c
 from .conversions import clock_cdr, grf_cdr, joint_state_cdr
-from .raw_publisher import RawPublisher
 
 CLOCK_EVERY_DEFAULT = 1
 
@@ -40,9 +39,9 @@ class PlantPublishers(NamedTuple):
 
 def create_plant_publishers(node: Node) -> PlantPublishers:
     return PlantPublishers(
-        node.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS, publisher_class=RawPublisher),
-        node.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS, publisher_class=RawPublisher),
-        node.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS, publisher_class=RawPublisher),
+        node.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS),
+        node.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS),
+        node.create_publisher(Clock, c.CLOCK, c.CLOCK_QOS),
         node.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS))
 
 
