@@ -20,7 +20,7 @@ received, on the rig's clock, reported in a later state), so the rig's side of t
 trip (its send, the wire both ways, its wake-up and receive) is at most ``round_trip −
 (answered − arrived)`` and about ``round_trip − (sent − arrived)``.
 
-    python -m hardware_bridge.profile FILE.npz      # the table: each stage's p50 / p99 / max
+    python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
 """
 
 from __future__ import annotations
@@ -83,10 +83,15 @@ STAGES = (  # (name, from, to): each a step of the critical path
 )
 
 
-def stage_table(rows: np.ndarray, round_trip_ns: np.ndarray) -> list[tuple[str, int, float, float, float]]:
+def stage_table(rows: np.ndarray, round_trip_ns: np.ndarray,
+                timed_only: bool = False) -> list[tuple[str, int, float, float, float]]:
     """(stage, samples, p50, p99, max) in µs, over the samples with every stamp (sample 0,
-    the hand-shake, left out), then the rig's round trip and its part outside the bridge."""
+    the hand-shake, left out; ``timed_only``: and a round trip the rig timed, i.e. while
+    the leg was under control, not held after a latch), then the rig's round trip and its
+    part outside the bridge."""
     complete = np.all(rows != UNSET, axis=1)
+    if timed_only:
+        complete &= round_trip_ns != UNSET
     complete[:1] = False
     table = []
 
@@ -111,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hardware_bridge.profile",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("profile", type=Path, help="the .npz control_loop --plant hardware --profile wrote")
+    parser.add_argument("--timed-only", action="store_true",
+                        help="only the samples whose command the rig timed (the leg under control)")
     args = parser.parse_args(argv)
     try:
         with np.load(args.profile) as data:
@@ -121,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
         return 2
     print(f"{'stage':<52} {'samples':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9}")
-    for name, n, p50, p99, peak in stage_table(rows, round_trip_ns):
+    for name, n, p50, p99, peak in stage_table(rows, round_trip_ns, args.timed_only):
         print(f"{name:<52} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f}")
     return 0
 

@@ -60,6 +60,9 @@ def test_the_table_leaves_sample_0_out_and_names_each_stage():
     table = {name: (n, p50) for name, n, p50, _, _ in stage_table(profile.rows, profile.round_trip_ns)}
     assert all(n == 2 for n, _ in table.values())  # samples 1 and 2
     assert table["rig: state sent → command received (round trip)"][1] == 50.0
+    profile.round_trip_ns[2] = UNSET  # the rig timed sample 1's command only
+    timed = stage_table(profile.rows, profile.round_trip_ns, timed_only=True)
+    assert all(n == 1 for _, n, _, _, _ in timed)
 
 
 def test_the_kernel_stamps_each_datagram_as_it_queues_it():
