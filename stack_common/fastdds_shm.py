@@ -107,10 +107,8 @@ def remove_stale(directory: Path = SHM_DIR) -> list[Path]:
     for path in stale_files(directory):
         try:
             path.unlink()
-        except FileNotFoundError:
-            continue
         except OSError:
-            continue  # not ours to remove after all: left as it is
+            continue  # removed meanwhile, or not ours to remove after all: left as it is
         removed.append(path)
     return removed
 
