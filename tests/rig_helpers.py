@@ -365,10 +365,12 @@ def interrupt(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 
 def leg_lost_naming_why(returncode: int, stderr: str) -> bool:
-    """A hardware run that failed only because the leg was lost, and said so: on this 2-core
+    """A realtime run that failed only because the leg was lost, and said so: on this 2-core
     machine the bridge stack does not yet hold the leg through a trial in either topology
     (within tens of milliseconds distributed, within seconds composed: docs/hardware.md,
-    benchmarks/bench_bridge.py); a test of such a run's wiring accepts that outcome."""
+    benchmarks/bench_bridge.py), and a machine stall can starve the reference node of a
+    realtime sim run long enough for the controller's watchdog; a test of such a run's
+    wiring accepts that outcome."""
     named = "the safety layer latched" in stderr or "the controller zeroed its effort" in stderr
     return returncode == 1 and named and \
         "launch.sh: error: the leg was not under its controller throughout" in stderr
