@@ -65,6 +65,7 @@ from stack_common.rt_thread import name_this_thread
 from .loop import PROFILE_POINTS, ControlLoop
 
 SWITCH_INTERVAL_US = 200
+PROFILE_UNBOUNDED_SAMPLES = 600_000  # --profile of a run without a duration: its first 10 minutes
 OBSERVER_LAYOUTS = ("thread", "inline")
 OBSERVER_PRIORITIES = ("below", "normal")
 
@@ -244,7 +245,7 @@ class ComposedLoop(Composition):
             sim.session, self.loop_controller, self.outbox, self._publish_sample, controller.publish_answer,
             realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
         if options.profile is not None:
-            self.loop.record_profile(sim.config.n_samples or 600_000)
+            self.loop.record_profile(sim.config.n_samples or PROFILE_UNBOUNDED_SAMPLES)
         self.loop.on_realtime_start = lambda: self.log_lookahead("sample 0 answered: the 1 kHz loop starts")
         self._start_timer = sim.create_timer(0.005, self._try_start, clock=steady_clock())
         self.thread = threading.Thread(target=self._run, name="control_loop", daemon=True)
@@ -332,7 +333,7 @@ class ComposedBridge(Composition):
         bridge.composed_loop = self
         self._lookahead_done = False
         if options.profile is not None:
-            bridge.record_profile(bridge.config.n_samples or 600_000)
+            bridge.record_profile(bridge.config.n_samples or PROFILE_UNBOUNDED_SAMPLES)
         bridge.start_io(on_start=self.loop_thread_starts)
 
     def may_start(self) -> bool:

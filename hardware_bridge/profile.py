@@ -11,8 +11,8 @@ Per sample k, on CLOCK_MONOTONIC (the rig's round trip is on its own), ns:
 * ``received``: ``recvfrom`` returned it (:mod:`hardware_bridge.held_io`);
 * ``checked``: the rig link accepted it (HMAC, session, sequence);
 * ``answered``: the controller's answer to it;
-* ``sent``: the command through the safety layer and ``sendto`` (on its way to the rig;
-  the thread takes the GIL back after the call, so the rig may have it before this stamp);
+* ``sent``: the command through the safety layer and ``sendto`` (on its way to the rig,
+  which may have it before this stamp if the thread is preempted right after the call);
 * ``handed_over``: the sample and the answer in the observers' outbox;
 
 and ``round_trip``: the rig's own figure for that command (its state sent → the command

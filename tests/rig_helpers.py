@@ -125,6 +125,7 @@ class FakeRig:
 LIMITS = np.array(SafetyConfig().effort_limit)
 WATCHDOG_S = SafetyConfig().watchdog_s
 PAPER_GAINS_FILE = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
+DELAY_TOLERANT_GAINS_FILE = REPO / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"  # --plant hardware's
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 

@@ -155,7 +155,7 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
     paired[0] = False  # sample 0's answer waited for the references (its hand-shake)
     assert paired.sum() >= 5
     # No command reaches the rig before the controller answered. (Its ``sent`` stamp may come
-    # after the rig has the command: the thread takes the GIL back after sendto.)
+    # after the rig has the command: the thread may be preempted right after sendto.)
     assert np.all(round_trip[paired] >= rows[paired, ANSWERED] - rows[paired, ARRIVED])
     table = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(path)],
                            capture_output=True, text=True, check=True).stdout

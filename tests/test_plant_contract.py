@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from plant_contract import REPO, PlantContract, PlantHandle, ProcessPlant
+from plant_contract import PlantContract, PlantHandle, ProcessPlant
 from rclpy.parameter import Parameter
+from rig_helpers import DELAY_TOLERANT_GAINS_FILE
 
 from control_loop.process import ComposedLoop, parse_options
 from controller_node.node import ControllerNode
@@ -19,8 +20,6 @@ from reference_node.node import ReferenceNode
 from rig_emulator.process import EmulatorProcess
 from sim_node.node import SimNode
 from stack_common import contract as c
-
-DELAY_TOLERANT_GAINS_FILE = REPO / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 

@@ -32,13 +32,13 @@ from rosbags.rosbag2 import Reader
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.cost import TableII
 from stack_common import contract as c
+from tests.rig_helpers import DELAY_TOLERANT_GAINS_FILE
 from tests.ros_helpers import processes_on_domain
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "ros2_ws" / "launch.sh"
-DELAY_TOLERANT_GAINS = ROOT / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"
 ENV = {**os.environ, "PYTHON": sys.executable}
 WALL_WINDOW_NS: list[int] = []  # the bag fixture's launch: wall clock before and after
 
@@ -339,7 +339,7 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
     the plant."""
     proc = subprocess.Popen(["bash", str(LAUNCH), "--mode", "realtime", "--duration", "3",
                              "--domain-id", str(domain), "--bag", str(tmp_path / "bag"),
-                             "--topology", topology, "--params", str(DELAY_TOLERANT_GAINS)],
+                             "--topology", topology, "--params", str(DELAY_TOLERANT_GAINS_FILE)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         while "logs " not in (line := proc.stdout.readline()):
