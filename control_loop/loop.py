@@ -6,8 +6,10 @@ and its controllers in one real-time thread, each tick here is
 1. read: sample k from the plant (:meth:`sim_node.session.SimSession.sample`);
 2. update: the controller's answer to it (:meth:`controller_node.composed.LoopController.answer`);
 3. write: the effort applied to the plant, which integrates the period (sample k + 1);
-4. the sample and the answer handed to the observers' outbox
-   (:class:`stack_common.handover.ObserverOutbox`): the /joint_states, /grf, /clock,
+4. ``pace(k)``: sample k's /clock published here (the reference node follows it, and the
+   loop needs its references: they must not wait behind the observers);
+5. the sample and the answer handed to the observers' outbox
+   (:class:`stack_common.handover.ObserverOutbox`): the /joint_states, /grf,
    /effort_controller/commands and /controller/state messages are published off this
    thread, after the effort is applied, and never delay it.
 
@@ -45,13 +47,14 @@ PROFILE_POINTS = ("deadline", "woke", "read", "answered", "integrated", "handed_
 class ControlLoop:
     def __init__(self, plant: SimSession, controller: LoopController, outbox: ObserverOutbox,
                  observe_sample: Callable, observe_answer: Callable, *, realtime: bool, rate_hz: float,
-                 overrun: Overrun, clock_ns=time.monotonic_ns, sleep=time.sleep,
-                 perf=time.perf_counter) -> None:
+                 overrun: Overrun, pace: Callable[[int], None] | None = None, clock_ns=time.monotonic_ns,
+                 sleep=time.sleep, perf=time.perf_counter) -> None:
         self.plant = plant
         self.controller = controller
         self.outbox = outbox
         self._observe_sample = observe_sample
         self._observe_answer = observe_answer
+        self._pace = pace
         self.realtime = realtime
         self.rate_hz = rate_hz
         self.overrun = overrun
@@ -120,6 +123,8 @@ class ControlLoop:
             self.controller.counters.commands.tick()
             run.trial_clock_starts(t_applied)
         t_advanced = self._perf() if self.profile is not None else 0.0
+        if self._pace is not None:
+            self._pace(sample.k)
         self.outbox.put(self._observe_sample, sample)
         if answer is not None:
             self.outbox.put(self._observe_answer, answer)

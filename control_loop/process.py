@@ -26,11 +26,15 @@ Threads (docs/ros_stack.md has the measurements behind each choice):
 * ``control_loop`` (the sim's fixed-rate loop) or ``rig_loop`` (the bridge's UDP thread,
   paced by the rig's states): the loop, SCHED_FIFO at the plant's ``fifo_priority`` where
   the process may (a refusal is one warning line and the loop runs at normal priority);
+  it publishes /clock itself (every ``clock_every`` samples, :meth:`Composition.pace`):
+  the reference node follows the clock, so the loop's references never wait behind the
+  observers;
 * ``observers``: publishes what the loop hands over, SCHED_FIFO one below the loop
   (``--observer-priority``): a thread holding the GIL must not be descheduled by the
   machine's other processes while the loop waits for it;
 * the main thread: the executor (the /reference intake into the loop's window, the
-  diagnostics timers, parameter services), at normal priority;
+  diagnostics timers, parameter services), SCHED_FIFO one below the loop
+  (``--executor-priority``);
 * Python hands the GIL to a waiting thread after ``sys.getswitchinterval()``; the
   process sets it to ``--switch-interval-us`` (default below), so a loop tick that wakes
   while another thread runs Python waits that long at most.
@@ -58,6 +62,7 @@ from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
 from stack_common.handover import ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
+from stack_common.plant_endpoints import clock_message
 from stack_common.plant_run import START, TIMED_OUT
 from stack_common.ros_time import set_fifo_priority, steady_clock
 from stack_common.rt_thread import name_this_thread
@@ -148,6 +153,7 @@ class Composition:
         self.stopping = False
         self._finished_observing = False
         inline = not realtime or options.observers == "inline"
+        self.clock_on_loop = not inline  # pace(): the loop publishes /clock itself
         self.outbox = ObserverOutbox(synchronous=inline, ack_every=250 if not realtime else 0,
                                      wait_for_acks=self._wait_for_acks, on_error=self._observer_failed)
         self.loop_controller = LoopController(controller.session, controller.counters, controller.references,
@@ -185,6 +191,29 @@ class Composition:
 
     def _info(self, text: str) -> None:
         self.plant_node.get_logger().info(text)
+
+    def publish_sample(self, sample) -> None:
+        """The observers' part of sample k (their thread, or inline): /grf, /joint_states, and
+        /clock unless the loop publishes it (:meth:`pace`)."""
+        for pub, data in self.plant_node.sample_messages(sample, with_clock=not self.clock_on_loop):
+            pub.publish(data)
+
+    def pace(self, k: int) -> None:
+        """On the loop's thread, after the command: sample k's /clock, when the observers
+        publish from a thread of their own. The clock paces the reference node, whose
+        references the loop needs; behind the observers' backlog (up to the outbox's
+        capacity: half a second and more on a loaded machine) it would leave the loop without
+        its look-ahead, and the samples without their references. One message every
+        ``clock_every`` samples; a failure goes to the observers' log, the loop goes on."""
+        if not self.clock_on_loop:
+            return
+        cfg = self.plant_node.config
+        tick = clock_message(self.plant_node.pub_clock, k, cfg.rate_hz, cfg.clock_every, cfg.n_samples)
+        if tick is not None:
+            try:
+                tick[0].publish(tick[1])
+            except Exception as exc:  # noqa: BLE001 - a monitoring topic must not stop the loop
+                self.outbox.put(self._observer_failed, exc)
 
     def _observer_failed(self, exc: Exception) -> None:
         self.plant_node.get_logger().error(f"publishing for observers failed: {exc!r}",
@@ -242,8 +271,8 @@ class ComposedLoop(Composition):
         self._started = False
         sim.run.log_with(self._log_off_the_loop)
         self.loop = ControlLoop(
-            sim.session, self.loop_controller, self.outbox, self._publish_sample, controller.publish_answer,
-            realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN)
+            sim.session, self.loop_controller, self.outbox, self.publish_sample, controller.publish_answer,
+            realtime=self.realtime, rate_hz=sim.config.rate_hz, overrun=SIM_OVERRUN, pace=self.pace)
         if options.profile is not None:
             self.loop.record_profile(sim.config.n_samples or PROFILE_UNBOUNDED_SAMPLES)
         self.loop.on_realtime_start = lambda: self.log_lookahead("sample 0 answered: the 1 kHz loop starts")
@@ -252,10 +281,6 @@ class ComposedLoop(Composition):
         sim.composed_loop = self  # the plant node knows what drives it (tests reach the loop so)
 
     # --- observers ---------------------------------------------------------------------------
-    def _publish_sample(self, sample) -> None:
-        for pub, data in self.sim.sample_messages(sample):
-            pub.publish(data)
-
     def _wait_for_acks(self) -> None:
         """Lockstep: every reader has what was published (a writer's history never overwrites
         a sample the recorder has not received). Holds the GIL: never in realtime."""
@@ -365,7 +390,8 @@ class ComposedBridge(Composition):
         """On the loop's thread, after the command went out: the sample and the answer to
         the observers (either may be None)."""
         if sample is not None:
-            self.outbox.put(self.bridge.publish_sample, sample)
+            self.pace(sample.k)
+            self.outbox.put(self.publish_sample, sample)
         if answer is not None:
             self.outbox.put(self.controller.publish_answer, answer)
 

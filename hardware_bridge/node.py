@@ -463,11 +463,11 @@ class HardwareBridge(Node):
     def _sample_of(self, k: int, p: protocol.StatePacket) -> PlantSample:
         return PlantSample(k, np.array(p.q + p.dq), np.array(p.effort), p.grf)
 
-    def sample_messages(self, sample: PlantSample) -> list:
+    def sample_messages(self, sample: PlantSample, with_clock: bool = True) -> list:
         """(publisher, serialized message) pairs of sample k, as sim_node's."""
         cfg = self.config
-        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock, sample, cfg.rate_hz,
-                               cfg.clock_every, cfg.n_samples)
+        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock if with_clock else None, sample,
+                               cfg.rate_hz, cfg.clock_every, cfg.n_samples)
 
     def publish_sample(self, sample: PlantSample) -> None:
         for pub, data in self.sample_messages(sample):

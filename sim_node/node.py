@@ -248,12 +248,13 @@ class SimNode(Node):
         self._publish(self.session.sample())
 
     # --- samples out ----------------------------------------------------------------------
-    def sample_messages(self, sample: PlantSample) -> list:
+    def sample_messages(self, sample: PlantSample, with_clock: bool = True) -> list:
         """(publisher, serialized message) pairs of sample k: /grf, /joint_states, and /clock
-        on its decimation; the GRF first, so a controller has it when the state arrives."""
+        on its decimation (unless ``with_clock`` is False); the GRF first, so a controller
+        has it when the state arrives."""
         cfg = self.config
-        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock, sample, cfg.rate_hz,
-                               cfg.clock_every, cfg.n_samples)
+        return sample_messages(self.pub_state, self.pub_grf, self.pub_clock if with_clock else None, sample,
+                               cfg.rate_hz, cfg.clock_every, cfg.n_samples)
 
     def _publish(self, sample: PlantSample) -> None:
         (grf_pub, grf), (state_pub, state), *clock = self.sample_messages(sample)

@@ -45,14 +45,21 @@ def create_plant_publishers(node: Node) -> PlantPublishers:
         node.create_publisher(DiagnosticArray, c.DIAGNOSTICS, c.DIAGNOSTICS_QOS))
 
 
-def sample_messages(state: Publisher, grf: Publisher, clock: Publisher, sample, rate_hz: float,
+def sample_messages(state: Publisher, grf: Publisher, clock: Publisher | None, sample, rate_hz: float,
                     clock_every: int, n_samples: int | None) -> list:
     """(publisher, serialized message) pairs of sample k (a ``stack_common.plant_run.PlantSample``):
-    /grf, /joint_states, and /clock on its decimation; the GRF first, so a controller has it
-    when the state arrives."""
+    /grf, /joint_states, and /clock on its decimation (``clock`` None: without it, for a
+    loop that publishes the clock itself: :func:`clock_message`); the GRF first, so a
+    controller has it when the state arrives."""
     k = sample.k
     out = [(grf, grf_cdr(k, rate_hz, sample.grf[0], sample.grf[1])),
            (state, joint_state_cdr(k, rate_hz, sample.state, sample.effort))]
-    if publishes_clock(k, clock_every, n_samples):
-        out.append((clock, clock_cdr(k, rate_hz)))
+    if clock is not None and (tick := clock_message(clock, k, rate_hz, clock_every, n_samples)) is not None:
+        out.append(tick)
     return out
+
+
+def clock_message(clock: Publisher, k: int, rate_hz: float, clock_every: int,
+                  n_samples: int | None) -> tuple | None:
+    """(publisher, serialized /clock) of sample k on the clock's decimation, else None."""
+    return (clock, clock_cdr(k, rate_hz)) if publishes_clock(k, clock_every, n_samples) else None

@@ -6,7 +6,9 @@ controller_node composed, the reference node and an observer beside them, realti
 * the loop does not wait on the executor's thread: with that thread blocked in a
   callback, the loop goes on ticking (the test waits on the loop's own ticks, not on time);
 * a stalled reference node never delays a command: each sample still gets its tick, the
-  samples without a reference are counted and the command is held, then zeroed.
+  samples without a reference are counted and the command is held, then zeroed;
+* the clock the reference node follows never waits behind the observers: with the
+  observers' thread stuck, /clock goes on from the loop.
 
 ROS domain ids 60–64 are this file's.
 """
@@ -165,10 +167,56 @@ def test_a_reference_from_the_future_never_enters_the_loops_window():
                 forged["pub"].publish(reference_msg(k, RATE, np.full(9, 0.25)))
         return False
 
-    observer, sim, controller, _ = run_composed(62, 0.6, during=during)
+    # 1 s: the executor takes the two forged references long before the final report (with
+    # 0.6 s the report once lacked them, on a loaded machine).
+    observer, sim, controller, _ = run_composed(62, 1.0, during=during)
     near = forged["near"]
     assert controller.counters.reference_rejects.counts["reference_future_stamp"] == 2
     np.testing.assert_array_equal(controller.references.get(near), load_gait().sample(near / RATE))
     assert near in observer.cstates  # answered, with its own reference
     final = observer.diagnostics[c.CONTROLLER_NODE]
     assert final["final"] == "true" and final["rejected.reference_future_stamp"] == "2"
+
+
+def test_the_clock_goes_on_while_the_observers_thread_is_stuck():
+    """The observers' thread sticks at sample 100's /joint_states (their backlog grows, as on
+    a loaded machine) until a /clock reader has heard sample 150: the loop publishes the
+    clock itself, so the reference node, which follows it, keeps its look-ahead. A deadlock
+    (released by the timeout, a failed test) if the clock waited behind the observers. Then
+    the observers catch up, and every sample's clock arrives, once. (Not every state need
+    reach this reader: the backlog goes out in one burst.)"""
+    from rosgraph_msgs.msg import Clock
+
+    from stack_common.conversions import sample_from_ns
+
+    stuck_at, heard = 100, 150
+    release = threading.Event()
+    seen = {"clock": [], "installed_at": None, "released": None}
+
+    def during(executor, nodes, loop):
+        observer, sim = nodes["observer"], nodes["sim"]
+        if seen["installed_at"] is None:
+            seen["installed_at"] = sim.k
+            observer.create_subscription(Clock, c.CLOCK, lambda m: seen["clock"].append(
+                sample_from_ns(m.clock.sec * 10**9 + m.clock.nanosec, RATE)), c.CLOCK_QOS)
+            publish = sim.sample_messages
+
+            def stuck(sample, with_clock=True):  # on the observers' thread
+                if sample.k == stuck_at:
+                    release.wait(timeout=10)
+                return publish(sample, with_clock)
+
+            sim.sample_messages = stuck
+        elif seen["released"] is None and max(seen["clock"], default=-1) >= heard:
+            seen["released"] = (max(observer.states, default=-1), loop.outbox.backlog)
+            release.set()
+        return False
+
+    n = 500
+    observer, sim, _, loop = run_composed(63, n / RATE, during=during)
+    assert seen["installed_at"] < stuck_at
+    assert seen["released"] is not None, "the clock stopped with the observers' thread"
+    newest_state, backlog = seen["released"]
+    assert newest_state < stuck_at and backlog >= heard - stuck_at  # the observers were stuck
+    assert loop.outbox.backlog == 0 and max(observer.states) == n - 1
+    assert sorted(seen["clock"]) == list(range(n))
