@@ -99,8 +99,10 @@ NODE_SPECS = (
     Spec("startup_timeout_s", STARTUP_TIMEOUT_S, "sample 0's wait for its GRF and reference "
          "(session.py): discovery can be slow", WAIT_TIMEOUT_S, read_only=True),
     # A reference node slow at the start (a loaded machine) once left sample 48 without its
-    # reference, and the leg was lost; the reference node keeps its look-ahead (500) from then on.
-    Spec("start_lookahead", 100, "composed, realtime: the first period waits (at most "
+    # reference, and the leg was lost. With 100, on the rig, the reference node's start-up
+    # burst stalled as the 1 kHz loop began (reference 100 out at 7 ms, 129 at 276 ms), and
+    # sample 129 lacked its reference: 400 of its 500 leave that burst the start's margin.
+    Spec("start_lookahead", 400, "composed, realtime: the first period waits (at most "
          "startup_timeout_s) until the references reach this many samples past sample 0, so a "
          "reference node slow to start costs no answers; 0: no wait",
          Bound(0, c.REFERENCE_QOS.depth - 1, "samples", "below the reference node's look-ahead (500; "
