@@ -34,8 +34,8 @@ from prosthesis_core.plant import last_sample_time, sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
 from stack_common.diagnostics import OK, WARN, RateMeter, RejectCounter, diagnostic_array
-from stack_common.parameters import WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
-from stack_common.ros_time import DISCOVERY_SETTLE_S, steady_clock
+from stack_common.parameters import FIFO_PRIORITY, WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
+from stack_common.ros_time import DISCOVERY_SETTLE_S, set_fifo_priority, steady_clock
 from stack_contract.cdr import CdrError, read_clock, read_joint_state
 from stack_contract.freshness import PlantClock
 from stack_contract.names import stamp_ns
@@ -73,6 +73,12 @@ REFERENCE_SPECS = (  # all read-only: a run's reference is fixed (restart the no
     Spec("wait_for_subscribers", 0, "matched readers of /reference (and, above 0, the plant's writer on "
          "follow_topic) before the first sample",
          WAIT_FOR_SUBSCRIBERS, read_only=True),
+    # The controller needs every reference before its sample: beside a real-time loop on the
+    # same cores, at normal priority this node fell behind the loop (the loop's window
+    # reaching no further than the sample before the one it was answering), and samples went
+    # unanswered by the thousand in every rig run; below the loop's priority, none did.
+    Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority from the first sample on (launch.sh: "
+         "two below the loop's)", FIFO_PRIORITY, read_only=True),
     Spec("settle_s", DISCOVERY_SETTLE_S, "after the readers matched, wait this long before sample 0",
          Bound(0.0, 60.0, "s", "discovery's other side settles within tenths of a second"),
          read_only=True),
@@ -126,6 +132,7 @@ class ReferenceNode(Node):
         self._sub_follow = self.create_subscription(*follow, raw=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=steady_clock())
         self._need = values["wait_for_subscribers"]
+        self._fifo_priority = int(values["fifo_priority"])
         self._settle_s = values["settle_s"]
         self._matched_at = None
         self.started = False
@@ -144,6 +151,7 @@ class ReferenceNode(Node):
             return
         self._start_timer.cancel()
         self.started = True
+        set_fifo_priority(self._fifo_priority, self.get_logger().warning, whole_process=True)
         self._aim(max(self.newest_plant_k, 0) + self.config.lookahead - 1)
         self._catch_up = self.create_timer(BURST_PERIOD_S, self._publish_burst, clock=steady_clock())
         self._publish_burst()

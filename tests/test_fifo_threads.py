@@ -1,7 +1,8 @@
 """stack_common.ros_time.set_fifo_priority(whole_process=True): the threads on the message path
 (Python's, Fast DDS's shared-memory receivers) go SCHED_FIFO; Fast DDS's housekeeping
 threads stay at normal priority, so a spin in one of them cannot starve the machine.
-Runs in a child process (SCHED_FIFO needs root; the test process keeps its own policy).
+The reference node takes its fifo_priority once it starts. Runs in a child process
+(SCHED_FIFO needs root; the test process keeps its own policy).
 ROS domain id 42 is this file's."""
 
 from __future__ import annotations
@@ -61,3 +62,36 @@ def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
     assert any(n.startswith("dds.ev") for n in housekeeping), threads
     assert not any(any(threads[n]) for n in housekeeping), threads
     assert all(threads["python"]), threads  # Python's own threads (executor, loops) are elevated
+
+
+REFERENCE_CHILD = r"""
+import json, os, sys
+import rclpy
+from rclpy.parameter import Parameter
+from reference_node.node import ReferenceNode
+
+rclpy.init(domain_id=42)
+node = ReferenceNode(parameter_overrides=[Parameter("fifo_priority", value=int(sys.argv[1]))])
+before = os.sched_getscheduler(0) == os.SCHED_FIFO
+while not node.started:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(json.dumps({"before": before, "fifo": os.sched_getscheduler(0) == os.SCHED_FIFO,
+                  "priority": os.sched_getparam(0).sched_priority}))
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+@pytest.mark.skipif(not can_use_fifo(), reason="SCHED_FIFO needs root here")
+@pytest.mark.parametrize("priority", [7, 0])
+def test_the_reference_node_runs_at_its_fifo_priority_from_the_first_sample(priority):
+    """launch.sh runs it two below the loop: at normal priority beside the real-time loop it
+    fell behind, and samples went without their references."""
+    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    out = subprocess.run([sys.executable, "-c", REFERENCE_CHILD, str(priority)], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not report["before"]  # the start-up (discovery) at normal priority
+    assert report["fifo"] == (priority > 0) and report["priority"] == priority, report
