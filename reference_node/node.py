@@ -78,7 +78,7 @@ REFERENCE_SPECS = (  # all read-only: a run's reference is fixed (restart the no
     # reaching no further than the sample before the one it was answering), and samples went
     # unanswered by the thousand in every rig run; below the loop's priority, none did.
     Spec("fifo_priority", 0, "> 0: SCHED_FIFO at this priority from the first sample on (launch.sh: "
-         "two below the loop's)", FIFO_PRIORITY, read_only=True),
+         "composed: two below the loop's)", FIFO_PRIORITY, read_only=True),
     Spec("settle_s", DISCOVERY_SETTLE_S, "after the readers matched, wait this long before sample 0",
          Bound(0.0, 60.0, "s", "discovery's other side settles within tenths of a second"),
          read_only=True),

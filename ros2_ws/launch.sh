@@ -269,9 +269,12 @@ plant_params() {  # after the real-time settings are known (a refused priority i
                   -p "fifo_priority:=$RT_PRIORITY" -p "clock_every:=$CLOCK_EVERY")
     CONTROLLER_SETS=(-p use_sim_time:=true -p "wait_for_subscribers:=$READERS" "${WATCHDOG[@]}"
                      -p "fifo_priority:=$RT_PRIORITY")
-    # The reference node two below the loop (composed: its observers and executor are one below):
-    # at normal priority it fell behind the loop, and samples went without their references.
-    REFERENCE_ARGS+=(-p "fifo_priority:=$(( RT_PRIORITY > 2 ? RT_PRIORITY - 2 : 0 ))")
+    # Composed, the reference node two below the loop (its observers and executor are one below):
+    # at normal priority it fell behind the rig's loop, and samples went without their
+    # references. (Distributed it stays at normal priority: not measured there.)
+    local reference_priority=0
+    [[ "$TOPOLOGY" == composed ]] && (( RT_PRIORITY > 2 )) && reference_priority=$((RT_PRIORITY - 2))
+    REFERENCE_ARGS+=(-p "fifo_priority:=$reference_priority")
 }
 per_node() {  # per_node FLAG -p a:=1 ...: the same as FLAG a=1 ... (python -m control_loop's options)
     local flag="$1"; shift
