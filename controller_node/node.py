@@ -66,6 +66,9 @@ from stack_contract.topics import Qos
 from .report import ControllerCounters
 from .session import STARTUP_TIMEOUT_S, ControllerSession
 
+# References taken per watchdog period (5 ms by default): five times the 1 kHz need, so a
+# backlog drains while states go on being answered between the takes.
+REFERENCE_BATCH = 25
 GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
 _DESCRIPTIONS = {
     "Kd": "robust gain Kd per joint, hip_vertical, thigh, knee (Eq. 21)",
@@ -199,7 +202,7 @@ class ControllerNode(Node):
             return
         now = time.monotonic()
         if sample.k not in self.session.references:
-            self._take_references(now)
+            self._take_references(now, until_k=sample.k)
         answer, rejected = self.session.on_state(sample, now, self._is_ready())
         self._report(rejected)
         self._answer(answer, t0)
@@ -217,13 +220,23 @@ class ControllerNode(Node):
             return
         self._answer(self.session.try_step(now, self._is_ready()), t0)
 
-    def _take_references(self, now: float | None = None) -> None:
-        """Every /reference message waiting, into the session, or composed into the loop's
-        window (a bad one counted, one from the future too: composed, a reference far
-        ahead would take the slot of a near one)."""
+    def _take_references(self, now: float | None = None, until_k: int | None = None) -> None:
+        """/reference messages waiting, oldest first, into the session, or composed into the
+        loop's window (a bad one counted, one from the future too: composed, a reference far
+        ahead would take the slot of a near one).
+
+        At most ``REFERENCE_BATCH`` a call (the timer's); ``until_k``: as many as it takes
+        for sample until_k's own to be in (a state waiting for it), and no more. The
+        reference node publishes its whole look-ahead (500) as it starts: taken at once, by
+        sample 0's state and the timer, it held the executor for milliseconds at a time and
+        the controller saw one state in seven over the realtime loop's first 50 ms (the
+        others superseded, the plant holding stale efforts), where the leg was lost."""
         now = time.monotonic() if now is None else now
         rate = self.session.rate_hz
-        while (taken := self.sub_reference.take()) is not None:
+        left = REFERENCE_BATCH
+        while (left > 0 if until_k is None else until_k not in self.session.references) \
+                and (taken := self.sub_reference.take()) is not None:
+            left -= 1
             try:
                 sample = reference_from_cdr(taken[0], rate)
             except MessageRejected as exc:
