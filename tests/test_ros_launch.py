@@ -12,6 +12,7 @@ ROS domain ids 30–39 are this file's.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -325,6 +326,18 @@ def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
     assert "steps 300 (lockstep)" in out.stdout and "(300 samples, 0 missing)" in out.stdout
 
 
+@contextlib.contextmanager
+def above_the_stack(priority: int = 60):
+    """This thread at SCHED_FIFO ``priority`` (above launch.sh's 50) where it may, normal where not."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    with contextlib.suppress(OSError):  # no CAP_SYS_NICE: as prompt as the machine lets it be
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+
+
 @pytest.mark.parametrize(("topology", "module", "domain"), [("composed", "control_loop", 36),
                                                              ("distributed", "sim_node", 38)])
 def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology, module, domain):
@@ -346,13 +359,19 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
             assert line, "launch.sh ended before it named its log directory"
         sim_log = Path(line.split("logs ", 1)[1].strip()) / f"{module}.log"
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (
-                sim_log.exists() and "the 1 kHz loop starts" in sim_log.read_text()):
-            time.sleep(0.005)
-        # At once: its loop is running (the line is logged after its start), and the leg, however
-        # it is tracked on a loaded machine, has not had the time to leave its bounds.
-        (sim,) = processes_on_domain(domain, module)
-        os.kill(sim, signal.SIGSTOP)
+        while time.monotonic() < deadline and not (sims := processes_on_domain(domain, module)):
+            time.sleep(0.01)
+        (sim,) = sims
+        # Above the stack's SCHED_FIFO 50 while it starts: at normal priority this process
+        # saw the loop's first line tens of milliseconds late on a loaded machine, by which
+        # time late commands (distributed) had sent the leg out of its bounds.
+        with above_the_stack():
+            while time.monotonic() < deadline and not (
+                    sim_log.exists() and "the 1 kHz loop starts" in sim_log.read_text()):
+                time.sleep(0.001)
+            # At once: its loop is running (the line is logged after its start), and the leg has
+            # not had the time to leave its bounds.
+            os.kill(sim, signal.SIGSTOP)
         time.sleep(0.3)
         os.kill(sim, signal.SIGCONT)
         stdout, stderr = proc.communicate(timeout=120)
