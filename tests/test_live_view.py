@@ -314,9 +314,16 @@ def test_in_a_namespace_the_live_view_forwards_that_legs_topics():
             client.subscribe("/leg1/joint_states")
             assert wait_for(lambda: pub_state.get_subscription_count() == 1)
             data = joint_state_cdr(5, 1000.0, np.zeros(6), np.zeros(3))
-            pub_clock.publish(clock_cdr(5, 1000.0))
-            pub_state.publish(data)
-            assert client.pump_until(lambda: client.count("/leg1/joint_states") == 1, 10.0)
+
+            def forwarded() -> bool:
+                # The writer can see the view's reader before that reader knows the writer (the
+                # two sides of discovery): one message alone went to nobody once. The same
+                # sample again until it is through.
+                pub_clock.publish(clock_cdr(5, 1000.0))
+                pub_state.publish(data)
+                return client.pump_until(lambda: client.count("/leg1/joint_states") >= 1, 0.1)
+
+            assert wait_for(forwarded)
             assert client.received.messages["/leg1/joint_states"][0][1] == data
             assert view.forwarder.time_ns == 5_000_000
             client.close()
