@@ -76,8 +76,15 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path, topology, domain):
                 samples[con.topic].add(round((stamp.sec + stamp.nanosec * 1e-9) * 1000))
     assert counts["/joint_states"] >= 500 and counts["/grf"] == counts["/joint_states"]
     # launch.sh's default --clock-every 10: /clock carries every 10th sample the bridge
-    # published, and the run's last (a missed rig period is a gap in k, so not a count)
-    assert samples["/clock"] == {k for k in samples["/joint_states"] if publishes_clock(k, 10, 1000)}
+    # published, and the run's last (a missed rig period is a gap in k, so not a count).
+    # Composed, the loop publishes /clock itself and the observers' thread the states: a state
+    # the observers dropped under load keeps its clock.
+    clocked = {k for k in samples["/joint_states"] if publishes_clock(k, 10, 1000)}
+    if topology == "composed":
+        assert clocked <= samples["/clock"]
+        assert all(publishes_clock(k, 10, 1000) for k in samples["/clock"])
+    else:
+        assert samples["/clock"] == clocked
     assert counts["/effort_controller/commands"] > 0
     assert {"hardware_bridge", "controller_node"} <= names
     assert bridge_summary(logs / "hardware_bridge.log").get("topology", "distributed") == topology
