@@ -135,6 +135,12 @@ class FakePlant(Node):
             if status.name == c.CONTROLLER_NODE:
                 self.diagnostics = {"message": status.message, **{kv.key: kv.value for kv in status.values}}
 
+    def matched_with(self, controller) -> bool:
+        """The controller hears this plant's states and references, and it the commands."""
+        return (controller.pub_cmd.get_subscription_count() >= 1
+                and self.pub_state.get_subscription_count() >= 1
+                and self.pub_ref.get_subscription_count() >= 1)
+
     def references(self, first: int, last: int) -> None:
         for k in range(first, last + 1):
             self.pub_ref.publish(reference_msg(k, RATE, self.gait.sample(k / RATE)))

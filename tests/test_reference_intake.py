@@ -26,9 +26,7 @@ def test_a_state_takes_its_own_reference_and_the_watchdog_a_batch():
             Parameter("reference_timeout_s", value=10.0)])
         plant = FakePlant(context)
         with executor_for(context, controller, plant) as executor:
-            assert spin_until(executor, lambda: controller.pub_cmd.get_subscription_count() >= 1
-                              and plant.pub_state.get_subscription_count() >= 1
-                              and plant.pub_ref.get_subscription_count() >= 1)
+            assert spin_until(executor, lambda: plant.matched_with(controller))
             plant.references(0, LOOKAHEAD - 1)
             assert plant.pub_ref.wait_for_all_acked(Duration(seconds=10.0))  # all in the reader's history
 

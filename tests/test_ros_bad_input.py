@@ -32,9 +32,7 @@ def rig():
             Parameter("max_state_age_s", value=0.05)])
         plant = FakePlant(context)
         with executor_for(context, controller, plant) as executor:
-            assert spin_until(executor, lambda: controller.pub_cmd.get_subscription_count() >= 1
-                              and plant.pub_state.get_subscription_count() >= 1
-                              and plant.pub_ref.get_subscription_count() >= 1)
+            assert spin_until(executor, lambda: plant.matched_with(controller))
             plant.references(0, 400)
             yield controller, plant, executor
 
