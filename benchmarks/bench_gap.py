@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import sys
 import time
@@ -28,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig  # noqa: E402
 from stack_common import cpu_latency  # noqa: E402
+from stack_common.ros_time import set_fifo_priority  # noqa: E402
 
 # (name, gap µs, spin): 0 is back to back; spin waits on the clock instead of sleeping.
 GAPS = (("back to back", 0, False), ("50 µs sleep", 50, False), ("200 µs sleep", 200, False),
@@ -128,12 +128,7 @@ def main() -> int:
         parser.error(f"--rt-priority must be 0..99, got {args.rt_priority}")
     if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
         parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
-    if args.rt_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        except OSError as exc:
-            print(f"bench_gap: SCHED_FIFO {args.rt_priority} refused ({exc}); normal priority",
-                  file=sys.stderr)
+    set_fifo_priority(args.rt_priority, lambda text: print(f"bench_gap: {text}", file=sys.stderr))
     try:
         with cpu_latency.held(args.cpu_latency):
             rows = measure(args.repeats)
