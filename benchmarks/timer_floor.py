@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,20 +24,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from stack_common import cpu_latency  # noqa: E402
 from stack_common.fixed_rate import CATCH_UP, FixedRateLoop  # noqa: E402
+from stack_common.ros_time import set_fifo_priority  # noqa: E402
 
 RATE_HZ = 1000.0
+
+
+def _say(text: str) -> None:
+    print(f"timer_floor: {text}", file=sys.stderr)
 
 
 def measure(duration_s: float, rt_priority: int = 0) -> dict:
     """Run the bare loop in this process (SCHED_FIFO at ``rt_priority`` if > 0 and allowed;
     if not, at normal priority, and ``rt_priority`` in the result says 0)."""
-    if rt_priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-        except OSError as exc:
-            print(f"timer_floor: SCHED_FIFO {rt_priority} refused ({exc}); normal priority",
-                  file=sys.stderr)
-            rt_priority = 0
+    if not set_fifo_priority(rt_priority, _say):
+        rt_priority = 0
     n = int(round(duration_s * RATE_HZ))
     lateness = np.empty(n)
     loop = FixedRateLoop(RATE_HZ, CATCH_UP)
