@@ -426,6 +426,11 @@ stop_all() {  # the recorder last: it drains what the others sent, then finalise
     stop_node recorder 20
 }
 
+# Bash cannot trap a signal ignored when it started: a background job of a script (`cmd &`
+# without job control) inherits SIGINT ignored, and SIGINT then does not stop the stack.
+[[ "$(trap -p INT)" == "trap -- '' SIGINT" ]] \
+    && echo "launch.sh: warning: started with SIGINT ignored (a background job of a script?):" \
+            "SIGINT and Ctrl-C will not stop the stack; SIGTERM will" >&2
 INTERRUPTED=0
 trap 'INTERRUPTED=1' INT TERM
 # A closed stdout (the caller died) must not kill the script before it stops its nodes, and

@@ -4,8 +4,9 @@ readers other than the recorder: ``rosbags`` (rosbag2 Reader, its CDR deserializ
 bag's own message definitions) and the ``mcap`` package; in both topologies the lockstep
 bag equals the offline loop bit for bit. Also: bad options exit 2 before anything starts,
 a dying plant makes the script exit non-zero naming it, Ctrl-C still leaves a readable
-bag, a stalled realtime loop counts every period it lost, and a refused SCHED_FIFO falls
-back to normal priority with one warning line, recorded in the bag.
+bag (and a launch that Ctrl-C cannot stop says so), a stalled realtime loop counts every
+period it lost, and a refused SCHED_FIFO falls back to normal priority with one warning
+line, recorded in the bag.
 
 ROS domain ids 30–39 are this file's.
 """
@@ -310,11 +311,28 @@ def test_ctrl_c_stops_all_and_leaves_a_readable_bag(tmp_path):
             proc.kill()
     assert proc.returncode == 130, stdout + stderr
     assert "interrupted" in stderr
+    assert "SIGINT ignored" not in stderr
     with AnyReader([tmp_path / "bag"]) as reader:
         counts = {conn.topic: conn.msgcount for conn in reader.connections}
     assert counts[c.resolve(c.JOINT_STATES)] > 100
     # lockstep: every state answered
     assert counts[c.resolve(c.COMMANDS)] >= counts[c.resolve(c.JOINT_STATES)] - 1
+
+
+def test_started_with_sigint_ignored_it_says_so_and_runs(tmp_path):
+    """A background job of a script inherits SIGINT ignored, which bash cannot trap: the
+    launch says once that SIGINT will not stop it (SIGTERM will), then runs as asked (one
+    started normally does not say it: the Ctrl-C test)."""
+    def as_a_background_job() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    proc = subprocess.run(["bash", str(LAUNCH), "--duration", "0.2", "--domain-id", "34",
+                           "--bag", str(tmp_path / "bag")], capture_output=True, text=True, env=ENV,
+                          cwd=ROOT, timeout=180, preexec_fn=as_a_background_job)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.stderr.count("started with SIGINT ignored") == 1, proc.stderr
+    assert "SIGTERM will" in proc.stderr
+    assert "steps 200 (lockstep)" in proc.stdout
 
 
 def test_plant_executable_honouring_the_contract_replaces_the_sim(tmp_path):
