@@ -208,15 +208,20 @@ def launch(*args, timeout=300):
 class Poisoner(Node):
     """Once the run is at sample 200: the probes' messages, among the real ones.
 
-    It reads /joint_states and /grf, and the launch's plant waits for it as one more reader
-    (PLANT_EXTRA_READERS=1): sample 0 goes out only once it is matched, so it sees the run
-    however slowly its discovery goes (a lockstep run is over in a fraction of a second)."""
+    It reads /joint_states and /grf (``listen``), and the launch's plant waits for it as one
+    more reader (PLANT_EXTRA_READERS=1): sample 0 goes out only once it is matched, so it sees
+    the run however slowly its discovery goes (a lockstep run is over in a fraction of a
+    second). It listens only once the stack's readers have matched its probes' writers:
+    the recorder's matching them is a discovery of its own, and once took longer than a
+    whole composed run."""
 
     def __init__(self, context) -> None:
         super().__init__("poisoner", context=context)
         self.pub_grf = self.create_publisher(type(grf_msg(0, RATE, 0, 0)), c.GRF, c.STATE_QOS)
         self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
         self.newest = -1
+
+    def listen(self) -> None:
         self.create_subscription(JointState, c.JOINT_STATES, self._on_sample, c.STATE_QOS)
         self.create_subscription(type(grf_msg(0, RATE, 0, 0)), c.GRF, self._on_sample, c.STATE_QOS)
 
@@ -224,7 +229,8 @@ class Poisoner(Node):
         self.newest = max(self.newest, round((msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec) / 1e6))
 
     def matched(self, readers: int) -> bool:
-        """Both probe writers matched with ``readers`` readers (this node's own among them)."""
+        """Both probe writers matched with ``readers`` readers (once it listens, its own among
+        them)."""
         return min(self.pub_grf.get_subscription_count(), self.pub_state.get_subscription_count()) >= readers
 
     def poison(self) -> None:
@@ -257,14 +263,17 @@ def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_
         with ros_context(49) as context:
             poisoner = Poisoner(context)
             with executor_for(context, poisoner) as executor:
-                # The probes once the stack's readers of /joint_states and /grf (the recorder,
-                # distributed the controller too) have matched them: a probe sent before
-                # discovery reaches nobody.
-                started = spin_until(executor, lambda: poisoner.newest >= 200
-                                     and poisoner.matched(stack_readers + 1), timeout_s=120)
+                # The stack's readers of /joint_states and /grf (the recorder, distributed the
+                # controller too) match the probes' writers before the run starts (it waits
+                # for the poisoner's readers): a probe sent before discovery reaches nobody.
+                matched = spin_until(executor, lambda: poisoner.matched(stack_readers), timeout_s=120)
                 readers = [pub.get_subscription_count() for pub in (poisoner.pub_grf, poisoner.pub_state)]
-                assert started, (f"the run never reached sample 200 (newest {poisoner.newest}), or its "
-                                 f"readers never matched the probes (/grf, /joint_states: {readers})")
+                assert matched, ("the stack's readers never matched the probes "
+                                 f"(/grf, /joint_states: {readers})")
+                poisoner.listen()
+                assert spin_until(executor, lambda: poisoner.newest >= 200, timeout_s=120), \
+                    f"the run never reached sample 200 (newest {poisoner.newest})"
+                assert poisoner.matched(stack_readers + 1)
                 poisoner.poison()
                 spin_for(executor, 0.1)
         stdout, stderr = proc.communicate(timeout=300)
