@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig  # noqa: E402
 from stack_common import cpu_latency  # noqa: E402
-from stack_common.ros_time import set_fifo_priority  # noqa: E402
+from stack_common.rt_thread import fifo_refusal  # noqa: E402
 
 # (name, gap µs, spin): 0 is back to back; spin waits on the clock instead of sleeping.
 GAPS = (("back to back", 0, False), ("50 µs sleep", 50, False), ("200 µs sleep", 200, False),
@@ -128,7 +128,8 @@ def main() -> int:
         parser.error(f"--rt-priority must be 0..99, got {args.rt_priority}")
     if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
         parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
-    set_fifo_priority(args.rt_priority, lambda text: print(f"bench_gap: {text}", file=sys.stderr))
+    if args.rt_priority and (refusal := fifo_refusal(args.rt_priority)) is not None:
+        print(f"bench_gap: {refusal}; normal priority", file=sys.stderr)
     try:
         with cpu_latency.held(args.cpu_latency):
             rows = measure(args.repeats)

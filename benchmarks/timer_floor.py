@@ -24,19 +24,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from stack_common import cpu_latency  # noqa: E402
 from stack_common.fixed_rate import CATCH_UP, FixedRateLoop  # noqa: E402
-from stack_common.ros_time import set_fifo_priority  # noqa: E402
+from stack_common.rt_thread import fifo_refusal  # noqa: E402
 
 RATE_HZ = 1000.0
-
-
-def _say(text: str) -> None:
-    print(f"timer_floor: {text}", file=sys.stderr)
 
 
 def measure(duration_s: float, rt_priority: int = 0) -> dict:
     """Run the bare loop in this process (SCHED_FIFO at ``rt_priority`` if > 0 and allowed;
     if not, at normal priority, and ``rt_priority`` in the result says 0)."""
-    if not set_fifo_priority(rt_priority, _say):
+    if rt_priority > 0 and (refusal := fifo_refusal(rt_priority)) is not None:
+        print(f"timer_floor: {refusal}; normal priority", file=sys.stderr)
         rt_priority = 0
     n = int(round(duration_s * RATE_HZ))
     lateness = np.empty(n)
