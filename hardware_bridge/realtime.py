@@ -7,6 +7,8 @@ import ctypes.util
 import os
 import sys
 
+from stack_common.rt_thread import fifo_refusal
+
 PR_SET_TIMERSLACK = 29
 
 
@@ -20,11 +22,8 @@ def tune_process(rt_priority: int = 0, timer_slack_ns: int = 1000) -> list[str]:
             problems.append(f"timer slack: {os.strerror(ctypes.get_errno())}")
     except (OSError, AttributeError) as exc:
         problems.append(f"timer slack: {exc}")
-    if rt_priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-        except (OSError, AttributeError) as exc:
-            problems.append(f"SCHED_FIFO {rt_priority}: {exc}")
+    if rt_priority > 0 and (refusal := fifo_refusal(rt_priority)) is not None:
+        problems.append(refusal)
     # A thread waiting on a socket must get the GIL back quickly (default 5 ms).
     sys.setswitchinterval(0.0002)
     return problems
