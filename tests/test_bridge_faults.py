@@ -52,7 +52,7 @@ from std_srvs.srv import Trigger
 from hardware_bridge import protocol as P
 from hardware_bridge.link import KEY_FILE_ENV, RigSideLink, read_key_file, write_new_key
 from reference_node.node import REFERENCE_SPECS
-from rig_emulator.emulator import command_age_on_rig_time_ns
+from rig_emulator.emulator import END_STOPS, command_age_on_rig_time_ns
 from rig_emulator.process import REPO, EmulatorProcess
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
@@ -62,10 +62,14 @@ RATE_HZ = 1000.0  # the stacks' rate (rig_helpers.Stack)
 # The references the reference node publishes ahead (s): a composed controller answers this
 # long after the node is gone.
 LOOKAHEAD_S = next(spec.default for spec in REFERENCE_SPECS if spec.name == "lookahead") / RATE_HZ
-# The bridge's position limits just inside the emulator's end stops, for the tests that need
+# The bridge's position limits just outside the emulator's end stops, for the tests that need
 # the rig driven for a while: on a loaded machine the posture hold (and the composed adaptive
-# controller) lets the leg drift beyond the default limits within tens of commands.
-END_STOP_LIMITS = ("safety.position_lower:=[-0.49, 0.01, -0.49]", "safety.position_upper:=[0.49, 3.09, 2.79]")
+# controller) lets the leg drift onto an end stop within tens of commands. The emulator catches
+# it there, at its last state inside the stops, so the bridge latches no position fault (which
+# would send zero on its own) and goes on forwarding the controller's commands.
+END_STOP_LIMITS = tuple(
+    f"safety.position_{side}:=[{', '.join(f'{stop[i] + pad:.2f}' for stop in END_STOPS)}]"
+    for side, i, pad in (("lower", 0, -0.01), ("upper", 1, 0.01)))
 
 
 @pytest.fixture(params=TOPOLOGIES)
@@ -119,8 +123,9 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
         # ... and reboots
         stack.rig = EmulatorProcess("--record", str(rig2), port=port, key_file=stack.key).start()
         latched = watch.wait_for(lambda d: d["rig_restarts"] == "1", 10.0, "the rig restart")
-        # Latched (by the restart, or by a position fault the runaway leg caused before it).
-        assert latched["latched_fault"] != "none" and latched["output"] == "position_limit"
+        # Latched by the restart (END_STOP_LIMITS: a leg caught on an end stop latches nothing).
+        assert latched["latched_fault"].startswith("rig restarted"), latched["latched_fault"]
+        assert latched["output"] == "position_limit"
         # 300 states of the restarted rig while latched: it stays on its stand.
         watch.wait_for(lambda d: int(d["states_received"]) >= int(latched["states_received"]) + 300, 10.0,
                        "300 states of the restarted rig")
@@ -154,10 +159,10 @@ def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
 
 
 def test_controller_killed_rig_sees_zero_within_the_watchdog(stack_factory, topology):
-    # The bridge's position limits just inside the emulator's end stops: on a loaded machine
-    # the posture hold lets the leg drift (a latch 0.45 s in, at the earliest seen, with the
-    # default limits, and at 50 commands with a 38 ms round trip), and a latched bridge sends
-    # zero already, so its watchdog would have nothing to do.
+    # END_STOP_LIMITS: a latched bridge sends zero already, so its watchdog would have nothing
+    # to do (with the default limits a latch came 0.45 s in, at the earliest seen, and at 50
+    # commands with a 38 ms round trip; with limits just inside the end stops, before the kill
+    # on a machine whose round trip was 34 ms).
     stack = stack_factory(132, 30.0, controller="hold", bridge_params=END_STOP_LIMITS)
     watch = DiagnosticsWatch(stack.domain_id)
     # Composed, the controller is in the bridge's process: its references go instead.
