@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
 from rclpy.clock import Clock, ClockType
+
+from stack_common.rt_thread import fifo_refusal
 
 STEADY = ClockType.STEADY_TIME
 
@@ -39,18 +43,11 @@ def set_fifo_priority(priority: int, log, whole_process: bool = False) -> bool:
     no other process ran and the nodes could not even handle SIGTERM (docs/ros_stack.md)."""
     if priority <= 0:
         return False
-    import os
-
     tasks = [int(t) for t in os.listdir("/proc/self/task") if not _stays_normal(t)] if whole_process else [0]
-    try:
-        for task in tasks:
-            try:
-                os.sched_setscheduler(task, os.SCHED_FIFO, os.sched_param(priority))
-            except ProcessLookupError:  # the thread ended meanwhile
-                continue
-    except (OSError, AttributeError) as exc:
-        log(f"SCHED_FIFO priority {priority} refused ({exc}); running at normal priority")
-        return False
+    for task in tasks:
+        if (refusal := fifo_refusal(priority, task)) is not None:
+            log(f"{refusal}; running at normal priority")
+            return False
     return True
 
 

@@ -18,10 +18,13 @@ import sys
 PR_SET_NAME = 15
 
 
-def fifo_refusal(priority: int) -> str | None:
-    """None when SCHED_FIFO ``priority`` is granted to the calling thread, else why not."""
+def fifo_refusal(priority: int, task: int = 0) -> str | None:
+    """None when SCHED_FIFO ``priority`` is granted to thread ``task`` (0: the calling
+    thread), or when that thread has ended meanwhile (nothing left to grant); else why not."""
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(task, os.SCHED_FIFO, os.sched_param(priority))
+    except ProcessLookupError:
+        return None
     except (OSError, AttributeError) as exc:
         why = getattr(exc, "strerror", None) or str(exc)
         return (f"SCHED_FIFO {priority} refused ({why}): it needs root, CAP_SYS_NICE or an "

@@ -4,6 +4,8 @@ test nodes playing the plant and reference (for a controller) or the controller 
 from __future__ import annotations
 
 import contextlib
+import os
+import shutil
 import time
 from pathlib import Path
 
@@ -33,6 +35,13 @@ from stack_common.diagnostics import values_from_status
 from stack_common.node_main import make_executor
 
 RATE = 1000.0
+# A command's prefix that runs it without CAP_SYS_NICE, so the kernel refuses SCHED_FIFO.
+WITHOUT_SYS_NICE = ["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice"]
+
+
+def can_drop_sys_nice() -> bool:
+    """Root (the refusal is the capability's, not the user's) and setpriv to drop it."""
+    return os.geteuid() == 0 and shutil.which("setpriv") is not None
 
 
 @contextlib.contextmanager

@@ -1,7 +1,8 @@
 """stack_common.ros_time.set_fifo_priority(whole_process=True): the threads on the message path
 (Python's, Fast DDS's shared-memory receivers) go SCHED_FIFO; Fast DDS's housekeeping
 threads stay at normal priority, so a spin in one of them cannot starve the machine.
-The reference node takes its fifo_priority once it starts. Runs in a child process
+The reference node takes its fifo_priority once it starts; a refused priority is one line
+saying what it needs, and nothing runs SCHED_FIFO. Runs in a child process
 (SCHED_FIFO needs root; the test process keeps its own policy).
 ROS domain id 42 is this file's."""
 
@@ -14,6 +15,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from tests.ros_helpers import WITHOUT_SYS_NICE, can_drop_sys_nice
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -62,6 +65,26 @@ def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
     assert any(n.startswith("dds.ev") for n in housekeeping), threads
     assert not any(any(threads[n]) for n in housekeeping), threads
     assert all(threads["python"]), threads  # Python's own threads (executor, loops) are elevated
+
+
+@pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
+def test_a_refused_priority_is_one_line_naming_what_it_needs_and_every_thread_stays_normal():
+    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    out = subprocess.run([*WITHOUT_SYS_NICE, sys.executable, "-c", CHILD], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not report["ok"] and not report["main"]
+    assert not any(any(fifo) for fifo in report["threads"].values()), report["threads"]
+    said = [line for line in out.stderr.splitlines() if "SCHED_FIFO" in line]
+    assert said == ["SCHED_FIFO 10 refused (Operation not permitted): it needs root, CAP_SYS_NICE or an "
+                    "RLIMIT_RTPRIO of 10; running at normal priority"], out.stderr
+    # The probe launch.sh runs first says the same, and exits 1.
+    probe = subprocess.run([*WITHOUT_SYS_NICE, sys.executable, "-m", "stack_common.rt_thread", "10"],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert probe.returncode == 1, probe.stderr
+    assert probe.stderr.startswith("SCHED_FIFO 10 refused (Operation not permitted)"), probe.stderr
 
 
 REFERENCE_CHILD = r"""

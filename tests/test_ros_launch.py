@@ -17,7 +17,6 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -35,7 +34,7 @@ from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.cost import TableII
 from stack_common import contract as c
 from tests.rig_helpers import DELAY_TOLERANT_GAINS_FILE
-from tests.ros_helpers import processes_on_domain
+from tests.ros_helpers import WITHOUT_SYS_NICE, can_drop_sys_nice, processes_on_domain
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
@@ -415,16 +414,12 @@ def test_a_stalled_realtime_plant_counts_every_period_it_lost(tmp_path, topology
     assert "worst tick" in stdout
 
 
-def can_drop_sys_nice() -> bool:
-    return os.geteuid() == 0 and shutil.which("setpriv") is not None
-
-
 @pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
 def test_refused_real_time_priority_falls_back_with_one_warning_recorded_in_the_bag(tmp_path):
     """Realtime's defaults ask for SCHED_FIFO 50; without CAP_SYS_NICE the kernel refuses: the
     run goes on at normal priority, says so in one line, and the bag's metadata records it."""
     bag = tmp_path / "bag"
-    out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice", "bash", str(LAUNCH),
+    out = subprocess.run([*WITHOUT_SYS_NICE, "bash", str(LAUNCH),
                           "--mode", "realtime", "--duration", "1", "--domain-id", "39", "--bag", str(bag),
                           "--cpu-latency", "off"],
                          capture_output=True, text=True, timeout=180, env=ENV, cwd=ROOT)
