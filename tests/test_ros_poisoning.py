@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -217,13 +218,13 @@ class Poisoner(Node):
 
     def __init__(self, context) -> None:
         super().__init__("poisoner", context=context)
-        self.pub_grf = self.create_publisher(type(grf_msg(0, RATE, 0, 0)), c.GRF, c.STATE_QOS)
+        self.pub_grf = self.create_publisher(WrenchStamped, c.GRF, c.STATE_QOS)
         self.pub_state = self.create_publisher(JointState, c.JOINT_STATES, c.STATE_QOS)
         self.newest = -1
 
     def listen(self) -> None:
         self.create_subscription(JointState, c.JOINT_STATES, self._on_sample, c.STATE_QOS)
-        self.create_subscription(type(grf_msg(0, RATE, 0, 0)), c.GRF, self._on_sample, c.STATE_QOS)
+        self.create_subscription(WrenchStamped, c.GRF, self._on_sample, c.STATE_QOS)
 
     def _on_sample(self, msg) -> None:
         self.newest = max(self.newest, round((msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec) / 1e6))
