@@ -137,7 +137,11 @@ def _pingpong(domain_id: int, n: int) -> dict:
 
 
 def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None,
-           topology: str = "distributed") -> dict:
+           topology: str = "distributed", may_end_early: bool = False) -> dict:
+    """One launch.sh run and its bag's figures. A run that fails raises, unless
+    ``may_end_early`` (a realtime run can lose the leg: a figure, not a crash) and its bag
+    was finalised: then ``ended`` holds launch.sh's reason and the figures are the run's
+    up to it."""
     bag = Path(tempfile.mkdtemp(prefix="bench_ros_")) / "bag"
     cmd = ["bash", str(LAUNCH), "--duration", str(duration), "--domain-id", str(domain_id),
            "--bag", str(bag), "--topology", topology, *extra]
@@ -145,10 +149,14 @@ def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600 + 5 * duration,
                          env={**os.environ, **(env or {})})
     wall = time.perf_counter() - t0
-    if out.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
-    summary = json.loads(subprocess.run([PY, "-m", "recorder.summary", str(bag), "--json"], cwd=ROOT,
-                                        capture_output=True, text=True, check=True).stdout)
+    failed = f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}"
+    if out.returncode != 0 and not may_end_early:
+        raise RuntimeError(failed)
+    read = subprocess.run([PY, "-m", "recorder.summary", str(bag), "--json"], cwd=ROOT,
+                          capture_output=True, text=True)
+    if read.returncode != 0:
+        raise RuntimeError(failed if out.returncode else f"recorder.summary {bag}: {read.stderr}")
+    summary = json.loads(read.stdout)
     sim = summary["sim"]
     return {"command": " ".join(cmd), "steps": int(sim["steps"]),
             "step_rate_hz": int(sim["steps"]) / float(sim["wall_time_s"]),
@@ -162,7 +170,17 @@ def launch(domain_id: int, duration: float, *extra: str, env: dict | None = None
             "bag_messages": sum(summary["counts"].values()), "cost": summary["Cost"],
             "bag_joint_states": summary["counts"].get("/joint_states", 0),
             "bag_missing_samples": summary["missing_samples"],
-            "launch_wall_s": wall, "plant": sim}
+            "launch_wall_s": wall, "plant": sim,
+            "ended": None if out.returncode == 0 else _why_it_ended(out.stdout + out.stderr, out.returncode)}
+
+
+def _why_it_ended(output: str, returncode: int) -> str:
+    """launch.sh's one line on why the run ended early (its 'the run ended' line, else its last error)."""
+    lines = [x for x in output.splitlines() if x.startswith("launch.sh: the run ended: ")]
+    if lines:
+        return lines[-1].removeprefix("launch.sh: the run ended: ")
+    errors = [x for x in output.splitlines() if x.startswith("launch.sh: error: ")]
+    return errors[-1].removeprefix("launch.sh: ") if errors else f"exit {returncode}"
 
 
 def main(argv=None) -> int:

@@ -16,6 +16,10 @@ One go, each run right after the other (the machine's stalls change minute to mi
    ``--repeat R`` rounds interleaved (a minute's stalls fall on every variant alike), with
    a floor of S seconds before each round; the medians over the rounds are printed.
 
+A run that ends early (in realtime the leg can be lost: the distributed topology with the
+paper's gains does not survive a run of late commands) is a figure, not a crash: its line
+gives launch.sh's reason and the figures up to it.
+
 Targets: composed missed periods ≤ the floor's + 0.05 percentage points, state→command
 p99 ≤ 250 µs and p50 ≤ 100 µs.
 """
@@ -60,7 +64,8 @@ STAGES = (("wake-up (deadline → woke)", "deadline", "woke"), ("read (sample k)
 
 def realtime(domain_id: int, duration: float, *extra: str, loop_args: str = "", topology="composed") -> dict:
     env = {"CONTROL_LOOP_ARGS": loop_args} if loop_args else None
-    r = launch(domain_id, duration, "--mode", "realtime", *extra, env=env, topology=topology)
+    r = launch(domain_id, duration, "--mode", "realtime", *extra, env=env, topology=topology,
+               may_end_early=True)
     plant = r.pop("plant")
     r["missed_fraction"] = r["missed_periods"] / max(r["steps"], 1)
     for key in ("tick_lateness_p50_us", "tick_lateness_p99_us", "observer_drops", "observer_busy_s",
@@ -100,7 +105,8 @@ def line(name: str, r: dict, base: dict | None = None) -> str:
         text += f", tick wake-up p50/p99 {r['tick_lateness_p50_us']}/{r['tick_lateness_p99_us']} us"
     if "observer_drops" in r:
         text += f", observer drops {r['observer_drops']}, busy {r.get('observer_busy_s', '?')} s"
-    return text + f"; bag {r['bag_joint_states']} states, {r['bag_missing_samples']} incomplete"
+    text += f"; bag {r['bag_joint_states']} states, {r['bag_missing_samples']} incomplete"
+    return text + (f"; ENDED EARLY: {r['ended']}" if r.get("ended") else "")
 
 
 def main(argv=None) -> int:
