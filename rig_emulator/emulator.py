@@ -19,7 +19,7 @@ session (COMMAND_CLOSE) puts the leg back on its stand where it is, at rest.
 The emulated leg has end stops (``END_STOPS``: q1 within ±0.5 m, the offline loop's
 divergence bound; thigh and knee within a physical range): a state beyond them, or a
 non-finite one, is caught at the last good state, at rest, flagged FAULT_END_STOP, and
-stays there until the emulator is restarted. The bridge's position limits are tighter.
+stays there until the emulator is restarted. The bridge's default position limits are tighter.
 
 Its own watchdog applies zero effort when no valid command arrived for ``watchdog_s``
 and resumes on the next fresh command.
