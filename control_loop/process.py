@@ -178,10 +178,10 @@ class Composition:
     # --- observers ---------------------------------------------------------------------------
     def _log_off_the_loop(self, text: str) -> None:
         # A log line is a /rosout publish too: never on the loop's thread in realtime.
-        self.outbox.put(self._warn, text)
+        self.outbox.put_report(self._warn, text)
 
     def _log_off_the_loop_info(self, text: str) -> None:
-        self.outbox.put(self._info, text)
+        self.outbox.put_report(self._info, text)
 
     # One call site per severity: rclpy keys a logger's severity by its caller and refuses
     # another from the same line (the outbox's one call for every item raised ValueError, so
@@ -213,7 +213,7 @@ class Composition:
             try:
                 tick[0].publish(tick[1])
             except Exception as exc:  # noqa: BLE001 - a monitoring topic must not stop the loop
-                self.outbox.put(self._observer_failed, exc)
+                self.outbox.put_report(self._observer_failed, exc)
 
     def _observer_failed(self, exc: Exception) -> None:
         self.plant_node.get_logger().error(f"publishing for observers failed: {exc!r}",
@@ -256,6 +256,7 @@ class Composition:
         if not self.outbox.close():
             self.plant_node.get_logger().warning("observers' thread did not drain in time")
         self.extra["observer_drops"] = self.outbox.dropped
+        self.extra["observer_report_drops"] = self.outbox.dropped_reports
         self.extra["observer_max_backlog"] = self.outbox.max_backlog
         self.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
         self.controller.report_final()  # the run's whole record, before the plant's last word

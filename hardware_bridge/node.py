@@ -647,7 +647,7 @@ class HardwareBridge(Node):
         self._events.append(text)
         self._events = self._events[-5:]
         if self.composed_loop is not None:
-            self.composed_loop.outbox.put(self._report_event, text)
+            self.composed_loop.outbox.put_report(self._report_event, text)
         else:
             self._report_event(text)
 

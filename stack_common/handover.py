@@ -105,12 +105,19 @@ class ObserverOutbox:
     loop thread as well). ``synchronous``: call it at once in the caller's thread and, every
     ``ack_every`` calls (0: never), ``wait_for_acks()`` (lockstep). Otherwise a thread started
     by :meth:`start` calls it; ``dropped`` counts what came while ``capacity`` were waiting.
+
+    ``put_report(fn, *args)``: the same for a report (a log line, a safety event), which a
+    full outbox still takes, up to ``report_reserve`` beyond the capacity: a backlog of
+    samples, the usual cause of a full outbox on a loaded machine, must not cost the log the
+    line saying the safety layer latched. ``dropped_reports`` counts those beyond the reserve.
     """
 
-    def __init__(self, *, synchronous: bool, capacity: int = 512, ack_every: int = 0,
-                 wait_for_acks: Callable[[], None] = lambda: None, on_error=None) -> None:
+    def __init__(self, *, synchronous: bool, capacity: int = 512, report_reserve: int = 64,
+                 ack_every: int = 0, wait_for_acks: Callable[[], None] = lambda: None,
+                 on_error=None) -> None:
         self.synchronous = synchronous
         self.capacity = capacity
+        self.report_reserve = report_reserve
         self._ack_every = ack_every
         self._wait_for_acks = wait_for_acks
         self._on_error = on_error or (lambda exc: None)
@@ -118,6 +125,7 @@ class ObserverOutbox:
         self._put = 0  # counters, each written by one thread only
         self._done = 0
         self.dropped = 0
+        self.dropped_reports = 0
         self.published = 0
         self.max_backlog = 0
         self.busy_s = 0.0  # time spent in fn calls (its thread's share of the GIL, roughly)
@@ -130,14 +138,24 @@ class ObserverOutbox:
 
     def put(self, fn, *args) -> bool:
         """Publish, or hand over for publishing; False when dropped."""
+        return self._hand_over(fn, args, self.capacity)
+
+    def put_report(self, fn, *args) -> bool:
+        """As :meth:`put`, for a report: taken up to ``report_reserve`` beyond the capacity."""
+        return self._hand_over(fn, args, self.capacity + self.report_reserve)
+
+    def _hand_over(self, fn, args, room: int) -> bool:
         if self.synchronous:
             self._call(fn, args)
             if self._ack_every and self.published % self._ack_every == 0:
                 self._wait_for_acks()
             return True
         backlog = self._put - self._done
-        if backlog >= self.capacity:
-            self.dropped += 1
+        if backlog >= room:
+            if room > self.capacity:
+                self.dropped_reports += 1
+            else:
+                self.dropped += 1
             return False
         if backlog + 1 > self.max_backlog:
             self.max_backlog = backlog + 1

@@ -112,3 +112,35 @@ def test_an_observer_failure_is_reported_and_the_next_item_still_goes_out():
     outbox.put(out.append, "next")
     assert outbox.close()
     assert out == ["next"] and isinstance(errors[0], ZeroDivisionError)
+
+
+def test_a_full_outbox_still_takes_reports_up_to_its_reserve_and_counts_the_rest():
+    """Samples fill the outbox while its thread is stuck; a log line or a safety event (a
+    report) still goes in, up to ``report_reserve`` beyond the capacity, and goes out in
+    order; reports beyond the reserve are dropped and counted apart from the samples."""
+    release = threading.Event()
+    entered = threading.Event()
+    outbox = ObserverOutbox(synchronous=False, capacity=4, report_reserve=2)
+    out = []
+
+    def stuck(i):
+        entered.set()
+        release.wait(30)
+        out.append(i)
+
+    outbox.start()
+    outbox.put(stuck, 0)
+    entered.wait(10)
+    assert [outbox.put(out.append, i) for i in (1, 2, 3, 4)] == [True, True, True, False]
+    assert [outbox.put_report(out.append, f"report {i}") for i in (1, 2, 3)] == [True, True, False]
+    assert outbox.put(out.append, 5) is False  # the reserve is the reports' only
+    assert outbox.dropped == 2 and outbox.dropped_reports == 1
+    release.set()
+    assert outbox.close()
+    assert out == [0, 1, 2, 3, "report 1", "report 2"]
+
+
+def test_a_synchronous_outbox_publishes_reports_inline():
+    out = []
+    outbox = ObserverOutbox(synchronous=True, capacity=1)
+    assert outbox.put_report(out.append, "latched") and out == ["latched"]
