@@ -138,24 +138,24 @@ class ObserverOutbox:
 
     def put(self, fn, *args) -> bool:
         """Publish, or hand over for publishing; False when dropped."""
-        return self._hand_over(fn, args, self.capacity)
+        return self._hand_over(fn, args, report=False)
 
     def put_report(self, fn, *args) -> bool:
         """As :meth:`put`, for a report: taken up to ``report_reserve`` beyond the capacity."""
-        return self._hand_over(fn, args, self.capacity + self.report_reserve)
+        return self._hand_over(fn, args, report=True)
 
-    def _hand_over(self, fn, args, room: int) -> bool:
+    def _hand_over(self, fn, args, report: bool) -> bool:
         if self.synchronous:
             self._call(fn, args)
             if self._ack_every and self.published % self._ack_every == 0:
                 self._wait_for_acks()
             return True
         backlog = self._put - self._done
-        if backlog >= room:
-            if room > self.capacity:
-                self.dropped_reports += 1
-            else:
-                self.dropped += 1
+        if report and backlog >= self.capacity + self.report_reserve:
+            self.dropped_reports += 1
+            return False
+        if not report and backlog >= self.capacity:
+            self.dropped += 1
             return False
         if backlog + 1 > self.max_backlog:
             self.max_backlog = backlog + 1
