@@ -19,6 +19,8 @@ import pytest
 from tests.ros_helpers import WITHOUT_SYS_NICE, can_drop_sys_nice
 
 ROOT = Path(__file__).resolve().parent.parent
+CHILD_ENV = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+             "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
 
 CHILD = r"""
 import json, os, sys
@@ -51,10 +53,8 @@ def can_use_fifo() -> bool:
 
 @pytest.mark.skipif(not can_use_fifo(), reason="SCHED_FIFO needs root here")
 def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
-    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60,
-                         cwd=ROOT, env=env)
+                         cwd=ROOT, env=CHILD_ENV)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert report["ok"] and report["main"]
@@ -69,10 +69,8 @@ def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
 
 @pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
 def test_a_refused_priority_is_one_line_naming_what_it_needs_and_every_thread_stays_normal():
-    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     out = subprocess.run([*WITHOUT_SYS_NICE, sys.executable, "-c", CHILD], capture_output=True, text=True,
-                         timeout=60, cwd=ROOT, env=env)
+                         timeout=60, cwd=ROOT, env=CHILD_ENV)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert not report["ok"] and not report["main"]
@@ -110,10 +108,8 @@ rclpy.try_shutdown()
 def test_the_reference_node_runs_at_its_fifo_priority_from_the_first_sample(priority):
     """launch.sh runs it two below the loop: at normal priority beside the real-time loop it
     fell behind, and samples went without their references."""
-    env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     out = subprocess.run([sys.executable, "-c", REFERENCE_CHILD, str(priority)], capture_output=True,
-                         text=True, timeout=60, cwd=ROOT, env=env)
+                         text=True, timeout=60, cwd=ROOT, env=CHILD_ENV)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert not report["before"]  # the start-up (discovery) at normal priority

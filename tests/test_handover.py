@@ -79,12 +79,12 @@ def test_threaded_outbox_publishes_in_order_and_drains_on_close():
     assert out == list(range(500)) and outbox.dropped == 0
 
 
-def test_a_stalled_observer_thread_makes_the_outbox_drop_never_wait():
-    """The observers' thread is stuck in a publish: the loop's puts return at once, and those
-    beyond the capacity are dropped and counted."""
+def stuck_outbox(**settings) -> tuple[ObserverOutbox, list, threading.Event]:
+    """A started outbox whose thread is stuck publishing item 0 until the event is set; what
+    it publishes goes into the list."""
     release = threading.Event()
     entered = threading.Event()
-    outbox = ObserverOutbox(synchronous=False, capacity=4)
+    outbox = ObserverOutbox(synchronous=False, **settings)
     out = []
 
     def stuck(i):
@@ -94,7 +94,14 @@ def test_a_stalled_observer_thread_makes_the_outbox_drop_never_wait():
 
     outbox.start()
     outbox.put(stuck, 0)
-    entered.wait(10)
+    assert entered.wait(10)
+    return outbox, out, release
+
+
+def test_a_stalled_observer_thread_makes_the_outbox_drop_never_wait():
+    """The observers' thread is stuck in a publish: the loop's puts return at once, and those
+    beyond the capacity are dropped and counted."""
+    outbox, out, release = stuck_outbox(capacity=4)
     accepted = [outbox.put(out.append, i) for i in range(1, 10)]
     assert accepted == [True, True, True] + [False] * 6
     assert outbox.dropped == 6 and outbox.max_backlog == 4
@@ -118,19 +125,7 @@ def test_a_full_outbox_still_takes_reports_up_to_its_reserve_and_counts_the_rest
     """Samples fill the outbox while its thread is stuck; a log line or a safety event (a
     report) still goes in, up to ``report_reserve`` beyond the capacity, and goes out in
     order; reports beyond the reserve are dropped and counted apart from the samples."""
-    release = threading.Event()
-    entered = threading.Event()
-    outbox = ObserverOutbox(synchronous=False, capacity=4, report_reserve=2)
-    out = []
-
-    def stuck(i):
-        entered.set()
-        release.wait(30)
-        out.append(i)
-
-    outbox.start()
-    outbox.put(stuck, 0)
-    entered.wait(10)
+    outbox, out, release = stuck_outbox(capacity=4, report_reserve=2)
     assert [outbox.put(out.append, i) for i in (1, 2, 3, 4)] == [True, True, True, False]
     assert [outbox.put_report(out.append, f"report {i}") for i in (1, 2, 3)] == [True, True, False]
     assert outbox.put(out.append, 5) is False  # the reserve is the reports' only
