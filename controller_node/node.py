@@ -75,6 +75,8 @@ _DESCRIPTIONS = {
     "lambda": "sliding-surface slope λ per joint (Eq. 9)",
     "mu": "adaptation weights μ1..μ8 (Eq. 27 adapts p̂ at the rate μ⁻¹)",
     "phi": "boundary-layer width φ per joint (Eqs. 21, 24)",
+    "adaptation_bound": "p̂ kept within ± this fraction of its nominal value after each update; 0: "
+                        "unbounded, the paper's Eq. 27",
     "impedance_mass": "target impedance Mr per joint (Eq. 8)",
     "impedance_damping": "target impedance Br per joint (Eq. 8)",
     "impedance_stiffness": "target impedance Kr per joint (Eq. 8)",
@@ -175,7 +177,9 @@ class ControllerNode(Node):
             set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
         self.create_timer(0.5, self._publish_diagnostics, clock=clock)
         g = params.gains
-        self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, "
+        bound = (f"adaptation bound ±{g.adaptation_bound:g} of nominal p̂" if g.adaptation_bound
+                 else "p̂ unbounded")
+        self.get_logger().info(f"Kd {g.Kd}, lambda {g.lam}, mu {g.mu}, phi {g.phi}, {bound}, "
                                f"{params.node['rate_hz']:g} Hz, effort_limit {params.node['effort_limit']}"
                                + (", composed with the plant" if composed else ""))
 

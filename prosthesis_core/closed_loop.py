@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from .bounds import SCALE, bounded, check_fields
+from .bounds import SCALE, bound_of, bounded, check_fields
 from .controller import (
     MONITOR_SIZE,
     MONITOR_SLICES,
@@ -30,6 +30,7 @@ from .controller import (
     ControllerConfig,
     ControllerGains,
     controller_step,
+    parameter_box,
 )
 from .cost import ACC_SIZE, TableII, accumulate_sample
 from .gait import GaitProvenance, GaitReference, load_gait
@@ -108,7 +109,7 @@ class ClosedLoopSettings:
 
 
 @njit(cache=True)
-def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
+def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi, p_low, p_high,
              imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
              reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
              acc, x_log, u_log, grf_log, monitor_log):
@@ -131,7 +132,7 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
         ground_reaction(q, leg, treadmill, grf)
         r = reference[k]
         controller_step(q, dq, grf[0], grf[1], r[:3], r[3:6], r[6:9],
-                        deviation, p_hat, kd, lam, inv_mu, phi,
+                        deviation, p_hat, kd, lam, inv_mu, phi, p_low, p_high,
                         imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma,
                         geometry, period, u, monitor)
         for j in range(3):
@@ -158,14 +159,14 @@ def _rollout(x0, leg, treadmill, p_hat0, kd, lam, inv_mu, phi,
 
 
 @njit(parallel=True, cache=True)
-def _run_batch(x0, legs, treadmill, p_hat0, kd, lam, inv_mu, phi,
+def _run_batch(x0, legs, treadmill, p_hat0, kd, lam, inv_mu, phi, p_low, p_high,
                imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
                reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
                acc, diverged_step, x_log, u_log, grf_log, monitor_log):
     """``_rollout`` for every row of the batch, spread over the cores."""
     for b in prange(x0.shape[0]):
         diverged_step[b] = _rollout(
-            x0[b], legs[b], treadmill, p_hat0[b], kd[b], lam[b], inv_mu[b], phi[b],
+            x0[b], legs[b], treadmill, p_hat0[b], kd[b], lam[b], inv_mu[b], phi[b], p_low[b], p_high[b],
             imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma, geometry,
             reference, period, substeps, command_delay, effort_bound, hip_travel_bound, record,
             acc[b], x_log[b], u_log[b], grf_log[b], monitor_log[b])
@@ -225,12 +226,14 @@ def plant_for(settings: ClosedLoopSettings, scale: float, leg: LegParams) -> Leg
 
 def simulate_batch(gain_vectors, scales=None, settings: ClosedLoopSettings = ClosedLoopSettings(),
                    gait: GaitReference | None = None, *, phi=(0.5, 0.5, 0.5),
-                   leg: LegParams = LegParams(), treadmill: TreadmillParams = TreadmillParams(),
+                   adaptation_bound: float = 0.0, leg: LegParams = LegParams(),
+                   treadmill: TreadmillParams = TreadmillParams(),
                    impedance: ImpedanceModel = ImpedanceModel(), record: bool = False,
                    plants: Sequence[LegParams] | None = None):
     """Run B rollouts at once: gain_vectors (B, 14) in PSO order, and either scales (B,)
     of ``leg`` (``plant_for``) or ``plants``, the B plants themselves (e.g. from
     ``LegParams.with_factors``). ``leg`` is what the controller knows either way.
+    ``phi`` and ``adaptation_bound`` are ControllerGains' (the same for every rollout).
 
     Returns a BatchResult, and with ``record`` also the raw logs (dict of arrays).
     ``settings.scale`` is ignored here: each rollout has its own plant. Every rollout
@@ -257,6 +260,8 @@ def simulate_batch(gain_vectors, scales=None, settings: ClosedLoopSettings = Clo
     phi_arr = np.asarray(phi, dtype=np.float64)
     if phi_arr.shape != (3,) or not np.all(np.isfinite(phi_arr)) or np.any(phi_arr <= 0):
         raise ValueError(f"phi must be 3 finite numbers > 0, got {phi!r}")
+    adaptation_bound = bound_of(ControllerGains, "adaptation_bound").check("adaptation_bound",
+                                                                           adaptation_bound)
     n_batch, n_samples = gain_vectors.shape[0], settings.n_samples
     gait = gait if gait is not None else load_gait()
     config = ControllerConfig(impedance=impedance, model=leg, rate_hz=settings.rate_hz)
@@ -277,7 +282,7 @@ def simulate_batch(gain_vectors, scales=None, settings: ClosedLoopSettings = Clo
             "monitor": np.full((n_batch, n_log, MONITOR_SIZE), np.nan)}
     _run_batch(x0, legs, treadmill.as_array(), p_hat0,
                np.ascontiguousarray(gain_vectors[:, 8:11]), np.ascontiguousarray(gain_vectors[:, 11:14]),
-               np.ascontiguousarray(1.0 / mu), phi,
+               np.ascontiguousarray(1.0 / mu), phi, *parameter_box(p_hat0, adaptation_bound),
                np.array(impedance.mass), np.array(impedance.damping), np.array(impedance.stiffness),
                ref_phi, ref_gamma, config.geometry(), reference, settings.period_s,
                settings.substeps, settings.command_delay,
@@ -302,7 +307,8 @@ def simulate(gains: ControllerGains = PAPER_GAINS,
     """One recorded trial at ``settings.scale``: a batch of one."""
     gait = gait if gait is not None else load_gait()
     batch, logs = simulate_batch(gains.as_vector()[None, :], [settings.scale], settings, gait,
-                                 phi=gains.phi, leg=leg, treadmill=treadmill,
+                                 phi=gains.phi, adaptation_bound=gains.adaptation_bound,
+                                 leg=leg, treadmill=treadmill,
                                  impedance=impedance, record=True)
     step = int(logs["diverged_step"][0])
     n = settings.n_samples if step < 0 else step

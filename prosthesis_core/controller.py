@@ -8,10 +8,19 @@ One sample k of the sampled-data controller, with period h:
     u     = Y(q, q̇, v, v̇) p̂ + T̂e − Kd sat(s/φ)            Eq. 21
     s∆    = 0 inside |s| ≤ φ, else s − φ sat(s/φ)           Eq. 24
     p̂    ← p̂ − h μ⁻¹ Yᵀ s∆   (forward Euler of Eq. 27)
+    p̂    ← clip(p̂, p̂(0) (1 − b), p̂(0) (1 + b))   only with an adaptation bound b > 0
     [ε, ε̇] ← Φ [ε, ε̇] + Γ T̂e (exact ZOH discretisation of Eq. 8)
 
 The kernel ``controller_step`` is what the ROS controller node, the offline
 closed loop and the batched tuner all run.
+
+The adaptation bound (``ControllerGains.adaptation_bound``, not in the paper; 0, the
+default, is the paper's law) projects p̂ back into a box around its initial, nominal value
+after each update. The boundary layer stops the adaptation while |s| ≤ φ, but a transient
+that leaves the layer (commands held through a stall of the loop) runs Eq. 27 with a large
+s∆: in a few samples it can drive an entry of p̂ towards zero or below, values no leg has,
+and the loop goes unstable at a later heel strike (docs/hardware.md, *A stall's lasting
+harm*).
 """
 
 from __future__ import annotations
@@ -36,12 +45,14 @@ MONITOR_SIZE = 20
 @njit(cache=True)
 def controller_step(q, dq, grf_x, grf_z, qd, dqd, ddqd,
                     deviation, p_hat,
-                    kd, lam, inv_mu, phi,
+                    kd, lam, inv_mu, phi, p_low, p_high,
                     imp_mass, imp_damping, imp_stiffness, ref_phi, ref_gamma,
                     geometry, period, u, monitor):
     """One controller sample; updates ``deviation`` [ε, ε̇] and ``p_hat`` in place.
 
-    ``geometry`` = [l2, l3, g] as the controller knows them. Writes the effort into
+    ``p_low``/``p_high`` bound every entry of the updated p̂ (±inf: unbounded, the
+    paper's law; a non-finite p̂ stays non-finite). ``geometry`` = [l2, l3, g] as the
+    controller knows them. Writes the effort into
     u (3,) and qr, q̇r, s, s∆ and the p̂ used for u into monitor (20,).
     """
     te_hat = np.empty(3)
@@ -87,6 +98,10 @@ def controller_step(q, dq, grf_x, grf_z, qd, dqd, ddqd,
         monitor[12 + j] = p_hat[j]
         grad = y[0, j] * s_delta[0] + y[1, j] * s_delta[1] + y[2, j] * s_delta[2]
         p_hat[j] -= period * inv_mu[j] * grad
+        if p_hat[j] < p_low[j]:
+            p_hat[j] = p_low[j]
+        elif p_hat[j] > p_high[j]:
+            p_hat[j] = p_high[j]
     for i in range(3):
         eps = deviation[i]
         deps = deviation[3 + i]
@@ -101,6 +116,8 @@ class ControllerGains:
     Kd robust gain (N | N·m), lam sliding-surface slope λ (1/s), mu adaptation
     weights μ (Eq. 27 uses μ⁻¹), phi boundary-layer width (m/s | rad/s, the units of s).
     The ranges (prosthesis_core.bounds) are physical, not the PSO's search box.
+    ``adaptation_bound`` b keeps each entry of p̂ within ±b of its nominal value, a
+    fraction (module docstring); 0 leaves Eq. 27 unbounded, as the paper does.
     """
 
     Kd: tuple[float, ...] = bounded(
@@ -120,24 +137,31 @@ class ControllerGains:
         (0.5, 0.5, 0.5), low=0, low_open=True, high=10, unit="m/s | rad/s", length=3,
         why="the boundary layer of s (a velocity): wider than 10 m/s, 10 rad/s and the robust "
             "term never saturates within the leg's motion")
+    adaptation_bound: float = bounded(
+        0.0, low=0, high=0.9, unit="",
+        why="a fraction of each nominal entry of p̂, 0 for none (the paper's law); every entry is "
+            "a mass, moment, inertia or friction of the leg (Eq. 14), all > 0, and a bound of 1 or "
+            "more would let one reach zero")
 
     def __post_init__(self) -> None:
-        check_fields(self, {"Kd": "Kd", "lam": "lambda", "mu": "mu", "phi": "phi"})
+        check_fields(self, {"Kd": "Kd", "lam": "lambda", "mu": "mu", "phi": "phi",
+                            "adaptation_bound": "adaptation_bound"})
 
     def as_vector(self) -> np.ndarray:
         """The PSO's 14-vector order: μ1..8, Kd1..3, λ1..3."""
         return np.concatenate([self.mu, self.Kd, self.lam])
 
     @classmethod
-    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5)) -> ControllerGains:
+    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5), adaptation_bound: float = 0.0) -> ControllerGains:
         vector = np.asarray(vector, dtype=np.float64)
         if vector.shape != (14,):
             raise ValueError(f"a gain vector has 14 entries (mu 8, Kd 3, lambda 3), got {vector.shape}")
-        return cls(Kd=vector[8:11], lam=vector[11:14], mu=vector[:8], phi=phi)
+        return cls(Kd=vector[8:11], lam=vector[11:14], mu=vector[:8], phi=phi,
+                   adaptation_bound=adaptation_bound)
 
     def to_dict(self) -> dict:
         return {"Kd": list(self.Kd), "lambda": list(self.lam), "mu": list(self.mu),
-                "phi": list(self.phi)}
+                "phi": list(self.phi), "adaptation_bound": self.adaptation_bound}
 
 
 PAPER_GAINS = ControllerGains(
@@ -173,9 +197,22 @@ class ControllerConfig:
         parameter_vector(self.model.as_array(), p)
         return p
 
+    def parameter_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) for p̂: its initial estimate ± ``gains.adaptation_bound`` of it,
+        or ±inf everywhere without a bound."""
+        return parameter_box(self.initial_parameter_estimate(), self.gains.adaptation_bound)
+
     def geometry(self) -> np.ndarray:
         leg = self.model.as_array()
         return np.array([leg[L2], leg[L3], leg[GRAVITY]])
+
+
+def parameter_box(p_hat0: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """The adaptation bound's box around ``p_hat0`` (any shape); ±inf for bound 0."""
+    if bound == 0.0:
+        return np.full_like(p_hat0, -np.inf), np.full_like(p_hat0, np.inf)
+    half = bound * np.abs(p_hat0)
+    return p_hat0 - half, p_hat0 + half
 
 
 class AdaptiveImpedanceController:
@@ -192,6 +229,7 @@ class AdaptiveImpedanceController:
         self._lam = np.array(gains.lam)
         self._inv_mu = 1.0 / np.array(gains.mu)
         self._phi = np.array(gains.phi)
+        self._p_low, self._p_high = config.parameter_box()
         imp = config.impedance
         self._imp_mass = np.array(imp.mass)
         self._imp_damping = np.array(imp.damping)
@@ -213,7 +251,7 @@ class AdaptiveImpedanceController:
         controller's state (ε, ε̇, p̂, steps) left as it was."""
         controller_step(q, dq, float(grf[0]), float(grf[1]), qd, dqd, ddqd,
                         self.deviation.copy(), self.p_hat.copy(),
-                        self._kd, self._lam, self._inv_mu, self._phi,
+                        self._kd, self._lam, self._inv_mu, self._phi, self._p_low, self._p_high,
                         self._imp_mass, self._imp_damping, self._imp_stiffness,
                         self._ref_phi, self._ref_gamma, self._geometry,
                         self.config.period_s, self._effort, self.monitor)
@@ -223,7 +261,7 @@ class AdaptiveImpedanceController:
         """Effort u for this sample (a new array); advances the controller state."""
         controller_step(q, dq, float(grf[0]), float(grf[1]), qd, dqd, ddqd,
                         self.deviation, self.p_hat,
-                        self._kd, self._lam, self._inv_mu, self._phi,
+                        self._kd, self._lam, self._inv_mu, self._phi, self._p_low, self._p_high,
                         self._imp_mass, self._imp_damping, self._imp_stiffness,
                         self._ref_phi, self._ref_gamma, self._geometry,
                         self.config.period_s, self._effort, self.monitor)

@@ -56,7 +56,7 @@ class ControllerNodeSettings:
 NODE_PARAMETER_BOUNDS = ("rate_hz", "effort_limit", "state_timeout_s", "max_state_age_s",
                          "reference_timeout_s")
 NODE_PARAMETER_DEFAULTS = ControllerNodeSettings().as_dict()
-GAIN_KEYS = ("Kd", "lambda", "mu", "phi")
+GAIN_KEYS = ("Kd", "lambda", "mu", "phi", "adaptation_bound")
 IMPEDANCE_KEYS = ("impedance_mass", "impedance_damping", "impedance_stiffness")
 ALL_KEYS = GAIN_KEYS + IMPEDANCE_KEYS + tuple(NODE_PARAMETER_DEFAULTS)
 
@@ -65,6 +65,7 @@ ALL_KEYS = GAIN_KEYS + IMPEDANCE_KEYS + tuple(NODE_PARAMETER_DEFAULTS)
 PARAMETER_BOUNDS: dict[str, Bound] = {
     "Kd": bound_of(ControllerGains, "Kd"), "lambda": bound_of(ControllerGains, "lam"),
     "mu": bound_of(ControllerGains, "mu"), "phi": bound_of(ControllerGains, "phi"),
+    "adaptation_bound": bound_of(ControllerGains, "adaptation_bound"),
     "impedance_mass": bound_of(ImpedanceModel, "mass"),
     "impedance_damping": bound_of(ImpedanceModel, "damping"),
     "impedance_stiffness": bound_of(ImpedanceModel, "stiffness"),
@@ -84,7 +85,9 @@ class ControllerParameters:
 
     def to_ros_parameters(self) -> dict:
         imp = self.impedance
-        return {**{k: [float(v) for v in vals] for k, vals in self.gains.to_dict().items()},
+        gains = self.gains.to_dict()
+        return {**{k: [float(v) for v in vals] for k, vals in gains.items() if k != "adaptation_bound"},
+                "adaptation_bound": float(gains["adaptation_bound"]),
                 "impedance_mass": list(imp.mass), "impedance_damping": list(imp.damping),
                 "impedance_stiffness": list(imp.stiffness), **self.node}
 
@@ -101,7 +104,8 @@ def parameters_from_mapping(values: dict, origin: str = "parameters") -> Control
         for key, value in values.items():  # each key by its own name, before the dataclasses
             if key in PARAMETER_BOUNDS:
                 PARAMETER_BOUNDS[key].check(key, value)
-        gains = ControllerGains(Kd=merged["Kd"], lam=merged["lambda"], mu=merged["mu"], phi=merged["phi"])
+        gains = ControllerGains(Kd=merged["Kd"], lam=merged["lambda"], mu=merged["mu"], phi=merged["phi"],
+                                adaptation_bound=merged["adaptation_bound"])
         impedance = ImpedanceModel(merged["impedance_mass"], merged["impedance_damping"],
                                    merged["impedance_stiffness"])
         node = ControllerNodeSettings(**{k: merged[k] for k in NODE_PARAMETER_DEFAULTS})

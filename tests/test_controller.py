@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from prosthesis_core import model
+from prosthesis_core.closed_loop import ClosedLoopSettings, simulate
 from prosthesis_core.controller import (
     MONITOR_SLICES,
     PAPER_GAINS,
@@ -129,6 +131,60 @@ def test_adaptation_outside_the_layer_follows_eq27():
         assert np.all(np.sign(s_delta[s_delta != 0]) == np.sign(s[s_delta != 0]))
 
 
+def far_outside_the_layer(ctrl, rng, samples):
+    """Steps with q̇ far from q̇r (|s| ≫ φ): the transient a stall leaves, p̂'s largest moves."""
+    for _ in range(samples):
+        q, dq, grf, qd, dqd, ddqd = random_sample(rng)
+        ctrl.step(q, dqd + ctrl.deviation[3:] + rng.normal(0, 20.0, 3), grf, qd, dqd, ddqd)
+
+
+def test_an_adaptation_bound_keeps_p_hat_in_its_box_and_is_the_paper_law_inside_it():
+    gains = ControllerGains(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=(0.001,) * 8, adaptation_bound=0.3)
+    bounded_ctrl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
+    free = AdaptiveImpedanceController(ControllerConfig(gains=replace(gains, adaptation_bound=0.0)))
+    p0 = bounded_ctrl.p_hat.copy()
+    low, high = bounded_ctrl.config.parameter_box()
+    np.testing.assert_allclose(low, 0.7 * p0)
+    np.testing.assert_allclose(high, 1.3 * p0)
+    # Unbounded, the same transient drives entries of p̂ out of any leg's range (to 0 or below).
+    far_outside_the_layer(free, np.random.default_rng(5), 50)
+    assert np.any(free.p_hat <= 0.0)
+    far_outside_the_layer(bounded_ctrl, np.random.default_rng(5), 50)
+    assert np.all(bounded_ctrl.p_hat >= low) and np.all(bounded_ctrl.p_hat <= high)
+    at_edge = (bounded_ctrl.p_hat == low) | (bounded_ctrl.p_hat == high)
+    assert at_edge.any()
+    # Inside the box the step is Eq. 27's, bit for bit: a slow adaptation's small move.
+    slow = replace(gains, mu=(10.0,) * 8)
+    bounded_ctrl = AdaptiveImpedanceController(ControllerConfig(gains=slow))
+    free = AdaptiveImpedanceController(ControllerConfig(gains=replace(slow, adaptation_bound=0.0)))
+    for ctrl in (bounded_ctrl, free):
+        _, _, grf, qd, dqd, ddqd = random_sample(np.random.default_rng(9))
+        for _ in range(5):  # |s| ≈ 0.6 > φ: adapting, slowly
+            ctrl.step(qd + ctrl.deviation[:3], dqd + ctrl.deviation[3:] + 0.6, grf, qd, dqd, ddqd)
+    assert np.any(bounded_ctrl.p_hat != p0)
+    assert np.all(bounded_ctrl.p_hat > low) and np.all(bounded_ctrl.p_hat < high)
+    np.testing.assert_array_equal(bounded_ctrl.p_hat, free.p_hat)
+
+
+def test_the_offline_loop_bounds_p_hat_as_the_controller_does():
+    """A trial whose p̂ is driven out of its box (a heavier leg, a fast adaptation) is the
+    stateful controller's, sample by sample, with the same bound in both (what the lockstep
+    bag's equality with tuner evaluate rests on)."""
+    gains = ControllerGains(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=(1e-3,) * 8, adaptation_bound=0.2)
+    settings = ClosedLoopSettings(duration_s=1.0, scale=1.3)
+    trial = simulate(gains, settings)
+    free = simulate(replace(gains, adaptation_bound=0.0), settings)
+    p0 = ControllerConfig(gains=gains).initial_parameter_estimate()
+    assert np.any(np.abs(free.p_hat / p0 - 1) > 0.2)  # unbounded, it leaves the box
+    assert np.all(np.abs(trial.p_hat / p0 - 1) <= 0.2 + 1e-12)
+    ctrl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
+    for k in range(len(trial.t)):
+        x, r = trial.x[k], trial.reference[k]
+        u = ctrl.step(x[:3], x[3:], trial.grf[k], r[:3], r[3:6], r[6:9])
+        np.testing.assert_array_equal(ctrl.monitor[MONITOR_SLICES["p_hat"]], trial.p_hat[k])
+        np.testing.assert_array_equal(u, trial.u[k])
+
+
 def test_one_joint_outside_adapts_only_through_that_joints_row():
     ctrl = AdaptiveImpedanceController(ControllerConfig())
     qd, dqd, ddqd = np.array([0.0, 1.3, 0.4]), np.zeros(3), np.zeros(3)
@@ -201,6 +257,10 @@ def test_paper_gains_and_vector_order():
     (dict(lam=(105.0, 121.0)), "lambda"),
     (dict(mu=(0.01,) * 7 + (math.nan,)), "mu"),
     (dict(phi=(0.5, 0.0, 0.5)), "phi"),
+    (dict(adaptation_bound=1.0), "adaptation_bound"),
+    (dict(adaptation_bound=-0.1), "adaptation_bound"),
+    (dict(adaptation_bound=math.nan), "adaptation_bound"),
+    (dict(adaptation_bound="0.5"), "adaptation_bound"),
 ])
 def test_gains_reject_bad_values(kwargs, name):
     values = dict(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=PAPER_GAINS.mu) | kwargs

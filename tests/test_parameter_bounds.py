@@ -118,6 +118,10 @@ def gains_file(tmp_path, body: str):
     ("    rate_hz: true\n", "rate_hz must be a number"),
     ("    state_timeout_s: 1.0e+9\n", "state_timeout_s must satisfy 0 < value <= 10 s"),
     ("    use_sim_time: 1\n", "use_sim_time must be true or false"),
+    ("    adaptation_bound: 1.0\n", "adaptation_bound must satisfy 0 <= value <= 0.9"),
+    ("    adaptation_bound: -0.5\n", "adaptation_bound must satisfy 0 <= value <= 0.9"),
+    ("    adaptation_bound: .nan\n", "adaptation_bound must be finite"),
+    ("    adaptation_bound: [0.5]\n", "adaptation_bound must be a number"),
 ])
 def test_a_gains_file_with_a_bad_value_is_refused_naming_the_file_and_key(tmp_path, line, words):
     path = gains_file(tmp_path, line)

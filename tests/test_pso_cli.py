@@ -97,7 +97,8 @@ def test_small_run_writes_gains_history_and_plot(tmp_path, capsys):
     assert summary["rollouts"] == 8 and len(summary["history"]) == 2
     assert summary["history"][0] == summary["initial_best_cost"] >= summary["best_cost"]
     assert summary["history"][-1] == summary["best_cost"]
-    assert set(summary["gains"]) == {"Kd", "lambda", "mu", "phi"}
+    assert set(summary["gains"]) == {"Kd", "lambda", "mu", "phi", "adaptation_bound"}
+    assert summary["gains"]["adaptation_bound"] == 0.0  # the PSO tunes the paper's unbounded law
 
     gains = load_parameters(out).gains
     assert gains.to_dict() == summary["gains"]
