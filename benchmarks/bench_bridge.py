@@ -90,7 +90,7 @@ LAUNCH = REPO / "ros2_ws" / "launch.sh"
 PAPER = REPO / "ros2_ws" / "config" / "paper_gains.yaml"
 DELAY_TUNED = REPO / "ros2_ws" / "config" / "delay_tolerant_gains.yaml"  # tuner pso --command-delay 0,1,2
 TOLERANT = {"Kd": [30.0, 30.0, 30.0], "lambda": [30.0, 30.0, 30.0]}  # hand-picked, low gains
-GAIN_SETS = ("paper", "delay_tuned", "tolerant")
+GAIN_SETS = ("paper", "delay_tuned", "delay_tuned_unbounded", "tolerant")
 TOPOLOGIES = ("composed", "distributed", "single-process")  # launch.sh --topology
 RATE_HZ = 1000.0  # the gains files' rate_hz
 FLOOR_MAX_S = 60.0  # the timer floor: 60 s, or the trial if shorter
@@ -109,12 +109,17 @@ NOT_RUN = "not run: launch.sh refused it"
 
 
 def gains_file(kind: str, tmp: Path) -> Path:
+    """The gains file of a gain set: ``delay_tuned_unbounded`` is the delay-tuned file with
+    its adaptation bound off (what the bound buys), ``tolerant`` the paper's file with
+    TOLERANT's gains."""
     if kind in ("paper", "delay_tuned"):
         return PAPER if kind == "paper" else DELAY_TUNED
-    out = tmp / "tolerant_gains.yaml"
+    out = tmp / f"{kind}_gains.yaml"
     if not out.exists():
-        doc = yaml.safe_load(PAPER.read_text())
-        doc["controller_node"]["ros__parameters"].update(TOLERANT)
+        source, change = ((DELAY_TUNED, {"adaptation_bound": 0.0}) if kind == "delay_tuned_unbounded"
+                          else (PAPER, TOLERANT))
+        doc = yaml.safe_load(source.read_text())
+        doc["controller_node"]["ros__parameters"].update(change)
         out.write_text(yaml.safe_dump(doc))
     return out
 
@@ -309,6 +314,77 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
                     break
             rows.append({"gains": name, "delay_periods": delay, "p_late": p_late, "gap_ms": gap_ms,
                          "limits_left_at_s": None if k_out is None else k_out / 1000.0})
+    return rows
+
+
+STALL_PHASES = 12  # stall starts spread over one stride
+STALL_MS = (10, 20, 40)
+CATCH_UP = 2  # queued states the loop answers per period once awake (about what the rig's records show)
+RIG_WATCHDOG_PERIODS = int(round(STALL_S * 1000))  # the rig holds a command this long, then zero
+
+
+def stack_stall_run(gains, t0: int, stall: int, settle_s: float, gait, safety) -> float | None:
+    """One trial of the stateful controller and plant, 1 kHz, in which the stack falls silent
+    for ``stall`` periods from sample ``t0`` while the rig runs on (not a rig stall): the rig
+    holds the last command for its watchdog's 10 periods, then zero; awake, the loop answers
+    the states queued meanwhile in order, ``CATCH_UP`` a period, and the rig applies the
+    newest answer. Returns when the leg left the bridge's position limits (trial s), or None
+    if it stayed inside them ``settle_s`` after the stall."""
+    from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig
+    from prosthesis_core.params import LegParams, TreadmillParams
+    from prosthesis_core.plant import PlantConfig, PlantSimulator
+
+    lo, hi = np.array(safety.position_lower), np.array(safety.position_upper)
+    clamp = np.array(safety.effort_limit)
+    n = t0 + stall + int(settle_s * 1000)
+    ctl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
+    plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), gait.sample(0.0)[:6])
+    states, grfs, answers = np.empty((n, 6)), np.empty((n, 2)), np.empty((n, 3))
+    answered = -1
+    for j in range(n):
+        states[j], grfs[j] = plant.state, plant.grf
+        if t0 <= j < t0 + stall:  # the stack silent: nothing answered
+            applied = answers[t0 - 1] if j - t0 < RIG_WATCHDOG_PERIODS else np.zeros(3)
+        else:
+            newest = j if j < t0 else min(j, t0 - 1 + CATCH_UP * (j - t0 - stall + 1))
+            while answered < newest:
+                answered += 1
+                x, r = states[answered], gait.sample(answered / 1000.0)
+                answers[answered] = np.clip(ctl.step(x[:3], x[3:], grfs[answered], r[:3], r[3:6], r[6:9]),
+                                            -clamp, clamp)
+            applied = answers[newest]
+        plant.step(applied)
+        q = plant.state[:3]
+        if not (np.all(np.isfinite(q)) and np.all(q >= lo) and np.all(q <= hi)):
+            return (j + 1) / 1000.0
+    return None
+
+
+def stack_stall_study(settle_s: float = 2.0) -> list[dict]:
+    """Every gain set, with and without an adaptation bound of 0.5, against a stack stall of
+    each of STALL_MS starting at each of STALL_PHASES phases of the stride from 1 s on."""
+    from dataclasses import replace
+
+    from hardware_bridge.safety import SafetyConfig
+    from prosthesis_core.controller import PAPER_GAINS, ControllerGains
+    from prosthesis_core.gains_file import load_parameters
+
+    gait = load_gait()
+    stride = gait.provenance.period_s or 1.0
+    safety = SafetyConfig()
+    tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
+    rows = []
+    for name, gains in (("paper", PAPER_GAINS), ("delay_tuned", load_parameters(DELAY_TUNED).gains),
+                        ("tolerant", tolerant)):
+        for bound in (0.0, 0.5):
+            for stall in STALL_MS:
+                starts = [1000 + int(i * stride * 1000 / STALL_PHASES) for i in range(STALL_PHASES)]
+                lost = [(t0 / 1000.0, out) for t0 in starts
+                        if (out := stack_stall_run(replace(gains, adaptation_bound=bound), t0, stall,
+                                                   settle_s, gait, safety)) is not None]
+                rows.append({"gains": name, "adaptation_bound": bound, "stall_ms": stall,
+                             "phases": len(starts), "lost": len(lost),
+                             "lost_at": [{"stall_at_s": a, "limits_left_at_s": b} for a, b in lost]})
     return rows
 
 
@@ -667,9 +743,9 @@ def parse_args(argv=None):
 
 
 def print_delay_study(as_json: bool) -> None:
-    rows = delay_study()
+    rows, stalls = delay_study(), stack_stall_study()
     if as_json:
-        print(json.dumps(rows))
+        print(json.dumps({"delays": rows, "stack_stalls": stalls}))
         return
     for r in rows:
         left = r["limits_left_at_s"]
@@ -677,6 +753,13 @@ def print_delay_study(as_json: bool) -> None:
                 else f"delay {r['delay_periods']} periods, p_late {r['p_late']:.1f}")
         outcome = "inside the limits for 2 s" if left is None else f"left the position limits at {left:.3f} s"
         print(f"{r['gains']:11s} {case}: {outcome}")
+    print(f"the stack silent (the rig running on), at {STALL_PHASES} phases of a stride from 1 s; "
+          f"legs lost within 2 s of the stall:")
+    for r in stalls:
+        bound = f"adaptation bound {r['adaptation_bound']:g}" if r["adaptation_bound"] else "p̂ unbounded"
+        at = ", ".join(f"{e['stall_at_s']:.2f}->{e['limits_left_at_s']:.2f} s" for e in r["lost_at"])
+        print(f"{r['gains']:11s} {bound:22s} {r['stall_ms']:3d} ms: lost {r['lost']} of {r['phases']}"
+              + (f" ({at})" if at else ""))
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,7 @@ bad flag exits 2 before any rollout."""
 import csv
 import io
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ import yaml
 import tuner.study_backend
 from prosthesis_core.closed_loop import ClosedLoopSettings, simulate, simulate_batch
 from prosthesis_core.controller import PAPER_GAINS
+from prosthesis_core.gains_file import ControllerParameters, dump_parameters
 from prosthesis_core.params import LegParams
 from prosthesis_core.stability import gait_positions, worst_sampled_loop_gain
 from tuner.__main__ import main
@@ -106,6 +108,22 @@ def test_a_scale_study_equals_tuner_evaluate_bit_for_bit(tmp_path, capsys):
         single = simulate(PAPER_GAINS, ClosedLoopSettings(duration_s=0.3, scale=float(row["scale"])))
         assert float(row["Cost"]) == single.table.cost
         assert [float(row[f"RMSE{i}"]) for i in range(1, 7)] == list(single.table.rmse)
+
+
+def test_a_gains_files_adaptation_bound_is_the_studys_as_tuner_evaluates(tmp_path, capsys):
+    """Bounded p̂ in a study is the bounded controller's trial, bit for bit (a heavier leg and
+    a fast adaptation reach the bound: unbounded, the same trial differs)."""
+    gains = replace(PAPER_GAINS, mu=(1e-3,) * 8, adaptation_bound=0.2)
+    dump_parameters(ControllerParameters(gains=gains), tmp_path / "bounded.yaml")
+    spec = write_spec(tmp_path, {"gains": "bounded.yaml", "axes": {"scale": [1.3], "duration_s": 1.0}})
+    assert main(["study", str(spec), "--out", str(tmp_path / "o"), "--json"]) == 0
+    capsys.readouterr()
+    [row] = read_rows(tmp_path / "o" / "rollouts.csv")
+    settings = ClosedLoopSettings(duration_s=1.0, scale=1.3)
+    bounded = simulate(gains, settings).table
+    assert float(row["Cost"]) == bounded.cost
+    assert [float(row[f"RMSE{i}"]) for i in range(1, 7)] == list(bounded.rmse)
+    assert simulate(replace(gains, adaptation_bound=0.0), settings).table.cost != bounded.cost
 
 
 def test_summary_agrees_with_the_rows_and_has_no_nan(small):

@@ -166,10 +166,3 @@ def test_the_example_study_is_a_valid_spec():
     assert all(s.axes[a].distribution == "uniform" for a in FACTOR_AXES)
     assert 200 <= s.rollouts <= 1000
 
-
-def test_a_gains_file_with_an_adaptation_bound_is_refused_not_run_unbounded(tmp_path):
-    """A study's batched loop runs Eq. 27 unbounded: a bounded file would be silently changed."""
-    (tmp_path / "rig.yaml").write_text((REPO / "ros2_ws/config/delay_tolerant_gains.yaml").read_text())
-    refusal = r"gains.rig: .*adaptation_bound 0.5: a study runs Eq. 27 unbounded"
-    with pytest.raises(StudySpecError, match=refusal):
-        spec(tmp_path, {"gains": ["paper", "rig.yaml"]})

@@ -131,7 +131,7 @@ class RolloutObjective:
         if not self.settings.scale_geometry:
             factors[:, [FACTOR_FIELDS.index(g) for g in GEOMETRY_FIELDS]] = 1.0
         plan = RolloutPlan(
-            gains=positions, family=np.zeros(n, dtype=np.int64), families=((self.impedance, self.phi),),
+            gains=positions, family=np.zeros(n, dtype=np.int64), families=((self.impedance, self.phi, 0.0),),
             scenarios=cases, plant_rows=np.arange(cases).reshape(n_delays, n_scales).T, factors=factors,
             command_delay=np.repeat(np.array(self.command_delays), n_scales),
             rate_hz=np.full(cases, self.settings.rate_hz),

@@ -107,7 +107,7 @@ def plan(spec: StudySpec, gains: np.ndarray | None = None, families=None, family
             factors[:, FACTOR_FIELDS.index(name)] = table.scale
     if gains is None:
         gains = np.stack([g.gains.as_vector() for g in spec.gains])
-        families = tuple((g.impedance, g.gains.phi) for g in spec.gains)
+        families = tuple((g.impedance, g.gains.phi, g.gains.adaptation_bound) for g in spec.gains)
         family = np.arange(len(spec.gains))
     rollout_plan = RolloutPlan(
         gains=gains, family=family, families=families, scenarios=len(table),

@@ -77,6 +77,7 @@ class Chunk:
     gait: GaitReference
     impedance: ImpedanceModel
     phi: tuple[float, float, float]
+    adaptation_bound: float  # ControllerGains.adaptation_bound, 0: the paper's law
     gains: np.ndarray  # (rows, 14), PSO order
     factors: np.ndarray  # (rows, len(FACTOR_FIELDS)): the plant is leg.with_factors(row)
     margins: bool  # compute the sampled-data margin max G per row
@@ -123,7 +124,8 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
     with _KERNEL_LOCK, numba.parallel_chunksize(1):
         batches = tuple(
             simulate_batch(chunk.gains, settings=replace(chunk.settings, command_delay=d),
-                           gait=chunk.gait, phi=chunk.phi, leg=chunk.leg, impedance=chunk.impedance,
+                           gait=chunk.gait, phi=chunk.phi, adaptation_bound=chunk.adaptation_bound,
+                           leg=chunk.leg, impedance=chunk.impedance,
                            plants=plants)
             for d in chunk.delays)
     max_g = None
@@ -143,7 +145,8 @@ def warm_up_chunk() -> Chunk:
     from prosthesis_core.gait import load_gait
 
     return Chunk(-1, np.zeros((1, 1), dtype=np.int64), ClosedLoopSettings(duration_s=0.001), (0,),
-                 load_gait(), ImpedanceModel(), PAPER_GAINS.phi, PAPER_GAINS.as_vector()[None, :],
+                 load_gait(), ImpedanceModel(), PAPER_GAINS.phi, PAPER_GAINS.adaptation_bound,
+                 PAPER_GAINS.as_vector()[None, :],
                  np.ones((1, len(FACTOR_FIELDS))), True)
 
 
@@ -331,12 +334,12 @@ class RolloutPlan:
     ``plant_rows`` (m, d): scenario ids that differ only in their command delay, one row
     per plant and one column per delay, so a chunk runs each plant at each delay and its
     margin (which does not depend on the delay) is computed once. ``family`` groups the
-    gain vectors that share an impedance model and boundary layer.
+    gain vectors that share an impedance model, boundary layer and adaptation bound.
     """
 
     gains: np.ndarray  # (G, 14)
     family: np.ndarray  # (G,) index into families
-    families: tuple[tuple[ImpedanceModel, tuple[float, float, float]], ...]
+    families: tuple[tuple[ImpedanceModel, tuple[float, float, float], float], ...]  # (impedance, φ, bound)
     scenarios: int  # S
     plant_rows: np.ndarray  # (m, d) scenario ids
     factors: np.ndarray  # (S, len(FACTOR_FIELDS)) plant factors of each scenario
@@ -371,7 +374,7 @@ class RolloutPlan:
         for group in np.split(order, boundaries):
             g0, p0 = g_index[group[0]], p_index[group[0]]
             scenario = self.plant_rows[p0, 0]
-            impedance, phi = self.families[self.family[g0]]
+            impedance, phi, adaptation_bound = self.families[self.family[g0]]
             settings = replace(self.base_settings, rate_hz=float(self.rate_hz[scenario]),
                                duration_s=float(self.duration_s[scenario]), command_delay=0)
             for start in range(0, len(group), rows_per_chunk):
@@ -379,7 +382,7 @@ class RolloutPlan:
                 g, p = g_index[part], p_index[part]
                 ids = g[:, None] * self.scenarios + self.plant_rows[p]
                 chunks.append(Chunk(len(chunks), ids, settings, tuple(int(x) for x in delays[p0]),
-                                    self.gaits[self.gait[scenario]], impedance, phi,
+                                    self.gaits[self.gait[scenario]], impedance, phi, adaptation_bound,
                                     self.gains[g], self.factors[self.plant_rows[p, 0]], self.margins))
         return chunks
 

@@ -78,7 +78,7 @@ class ScenarioObjective:
 
         positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
         n = positions.shape[0]
-        _, rollout_plan = plan(self.spec, gains=positions, families=((self.impedance, self.phi),),
+        _, rollout_plan = plan(self.spec, gains=positions, families=((self.impedance, self.phi, 0.0),),
                                family=np.zeros(n, dtype=np.int64), margins=False)
         results = rollout_plan.run(self.backend, self.chunk_rollouts)
         self.rollouts += rollout_plan.rollouts

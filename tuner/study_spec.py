@@ -383,10 +383,6 @@ def _parse_gains(check: _Checker, raw, base: Path) -> tuple[GainsEntry, ...]:
             params = load_parameters(base / source)
         except ParameterFileError as exc:
             check.fail(key, str(exc))
-        if params.gains.adaptation_bound:
-            check.fail(key, f"{source}: adaptation_bound {params.gains.adaptation_bound:g}: a study runs "
-                            f"Eq. 27 unbounded (as the paper and tuner pso do); use tuner evaluate "
-                            f"--gains for a bounded controller, or set adaptation_bound: 0.0")
         entries.append(GainsEntry(label, source, params.gains, params.impedance))
     return tuple(entries)
 
