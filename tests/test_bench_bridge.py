@@ -18,10 +18,13 @@ from benchmarks.bench_bridge import (
     rig_events,
     rig_table,
     rss_growth,
+    stack_stall_run,
     stop_time,
     summarise,
 )
 from hardware_bridge import protocol
+from hardware_bridge.safety import SafetyConfig
+from prosthesis_core.controller import PAPER_GAINS, ControllerGains
 from prosthesis_core.gait import load_gait
 
 RATE = 1000.0
@@ -171,3 +174,15 @@ def test_memory_growth_is_the_slope_after_the_warm_up():
 def test_a_bridge_that_closed_early_ends_the_table_where_the_leg_is_held_again():
     t = table_with_flag_from(protocol.RIG_HELD, 30)
     assert t["samples"] == 30 and t["rig_flags"] == {}
+
+
+def test_a_stack_stall_loses_the_paper_gains_unbounded_and_not_with_the_adaptation_bound():
+    """The stack-stall study's trial: no stall stays inside the limits; 20 ms of silence at
+    1 s (the rig holding, then zero, then the queued states answered) loses the paper's
+    gains within half a second, and the same with p̂ bounded to ±50 % does not."""
+    gait, safety = load_gait(), SafetyConfig()
+    assert stack_stall_run(PAPER_GAINS, 1000, 0, 1.0, gait, safety) is None
+    lost_at = stack_stall_run(PAPER_GAINS, 1000, 20, 1.0, gait, safety)
+    assert lost_at is not None and 1.02 < lost_at < 1.5
+    bounded = ControllerGains(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=PAPER_GAINS.mu, adaptation_bound=0.5)
+    assert stack_stall_run(bounded, 1000, 20, 1.0, gait, safety) is None
