@@ -71,6 +71,7 @@ from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.gait import load_gait
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator, last_sample_time
+from stack_common.diagnostics import LatencyStats
 from stack_common.fixed_rate import SKIP, FixedRateLoop
 
 END_STOPS = ((-0.5, 0.5), (0.0, 3.1), (-0.5, 2.8))  # m, rad, rad: hip, thigh, knee travel
@@ -147,7 +148,7 @@ class EmulatorStats:
     dropped_in: int = 0
     dropped_out: int = 0
     max_abs_effort: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    latency_ns: dict = field(default_factory=dict)
+    latency_ns: dict = field(default_factory=dict)  # command round trip: count, p50, p99, max (ns, 1 µs bins)
     run: int = 0  # the rig's run id (a new one at every start)
 
 
@@ -247,7 +248,7 @@ class RigEmulator:
         self._cmd_latency_ns = protocol.LATENCY_UNKNOWN
         self._sent_ns = np.zeros(LATENCY_RING, dtype=np.int64)
         self._sent_seq = np.zeros(LATENCY_RING, dtype=np.int64)
-        self._latencies: list[int] = []
+        self._latencies = LatencyStats()  # a histogram: the same memory however long the run
         self._bad_since_state = False
         self._tripped = False
         self._held = True
@@ -284,7 +285,7 @@ class RigEmulator:
         safe = packet.flags & protocol.COMMAND_SAFE  # hellos and safe holds answer nothing
         if not safe and packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
             self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
-            self._latencies.append(self._cmd_latency_ns)
+            self._latencies.add(self._cmd_latency_ns * 1e-9)
         if packet.flags & protocol.COMMAND_CLOSE:
             self._put_on_stand()
 
@@ -484,10 +485,10 @@ class RigEmulator:
         self.stats.commands_rejected = dict(self.link.rejected)
         self.stats.sessions, self.stats.closes = link["sessions"], link["closes"]
         self.stats.handshakes_refused = link["handshakes_refused"]
-        if self._latencies:
-            lat = np.array(self._latencies, dtype=np.float64)
-            self.stats.latency_ns = {"count": int(lat.size), "p50": float(np.percentile(lat, 50)),
-                                     "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        if len(self._latencies):
+            us = self._latencies.percentiles_us()
+            self.stats.latency_ns = {"count": len(self._latencies), "p50": us["p50_us"] * 1e3,
+                                     "p99": us["p99_us"] * 1e3, "max": us["max_us"] * 1e3}
         if self.config.stats:
             Path(self.config.stats).write_text(json.dumps(asdict(self.stats), indent=1))
         if self.config.record:

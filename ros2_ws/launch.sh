@@ -439,7 +439,7 @@ trap '' PIPE
 trap 'stop_all' EXIT
 
 [[ "$PLANT" == hardware ]] && (( ! PARAMS_SET )) \
-    && echo "launch.sh: --plant hardware: the delay-tolerant gains $PARAMS (the paper's: --params ros2_ws/config/paper_gains.yaml)"
+    && echo "launch.sh: --plant hardware: the delay-tolerant gains $PARAMS, p̂ bounded (the paper's: --params ros2_ws/config/paper_gains.yaml)"
 echo "launch.sh: $MODE, plant $PLANT, $TOPOLOGY, ${DURATION} s, scale $SCALE, params $PARAMS, domain $DOMAIN_ID${NAMESPACE:+, namespace $NAMESPACE}"
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
