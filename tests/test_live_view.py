@@ -103,6 +103,10 @@ def live():
                 pub_state.publish(data)
                 assert client.pump_until(lambda k=k: client.count(JOINT_STATES) == k + 1, 10.0), k
             assert client.pump_until(lambda: client.count(TF) >= N_SAMPLES, 10.0)
+            # /clock and /joint_states are two subscriptions of the server: the time of the
+            # last /clock may follow the last state, so wait for it too.
+            last_time = (N_SAMPLES - 1) * 10**6
+            assert client.pump_until(lambda: last_time in client.received.times, 10.0)
             late = FoxgloveClient(view.url)  # a viewer that connects mid-trial
             late.subscribe(DESCRIPTION, TF_STATIC)
             late.pump_until(lambda: late.count(DESCRIPTION) and late.count(TF_STATIC), 10.0)
