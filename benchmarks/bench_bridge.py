@@ -262,38 +262,57 @@ def rss_growth(samples: list[tuple[float, int]], warm_up_s: float) -> dict:
             "growth_kb_per_min": slope}
 
 
+def study_gain_sets() -> tuple:
+    """The offline studies' gain sets, (name, ControllerGains): the paper's, the delay-tuned
+    file's (with its adaptation bound) and TOLERANT."""
+    from prosthesis_core.controller import PAPER_GAINS, ControllerGains
+    from prosthesis_core.gains_file import load_parameters
+
+    tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
+    return (("paper", PAPER_GAINS), ("delay_tuned", load_parameters(DELAY_TUNED).gains),
+            ("tolerant", tolerant))
+
+
+def study_leg(gains, gait):
+    """A fresh controller and plant (the nominal leg) at 1 kHz, the plant at the gait's start."""
+    from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig
+    from prosthesis_core.params import LegParams, TreadmillParams
+    from prosthesis_core.plant import PlantConfig, PlantSimulator
+
+    return (AdaptiveImpedanceController(ControllerConfig(gains=gains)),
+            PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), gait.sample(0.0)[:6]))
+
+
+class BridgeLimits:
+    """The bridge's default position limits and effort clamp (SafetyConfig), for the studies."""
+
+    def __init__(self) -> None:
+        from hardware_bridge.safety import SafetyConfig
+
+        limits = SafetyConfig()
+        self.low, self.high = np.array(limits.position_lower), np.array(limits.position_upper)
+        self.clamp = np.array(limits.effort_limit)  # the bridge clamps every command to these
+
+    def inside(self, q) -> bool:
+        return bool(np.all(np.isfinite(q)) and np.all(q >= self.low) and np.all(q <= self.high))
+
+
 def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
     """Offline (no ROS): the core's closed loop with commands applied ``delay`` periods late,
     and with probability ``p_late`` the previous command held one period longer; or on time
     with a ``gap_ms`` stall at 1 s (zero effort, no controller samples: what a rig stall and
     its watchdog do). Efforts clamped as the bridge clamps them. Reports how long the leg
     stays inside the bridge's position limits."""
-    from hardware_bridge.safety import SafetyConfig
-    from prosthesis_core.controller import (
-        PAPER_GAINS,
-        AdaptiveImpedanceController,
-        ControllerConfig,
-        ControllerGains,
-    )
-    from prosthesis_core.gains_file import load_parameters
-    from prosthesis_core.params import LegParams, TreadmillParams
-    from prosthesis_core.plant import PlantConfig, PlantSimulator
-
-    limits = SafetyConfig()
-    lo, hi = np.array(limits.position_lower), np.array(limits.position_upper)
-    clamp = np.array(limits.effort_limit)  # the bridge clamps every command to these
+    limits = BridgeLimits()
     gait = load_gait()
-    tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
     n = int(duration_s * 1000)
     rows = []
-    delay_tuned = load_parameters(DELAY_TUNED).gains
-    for name, gains in (("paper", PAPER_GAINS), ("delay_tuned", delay_tuned), ("tolerant", tolerant)):
+    for name, gains in study_gain_sets():
         for delay, p_late, gap_ms in ((0, 0.0, 0), (0, 0.3, 0), (1, 0.0, 0), (1, 0.5, 0), (2, 0.0, 0),
                                       (3, 0.3, 0), (0, 0.0, 10), (0, 0.0, 20)):
             gap = range(1000, 1000 + gap_ms)
             rng = np.random.default_rng(seed)
-            ctl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
-            plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), gait.sample(0.0)[:6])
+            ctl, plant = study_leg(gains, gait)
             history = [np.zeros(3)] * (delay + 1)
             applied = np.zeros(3)
             k_out = None
@@ -303,13 +322,12 @@ def delay_study(duration_s: float = 2.0, seed: int = 0) -> list[dict]:
                     continue
                 r = gait.sample(k / 1000.0)
                 u = ctl.step(plant.state[:3], plant.state[3:], plant.grf, r[:3], r[3:6], r[6:9])
-                history.append(np.clip(u, -clamp, clamp))
+                history.append(np.clip(u, -limits.clamp, limits.clamp))
                 history.pop(0)
                 if rng.random() >= p_late:
                     applied = history[0]
                 plant.step(applied)
-                q = plant.state[:3]
-                if not (np.all(np.isfinite(q)) and np.all(q >= lo) and np.all(q <= hi)):
+                if not limits.inside(plant.state[:3]):
                     k_out = k + 1
                     break
             rows.append({"gains": name, "delay_periods": delay, "p_late": p_late, "gap_ms": gap_ms,
@@ -323,22 +341,15 @@ CATCH_UP = 2  # queued states the loop answers per period once awake (about what
 RIG_WATCHDOG_PERIODS = int(round(STALL_S * 1000))  # the rig holds a command this long, then zero
 
 
-def stack_stall_run(gains, t0: int, stall: int, settle_s: float, gait, safety) -> float | None:
+def stack_stall_run(gains, t0: int, stall: int, settle_s: float, gait, limits: BridgeLimits) -> float | None:
     """One trial of the stateful controller and plant, 1 kHz, in which the stack falls silent
     for ``stall`` periods from sample ``t0`` while the rig runs on (not a rig stall): the rig
     holds the last command for its watchdog's 10 periods, then zero; awake, the loop answers
     the states queued meanwhile in order, ``CATCH_UP`` a period, and the rig applies the
     newest answer. Returns when the leg left the bridge's position limits (trial s), or None
     if it stayed inside them ``settle_s`` after the stall."""
-    from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig
-    from prosthesis_core.params import LegParams, TreadmillParams
-    from prosthesis_core.plant import PlantConfig, PlantSimulator
-
-    lo, hi = np.array(safety.position_lower), np.array(safety.position_upper)
-    clamp = np.array(safety.effort_limit)
     n = t0 + stall + int(settle_s * 1000)
-    ctl = AdaptiveImpedanceController(ControllerConfig(gains=gains))
-    plant = PlantSimulator(LegParams(), TreadmillParams(), PlantConfig(), gait.sample(0.0)[:6])
+    ctl, plant = study_leg(gains, gait)
     states, grfs, answers = np.empty((n, 6)), np.empty((n, 2)), np.empty((n, 3))
     answered = -1
     for j in range(n):
@@ -351,11 +362,10 @@ def stack_stall_run(gains, t0: int, stall: int, settle_s: float, gait, safety) -
                 answered += 1
                 x, r = states[answered], gait.sample(answered / 1000.0)
                 answers[answered] = np.clip(ctl.step(x[:3], x[3:], grfs[answered], r[:3], r[3:6], r[6:9]),
-                                            -clamp, clamp)
+                                            -limits.clamp, limits.clamp)
             applied = answers[newest]
         plant.step(applied)
-        q = plant.state[:3]
-        if not (np.all(np.isfinite(q)) and np.all(q >= lo) and np.all(q <= hi)):
+        if not limits.inside(plant.state[:3]):
             return (j + 1) / 1000.0
     return None
 
@@ -365,23 +375,17 @@ def stack_stall_study(settle_s: float = 2.0) -> list[dict]:
     each of STALL_MS starting at each of STALL_PHASES phases of the stride from 1 s on."""
     from dataclasses import replace
 
-    from hardware_bridge.safety import SafetyConfig
-    from prosthesis_core.controller import PAPER_GAINS, ControllerGains
-    from prosthesis_core.gains_file import load_parameters
-
     gait = load_gait()
     stride = gait.provenance.period_s or 1.0
-    safety = SafetyConfig()
-    tolerant = ControllerGains(Kd=TOLERANT["Kd"], lam=TOLERANT["lambda"], mu=PAPER_GAINS.mu)
+    starts = [1000 + int(i * stride * 1000 / STALL_PHASES) for i in range(STALL_PHASES)]
+    limits = BridgeLimits()
     rows = []
-    for name, gains in (("paper", PAPER_GAINS), ("delay_tuned", load_parameters(DELAY_TUNED).gains),
-                        ("tolerant", tolerant)):
+    for name, gains in study_gain_sets():
         for bound in (0.0, 0.5):
             for stall in STALL_MS:
-                starts = [1000 + int(i * stride * 1000 / STALL_PHASES) for i in range(STALL_PHASES)]
                 lost = [(t0 / 1000.0, out) for t0 in starts
                         if (out := stack_stall_run(replace(gains, adaptation_bound=bound), t0, stall,
-                                                   settle_s, gait, safety)) is not None]
+                                                   settle_s, gait, limits)) is not None]
                 rows.append({"gains": name, "adaptation_bound": bound, "stall_ms": stall,
                              "phases": len(starts), "lost": len(lost),
                              "lost_at": [{"stall_at_s": a, "limits_left_at_s": b} for a, b in lost]})

@@ -152,12 +152,11 @@ class ControllerGains:
         return np.concatenate([self.mu, self.Kd, self.lam])
 
     @classmethod
-    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5), adaptation_bound: float = 0.0) -> ControllerGains:
+    def from_vector(cls, vector, phi=(0.5, 0.5, 0.5)) -> ControllerGains:
         vector = np.asarray(vector, dtype=np.float64)
         if vector.shape != (14,):
             raise ValueError(f"a gain vector has 14 entries (mu 8, Kd 3, lambda 3), got {vector.shape}")
-        return cls(Kd=vector[8:11], lam=vector[11:14], mu=vector[:8], phi=phi,
-                   adaptation_bound=adaptation_bound)
+        return cls(Kd=vector[8:11], lam=vector[11:14], mu=vector[:8], phi=phi)
 
     def to_dict(self) -> dict:
         return {"Kd": list(self.Kd), "lambda": list(self.lam), "mu": list(self.mu),

@@ -13,6 +13,7 @@ from benchmarks.bench_bridge import (
     RIG_STOP,
     STACK_STOP,
     WALKED,
+    BridgeLimits,
     classify_stop,
     deviation_percent,
     rig_events,
@@ -23,7 +24,6 @@ from benchmarks.bench_bridge import (
     summarise,
 )
 from hardware_bridge import protocol
-from hardware_bridge.safety import SafetyConfig
 from prosthesis_core.controller import PAPER_GAINS, ControllerGains
 from prosthesis_core.gait import load_gait
 
@@ -180,9 +180,9 @@ def test_a_stack_stall_loses_the_paper_gains_unbounded_and_not_with_the_adaptati
     """The stack-stall study's trial: no stall stays inside the limits; 20 ms of silence at
     1 s (the rig holding, then zero, then the queued states answered) loses the paper's
     gains within half a second, and the same with p̂ bounded to ±50 % does not."""
-    gait, safety = load_gait(), SafetyConfig()
-    assert stack_stall_run(PAPER_GAINS, 1000, 0, 1.0, gait, safety) is None
-    lost_at = stack_stall_run(PAPER_GAINS, 1000, 20, 1.0, gait, safety)
+    gait, limits = load_gait(), BridgeLimits()
+    assert stack_stall_run(PAPER_GAINS, 1000, 0, 1.0, gait, limits) is None
+    lost_at = stack_stall_run(PAPER_GAINS, 1000, 20, 1.0, gait, limits)
     assert lost_at is not None and 1.02 < lost_at < 1.5
     bounded = ControllerGains(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=PAPER_GAINS.mu, adaptation_bound=0.5)
-    assert stack_stall_run(bounded, 1000, 20, 1.0, gait, safety) is None
+    assert stack_stall_run(bounded, 1000, 20, 1.0, gait, limits) is None
