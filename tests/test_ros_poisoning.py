@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import WrenchStamped
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -234,6 +235,12 @@ class Poisoner(Node):
         them)."""
         return min(self.pub_grf.get_subscription_count(), self.pub_state.get_subscription_count()) >= readers
 
+    def delivered(self, timeout_s: float) -> bool:
+        """Every probe acknowledged by every reader its writer matched (the probes are
+        reliable: a reader whose side of discovery came later asks for what it missed, and
+        gets it only while the writer lives)."""
+        return all(pub.wait_for_all_acked(Duration(seconds=timeout_s)) for pub in (self.pub_grf, self.pub_state))
+
     def poison(self) -> None:
         """All at once: the run may be over soon after sample 200 (the recorder's history
         holds 1000 and the controller's input 16, so none displaces a real sample)."""
@@ -276,7 +283,7 @@ def test_the_probes_during_a_lockstep_run_leave_it_equal_to_the_offline_run(tmp_
                     f"the run never reached sample 200 (newest {poisoner.newest})"
                 assert poisoner.matched(stack_readers + 1)
                 poisoner.poison()
-                spin_for(executor, 0.1)
+                assert poisoner.delivered(timeout_s=30), "the stack's readers never acknowledged the probes"
         stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
