@@ -51,7 +51,8 @@ without the rig's record (it grows by a tick's worth every period): the resident
 (/proc/PID/status VmRSS) of every process of the stack (the launch's descendants started as
 ``python -m MODULE``) every ``--rss-every`` seconds, start / end / max and the growth per
 minute after ``--warm-up`` (default a quarter of the soak, at most 60 s), whether it walked,
-and the bag: ``recorder.summary``'s samples == S x rate with none missing.
+and the bag: ``recorder.summary``'s samples, answered or not, == S x rate with none lost
+(states the controller did not answer counted apart).
 
 Timings depend on the machine's load: run it on a quiet machine. The machine's own floor
 (benchmarks/timer_floor.py at the same settings, 60 s or the trial if shorter) is measured
@@ -509,7 +510,10 @@ def launch_errors(stderr: str, bag: Path) -> list[str]:
 
 def bag_check(bag: Path, n_samples: int) -> dict:
     """The bag read back by ``recorder.summary``: complete when it holds every sample of the
-    trial with nothing missing."""
+    trial, each with its state and reference (none lost between the nodes and the bag). A
+    state the controller did not answer (realtime, distributed: it answers the newest state,
+    one that came while it was busy is superseded) is counted apart: it is the loop's, not
+    the bag's."""
     if not (bag / "metadata.yaml").is_file():
         return {"complete": False, "why": "no finalised bag"}
     out = subprocess.run([str(PY), "-m", "recorder.summary", str(bag), "--json"], cwd=REPO,
@@ -518,8 +522,9 @@ def bag_check(bag: Path, n_samples: int) -> dict:
         s = json.loads(out.stdout)
     except ValueError:
         return {"complete": False, "why": out.stderr.strip()[-300:]}
-    return {"samples": s["samples"], "missing_samples": s["missing_samples"], "expected": n_samples,
-            "complete": s["samples"] == n_samples and s["missing_samples"] == 0}
+    return {"samples": s["samples"], "lost_samples": s["lost_samples"], "unanswered_samples": s["unanswered_samples"],
+            "expected": n_samples,
+            "complete": s["samples"] + s["missing_samples"] == n_samples and s["lost_samples"] == 0}
 
 
 def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, number: int,
@@ -662,8 +667,8 @@ def soak_lines(t: dict, warm_up_s: float) -> list[str]:
     bag = t["bag"]
     lines = [f"soak: {line}" if i == 0 else line for i, line in enumerate(trial_lines(t))]
     lines.append(f"  walked the whole soak: {mark(t['walked'])}")
-    count = (f"{bag['samples']} samples of {bag['expected']}, {bag['missing_samples']} missing"
-             if "samples" in bag else bag["why"])
+    count = (f"{bag['samples']} answered samples of {bag['expected']}, {bag['lost_samples']} lost, "
+             f"{bag['unanswered_samples']} states not answered" if "samples" in bag else bag["why"])
     lines.append(f"  bag: {count}: {mark(bag['complete'])}")
     lines.append(f"  RSS, MB: start / end / max, growth per minute after {warm_up_s:g} s")
     for name, r in t["rss"].items():

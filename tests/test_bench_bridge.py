@@ -14,6 +14,7 @@ from benchmarks.bench_bridge import (
     STACK_STOP,
     WALKED,
     BridgeLimits,
+    bag_check,
     classify_stop,
     deviation_percent,
     rig_events,
@@ -26,6 +27,7 @@ from benchmarks.bench_bridge import (
 from hardware_bridge import protocol
 from prosthesis_core.controller import PAPER_GAINS, ControllerGains
 from prosthesis_core.gait import load_gait
+from tests.test_recorder_summary import write_bag
 
 RATE = 1000.0
 PERIOD_NS = 1_000_000
@@ -186,3 +188,15 @@ def test_a_stack_stall_loses_the_paper_gains_unbounded_and_not_with_the_adaptati
     assert lost_at is not None and 1.02 < lost_at < 1.5
     bounded = ControllerGains(Kd=PAPER_GAINS.Kd, lam=PAPER_GAINS.lam, mu=PAPER_GAINS.mu, adaptation_bound=0.5)
     assert stack_stall_run(bounded, 1000, 20, 1.0, gait, limits) is None
+
+
+def test_a_soaks_bag_is_complete_with_states_left_unanswered_and_not_with_one_lost(tmp_path):
+    """A state the realtime controller superseded is the loop's, counted apart; a state
+    missing from the bag is the bag's loss."""
+    write_bag(tmp_path / "unanswered", "realtime", 20, lose_controller_state_of=7)
+    assert bag_check(tmp_path / "unanswered", 20) == {
+        "samples": 19, "lost_samples": 0, "unanswered_samples": 1, "expected": 20, "complete": True}
+    write_bag(tmp_path / "lost", "realtime", 20, lose_state_of=7)
+    lost = bag_check(tmp_path / "lost", 20)
+    assert lost["lost_samples"] == 1 and not lost["complete"]
+    assert not bag_check(tmp_path / "unanswered", 21)["complete"]  # a sample short of the trial
