@@ -522,8 +522,8 @@ def bag_check(bag: Path, n_samples: int) -> dict:
         s = json.loads(out.stdout)
     except ValueError:
         return {"complete": False, "why": out.stderr.strip()[-300:]}
-    return {"samples": s["samples"], "lost_samples": s["lost_samples"], "unanswered_samples": s["unanswered_samples"],
-            "expected": n_samples,
+    return {"samples": s["samples"], "lost_samples": s["lost_samples"],
+            "unanswered_samples": s["unanswered_samples"], "expected": n_samples,
             "complete": s["samples"] + s["missing_samples"] == n_samples and s["lost_samples"] == 0}
 
 

@@ -239,7 +239,8 @@ class Poisoner(Node):
         """Every probe acknowledged by every reader its writer matched (the probes are
         reliable: a reader whose side of discovery came later asks for what it missed, and
         gets it only while the writer lives)."""
-        return all(pub.wait_for_all_acked(Duration(seconds=timeout_s)) for pub in (self.pub_grf, self.pub_state))
+        wait = Duration(seconds=timeout_s)
+        return all(pub.wait_for_all_acked(wait) for pub in (self.pub_grf, self.pub_state))
 
     def poison(self) -> None:
         """All at once: the run may be over soon after sample 200 (the recorder's history

@@ -34,6 +34,9 @@ Where the rollouts run (``backend``): by default one ``simulate_batch`` call per
 in this process; with a ``tuner.study_backend`` backend (``tuner pso --scheduler``)
 the same rollouts go out in chunks, to a Dask cluster for instance, and come back as
 the same bits, so a seed gives the same tuning either way.
+
+The PSO tunes the paper's adaptation law: p̂ unbounded (``TUNED_ADAPTATION_BOUND``, the
+default of ``simulate_batch``); a gains file may set a bound afterwards.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ COST_CEILING = 9.0  # six CostE terms and three CostU terms, each at most 1
 NOMINAL_SCALES = (1.0,)
 ROBUST_SCALES = (0.7, 1.0, 1.3)
 AGGREGATES = ("worst", "mean")
+TUNED_ADAPTATION_BOUND = 0.0  # p̂ unbounded, as in the paper (ControllerGains.adaptation_bound)
 
 
 def penalised_cost(batch: BatchResult) -> np.ndarray:
@@ -115,7 +119,8 @@ class RolloutObjective:
             # no core idles while the other finishes a long list.
             with numba.parallel_chunksize(1):
                 batch = simulate_batch(gains, scales, replace(self.settings, command_delay=delay),
-                                       self.gait, phi=self.phi, impedance=self.impedance)
+                                       self.gait, phi=self.phi, impedance=self.impedance,
+                                       adaptation_bound=TUNED_ADAPTATION_BOUND)
             self.rollouts += gains.shape[0]
             self.diverged_rollouts += int(np.count_nonzero(batch.diverged))
             costs.append(penalised_cost(batch).reshape(n, n_scales))
@@ -131,7 +136,8 @@ class RolloutObjective:
         if not self.settings.scale_geometry:
             factors[:, [FACTOR_FIELDS.index(g) for g in GEOMETRY_FIELDS]] = 1.0
         plan = RolloutPlan(
-            gains=positions, family=np.zeros(n, dtype=np.int64), families=((self.impedance, self.phi, 0.0),),
+            gains=positions, family=np.zeros(n, dtype=np.int64),
+            families=((self.impedance, self.phi, TUNED_ADAPTATION_BOUND),),
             scenarios=cases, plant_rows=np.arange(cases).reshape(n_delays, n_scales).T, factors=factors,
             command_delay=np.repeat(np.array(self.command_delays), n_scales),
             rate_hz=np.full(cases, self.settings.rate_hz),

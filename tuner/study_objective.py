@@ -25,6 +25,7 @@ import numpy as np
 
 from prosthesis_core.impedance import ImpedanceModel
 
+from .objective import TUNED_ADAPTATION_BOUND
 from .study_backend import DEFAULT_CHUNK_ROLLOUTS, InProcess
 from .study_spec import StudySpec
 
@@ -78,7 +79,8 @@ class ScenarioObjective:
 
         positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
         n = positions.shape[0]
-        _, rollout_plan = plan(self.spec, gains=positions, families=((self.impedance, self.phi, 0.0),),
+        families = ((self.impedance, self.phi, TUNED_ADAPTATION_BOUND),)
+        _, rollout_plan = plan(self.spec, gains=positions, families=families,
                                family=np.zeros(n, dtype=np.int64), margins=False)
         results = rollout_plan.run(self.backend, self.chunk_rollouts)
         self.rollouts += rollout_plan.rollouts
