@@ -248,6 +248,7 @@ class RigEmulator:
         self._cmd_latency_ns = protocol.LATENCY_UNKNOWN
         self._sent_ns = np.zeros(LATENCY_RING, dtype=np.int64)
         self._sent_seq = np.zeros(LATENCY_RING, dtype=np.int64)
+        self._sent_step = np.zeros(LATENCY_RING, dtype=np.int64)  # the step of each state sent
         self._latencies = LatencyStats()  # a histogram: the same memory however long the run
         self._bad_since_state = False
         self._tripped = False
@@ -256,8 +257,9 @@ class RigEmulator:
         self._stops_lo = np.array([lo for lo, _ in END_STOPS])
         self._stops_hi = np.array([hi for _, hi in END_STOPS])
         self._step = 0  # rig time in periods (the states' step): one per tick, + the caught-up ones
-        self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [],
-                                      "cmd_seq": [], "cmd_rx_ns": [], "faults": [], "frozen_ns": []}
+        self._log: dict[str, list] = {"step": [], "rig_time_ns": [], "effort": [], "x": [], "cmd_seq": [],
+                                      "cmd_answers_step": [], "cmd_rx_ns": [], "faults": [], "frozen_ns": []}
+        self._cmd_answers_step = -1  # the step of the state the newest command answered (-1: none known)
 
     def stop(self) -> None:
         self._stop = True
@@ -283,9 +285,11 @@ class RigEmulator:
         self._tripped = False
         slot = packet.answers_seq % LATENCY_RING
         safe = packet.flags & protocol.COMMAND_SAFE  # hellos and safe holds answer nothing
+        self._cmd_answers_step = -1
         if not safe and packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
             self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
             self._latencies.add(self._cmd_latency_ns * 1e-9)
+            self._cmd_answers_step = int(self._sent_step[slot])
         if packet.flags & protocol.COMMAND_CLOSE:
             self._put_on_stand()
 
@@ -438,6 +442,7 @@ class RigEmulator:
             log["effort"].append(packet.effort)
             log["x"].append(packet.q + packet.dq)
             log["cmd_seq"].append(applied_seq)
+            log["cmd_answers_step"].append(self._cmd_answers_step if applied_seq else -1)
             log["cmd_rx_ns"].append(self._cmd_rx_ns if applied_seq and self._cmd_rx_ns else 0)
             log["faults"].append(faults)
             log["frozen_ns"].append(self._frozen_ns)
@@ -448,6 +453,7 @@ class RigEmulator:
         slot = seq % LATENCY_RING
         self._sent_ns[slot] = now_ns
         self._sent_seq[slot] = seq
+        self._sent_step[slot] = self._step
         self._send_out(data, self.link.peer, now_ns, key=seq, state=True)
 
     def _wait(self, seconds: float) -> None:

@@ -35,6 +35,7 @@ class Client:
         self.addr = (rig.host, rig.port)
         self.link = RigLink(key or resolve_key(None, {}, rig.host), self.addr, rate_hz=1000.0)
         self.sent = {}  # seq -> effort
+        self.answered = {}  # seq -> the step of the state it answered
         self.pending: list[P.StatePacket] = []  # states that arrived while connecting
 
     def connect(self, timeout_s: float = 10.0) -> Session:
@@ -81,6 +82,7 @@ class Client:
                 effort = None if answer is None else answer(state)
                 if effort is not None:
                     self.send(effort)
+                    self.answered[self.link.command_seq] = state.step
         return out
 
     def until(self, predicate, answer=None, timeout_s: float = 30.0):
@@ -127,6 +129,25 @@ def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
     assert summary["latency_ns"]["count"] > 50
     peak = np.max(np.abs([c.sent[s.cmd_seq] for s in answered]), axis=0)
     assert np.all(np.array(summary["max_abs_effort"]) >= peak)
+
+
+def test_the_record_names_the_state_each_applied_command_answered(tmp_path):
+    rec = tmp_path / "rec.npz"
+    with EmulatorProcess("--record", str(rec)) as rig:
+        c = Client(rig)
+        c.connect()
+        c.states(0.5, answer=hold)
+        c.close()
+    log = np.load(rec)
+    answering = log["cmd_seq"] > 0
+    answers = log["cmd_answers_step"]
+    assert np.count_nonzero(answers >= 0) > 100
+    # Each applied command's answered state, as the client sent it; the hand-shake's safe
+    # commands and the ticks with none applied answer nothing (-1).
+    sent = [c.answered.get(int(q), -1) for q in log["cmd_seq"][answering]]
+    assert [int(a) for a in answers[answering]] == sent
+    assert np.all(answers[~answering] == -1)
+    assert np.all(answers[answers >= 0] < log["step"][answers >= 0])  # a state before the tick applying it
 
 
 def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
