@@ -45,6 +45,20 @@ def _os_error() -> OSError:
     return OSError(errno, os.strerror(errno))  # BlockingIOError for EAGAIN, and so on
 
 
+def _wall_minus_monotonic_ns(tries: int = 3) -> int:
+    """CLOCK_REALTIME − CLOCK_MONOTONIC now: the wall clock read between two monotonic reads,
+    the tightest of ``tries`` brackets (a thread preempted between two reads would otherwise
+    shift the offset, and a stamp with it, by the time it was away)."""
+    width, offset = None, 0
+    for _ in range(tries):
+        before = time.monotonic_ns()
+        wall = time.time_ns()
+        after = time.monotonic_ns()
+        if width is None or after - before < width:
+            width, offset = after - before, wall - (before + after) // 2
+    return offset
+
+
 class HeldGilSocket:
     """``recvfrom``/``sendto`` of a bound, non-blocking IPv4 UDP socket (which stays the
     caller's to close), the GIL held throughout; datagrams go to ``peer``."""
@@ -91,4 +105,4 @@ class HeldGilSocket:
         if _ioctl(self._sock.fileno(), SIOCGSTAMPNS, self._stamp) < 0:
             return -1
         sec, nsec = _TIMESPEC.unpack(self._stamp.raw)
-        return sec * 1_000_000_000 + nsec - (time.time_ns() - time.monotonic_ns())
+        return sec * 1_000_000_000 + nsec - _wall_minus_monotonic_ns()

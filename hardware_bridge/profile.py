@@ -7,7 +7,8 @@ Per sample k, on CLOCK_MONOTONIC (the rig's round trip is on its own), ns:
 * ``arrived``: the state datagram queued on the bridge's socket (the kernel's receive
   stamp: :meth:`hardware_bridge.held_io.HeldGilSocket.last_arrival_ns`);
 * ``woke``: the UDP thread back from ``select()`` with the GIL (Python runs again), or,
-  for a datagram queued behind another, done with that one;
+  for a datagram read in the same wake as another, done with that one (or its arrival, if
+  it came after: the thread, already awake, turns to it as it queues);
 * ``received``: ``recvfrom`` returned it (:mod:`hardware_bridge.held_io`);
 * ``checked``: the rig link accepted it (HMAC, session, sequence);
 * ``answered``: the controller's answer to it;
@@ -50,7 +51,8 @@ class RigLoopProfile:
         """A datagram read: its stages start over (a datagram that is no answered state is dropped)."""
         pending = self._pending
         pending[:] = (UNSET,) * len(POINTS)
-        pending[ARRIVED], pending[WOKE], pending[RECEIVED] = arrived_ns, woke_ns, self._clock_ns()
+        pending[ARRIVED], pending[RECEIVED] = arrived_ns, self._clock_ns()
+        pending[WOKE] = max(woke_ns, arrived_ns)  # a thread already awake turns to it as it queues
 
     def mark(self, point: int) -> None:
         self._pending[point] = self._clock_ns()

@@ -14,10 +14,12 @@ import numpy as np
 from hardware_bridge.held_io import HeldGilSocket
 from hardware_bridge.profile import (
     ANSWERED,
+    ARRIVED,
     CHECKED,
     POINTS,
     SENT,
     UNSET,
+    WOKE,
     RigLoopProfile,
     stage_table,
 )
@@ -50,6 +52,16 @@ def test_a_row_is_kept_once_per_answered_sample_and_only_then():
     profile.rig_round_trip(None, 123)  # a command the bridge does not know
     profile.rig_round_trip(2, 456)
     assert list(profile.round_trip_ns) == [UNSET, UNSET, 456, UNSET]
+
+
+def test_a_datagram_arriving_after_the_one_before_was_done_is_turned_to_as_it_arrives():
+    """Read in the same wake as another, a datagram's turn is the end of that one's, or its
+    own arrival if it queued later: its wait is never negative."""
+    profile = profile_with_clock(3)
+    answer(profile, 1, 900, 950)  # queued while the thread was busy: its turn is the stamp given
+    answer(profile, 2, 990, 960)  # queued after the one before was done, read in the same wake
+    assert profile.rows[1, WOKE] == 950 and profile.rows[2, WOKE] == profile.rows[2, ARRIVED] == 990
+    assert np.all(np.diff(profile.rows[1:], axis=1) >= 0)
 
 
 def test_the_table_leaves_sample_0_out_and_names_each_stage():
