@@ -15,7 +15,14 @@ import sys
 
 from hardware_bridge.realtime import tune_process
 from prosthesis_core.gait import GaitFileError
-from stack_common.cli_args import non_negative_float, port, positive_float, positive_int, probability
+from stack_common.cli_args import (
+    non_negative_float,
+    non_negative_int,
+    port,
+    positive_float,
+    positive_int,
+    probability,
+)
 from stack_common.gc_policy import freeze_startup_heap
 
 from .emulator import ON_OWN_STALL, EmulatorConfig, RigEmulator
@@ -60,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter-ms", type=non_negative_float, default=0.0, metavar="J",
                    help="plus a uniform random 0..J ms (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the loss/delay generator (default 0)")
+    p.add_argument("--lose-start-commands", type=non_negative_int, default=0, metavar="N",
+                   help="drop the first N commands that would take the leg off its stand (default 0)")
     p.add_argument("--on-own-stall", choices=ON_OWN_STALL, default="freeze",
                    help="when the emulator itself wakes a period or more late: freeze the leg "
                         "through the stalled time (default) or catch-up (integrate it)")
@@ -84,7 +93,7 @@ def main(argv=None) -> int:
             gait_period_s=args.gait_period, trial_duration_s=args.trial_duration,
             loss=args.loss, delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, seed=args.seed,
             duration_s=args.duration, record=args.record, stats=args.stats, key_file=args.key_file,
-            on_own_stall=args.on_own_stall)
+            on_own_stall=args.on_own_stall, lose_start_commands=args.lose_start_commands)
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     try:

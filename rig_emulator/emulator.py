@@ -48,7 +48,9 @@ its watchdog the same under both.
 Fault injection, seeded: each datagram in either direction is dropped with probability
 ``loss`` and held ``delay_s`` (+ uniform ``jitter_s``) before it is sent or handled. Whether
 a packet is dropped, and its jitter, follow from the seed and the packet's sequence number
-alone, so a seed drops the same packets however the run's timing falls.
+alone, so a seed drops the same packets however the run's timing falls. And
+deterministic: ``lose_start_commands`` N drops the first N commands that would take the leg
+off its stand (not flagged SAFE), as they come in (a start-up whose answer is lost).
 """
 
 from __future__ import annotations
@@ -104,6 +106,7 @@ class EmulatorConfig:
     stats: str | None = None
     key_file: str | None = None  # else $PROSTHESIS_RIG_KEY_FILE / $PROSTHESIS_RIG_KEY (hardware_bridge.link)
     on_own_stall: str = "freeze"  # one of ON_OWN_STALL
+    lose_start_commands: int = 0  # the first N commands that would take the leg off its stand
 
     def __post_init__(self) -> None:
         if not (isinstance(self.port, int) and 0 <= self.port < 65536):
@@ -116,6 +119,8 @@ class EmulatorConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s > 0):
             raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
+        if not (isinstance(self.lose_start_commands, int) and self.lose_start_commands >= 0):
+            raise ValueError(f"lose_start_commands must be an integer >= 0, got {self.lose_start_commands!r}")
         if self.on_own_stall not in ON_OWN_STALL:
             raise ValueError(f"on_own_stall must be one of {', '.join(ON_OWN_STALL)}, "
                              f"got {self.on_own_stall!r}")
@@ -147,6 +152,7 @@ class EmulatorStats:
     watchdog_periods: int = 0
     dropped_in: int = 0
     dropped_out: int = 0
+    start_commands_lost: int = 0  # lose_start_commands: dropped so far
     max_abs_effort: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     latency_ns: dict = field(default_factory=dict)  # command round trip: count, p50, p99, max (ns, 1 µs bins)
     run: int = 0  # the rig's run id (a new one at every start)
@@ -204,6 +210,15 @@ def command_age_on_rig_time_ns(record) -> np.ndarray:
     return np.where(newest > 0, (t - frozen) - newest, 0)
 
 
+def _takes_off_stand(data: bytes) -> bool:
+    """Whether a datagram reads as a command not flagged SAFE (unverified: what to drop only)."""
+    if len(data) != protocol.COMMAND_SIZE or data[:4] != protocol.MAGIC:
+        return False
+    if protocol.HEADER.unpack_from(data)[2] != protocol.KIND_COMMAND:
+        return False
+    return not protocol.COMMAND_BODY.unpack_from(data, protocol.HEADER.size)[-1] & protocol.COMMAND_SAFE
+
+
 class RigEmulator:
     """The emulated rig; ``run()`` blocks until the duration ends or ``stop()`` is called."""
 
@@ -223,6 +238,7 @@ class RigEmulator:
         self._in = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=0)
         self._out = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=1)
         self._unparsed_in = 0  # key of inbound datagrams without a readable sequence number
+        self._start_commands_to_lose = config.lose_start_commands
         # The run id tells the bridge that the rig restarted and the nonces make each session
         # new: they must differ across restarts even with the same seed, so they come from
         # os.urandom, not from the seeded stream.
@@ -316,6 +332,10 @@ class RigEmulator:
             # Each datagram's own time: one that came in while the drain ran (this process
             # may be preempted in it) is not timed from before it arrived.
             now_ns = time.monotonic_ns()
+            if self._start_commands_to_lose and self._held and _takes_off_stand(data):
+                self._start_commands_to_lose -= 1
+                self.stats.start_commands_lost += 1
+                continue
             if self._in.active:
                 due = self._in.due(now_ns, self._inbound_key(data))
                 if due is None:

@@ -345,6 +345,8 @@ def test_impairment_decisions_depend_on_seed_and_packet_only():
     (["--port", "0", "--x0", "sideways"], "x0"), (["--port", "0", "--peer", "nohost"], "HOST:PORT"),
     (["--port", "0", "--substeps", "0"], ">= 1"), ([], "--port"),
     (["--port", "0", "--on-own-stall", "thaw"], "--on-own-stall"),
+    (["--port", "0", "--lose-start-commands", "-1"], "--lose-start-commands"),
+    (["--port", "0", "--lose-start-commands", "two"], "--lose-start-commands"),
     (["--port", "0", "--on-own-stall"], "--on-own-stall"),
     (["--port", "0", "--host", "0.0.0.0"], "no rig key"),  # every interface, without a key
     (["--port", "0", "--key-file", "/no/such/rig.key"], "No such file"),
