@@ -108,7 +108,8 @@ BRIDGE_SPECS = (
          TRIAL_DURATION_S, **_RO),
     Spec("wait_for_subscribers", 1, "matched readers of /joint_states and /grf before sample 0",
          WAIT_FOR_SUBSCRIBERS, **_RO),
-    Spec("wait_timeout_s", 30.0, "start-up: no controller this long ends the run (exit 1)", WAIT_TIMEOUT_S,
+    Spec("wait_timeout_s", 30.0, "start-up: no controller, no rig session, or no answer to sample 0 the "
+         "rig applied, this long ends the run (exit 1)", WAIT_TIMEOUT_S,
          **_RO),
     Spec("hello_period_s", 0.01, "hellos (and SAFE holds) this often while there is no session or the "
          "rig is silent", Bound(0.0, 1.0, "s", "a restarted rig is offered a session within this",
@@ -215,6 +216,7 @@ class HardwareBridge(Node):
         self._sample0: protocol.StatePacket | None = None
         self._sample0_s = 0.0
         self._first_command_seq: int | None = None
+        self._first_command_s = 0.0
         self._newest: protocol.StatePacket | None = None
         self._newest_k = -1
         self._last_command_time = -math.inf  # paired with /controller/state for the latency
@@ -439,7 +441,10 @@ class HardwareBridge(Node):
         Sample 0 is the rig's state when the bridge starts (re-sent every ``RESEND_SAMPLE0_S``
         until answered, as lockstep does for every sample); the first rig state with that
         answer (or a later command) applied is sample 1. States in between, with the leg on
-        its stand, are not samples of the trial. True once the clock runs.
+        its stand, are not samples of the trial. An answer the rig has not applied after
+        ``RESEND_SAMPLE0_S`` (its datagram lost) is asked for again: the leg is still on its
+        stand, so sample 0 is still its state, and the controller answers a sample again with
+        the same command, unstepped. True once the clock runs.
         """
         if self._sample0 is None:
             self._sample0, self._sample0_s = p, now
@@ -447,11 +452,13 @@ class HardwareBridge(Node):
             return False
         first = self._first_command_seq
         if first is None or not p.cmd_seq or protocol.seq_delta(p.cmd_seq, first) < 0:
-            if first is None and self.composed_loop is not None:
+            again = now - self._sample0_s >= self.RESEND_SAMPLE0_S
+            if self.composed_loop is not None and (first is None or again):
                 # Composed: sample 0 asked again at every rig state until the controller has
                 # its reference (the hand-shake never blocks the rig's link).
+                self._sample0_s = now
                 self._answer(self._sample_of(0, self._sample0), now, publish=False)
-            elif first is None and now - self._sample0_s >= self.RESEND_SAMPLE0_S:
+            elif self.composed_loop is None and again:
                 self._sample0_s = now
                 self._publish(0, self._sample0, now)
             return False
@@ -535,6 +542,11 @@ class HardwareBridge(Node):
                 out = SafeOutput((0.0, 0.0, 0.0), "finished")
             elif self._k_offset is None and self.safety.latched:
                 self._end(1, f"the safety layer latched before the trial started: {self.safety.latched}")
+            elif (self._k_offset is None and self._first_command_seq is not None
+                  and now - self._first_command_s > self.config.wait_timeout_s):
+                self._end(1, f"the rig applied none of the answers to sample 0 in "
+                             f"{self.config.wait_timeout_s:g} s (asked again every "
+                             f"{self.RESEND_SAMPLE0_S:g} s): are its commands lost?")
             elif self.link.session is None and now - self._wait_started > self.config.wait_timeout_s:
                 why = (f"refused: {self.link.last_refusal}" if self.link.last_refusal
                        else "no answer (is it running, at this address, with the same key?)")
@@ -581,7 +593,7 @@ class HardwareBridge(Node):
             self.commands_sent += 1
             seq = self.link.command_seq
             if self._first_command_seq is None:
-                self._first_command_seq = seq
+                self._first_command_seq, self._first_command_s = seq, time.monotonic()
             self._answers[seq] = self._newest_k
             if len(self._answers) > 4096:
                 for key in list(self._answers)[:2048]:

@@ -14,8 +14,8 @@ a loaded machine (the adaptive 1 kHz controller does not survive repeated late c
 through topics, see docs/hardware.md); composed (``control_loop --plant hardware``), the
 adaptive controller answers each rig state in the bridge's own loop. Where the distributed
 test kills the controller, the composed one kills the reference node: the controller runs
-out of references and its commands stop just the same. ROS domain ids 130–134, and 190–194
-for the composed stacks, are this file's.
+out of references and its commands stop just the same. ROS domain ids 125–126 and 130–134,
+and 185–186 and 190–194 for the composed stacks, are this file's.
 """
 
 from __future__ import annotations
@@ -107,6 +107,35 @@ def test_packet_loss_5_percent_and_delay(stack_factory):
     assert bag["counts"]["/joint_states"] > 500
     assert int(bag["bridge"]["states_lost"]) > 0  # the bridge saw (and counted) the loss
     assert bag["bridge"]["final"] == "true"
+
+
+def test_an_answer_to_sample_0_the_rig_lost_is_asked_for_again_and_the_trial_runs(stack_factory):
+    """The rig loses the first two commands that would take the leg off its stand: the bridge
+    asks sample 0 again (the leg still on its stand) until the rig has an answer applied, and
+    the trial runs to its end. Before, the bridge waited for that answer's effect for ever."""
+    stack = stack_factory(125, 1.0, emulator_args=("--lose-start-commands", "2"))
+    assert stack.wait_bridge(60) == 0, stack.log("hardware_bridge")[-3000:]
+    stack.stop()
+    assert json.loads(stack.stats.read_text())["start_commands_lost"] == 2
+    record = rig_record(stack)
+    assert_nothing_unsafe(record)
+    assert np.count_nonzero(record["faults"] & P.RIG_HELD == 0) >= 500  # the leg walked off its stand
+    bag = read_bag(stack.bag)
+    assert bag["bridge"]["final"] == "true" and int(bag["bridge"]["steps"]) >= 1000
+
+
+def test_a_rig_that_applies_no_answer_to_sample_0_ends_the_run_saying_so(stack_factory):
+    """Every command that would take the leg off its stand is lost: the bridge asks sample 0
+    again until ``wait_timeout_s``, then exits 1 naming it; the leg never left its stand."""
+    stack = stack_factory(126, 30.0, emulator_args=("--lose-start-commands", "1000000"),
+                          bridge_params=("wait_timeout_s:=3.0",))
+    assert stack.wait_bridge(60) == 1
+    log = stack.log("hardware_bridge")
+    assert "the rig applied none of the answers to sample 0 in 3 s" in log and "Traceback" not in log
+    stack.stop()
+    assert json.loads(stack.stats.read_text())["start_commands_lost"] >= 10  # asked every 0.2 s
+    record = rig_record(stack)
+    assert np.all(record["faults"] & P.RIG_HELD) and not np.any(record["effort"])
 
 
 def test_rig_restart_latches_until_reset(stack_factory, tmp_path):
