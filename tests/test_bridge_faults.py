@@ -126,12 +126,14 @@ def test_an_answer_to_sample_0_the_rig_lost_is_asked_for_again_and_the_trial_run
 
 def test_a_rig_that_applies_no_answer_to_sample_0_ends_the_run_saying_so(stack_factory):
     """Every command that would take the leg off its stand is lost: the bridge asks sample 0
-    again until ``wait_timeout_s``, then exits 1 naming it; the leg never left its stand."""
-    stack = stack_factory(126, 30.0, emulator_args=("--lose-start-commands", "1000000"),
-                          bridge_params=("wait_timeout_s:=3.0",))
-    assert stack.wait_bridge(60) == 1
+    again until ``wait_timeout_s``, then exits 1 naming it; the leg never left its stand.
+    (``wait_timeout_s`` also bounds the start-up's wait for the controller's readers and the
+    reference node, seconds on a loaded machine: 15 s, not less.)"""
+    stack = stack_factory(126, 60.0, emulator_args=("--lose-start-commands", "1000000"),
+                          bridge_params=("wait_timeout_s:=15.0",))
+    assert stack.wait_bridge(90) == 1
     log = stack.log("hardware_bridge")
-    assert "the rig applied none of the answers to sample 0 in 3 s" in log and "Traceback" not in log
+    assert "the rig applied none of the answers to sample 0 in 15 s" in log and "Traceback" not in log, log
     stack.stop()
     assert json.loads(stack.stats.read_text())["start_commands_lost"] >= 10  # asked every 0.2 s
     record = rig_record(stack)
