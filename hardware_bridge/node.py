@@ -455,7 +455,8 @@ class HardwareBridge(Node):
             again = now - self._sample0_s >= self.RESEND_SAMPLE0_S
             if self.composed_loop is not None and (first is None or again):
                 # Composed: sample 0 asked again at every rig state until the controller has
-                # its reference (the hand-shake never blocks the rig's link).
+                # its reference (the hand-shake never blocks the rig's link), then every
+                # RESEND_SAMPLE0_S while the rig has none of its answers applied.
                 self._sample0_s = now
                 self._answer(self._sample_of(0, self._sample0), now, publish=False)
             elif self.composed_loop is None and again:
