@@ -211,12 +211,13 @@ def command_age_on_rig_time_ns(record) -> np.ndarray:
 
 
 def _takes_off_stand(data: bytes) -> bool:
-    """Whether a datagram reads as a command not flagged SAFE (unverified: what to drop only)."""
-    if len(data) != protocol.COMMAND_SIZE or data[:4] != protocol.MAGIC:
+    """Whether a datagram reads as a command not flagged SAFE (its tag unchecked: what to drop only)."""
+    try:
+        header = protocol.parse_header(data)
+    except protocol.PacketError:
         return False
-    if protocol.HEADER.unpack_from(data)[2] != protocol.KIND_COMMAND:
-        return False
-    return not protocol.COMMAND_BODY.unpack_from(data, protocol.HEADER.size)[-1] & protocol.COMMAND_SAFE
+    return header.kind == protocol.KIND_COMMAND and not (
+        protocol.COMMAND_BODY.unpack_from(data, protocol.HEADER.size)[-1] & protocol.COMMAND_SAFE)
 
 
 class RigEmulator:
