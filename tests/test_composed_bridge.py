@@ -146,10 +146,10 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
     kept = np.all(rows != UNSET, axis=1)
     assert kept[0] and kept.sum() >= 50 and kept.sum() <= summary["steps"]
     stamped = rows[kept]
-    backwards = np.diff(stamped, axis=1) < 0
-    assert not backwards.any(), ("stages out of order: " + ", ".join(
-        f"{POINTS[i]} → {POINTS[i + 1]} in {n} samples (worst {np.diff(stamped, axis=1)[:, i].min()} ns)"
-        for i, n in enumerate(backwards.sum(axis=0)) if n))
+    stages = np.diff(stamped, axis=1)
+    assert np.all(stages >= 0), "stages out of order: " + ", ".join(
+        f"{POINTS[i]} → {POINTS[i + 1]} in {n} samples (worst {stages[:, i].min()} ns)"
+        for i, n in enumerate((stages < 0).sum(axis=0)) if n)
     # The kernel's stamp is the datagram's arrival, within the run.
     assert np.all(np.abs(stamped[:, ARRIVED] - stamped[:, WOKE]) < 5e9)
     # The rig times the commands it applies from a leg under control (not a latched hold's,
