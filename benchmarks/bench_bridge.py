@@ -219,10 +219,13 @@ def classify_stop(walked: bool, stop_s: float | None,
 
 def deviation_percent(rig: dict, lockstep: dict) -> dict:
     """Table II at the rig against the lockstep sim's, in percent: RMSE per joint, Cost, and
-    the largest of them in magnitude."""
-    rmse = [100.0 * (r - s) / s for r, s in zip(rig["RMSE"][:3], lockstep["RMSE"][:3], strict=True)]
-    cost = 100.0 * (rig["Cost"] - lockstep["Cost"]) / lockstep["Cost"]
-    return {"RMSE": rmse, "Cost": cost, "worst": float(max(abs(v) for v in (*rmse, cost)))}
+    the largest of them in magnitude; and Cost's two parts, CostE and CostU (where it moved)."""
+    def percent(r: float, s: float) -> float:
+        return 100.0 * (r - s) / s
+    rmse = [percent(r, s) for r, s in zip(rig["RMSE"][:3], lockstep["RMSE"][:3], strict=True)]
+    cost = percent(rig["Cost"], lockstep["Cost"])
+    return {"RMSE": rmse, "Cost": cost, "worst": float(max(abs(v) for v in (*rmse, cost))),
+            **{part: percent(rig[part], lockstep[part]) for part in ("CostE", "CostU")}}
 
 
 def summarise(trials: list[dict]) -> dict:
@@ -572,12 +575,15 @@ def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, numb
         reason = "; ".join(why) or "; ".join(result["launch_errors"][:2]) or f"launch exit {code}"
     missed = stats.get("rig_stall_periods")  # the deadlines the rig's own stalls covered
     ticks = max(stats.get("ticks", 0) + (missed or 0), 1)
-    lat = stats.get("latency_ns", {})
+    def us(figure: str) -> dict:
+        ns = stats.get(figure, {})
+        return {k: ns[k] / 1e3 for k in ("p50", "p99", "max") if k in ns}
     result.update({
         "outcome": outcome, "walked": walked, "stop_at_s": stop_s, "stop_reason": reason,
         "rig_events_before_stop": before,
         "rig": {"periods": ticks, "missed_periods": missed, "missed_fraction": (missed or 0) / ticks,
-                "round_trip_us": {k: lat[k] / 1e3 for k in ("p50", "p99", "max") if k in lat},
+                "round_trip_us": us("latency_ns"),
+                "own_us": {"tick_to_state_out": us("own_send_ns"), "arrival_to_read": us("own_read_ns")},
                 "watchdog_trips": stats.get("watchdog_trips"), "end_stops": stats.get("end_stops"),
                 "rig_stalls": stats.get("rig_stalls"), "rig_stall_periods": stats.get("rig_stall_periods"),
                 "max_abs_effort": stats.get("max_abs_effort")},
@@ -624,6 +630,7 @@ def trial_lines(t: dict) -> list[str]:
             + f" ({t['stop_reason']}): {t['outcome']}" \
             + (f" ({'; '.join(t['rig_events_before_stop'][:3])})" if t["rig_events_before_stop"] else "")
     rt = rig["round_trip_us"]
+    send, read = (rig["own_us"][part] for part in ("tick_to_state_out", "arrival_to_read"))
     own = ("not counted" if rig["rig_stalls"] is None
            else f"{rig['rig_stalls']} ({num(rig['rig_stall_periods'], 'd')} periods)")
     lines = [head + f", launch exit {t['launch_exit']}",
@@ -631,13 +638,17 @@ def trial_lines(t: dict) -> list[str]:
              f"max {num(rt.get('max'))} us; missed {rig['missed_periods']} of {rig['periods']} periods "
              f"({100 * rig['missed_fraction']:.2f} %); watchdog trips {rig['watchdog_trips']}, "
              f"end stops {rig['end_stops']}, own stalls {own}",
+             f"  rig's own part, outside the round trip: tick->state out p50 {num(send.get('p50'))} us "
+             f"p99 {num(send.get('p99'))} us, command arrival->read p50 {num(read.get('p50'))} us "
+             f"p99 {num(read.get('p99'))} us",
              f"  bridge: late commands {br['late_commands']}, lost states {br['states_lost']}, "
              f"state->command p50 {num(br['p50_us'])} us p99 {num(br['p99_us'])} us, "
              f"watchdog trips {br['watchdog_trips']}, latched: {br['latched_fault']}"]
     if tab.get("samples"):
         dev = t["table_ii_deviation_percent"]
         lines.append(f"  Table II at the rig over {tab['samples']} samples: {table_text(tab)}"
-                     + (f"; vs lockstep: Cost {dev['Cost']:+.1f} %, RMSE "
+                     + (f"; vs lockstep: Cost {dev['Cost']:+.1f} % (CostE {dev['CostE']:+.1f}, "
+                        f"CostU {dev['CostU']:+.1f}), RMSE "
                         + " / ".join(f"{v:+.1f}" for v in dev["RMSE"]) + " %" if dev else ""))
         stalls = tab["rig_stalls"]
         if stalls:

@@ -59,6 +59,24 @@ def _wall_minus_monotonic_ns(tries: int = 3) -> int:
     return offset
 
 
+class ArrivalStamps:
+    """The kernel's receive stamp of the newest datagram read from a UDP socket (the first ask
+    turns stamping on; it takes effect within milliseconds), on CLOCK_MONOTONIC. Asked
+    through ``ctypes.PyDLL``, so the GIL stays held as in :class:`HeldGilSocket`."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self._stamp = ctypes.create_string_buffer(_TIMESPEC.size)
+
+    def last_ns(self) -> int:
+        """The newest datagram's stamp (ns; the kernel's is on the wall clock, shifted here
+        by the clocks' offset now), or -1 (none yet)."""
+        if _ioctl(self._sock.fileno(), SIOCGSTAMPNS, self._stamp) < 0:
+            return -1
+        sec, nsec = _TIMESPEC.unpack(self._stamp.raw)
+        return sec * 1_000_000_000 + nsec - _wall_minus_monotonic_ns()
+
+
 class HeldGilSocket:
     """``recvfrom``/``sendto`` of a bound, non-blocking IPv4 UDP socket (which stays the
     caller's to close), the GIL held throughout; datagrams go to ``peer``."""
@@ -71,7 +89,7 @@ class HeldGilSocket:
         self._buffer = ctypes.create_string_buffer(max_size)
         self._source = ctypes.create_string_buffer(_SOCKADDR_IN.size)
         self._source_len = ctypes.c_uint32()
-        self._stamp = ctypes.create_string_buffer(_TIMESPEC.size)
+        self._arrivals = ArrivalStamps(sock)
         self._last_source = b""
         self._last_addr: tuple[str, int] = ("", 0)
         host = socket.gethostbyname(peer[0])
@@ -95,14 +113,9 @@ class HeldGilSocket:
             raise _os_error()
 
     def stamp_arrivals(self) -> None:
-        """The kernel stamps each datagram as it queues it from now on (the first ask turns
-        it on; it takes effect within milliseconds): :meth:`last_arrival_ns`."""
-        self.last_arrival_ns()
+        """The kernel stamps each datagram as it queues it from now on: :meth:`last_arrival_ns`."""
+        self._arrivals.last_ns()
 
     def last_arrival_ns(self) -> int:
-        """The kernel's receive stamp of the newest datagram read, on CLOCK_MONOTONIC (ns; the
-        kernel's is on the wall clock, shifted here by the clocks' offset now), or -1 (none yet)."""
-        if _ioctl(self._sock.fileno(), SIOCGSTAMPNS, self._stamp) < 0:
-            return -1
-        sec, nsec = _TIMESPEC.unpack(self._stamp.raw)
-        return sec * 1_000_000_000 + nsec - _wall_minus_monotonic_ns()
+        """:meth:`ArrivalStamps.last_ns` of this socket."""
+        return self._arrivals.last_ns()

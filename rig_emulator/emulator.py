@@ -11,6 +11,14 @@ peer. Like the sim's realtime mode, a command that arrives within a period is ap
 over that whole period (the sub-period latency is not modelled); a later one is applied
 from the next period on.
 
+The command round trip it reports (``cmd_latency_ns`` in each state, ``latency_ns`` in its
+stats) is the wire's, as a rig's real-time target sees it: from the state handed to the
+socket to the kernel's arrival stamp of the command answering it. Its own part of each
+period lies outside it and is reported beside it: the tick to the state handed out
+(integrating, sealing: ``own_send_ns``) and a datagram's arrival to its read (its wake-up:
+``own_read_ns``). A datagram's arrival stamp is also its time for the impairments below and
+for the watchdog.
+
 Until the first command that is not flagged SAFE arrives, the leg is held on its stand
 at x0 (states are sent, flagged RIG_HELD, the plant is not integrated): a trial starts
 from x0 whenever the bridge starts, as the lockstep sim does. A bridge that closes its
@@ -68,6 +76,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware_bridge import protocol
+from hardware_bridge.held_io import ArrivalStamps
 from hardware_bridge.link import RigSideLink, resolve_key
 from prosthesis_core.closed_loop import ClosedLoopSettings
 from prosthesis_core.gait import load_gait
@@ -154,7 +163,14 @@ class EmulatorStats:
     dropped_out: int = 0
     start_commands_lost: int = 0  # lose_start_commands: dropped so far
     max_abs_effort: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    latency_ns: dict = field(default_factory=dict)  # command round trip: count, p50, p99, max (ns, 1 µs bins)
+    # count, p50, p99, max (ns, 1 µs bins) of the command round trip: a state handed to the
+    # socket → the kernel's arrival stamp of the command answering it (the wire's round trip,
+    # as a rig's real-time target sees it), and of the emulator's own part of each period
+    # outside it: tick → the state handed out (integrating, sealing), a datagram's arrival →
+    # the emulator reading it (its wake-up).
+    latency_ns: dict = field(default_factory=dict)
+    own_send_ns: dict = field(default_factory=dict)
+    own_read_ns: dict = field(default_factory=dict)
     run: int = 0  # the rig's run id (a new one at every start)
 
 
@@ -254,6 +270,8 @@ class RigEmulator:
         self.sock.setblocking(False)
         self.sock.bind((config.host, config.port))
         self.port = self.sock.getsockname()[1]
+        self._arrivals = ArrivalStamps(self.sock)
+        self._arrivals.last_ns()  # the kernel stamps every datagram from now on
         self._stop = False
         self._queue: list = []  # (due_ns, n, direction, payload, addr)
         self._n = 0
@@ -267,6 +285,8 @@ class RigEmulator:
         self._sent_seq = np.zeros(LATENCY_RING, dtype=np.int64)
         self._sent_step = np.zeros(LATENCY_RING, dtype=np.int64)  # the step of each state sent
         self._latencies = LatencyStats()  # a histogram: the same memory however long the run
+        self._own_send = LatencyStats()
+        self._own_read = LatencyStats()
         self._bad_since_state = False
         self._tripped = False
         self._held = True
@@ -304,7 +324,8 @@ class RigEmulator:
         safe = packet.flags & protocol.COMMAND_SAFE  # hellos and safe holds answer nothing
         self._cmd_answers_step = -1
         if not safe and packet.answers_seq and self._sent_seq[slot] == packet.answers_seq:
-            self._cmd_latency_ns = min(now_ns - int(self._sent_ns[slot]), protocol.LATENCY_UNKNOWN - 1)
+            round_trip_ns = max(0, now_ns - int(self._sent_ns[slot]))
+            self._cmd_latency_ns = min(round_trip_ns, protocol.LATENCY_UNKNOWN - 1)
             self._latencies.add(self._cmd_latency_ns * 1e-9)
             self._cmd_answers_step = int(self._sent_step[slot])
         if packet.flags & protocol.COMMAND_CLOSE:
@@ -330,9 +351,12 @@ class RigEmulator:
                 return
             except OSError:  # e.g. ICMP port unreachable surfaced on Linux; not fatal
                 continue
-            # Each datagram's own time: one that came in while the drain ran (this process
-            # may be preempted in it) is not timed from before it arrived.
-            now_ns = time.monotonic_ns()
+            # Each datagram's own time, its arrival: the kernel's stamp (a stamp not yet on,
+            # or one the clocks' offset put after the read, is the read's time).
+            read_ns = time.monotonic_ns()
+            stamp = self._arrivals.last_ns()
+            now_ns = stamp if 0 < stamp <= read_ns else read_ns
+            self._own_read.add((read_ns - now_ns) * 1e-9)
             if self._start_commands_to_lose and self._held and _takes_off_stand(data):
                 self._start_commands_to_lose -= 1
                 self.stats.start_commands_lost += 1
@@ -472,10 +496,12 @@ class RigEmulator:
             return  # no session: states go to nobody
         data, seq = sealed
         slot = seq % LATENCY_RING
-        self._sent_ns[slot] = now_ns
+        sent_ns = time.monotonic_ns()  # the round trip starts here, not at the tick (now_ns)
+        self._own_send.add((sent_ns - now_ns) * 1e-9)
+        self._sent_ns[slot] = sent_ns
         self._sent_seq[slot] = seq
         self._sent_step[slot] = self._step
-        self._send_out(data, self.link.peer, now_ns, key=seq, state=True)
+        self._send_out(data, self.link.peer, sent_ns, key=seq, state=True)
 
     def _wait(self, seconds: float) -> None:
         """The loop's sleep: until the next deadline, a datagram, or the next held one is due."""
@@ -512,10 +538,12 @@ class RigEmulator:
         self.stats.commands_rejected = dict(self.link.rejected)
         self.stats.sessions, self.stats.closes = link["sessions"], link["closes"]
         self.stats.handshakes_refused = link["handshakes_refused"]
-        if len(self._latencies):
-            us = self._latencies.percentiles_us()
-            self.stats.latency_ns = {"count": len(self._latencies), "p50": us["p50_us"] * 1e3,
-                                     "p99": us["p99_us"] * 1e3, "max": us["max_us"] * 1e3}
+        for name, latencies in (("latency_ns", self._latencies), ("own_send_ns", self._own_send),
+                                ("own_read_ns", self._own_read)):
+            if len(latencies):
+                us = latencies.percentiles_us()
+                setattr(self.stats, name, {"count": len(latencies), "p50": us["p50_us"] * 1e3,
+                                           "p99": us["p99_us"] * 1e3, "max": us["max_us"] * 1e3})
         if self.config.stats:
             Path(self.config.stats).write_text(json.dumps(asdict(self.stats), indent=1))
         if self.config.record:

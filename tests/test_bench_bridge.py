@@ -159,10 +159,11 @@ def test_the_summary_passes_a_target_only_on_the_evidence_of_every_trial():
 
 
 def test_deviation_in_percent_per_joint_and_cost():
-    d = deviation_percent({"RMSE": [1.1, 2.0, 2.8, 9, 9, 9], "Cost": 3.0},
-                          {"RMSE": [1.0, 2.0, 4.0, 1, 1, 1], "Cost": 3.0})
+    d = deviation_percent({"RMSE": [1.1, 2.0, 2.8, 9, 9, 9], "Cost": 3.0, "CostE": 2.2, "CostU": 0.8},
+                          {"RMSE": [1.0, 2.0, 4.0, 1, 1, 1], "Cost": 3.0, "CostE": 2.0, "CostU": 1.0})
     assert d["RMSE"] == pytest.approx([10.0, 0.0, -30.0])
-    assert d["Cost"] == 0.0 and d["worst"] == pytest.approx(30.0)
+    assert d["Cost"] == 0.0 and d["worst"] == pytest.approx(30.0)  # CostE and CostU are Cost's parts
+    assert d["CostE"] == pytest.approx(10.0) and d["CostU"] == pytest.approx(-20.0)
 
 
 def test_memory_growth_is_the_slope_after_the_warm_up():

@@ -272,6 +272,41 @@ def test_own_stall_caught_up_is_integrated_through(tmp_path):
     assert stats["steps"] == stats["ticks"] + stats["rig_stall_periods"]
 
 
+def stopped(pid: int) -> bool:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0] == "T"
+
+
+def test_the_round_trip_ends_at_the_commands_arrival_not_at_the_rig_reading_it(tmp_path):
+    """A command that waits in the socket while the emulator itself is stopped: the round
+    trip it reports is the wire's (state sent → command queued by the kernel), and the wait
+    is the emulator's own (``own_read_ns``)."""
+    stats = tmp_path / "stats.json"
+    with EmulatorProcess("--stats", str(stats)) as rig:
+        c = Client(rig)
+        c.connect()
+        c.states(0.1, answer=hold)
+        state = c.until(lambda s: not s.faults & P.RIG_HELD)[-1]  # the newest state, unanswered
+        os.kill(rig.proc.pid, signal.SIGSTOP)
+        while not stopped(rig.proc.pid):
+            time.sleep(0.001)
+        c.send(hold(state))
+        queued_ns = time.monotonic_ns()  # the kernel queued it within sendto (loopback)
+        marker = c.link.command_seq
+        time.sleep(0.2)
+        resumed_ns = time.monotonic_ns()
+        os.kill(rig.proc.pid, signal.SIGCONT)
+        answered = c.until(lambda s: s.cmd_seq == marker, answer=hold)[-1]
+        c.close()
+    summary = json.loads(stats.read_text())
+    slack_ns = 100_000  # the stamp's shift from the wall clock to the monotonic one, µs at most
+    # The state was sent after its tick: the round trip is at most queued − tick ...
+    assert 0 <= answered.cmd_latency_ns <= queued_ns - state.rig_time_ns + slack_ns
+    # ... though the emulator read the command only after it resumed: its own wait.
+    assert summary["own_read_ns"]["max"] >= resumed_ns - queued_ns - slack_ns
+    assert summary["own_send_ns"]["count"] > 100 and summary["own_send_ns"]["p50"] > 0
+
+
 def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
     stats = tmp_path / "stats.json"
     rng = np.random.default_rng(3)
