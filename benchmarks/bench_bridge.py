@@ -34,11 +34,15 @@ Per trial:
   counters (``rig_stalls``, ``rig_stall_periods`` in its ``--stats``) are printed where it
   has them;
 * at the rig (its clock, its record, its stats): missed periods, the command round trip
-  (state sent → the command answering it received) p50/p99, and Table II of what the leg
-  did — samples x_k with the effort applied over [t_k, t_k+1] against the gait at t_k,
-  the accumulator of ``tuner evaluate`` — with its deviation from the lockstep sim's
-  (``tuner evaluate --duration D --gains FILE``, equal to the lockstep sim's bag) in percent,
-  RMSE per joint and Cost, for a trial that walked the whole duration;
+  (the state handed to the socket → the kernel's arrival stamp of the command answering it)
+  p50/p99 and the emulator's own part beside it (tick → state out, arrival → read), and
+  Table II of what the leg did — samples x_k with the effort applied over [t_k, t_k+1]
+  against the gait at t_k, the accumulator of ``tuner evaluate`` — with its deviation from
+  the lockstep sim's (``tuner evaluate --duration D --gains FILE``, equal to the lockstep
+  sim's bag) in percent, RMSE per joint and Cost (and CostE, CostU), for a trial that walked
+  the whole duration; and how late the commands were that the rig applied over the table's
+  periods (the periods it held a stale one, the worst and when: a Cost below the
+  lockstep's follows such holds, which raise an error maximum in CostE's denominator);
 * at the bridge: late commands, lost states, state → command latency.
 
 Per topology and gain set, a summary and its targets, each PASS or FAIL beside the figure:
@@ -163,20 +167,37 @@ def rig_table(record: dict, rate_hz: float, n_samples: int | None = None) -> dic
             stop = min(stop, row - 1)
     gait = load_gait()
     acc = new_accumulator()
-    n = 0
+    rows = []
     for row in range(start, min(stop, len(steps) - 1)):
         if k[row + 1] != k[row] + 1:
             continue  # a missed period: this sample's effort span is not one period
         accumulate_sample(acc, record["x"][row], gait.sample(k[row] / rate_hz), record["effort"][row + 1])
-        n += 1
+        rows.append(row)
     gaps = np.flatnonzero(np.diff(clock_ns[start:end]) > STALL_S * 1e9) + start
     stalls = [{"at_s": float(k[g] / rate_hz), "ms": float((clock_ns[g + 1] - clock_ns[g]) / 1e6),
                "periods": int(k[g + 1] - k[g])} for g in gaps]
-    return {"samples": n,
+    return {"samples": len(rows), "commands": command_lateness(record, np.array(rows, dtype=int), k, rate_hz),
             "limit_at_s": None if limit_row is None else float(k[limit_row] / rate_hz),
             "limit": safety.latched,
             "end_stop_at_s": None if end_stop_row is None else float(k[end_stop_row - 1] / rate_hz),
             "rig_stalls": stalls, "rig_flags": flags, **TableII.from_accumulator(acc).to_dict()}
+
+
+def command_lateness(record: dict, rows: np.ndarray, k: np.ndarray, rate_hz: float) -> dict | None:
+    """How late the commands were that the rig applied over the table's periods (the period
+    after each row): ``late_periods``, those whose command answered an older state than the
+    row's (the rig held a stale command: the stack's delay, or a lost command), and the
+    worst, ``worst_periods_late`` behind at ``worst_at_s``. Periods without a command (the
+    rig's watchdog) are not counted here. None for a record without ``cmd_answers_step``."""
+    if "cmd_answers_step" not in record or rows.size == 0:
+        return None
+    answered = record["cmd_answers_step"][rows + 1]
+    known = answered >= 0
+    late = record["step"][rows] - answered  # 0: the command answered the row's own state
+    late = np.where(known, late, 0)
+    worst = int(np.argmax(late))
+    return {"late_periods": int(np.count_nonzero(late > 0)), "worst_periods_late": int(late[worst]),
+            "worst_at_s": float(k[rows[worst]] / rate_hz) if late[worst] > 0 else None}
 
 
 # --- a trial's outcome (pure: tests/test_bench_bridge.py) ---------------------------------------
@@ -650,6 +671,11 @@ def trial_lines(t: dict) -> list[str]:
                      + (f"; vs lockstep: Cost {dev['Cost']:+.1f} % (CostE {dev['CostE']:+.1f}, "
                         f"CostU {dev['CostU']:+.1f}), RMSE "
                         + " / ".join(f"{v:+.1f}" for v in dev["RMSE"]) + " %" if dev else ""))
+        cmds = tab.get("commands")
+        if cmds:
+            worst = (f", the worst {cmds['worst_periods_late']} periods behind at {cmds['worst_at_s']:.3f} s"
+                     if cmds["worst_at_s"] is not None else "")
+            lines.append(f"  commands applied late at the rig: {cmds['late_periods']} periods{worst}")
         stalls = tab["rig_stalls"]
         if stalls:
             lines.append(f"  rig stalls > {STALL_S * 1e3:g} ms in the trial: {len(stalls)}, first at "

@@ -82,6 +82,27 @@ def test_a_stall_caught_up_or_frozen_over_is_found_on_the_rigs_clock_and_the_tab
     assert t["samples"] == (out_row - (held - 1)) - 1
 
 
+def test_the_commands_the_rig_held_are_counted_by_how_late_they_were():
+    held, n = 2, 100
+    steps = np.arange(held + n + 10)
+    faults = np.where(steps < held, protocol.RIG_HELD, 0)
+    rec = record_of(steps, steps * PERIOD_NS, faults)
+    answers = steps - 1  # each period's command answered the state just before it: on time
+    answers[:held + 1] = -1  # on the stand, and sample 0's period: ...
+    answers[held] = held - 1  # ... its answer, on time
+    # (sample s is step s + held - 1; the command over the period after it, row s + held)
+    answers[held + 40:held + 45] = 39 + held - 1  # the answer to sample 39, held after samples 40..44
+    answers[held + 70] = -1  # no command (the rig's watchdog): not counted here
+    rec["cmd_answers_step"] = answers
+    c = rig_table(rec, RATE, n_samples=n)["commands"]
+    assert c == {"late_periods": 5, "worst_periods_late": 5, "worst_at_s": pytest.approx(44 / RATE)}
+    on_time = record_of(steps, steps * PERIOD_NS, faults)
+    on_time["cmd_answers_step"] = np.where(steps >= held, steps - 1, -1)
+    assert rig_table(on_time, RATE, n_samples=n)["commands"] == {
+        "late_periods": 0, "worst_periods_late": 0, "worst_at_s": None}
+    assert rig_table(record_of(steps, steps * PERIOD_NS, faults), RATE, n_samples=n)["commands"] is None
+
+
 def table_with_flag_from(flag: int, sample: int) -> dict:
     """60 samples after 2 on the stand, ``flag`` set from sample ``sample`` on."""
     held = 2
