@@ -32,10 +32,10 @@ DURATION_S = 2.0
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
-@pytest.fixture(scope="module")
-def watched(tmp_path_factory):
-    bag = tmp_path_factory.mktemp("live") / "trial"
-    args = ["--duration", str(DURATION_S), "--domain-id", "163", "--live", "0", "--bag", str(bag)]
+def watch_launch(bag: Path, *mode: str):
+    """launch.sh --live for a DURATION_S trial, watched from start to end by a Foxglove client
+    subscribed to the joint states, the URDF and TF: (exit status, output, client, bag)."""
+    args = [*mode, "--duration", str(DURATION_S), "--domain-id", "163", "--live", "0", "--bag", str(bag)]
     proc = subprocess.Popen(["bash", str(LAUNCH), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, env=ENV, cwd=ROOT)
     lines = []
@@ -65,6 +65,18 @@ def watched(tmp_path_factory):
     return proc.returncode, "".join(lines) + rest, watched["client"], bag
 
 
+@pytest.fixture(scope="module")
+def watched(tmp_path_factory):
+    """A lockstep trial: the loop and the recorder keep both cores busy throughout."""
+    return watch_launch(tmp_path_factory.mktemp("live") / "trial")
+
+
+@pytest.fixture(scope="module")
+def watched_realtime(tmp_path_factory):
+    """A realtime trial: the loop leaves most of each period to the observers."""
+    return watch_launch(tmp_path_factory.mktemp("live_realtime") / "trial", "--mode", "realtime")
+
+
 def test_the_trial_passes_and_its_bag_equals_the_offline_run(watched):
     code, out, _, bag = watched
     assert code == 0, out
@@ -81,12 +93,22 @@ def test_the_viewer_sees_the_leg_move(watched):
     states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(n.JOINT_STATES, [])]
     # How many arrive is the observers' share of two busy cores (SCHED_IDLE: none while the loop
     # and the recorder want both; benchmarks/bench_live.py counts them on a quiet machine), so
-    # this checks what holds at any share: newer states each time, the leg in motion, its TF.
+    # this checks what holds at any share: newer states each time, the leg in motion. Its TF
+    # passes through one more observer (leg_description), whose share may come after the
+    # trial's end: the realtime trial below checks it.
     assert len(states) >= 2, out
     ks = [s.k for s in states]
     assert ks == sorted(set(ks))
     assert not np.array_equal(states[0].q, states[-1].q)
-    assert client.count("/tf") >= 1
+
+
+def test_the_viewer_sees_the_leg_and_its_tf_in_a_realtime_trial(watched_realtime):
+    code, out, client, _ = watched_realtime
+    assert code == 0, out
+    states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(n.JOINT_STATES, [])]
+    assert len(states) >= 2, out
+    assert not np.array_equal(states[0].q, states[-1].q)
+    assert client.count("/tf") >= 1, out
 
 
 def test_a_taken_port_fails_the_launch_naming_it(tmp_path):
