@@ -68,6 +68,10 @@ class ArrivalStamps:
         self._sock = sock
         self._stamp = ctypes.create_string_buffer(_TIMESPEC.size)
 
+    def start(self) -> None:
+        """The kernel stamps each datagram as it queues it from now on."""
+        self.last_ns()
+
     def last_ns(self) -> int:
         """The newest datagram's stamp (ns; the kernel's is on the wall clock, shifted here
         by the clocks' offset now), or -1 (none yet)."""
@@ -114,7 +118,7 @@ class HeldGilSocket:
 
     def stamp_arrivals(self) -> None:
         """The kernel stamps each datagram as it queues it from now on: :meth:`last_arrival_ns`."""
-        self._arrivals.last_ns()
+        self._arrivals.start()
 
     def last_arrival_ns(self) -> int:
         """:meth:`ArrivalStamps.last_ns` of this socket."""

@@ -255,7 +255,6 @@ class RigEmulator:
         self._in = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=0)
         self._out = Impairment(config.loss, config.delay_s, config.jitter_s, config.seed, stream=1)
         self._unparsed_in = 0  # key of inbound datagrams without a readable sequence number
-        self._start_commands_to_lose = config.lose_start_commands
         # The run id tells the bridge that the rig restarted and the nonces make each session
         # new: they must differ across restarts even with the same seed, so they come from
         # os.urandom, not from the seeded stream.
@@ -271,7 +270,7 @@ class RigEmulator:
         self.sock.bind((config.host, config.port))
         self.port = self.sock.getsockname()[1]
         self._arrivals = ArrivalStamps(self.sock)
-        self._arrivals.last_ns()  # the kernel stamps every datagram from now on
+        self._arrivals.start()
         self._stop = False
         self._queue: list = []  # (due_ns, n, direction, payload, addr)
         self._n = 0
@@ -357,8 +356,8 @@ class RigEmulator:
             stamp = self._arrivals.last_ns()
             now_ns = stamp if 0 < stamp <= read_ns else read_ns
             self._own_read.add((read_ns - now_ns) * 1e-9)
-            if self._start_commands_to_lose and self._held and _takes_off_stand(data):
-                self._start_commands_to_lose -= 1
+            if (self.stats.start_commands_lost < self.config.lose_start_commands and self._held
+                    and _takes_off_stand(data)):
                 self.stats.start_commands_lost += 1
                 continue
             if self._in.active:
