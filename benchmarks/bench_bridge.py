@@ -192,9 +192,7 @@ def command_lateness(record: dict, rows: np.ndarray, k: np.ndarray, rate_hz: flo
     if "cmd_answers_step" not in record or rows.size == 0:
         return None
     answered = record["cmd_answers_step"][rows + 1]
-    known = answered >= 0
-    late = record["step"][rows] - answered  # 0: the command answered the row's own state
-    late = np.where(known, late, 0)
+    late = np.where(answered >= 0, record["step"][rows] - answered, 0)  # 0: it answered the row's state
     worst = int(np.argmax(late))
     return {"late_periods": int(np.count_nonzero(late > 0)), "worst_periods_late": int(late[worst]),
             "worst_at_s": float(k[rows[worst]] / rate_hz) if late[worst] > 0 else None}
