@@ -24,7 +24,7 @@ from rclpy.parameter import Parameter
 from control_loop.process import ComposedBridge, parse_options
 from controller_node.node import ControllerNode
 from controller_node.session import MISSING_REFERENCE
-from hardware_bridge.link import write_new_key
+from hardware_bridge.link import REHANDSHAKE_S, write_new_key
 from hardware_bridge.node import HardwareBridge
 from hardware_bridge.profile import ANSWERED, ARRIVED, POINTS, UNSET, WOKE
 from prosthesis_core.controller import AdaptiveImpedanceController
@@ -86,7 +86,11 @@ def test_every_effort_the_rig_applied_is_a_clamped_answer_of_the_control_law(wal
     observer, summary, controller, record = walked
     assert summary["topology"] == "composed" and summary["end_reason"] is None
     # (600 samples; a rig that caught up missed periods at the end may cross it by a few)
-    assert summary["steps"] >= 600 and summary["rig_sessions"] == 1
+    assert summary["steps"] >= 600
+    # One session, unless the rig itself stalled longer than the bridge waits for a state
+    # before it opens a new one (the machine's stall, seen on the rig's own clock).
+    rig_silences = int(np.count_nonzero(np.diff(record["rig_time_ns"]) > REHANDSHAKE_S * 1e9))
+    assert summary["rig_sessions"] == 1 or summary["rig_sessions"] - 1 <= rig_silences, summary
     gait = load_gait()
     session = controller.session
     core = AdaptiveImpedanceController(session.controller.config)
@@ -129,8 +133,10 @@ def test_the_composed_bridge_reports_on_the_plant_contract(walked):
     assert "rig_round_trip_p99_us" in bridge and "state_to_command_latency_p99_us" in bridge
     assert observer.diagnostics[c.CONTROLLER_NODE]["final"] == "true"
     assert observer.commands  # /effort_controller/commands published for the recorder
-    # Every sample the rig sent was published; a missed rig period is a gap in k.
-    gaps = summary["missed_periods"] + summary["states_lost"] + summary["observer_drops"]
+    # Every sample the rig sent was published; a missed rig period is a gap in k, and so is a
+    # state the link rejected (one of the old session's in flight when a new one opened).
+    gaps = (summary["missed_periods"] + summary["states_lost"] + summary["observer_drops"]
+            + sum(summary["rejected_packets"].values()))
     assert max(observer.states) == summary["steps"] - 1 and len(observer.states) >= summary["steps"] - gaps
 
 
