@@ -60,7 +60,7 @@ from controller_node.node import ControllerNode
 from hardware_bridge.node import HardwareBridge
 from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
-from stack_common.handover import ObserverOutbox
+from stack_common.handover import NO_BEAT, CommandBeat, ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
 from stack_common.plant_endpoints import clock_message
 from stack_common.plant_run import START, TIMED_OUT
@@ -160,6 +160,11 @@ class Composition:
                                               controller.parameter_sets, should_stop=lambda: self.stopping)
         self.loop_controller.start_lookahead = controller.start_lookahead
         controller.counters.log_with(self._log_off_the_loop)
+        # Realtime, the executor's timed work (the reference intake, the diagnostics) starts
+        # right after a command, and an observer's item not as a state is due: the loop
+        # beats in pace().
+        self.beat = CommandBeat(1.0 / plant.config.rate_hz) if realtime else NO_BEAT
+        plant.command_beat = controller.command_beat = self.beat
         extra["topology"] = "composed"
         self.executor_tid = threading.get_native_id()  # built on the thread that spins
 
@@ -199,12 +204,16 @@ class Composition:
             pub.publish(data)
 
     def pace(self, k: int) -> None:
-        """On the loop's thread, after the command: sample k's /clock, when the observers
-        publish from a thread of their own. The clock paces the reference node, whose
-        references the loop needs; behind the observers' backlog (up to the outbox's
-        capacity: half a second and more on a loaded machine) it would leave the loop without
-        its look-ahead, and the samples without their references. One message every
-        ``clock_every`` samples; a failure goes to the observers' log, the loop goes on."""
+        """On the loop's thread, after the command: the beat the executor's timed work and
+        the observers' items start on (:class:`stack_common.handover.CommandBeat`), and
+        sample k's /clock when the observers publish from a thread of their own.
+
+        The clock paces the reference node, whose references the loop needs; behind the
+        observers' backlog (up to the outbox's capacity: half a second and more on a loaded
+        machine) it would leave the loop without its look-ahead, and the samples without
+        their references. One message every ``clock_every`` samples; a failure goes to the
+        observers' log, the loop goes on."""
+        self.beat.beat()
         if not self.clock_on_loop:
             return
         cfg = self.plant_node.config
@@ -238,7 +247,7 @@ class Composition:
             name_this_thread("observers")
             set_fifo_priority(observer_priority, lambda _text: None)
 
-        self.outbox.start(on_start=observer_thread_starts)
+        self.outbox.start(on_start=observer_thread_starts, beat=self.beat)
         if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
             try:
                 os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))

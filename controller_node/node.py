@@ -50,7 +50,7 @@ from stack_common.conversions import (
     reference_from_cdr,
 )
 from stack_common.diagnostics import ERROR, OK, WARN, diagnostic_array
-from stack_common.handover import LatestValue, ReferenceWindow
+from stack_common.handover import NO_BEAT, LatestValue, ReferenceWindow
 from stack_common.parameters import (
     FIFO_PRIORITY,
     WAIT_FOR_SUBSCRIBERS,
@@ -163,10 +163,13 @@ class ControllerNode(Node):
         # each (which arrived ten at a time, on the critical path of every 10th step).
         self._polled = PolledSubscriptions(self)
         self.sub_reference = self._polled.create(JointTrajectory, c.REFERENCE, c.REFERENCE_QOS)
+        # Composed, its timers' work starts right after one of the loop's commands (CommandBeat).
+        self.command_beat = NO_BEAT
         clock = steady_clock()
         period = values["watchdog_period_s"]
         if composed:
-            self.create_timer(period, self._take_references, clock=clock)
+            self.create_timer(period, lambda: self.command_beat.after_next(self._take_references),
+                              clock=clock)
         else:
             # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth
             # of this node's time on the lockstep critical path.
@@ -175,7 +178,7 @@ class ControllerNode(Node):
             self.create_subscription(JointState, c.JOINT_STATES, self._on_state, inputs, raw=True)
             self.create_timer(period, self._on_watchdog, clock=clock)
             set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
-        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
         g = params.gains
         bound = (f"adaptation bound ±{g.adaptation_bound:g} of nominal p̂" if g.adaptation_bound
                  else "p̂ unbounded")

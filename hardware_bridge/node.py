@@ -57,7 +57,7 @@ from stack_common.conversions import (
     stamp_for_sample,
 )
 from stack_common.diagnostics import ERROR, WARN, LatencyStats, diagnostic_array
-from stack_common.handover import LatestValue
+from stack_common.handover import NO_BEAT, LatestValue
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -259,9 +259,11 @@ class HardwareBridge(Node):
             self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
                                      c.CONTROLLER_STATE_QOS, raw=True)
         self.create_service(Trigger, "~/reset_fault", self._on_reset)
+        # Composed, its timers' work starts right after one of the loop's commands (CommandBeat).
+        self.command_beat = NO_BEAT
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
-        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
         self._stop_io = threading.Event()
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
         self._io_starts = lambda: None

@@ -53,6 +53,7 @@ from stack_common.conversions import (
 )
 from stack_common.diagnostics import diagnostic_array
 from stack_common.fixed_rate import FixedRateLoop, Overrun
+from stack_common.handover import NO_BEAT
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -184,6 +185,8 @@ class SimNode(Node):
 
         self.pub_state, self.pub_grf, self.pub_clock, self.pub_diag = create_plant_publishers(self)
         self.sub_cmd = None
+        # Composed, its timers' work starts right after one of the loop's commands (CommandBeat).
+        self.command_beat = NO_BEAT
         clock = steady_clock()
         if not composed:
             # Serialized in and out (stack_contract.cdr), off rclpy's message conversion.
@@ -194,7 +197,7 @@ class SimNode(Node):
                 self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
                                          c.CONTROLLER_STATE_QOS, raw=True)
             self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
-        self.create_timer(0.5, self._publish_diagnostics, clock=clock)
+        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
         self.get_logger().info(
             f"{cfg.mode}, {cfg.rate_hz:g} Hz, {cfg.settings.substeps} RK4 sub-steps, scale "
             f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped")

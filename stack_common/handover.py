@@ -19,12 +19,20 @@ rather than waits. Here:
   itself and, every ``ack_every`` items, waits until every reader has acknowledged them,
   so a writer's history never overwrites a sample the recorder has not received.
 
+* :class:`CommandBeat`: the loop's commands as a beat the other threads start their
+  heavier work on (the executor's reference intake and diagnostics): right after a
+  command the next state is a period away, so their share of the GIL falls where the loop
+  needs none of it.
+
 CPython's GIL makes each list slot and attribute store atomic; what the loop must never
 do is block on a lock a non-real-time thread may hold while it is descheduled.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -172,14 +180,19 @@ class ObserverOutbox:
         self.busy_s += time.perf_counter() - t0
         self.published += 1
 
-    def start(self, name: str = "observers", on_start: Callable[[], None] | None = None) -> None:
+    def start(self, name: str = "observers", on_start: Callable[[], None] | None = None,
+              beat: CommandBeat | NoBeat | None = None) -> None:
+        """The observers' thread; ``beat``: each item waits until it is clear of the loop's
+        next state (:meth:`CommandBeat.clear_for_work`)."""
         if self.synchronous or self._thread is not None:
             return
+        clear = (beat or NO_BEAT).clear_for_work
 
         def run() -> None:
             if on_start is not None:
                 on_start()
             while (item := self._queue.get()) is not self._stop:
+                clear()
                 self._call(*item)
                 self._done += 1
 
@@ -196,3 +209,99 @@ class ObserverOutbox:
         alive = self._thread.is_alive()
         self._thread = None
         return not alive and self.backlog == 0
+
+
+class CommandBeat:
+    """The loop's commands as a beat: ``beat()`` on the loop's thread after each command;
+    ``after_next(fn)`` on another thread runs ``fn()`` right after the next one.
+
+    A thread holding the GIL when a plant state arrives makes the loop wait for it (up to
+    ``sys.getswitchinterval()`` at a time): timed in one composed bridge run, nine in ten of
+    the states the loop turned to more than 100 µs late had arrived during the executor's
+    5 ms reference intake, whose beat had no relation to the rig's. Started on the beat,
+    such work runs where the next state is a period away.
+
+    The wait is bounded: ``after_next`` runs ``fn`` at once when the loop has not beaten
+    for ``idle_periods`` periods (it is not running yet, or it stalls: nothing to keep out
+    of the way of), and after ``wait_periods`` at most. The loop never waits: it wakes a
+    waiter through an eventfd (a write that cannot block), and only when one waits.
+    """
+
+    def __init__(self, period_s: float, *, wait_periods: float = 2.0, idle_periods: float = 3.0,
+                 guard_periods: float = 0.3, clock=time.monotonic) -> None:
+        self.period_s = period_s
+        self.guard_s = guard_periods * period_s
+        self.wait_s = wait_periods * period_s
+        self.idle_s = idle_periods * period_s
+        self._clock = clock
+        self.beats = 0
+        self.last_beat_s = -float("inf")
+        self._waiting = 0
+        self._waiters = threading.Lock()
+        self._fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self.waited = 0  # calls that waited for a beat, and of those, the ones that timed out
+        self.timed_out = 0
+
+    def beat(self) -> None:
+        """The loop's thread, after a command."""
+        self.beats += 1
+        self.last_beat_s = self._clock()
+        if self._waiting:
+            os.eventfd_write(self._fd, 1)
+
+    def clear_for_work(self) -> None:
+        """Before a short piece of work on another thread (an observer's message): at once
+        early in a period, but when the next state is due within ``guard_periods`` (or
+        less: the beat comes after the command, a little after that period's state), wait
+        for the next beat instead."""
+        since = self._clock() - self.last_beat_s
+        if self.period_s - self.guard_s <= since <= self.idle_s:
+            self._wait()
+
+    def after_next(self, fn, *args):
+        """``fn(*args)`` right after the loop's next command (see the class); its result."""
+        if self._clock() - self.last_beat_s <= self.idle_s:
+            self._wait()
+        return fn(*args)
+
+    def _wait(self) -> None:
+        # The waiters (the executor's thread, the observers') share a lock the loop never takes.
+        start = self.beats
+        with self._waiters:
+            self.waited += 1
+            self._waiting += 1  # before the check: a beat after it writes the eventfd
+        try:
+            if self.beats == start:
+                select.select((self._fd,), (), (), self.wait_s)
+        finally:
+            with self._waiters:
+                self._waiting -= 1
+                self._drain()
+                if self.beats == start:
+                    self.timed_out += 1
+
+    def _drain(self) -> None:
+        with contextlib.suppress(BlockingIOError):
+            os.eventfd_read(self._fd)
+
+    def __del__(self) -> None:
+        os.close(self._fd)
+
+
+class NoBeat:
+    """A node with no loop beside it (standalone, or lockstep): its work runs at once."""
+
+    beats = 0
+
+    def beat(self) -> None:
+        pass
+
+    def clear_for_work(self) -> None:
+        pass
+
+    @staticmethod
+    def after_next(fn, *args):
+        return fn(*args)
+
+
+NO_BEAT = NoBeat()

@@ -79,11 +79,11 @@ def blocked_executor_run():
         return False
 
     observer, sim, controller, loop = run_composed(60, 0.5, during=during)
-    return observer, sim, controller, ticks_while_blocked
+    return observer, sim, controller, ticks_while_blocked, loop
 
 
 def test_every_command_is_the_control_law_for_its_state(blocked_executor_run):
-    observer, sim, controller, _ = blocked_executor_run
+    observer, sim, controller, _, _ = blocked_executor_run
     gait = load_gait()
     core = AdaptiveImpedanceController(controller.session.controller.config)
     answered = sorted(observer.cstates)
@@ -100,13 +100,25 @@ def test_every_command_is_the_control_law_for_its_state(blocked_executor_run):
 
 
 def test_the_loop_ticks_on_while_the_executor_thread_is_blocked(blocked_executor_run):
-    _, _, _, ticks_while_blocked = blocked_executor_run
+    _, _, _, ticks_while_blocked, _ = blocked_executor_run
     assert ticks_while_blocked and ticks_while_blocked[0][0], ticks_while_blocked
     assert ticks_while_blocked[0][1] >= 150
 
 
+def test_the_executors_timed_work_starts_on_the_loops_beat(blocked_executor_run):
+    """The reference intake (every 5 ms) and both nodes' diagnostics (every 0.5 s) wait for
+    the loop's next command before they take the GIL (stack_common.handover.CommandBeat);
+    the references still reach every sample but those of the blocked stretch."""
+    observer, sim, controller, _, loop = blocked_executor_run
+    assert sim.command_beat is loop.beat and controller.command_beat is loop.beat
+    assert loop.beat.beats == sim.k == 500  # a beat a sample, after its command
+    waited_for_a_command = loop.beat.waited - loop.beat.timed_out
+    assert waited_for_a_command >= 10, (loop.beat.waited, loop.beat.timed_out)
+    assert len(observer.cstates) >= 0.9 * sim.k
+
+
 def test_both_nodes_report_on_diagnostics(blocked_executor_run):
-    observer, sim, _, _ = blocked_executor_run
+    observer, sim, _, _, _ = blocked_executor_run
     plant = observer.diagnostics[c.SIM_NODE]
     assert plant["final"] == "true" and int(plant["steps"]) == 500
     assert plant["topology"] == "composed" and plant["observer_drops"] == "0"

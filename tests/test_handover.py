@@ -1,14 +1,15 @@
 """What crosses between the real-time loop's thread and the others (stack_common.handover):
-the references' window, a latest value, the observers' outbox. Waits are on events, never
-on wall-clock rates."""
+the references' window, a latest value, the observers' outbox, the loop's command beat.
+Waits are on events, never on wall-clock rates."""
 
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 
-from stack_common.handover import LatestValue, ObserverOutbox, ReferenceWindow
+from stack_common.handover import CommandBeat, LatestValue, ObserverOutbox, ReferenceWindow
 
 
 def test_a_reference_is_there_once_put_and_never_before():
@@ -139,3 +140,85 @@ def test_a_synchronous_outbox_publishes_reports_inline():
     out = []
     outbox = ObserverOutbox(synchronous=True, capacity=1)
     assert outbox.put_report(out.append, "latched") and out == ["latched"]
+
+
+class _Clock:
+    """The beat's clock, in seconds, set by the test."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _wait_until(predicate, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return predicate()
+
+
+def _in_a_thread(call) -> tuple[threading.Thread, list]:
+    ran = []
+    thread = threading.Thread(target=lambda: ran.append(call()))
+    thread.start()
+    return thread, ran
+
+
+def test_work_on_the_beat_waits_for_the_loops_next_command_then_runs():
+    beat = CommandBeat(10.0)  # a 10 s period: the wait's own bound (20 s) is never what ends it
+    beat.beat()
+    thread, ran = _in_a_thread(lambda: beat.after_next(lambda x: x * 2, 21))
+    assert _wait_until(lambda: beat._waiting == 1)  # waiting, not run
+    assert ran == []
+    beat.beat()  # the loop's next command
+    thread.join(timeout=5.0)
+    assert ran == [42] and beat.waited == 1 and beat.timed_out == 0
+
+
+def test_work_on_the_beat_runs_at_once_while_the_loop_does_not_beat():
+    clock = _Clock()
+    beat = CommandBeat(0.001, clock=clock)
+    assert beat.after_next(lambda: "before the loop runs") == "before the loop runs"
+    beat.beat()
+    clock.now = 0.0035  # three and a half periods without a command: the loop stalls
+    assert beat.after_next(lambda: "stalled") == "stalled"
+    assert beat.waited == 0
+
+
+def test_work_on_the_beat_runs_after_its_bound_when_the_next_command_is_late():
+    beat = CommandBeat(0.005)  # bound: two periods, 10 ms
+    beat.beat()
+    assert beat.after_next(lambda: "late") == "late"
+    assert beat.waited == 1 and beat.timed_out == 1
+
+
+def test_short_work_waits_for_the_next_beat_only_when_the_next_state_is_near():
+    clock = _Clock()
+    beat = CommandBeat(1.0, clock=clock)  # guard: the last 0.3 of a period
+    beat.beat()
+    clock.now = 0.5
+    beat.clear_for_work()  # early in the period: at once
+    assert beat.waited == 0
+    clock.now = 0.8
+    thread, ran = _in_a_thread(beat.clear_for_work)
+    assert _wait_until(lambda: beat._waiting == 1) and ran == []
+    beat.beat()
+    thread.join(timeout=5.0)
+    assert ran == [None] and beat.waited == 1 and beat.timed_out == 0
+
+
+def test_the_observers_thread_holds_an_item_until_it_is_clear_of_the_next_state():
+    clock = _Clock()
+    beat = CommandBeat(1.0, clock=clock)
+    published = []
+    outbox = ObserverOutbox(synchronous=False)
+    outbox.start(beat=beat)
+    beat.beat()
+    clock.now = 0.9  # the next state is due
+    outbox.put(published.append, "sample")
+    assert _wait_until(lambda: beat._waiting == 1) and published == []
+    clock.now = 1.0
+    beat.beat()
+    assert outbox.close() and published == ["sample"]
