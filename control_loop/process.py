@@ -4,7 +4,7 @@ critical path (state k → control law → command k) in one thread of its own.
     python -m control_loop [--plant sim|hardware] [--sim NAME=VALUE ... | --bridge NAME=VALUE ...]
                            [--controller NAME=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
-                           [--observer-priority below|normal] [--profile FILE.npz]
+                           [--observer-priority below|normal] [--beat on|off] [--profile FILE.npz]
                            --ros-args --params-file FILE ...
 
 The plant is sim_node (``--plant sim``, the default: :class:`ComposedLoop`) or the
@@ -37,7 +37,11 @@ Threads (docs/ros_stack.md has the measurements behind each choice):
   (``--executor-priority``);
 * Python hands the GIL to a waiting thread after ``sys.getswitchinterval()``; the
   process sets it to ``--switch-interval-us`` (default below), so a loop tick that wakes
-  while another thread runs Python waits that long at most.
+  while another thread runs Python waits that long at most;
+* realtime, the loop beats after each command (``--beat``,
+  :class:`stack_common.handover.CommandBeat`): the executor's timed work waits for the
+  next beat before it runs, and the observers' thread holds an item that would start as
+  the next state is due, so their share of the GIL falls where the loop needs none.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ from controller_node.node import ControllerNode
 from hardware_bridge.node import HardwareBridge
 from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
-from stack_common.handover import NO_BEAT, CommandBeat, ObserverOutbox
+from stack_common.handover import NO_BEAT, CommandBeat, NoBeat, ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
 from stack_common.plant_endpoints import clock_message
 from stack_common.plant_run import START, TIMED_OUT
@@ -73,6 +77,13 @@ SWITCH_INTERVAL_US = 200
 PROFILE_UNBOUNDED_SAMPLES = 600_000  # --profile of a run without a duration: its first 10 minutes
 OBSERVER_LAYOUTS = ("thread", "inline")
 OBSERVER_PRIORITIES = ("below", "normal")
+BEAT_CHOICES = ("on", "off")
+
+
+def command_beat(options: argparse.Namespace, *, realtime: bool, rate_hz: float) -> CommandBeat | NoBeat:
+    """The beat the composed process's other threads start their work on: realtime with
+    ``--beat on`` (the default), the loop's commands; otherwise none (their work runs at once)."""
+    return CommandBeat(1.0 / rate_hz) if realtime and options.beat == "on" else NO_BEAT
 
 
 def assignment(text: str) -> tuple[str, object]:
@@ -115,6 +126,10 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--executor-priority", choices=OBSERVER_PRIORITIES, default="below",
                         help="the executor's thread (reference intake, diagnostics, parameters): "
                              "SCHED_FIFO one below the loop (default), or normal")
+    parser.add_argument("--beat", choices=BEAT_CHOICES, default="on",
+                        help="realtime: the executor's timed work (reference intake, diagnostics) and "
+                             "the observers' items start on the loop's command beat (default), or "
+                             "whenever their timers and the outbox bring them")
     parser.add_argument("--publication", choices=("synchronous", "asynchronous"), default=None,
                         help="Fast DDS's publication mode in this process (default: the environment's)")
     parser.add_argument("--profile", type=Path, default=None,
@@ -163,7 +178,7 @@ class Composition:
         # Realtime, the executor's timed work (the reference intake, the diagnostics) starts
         # right after a command, and an observer's item not as a state is due: the loop
         # beats in pace().
-        self.beat = CommandBeat(1.0 / plant.config.rate_hz) if realtime else NO_BEAT
+        self.beat = command_beat(options, realtime=realtime, rate_hz=plant.config.rate_hz)
         plant.command_beat = controller.command_beat = self.beat
         extra["topology"] = "composed"
         self.executor_tid = threading.get_native_id()  # built on the thread that spins

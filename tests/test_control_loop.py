@@ -204,6 +204,26 @@ def test_per_node_parameters_survive_rcl_and_keep_their_yaml_types():
     assert options.controller == [("use_sim_time", True)]
 
 
+def test_the_command_beat_is_on_in_realtime_unless_turned_off():
+    from control_loop.process import command_beat, parse_options
+    from stack_common.handover import NO_BEAT, CommandBeat
+
+    on = command_beat(parse_options([]), realtime=True, rate_hz=500.0)
+    assert isinstance(on, CommandBeat) and on.period_s == 0.002
+    assert command_beat(parse_options(["--beat", "off"]), realtime=True, rate_hz=1000.0) is NO_BEAT
+    assert command_beat(parse_options([]), realtime=False, rate_hz=1000.0) is NO_BEAT  # lockstep
+
+
+def test_an_unknown_beat_exits_2_naming_it(capsys):
+    from control_loop.process import parse_options
+
+    with pytest.raises(SystemExit) as exc:
+        parse_options(["--beat", "sometimes"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--beat" in err and "'sometimes'" in err
+
+
 @pytest.mark.parametrize("bad", ["mode:=lockstep", "mode", "=1", "a b=1"])
 def test_a_malformed_per_node_parameter_exits_2_naming_it(bad, capsys):
     from control_loop.process import parse_options
