@@ -43,7 +43,9 @@ Per trial:
   the whole duration; and how late the commands were that the rig applied over the table's
   periods (the periods it held a stale one, the worst and when: a Cost below the
   lockstep's follows such holds, which raise an error maximum in CostE's denominator);
-* at the bridge: late commands, lost states, state → command latency.
+* at the bridge: late commands, lost states, state → command latency;
+* the machine over the launch (/proc/stat, ``timer_floor.machine_cpu_s``): busy, idle and
+  steal time (a vCPU that wanted to run while the hypervisor ran something else).
 
 Per topology and gain set, a summary and its targets, each PASS or FAIL beside the figure:
 the rig's round trip p99 <= 0.3 ms in every trial; every trial walks the whole duration
@@ -81,7 +83,7 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from benchmarks.timer_floor import describe, measure_in_subprocess  # noqa: E402
+from benchmarks.timer_floor import describe, machine_cpu_s, measure_in_subprocess  # noqa: E402
 from hardware_bridge import protocol  # noqa: E402
 from hardware_bridge.safety import SafetyLayer  # noqa: E402
 from prosthesis_core.cost import TableII, accumulate_sample, new_accumulator  # noqa: E402
@@ -567,10 +569,13 @@ def run_trial(topology: str, kind: str, duration_s: float, args, tmp: Path, numb
     else:
         cmd += ["--cpu-latency", "off"]
     rss = RssLog() if soak else None
+    cpu_before = machine_cpu_s()
     code, out, err, timed_out, wall = run_launch(cmd, env, where, duration_s * 3 + 120, rss, args.rss_every)
+    cpu_after = machine_cpu_s()
     n_samples = int(round(duration_s * RATE_HZ))
     result = {"topology": topology, "gains": kind, "trial": number, "duration_s": duration_s,
               "launch_exit": code, "timed_out": timed_out, "wall_s": wall,
+              "machine_cpu_s": {k: round(cpu_after[k] - cpu_before[k], 3) for k in cpu_after},
               "launch_errors": launch_errors(err, bag)}
     if code == 2:  # refused before anything started (a bad option): the reason is its first line
         return {**result, "outcome": NOT_RUN, "walked": False, "stop_at_s": None,
@@ -637,6 +642,13 @@ def table_text(t: dict) -> str:
             f"RMSE3 {t['RMSE'][2]:.3g} rad")
 
 
+def machine_line(cpu: dict, wall_s: float) -> str:
+    """The machine's CPU over the trial (timer_floor.machine_cpu_s differences)."""
+    return (f"  machine over the launch's {wall_s:.0f} s: busy {cpu['busy']:.1f} s, "
+            f"idle {cpu['idle']:.1f} s, steal {cpu['steal'] * 1e3:.0f} ms (vCPU time the hypervisor "
+            "gave elsewhere)")
+
+
 def trial_lines(t: dict) -> list[str]:
     head = f"[{t['topology']}, {t['gains']} gains, trial {t['trial']}] "
     if t["outcome"] == NOT_RUN:
@@ -662,7 +674,8 @@ def trial_lines(t: dict) -> list[str]:
              f"p99 {num(read.get('p99'))} us",
              f"  bridge: late commands {br['late_commands']}, lost states {br['states_lost']}, "
              f"state->command p50 {num(br['p50_us'])} us p99 {num(br['p99_us'])} us, "
-             f"watchdog trips {br['watchdog_trips']}, latched: {br['latched_fault']}"]
+             f"watchdog trips {br['watchdog_trips']}, latched: {br['latched_fault']}",
+             machine_line(t["machine_cpu_s"], t["wall_s"])]
     if tab.get("samples"):
         dev = t["table_ii_deviation_percent"]
         lines.append(f"  Table II at the rig over {tab['samples']} samples: {table_text(tab)}"

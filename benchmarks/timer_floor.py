@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -27,6 +28,22 @@ from stack_common.fixed_rate import CATCH_UP, FixedRateLoop  # noqa: E402
 from stack_common.rt_thread import fifo_refusal  # noqa: E402
 
 RATE_HZ = 1000.0
+
+
+def machine_cpu_s(stat_text: str | None = None) -> dict[str, float]:
+    """The machine's CPU time since boot from /proc/stat's first line, s, over all vCPUs:
+    ``busy`` (user, nice, system, irq, softirq), ``idle`` (idle, iowait) and ``steal`` (time
+    a vCPU that wanted to run waited for the hypervisor). The difference over a run tells a
+    stall of the VM from one of the stack."""
+    if stat_text is None:
+        stat_text = Path("/proc/stat").read_text()
+    fields = stat_text.splitlines()[0].split()
+    if fields[0] != "cpu" or len(fields) < 9:
+        raise ValueError(f"not /proc/stat's total line: {stat_text.splitlines()[0]!r}")
+    user, nice, system, idle, iowait, irq, softirq, steal = (int(x) for x in fields[1:9])
+    tick = os.sysconf("SC_CLK_TCK")
+    return {"busy": (user + nice + system + irq + softirq) / tick, "idle": (idle + iowait) / tick,
+            "steal": steal / tick}
 
 
 def measure(duration_s: float, rt_priority: int = 0) -> dict:

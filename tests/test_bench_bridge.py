@@ -222,3 +222,17 @@ def test_a_soaks_bag_is_complete_with_states_left_unanswered_and_not_with_one_lo
     lost = bag_check(tmp_path / "lost", 20)
     assert lost["lost_samples"] == 1 and not lost["complete"]
     assert not bag_check(tmp_path / "unanswered", 21)["complete"]  # a sample short of the trial
+
+
+def test_the_machines_cpu_time_is_read_from_proc_stat_with_steal_apart():
+    import os
+
+    from benchmarks.timer_floor import machine_cpu_s
+
+    tick = os.sysconf("SC_CLK_TCK")
+    line = f"cpu  {3 * tick} {tick} {2 * tick} {10 * tick} {tick} 0 {tick} {tick // 2} 0 0\ncpu0 1 2 3\n"
+    assert machine_cpu_s(line) == {"busy": 7.0, "idle": 11.0, "steal": 0.5}
+    now = machine_cpu_s()  # this machine's own
+    assert now["busy"] > 0 and now["idle"] > 0 and now["steal"] >= 0
+    with pytest.raises(ValueError, match="total line"):
+        machine_cpu_s("cpu0 1 2 3 4 5 6 7 8\n")
