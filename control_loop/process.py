@@ -283,6 +283,8 @@ class Composition:
         self.extra["observer_report_drops"] = self.outbox.dropped_reports
         self.extra["observer_max_backlog"] = self.outbox.max_backlog
         self.extra["observer_busy_s"] = round(self.outbox.busy_s, 3)
+        self.extra["beat_waits"] = self.beat.waited
+        self.extra["beat_timeouts"] = self.beat.timed_out
         self.controller.report_final()  # the run's whole record, before the plant's last word
 
 

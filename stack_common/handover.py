@@ -285,13 +285,18 @@ class CommandBeat:
             os.eventfd_read(self._fd)
 
     def __del__(self) -> None:
-        os.close(self._fd)
+        fd = getattr(self, "_fd", None)
+        if fd is not None:
+            self._close(fd)
+
+    _close = staticmethod(os.close)  # held here: at the interpreter's exit os may be gone
 
 
 class NoBeat:
     """A node with no loop beside it (standalone, or lockstep): its work runs at once."""
 
-    beats = 0
+    waited = 0
+    timed_out = 0
 
     def beat(self) -> None:
         pass

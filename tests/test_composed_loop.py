@@ -122,6 +122,7 @@ def test_both_nodes_report_on_diagnostics(blocked_executor_run):
     plant = observer.diagnostics[c.SIM_NODE]
     assert plant["final"] == "true" and int(plant["steps"]) == 500
     assert plant["topology"] == "composed" and plant["observer_drops"] == "0"
+    assert int(plant["beat_waits"]) > 0 and "beat_timeouts" in plant  # realtime: on the beat
     assert "tick_lateness_p99_us" in plant and "state_to_command_latency_p99_us" in plant
     assert int(observer.diagnostics[c.CONTROLLER_NODE]["samples_answered"]) >= 450
 
