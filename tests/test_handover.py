@@ -5,11 +5,11 @@ Waits are on events, never on wall-clock rates."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
 from stack_common.handover import CommandBeat, LatestValue, ObserverOutbox, ReferenceWindow
+from tests.waiting import wait_for
 
 
 def test_a_reference_is_there_once_put_and_never_before():
@@ -152,13 +152,6 @@ class _Clock:
         return self.now
 
 
-def _wait_until(predicate, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate() and time.monotonic() < deadline:
-        time.sleep(0.001)
-    return predicate()
-
-
 def _in_a_thread(call) -> tuple[threading.Thread, list]:
     ran = []
     thread = threading.Thread(target=lambda: ran.append(call()))
@@ -170,7 +163,7 @@ def test_work_on_the_beat_waits_for_the_loops_next_command_then_runs():
     beat = CommandBeat(10.0)  # a 10 s period: the wait's own bound (20 s) is never what ends it
     beat.beat()
     thread, ran = _in_a_thread(lambda: beat.after_next(lambda x: x * 2, 21))
-    assert _wait_until(lambda: beat._waiting == 1)  # waiting, not run
+    assert wait_for(lambda: beat._waiting == 1)  # waiting, not run
     assert ran == []
     beat.beat()  # the loop's next command
     thread.join(timeout=5.0)
@@ -203,7 +196,7 @@ def test_short_work_waits_for_the_next_beat_only_when_the_next_state_is_near():
     assert beat.waited == 0
     clock.now = 0.8
     thread, ran = _in_a_thread(beat.clear_for_work)
-    assert _wait_until(lambda: beat._waiting == 1) and ran == []
+    assert wait_for(lambda: beat._waiting == 1) and ran == []
     beat.beat()
     thread.join(timeout=5.0)
     assert ran == [None] and beat.waited == 1 and beat.timed_out == 0
@@ -218,7 +211,7 @@ def test_the_observers_thread_holds_an_item_until_it_is_clear_of_the_next_state(
     beat.beat()
     clock.now = 0.9  # the next state is due
     outbox.put(published.append, "sample")
-    assert _wait_until(lambda: beat._waiting == 1) and published == []
+    assert wait_for(lambda: beat._waiting == 1) and published == []
     clock.now = 1.0
     beat.beat()
     assert outbox.close() and published == ["sample"]

@@ -32,6 +32,7 @@ from stack_common.plant_endpoints import create_plant_publishers
 from stack_contract.samples import clock_cdr, joint_state_cdr
 from tests.foxglove_client import FoxgloveClient
 from tests.ros_helpers import ros_context
+from tests.waiting import wait_for
 
 N_SAMPLES = 120
 # The channels carry the resolved names (the root namespace here).
@@ -57,15 +58,6 @@ class Spinner:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 def decoder(channel: dict):
