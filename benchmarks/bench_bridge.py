@@ -44,8 +44,9 @@ Per trial:
   periods (the periods it held a stale one, the worst and when: a Cost below the
   lockstep's follows such holds, which raise an error maximum in CostE's denominator);
 * at the bridge: late commands, lost states, state → command latency;
-* the machine over the launch (/proc/stat, ``timer_floor.machine_cpu_s``): busy, idle and
-  steal time (a vCPU that wanted to run while the hypervisor ran something else).
+* the machine over the launch (/proc/stat, ``timer_floor.machine_cpu_s``): steal time (a
+  vCPU that wanted to run while the hypervisor ran something else); busy and idle in the
+  JSON only (tick-sampled, aliased by the 1 kHz loop).
 
 Per topology and gain set, a summary and its targets, each PASS or FAIL beside the figure:
 the rig's round trip p99 <= 0.3 ms in every trial; every trial walks the whole duration
@@ -643,10 +644,10 @@ def table_text(t: dict) -> str:
 
 
 def machine_line(cpu: dict, wall_s: float) -> str:
-    """The machine's CPU over the trial (timer_floor.machine_cpu_s differences)."""
-    return (f"  machine over the launch's {wall_s:.0f} s: busy {cpu['busy']:.1f} s, "
-            f"idle {cpu['idle']:.1f} s, steal {cpu['steal'] * 1e3:.0f} ms (vCPU time the hypervisor "
-            "gave elsewhere)")
+    """The machine's steal time over the trial (timer_floor.machine_cpu_s differences; its
+    tick-sampled busy time, in the JSON, is no measure of a 1 kHz run's load)."""
+    return (f"  machine over the launch's {wall_s:.0f} s: steal {cpu['steal'] * 1e3:.0f} ms "
+            "(vCPU time the hypervisor gave elsewhere)")
 
 
 def trial_lines(t: dict) -> list[str]:

@@ -33,8 +33,10 @@ RATE_HZ = 1000.0
 def machine_cpu_s(stat_text: str | None = None) -> dict[str, float]:
     """The machine's CPU time since boot from /proc/stat's first line, s, over all vCPUs:
     ``busy`` (user, nice, system, irq, softirq), ``idle`` (idle, iowait) and ``steal`` (time
-    a vCPU that wanted to run waited for the hypervisor). The difference over a run tells a
-    stall of the VM from one of the stack."""
+    a vCPU that wanted to run waited for the hypervisor). Steal over a run says how much of
+    the machine's stalls were the VM's; busy and idle are sampled at the kernel's tick
+    (250 Hz here, CONFIG_TICK_CPU_ACCOUNTING), which a 1 kHz loop aliases: not a measure of
+    a realtime run's load."""
     if stat_text is None:
         stat_text = Path("/proc/stat").read_text()
     fields = stat_text.splitlines()[0].split()
