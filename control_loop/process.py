@@ -62,6 +62,7 @@ from rclpy.utilities import remove_ros_args
 from controller_node.composed import LoopController
 from controller_node.node import ControllerNode
 from hardware_bridge.node import HardwareBridge
+from hardware_bridge.profile import StampedBeat
 from sim_node.node import SIM_OVERRUN, SimNode
 from stack_common.gc_policy import freeze_startup_heap
 from stack_common.handover import NO_BEAT, CommandBeat, NoBeat, ObserverOutbox
@@ -386,6 +387,10 @@ class ComposedBridge(Composition):
         self._lookahead_done = False
         if options.profile is not None:
             bridge.record_profile(bridge.config.n_samples or PROFILE_UNBOUNDED_SAMPLES)
+            # The other threads' work, stamped: which of it a late-read state arrived during.
+            work = bridge.profile.work
+            bridge.command_beat = controller.command_beat = StampedBeat(self.beat, work["executor"])
+            self.outbox.work_log = work["observers"]
         bridge.start_io(on_start=self.loop_thread_starts)
 
     def may_start(self) -> bool:

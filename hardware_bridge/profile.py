@@ -21,6 +21,12 @@ received, on the rig's clock, reported in a later state), so the rig's side of t
 trip (its send, the wire both ways, its wake-up and receive) is at most ``round_trip −
 (answered − arrived)`` and about ``round_trip − (sent − arrived)``.
 
+Beside them, the start and end of each piece of work of the process's other Python threads
+(``WORKERS``: the executor's timed work, the observers' items), which hold the GIL in turns
+with the loop: a state that arrives during one waits for it. The table says, of the states
+the loop turned to more than ``LATE_WAKE_NS`` after their arrival, how many arrived during
+each.
+
     python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
 """
 
@@ -36,6 +42,44 @@ import numpy as np
 POINTS = ("arrived", "woke", "received", "checked", "answered", "sent", "handed_over")
 ARRIVED, WOKE, RECEIVED, CHECKED, ANSWERED, SENT, HANDED_OVER = range(len(POINTS))
 UNSET = -1
+# The other threads whose work the profile stamps, and what a piece of it is.
+WORKERS = {"executor": "the executor's timed work", "observers": "an observer's item"}
+LATE_WAKE_NS = 100_000  # a state turned to later than this after its arrival
+
+
+class WorkLog:
+    """Start and end (ns) of each piece of one thread's work, the first ``capacity`` of them
+    (one thread writes it)."""
+
+    def __init__(self, capacity: int, clock_ns=time.monotonic_ns) -> None:
+        self.spans = np.full((capacity, 2), UNSET, dtype=np.int64)
+        self.count = 0
+        self._clock_ns = clock_ns
+
+    def run(self, fn, *args):
+        """``fn(*args)``, stamped; its result."""
+        start = self._clock_ns()
+        try:
+            return fn(*args)
+        finally:
+            if self.count < len(self.spans):
+                self.spans[self.count] = (start, self._clock_ns())
+                self.count += 1
+
+    def kept(self) -> np.ndarray:
+        return self.spans[:self.count]
+
+
+class StampedBeat:
+    """A command beat (:class:`stack_common.handover.CommandBeat`, or none) whose work is
+    stamped in ``log`` once its wait is over."""
+
+    def __init__(self, beat, log: WorkLog) -> None:
+        self._beat = beat
+        self._log = log
+
+    def after_next(self, fn, *args):
+        return self._beat.after_next(self._log.run, fn, *args)
 
 
 class RigLoopProfile:
@@ -46,6 +90,9 @@ class RigLoopProfile:
         self.round_trip_ns = np.full(n_samples, UNSET, dtype=np.int64)
         self._clock_ns = clock_ns
         self._pending = [UNSET] * len(POINTS)
+        # The executor's timed work: a reference intake every 5 samples, diagnostics twice a
+        # second; the observers: two items a sample. Room for all of them, and more.
+        self.work = {"executor": WorkLog(n_samples, clock_ns), "observers": WorkLog(3 * n_samples, clock_ns)}
 
     def datagram(self, arrived_ns: int, woke_ns: int) -> None:
         """A datagram read: its stages start over (a datagram that is no answered state is dropped)."""
@@ -69,7 +116,8 @@ class RigLoopProfile:
             self.round_trip_ns[k] = latency_ns
 
     def save(self, path: Path) -> None:
-        np.savez(path, points=np.array(POINTS), rows=self.rows, round_trip_ns=self.round_trip_ns)
+        np.savez(path, points=np.array(POINTS), rows=self.rows, round_trip_ns=self.round_trip_ns,
+                 **{f"work_{name}": log.kept() for name, log in self.work.items()})
 
 
 # --- the table ----------------------------------------------------------------------------------
@@ -114,6 +162,23 @@ def stage_table(rows: np.ndarray, round_trip_ns: np.ndarray,
     return table
 
 
+def late_wakes(rows: np.ndarray, work: dict[str, np.ndarray], late_ns: int = LATE_WAKE_NS) -> dict:
+    """Of the samples with every stamp (sample 0 left out), those turned to more than
+    ``late_ns`` after their arrival, and how many of those arrived during a piece of each
+    worker's work (``work``: name → (start, end) rows in time order), or during none."""
+    complete = np.all(rows != UNSET, axis=1)
+    complete[:1] = False
+    arrived = rows[complete, ARRIVED]
+    late = arrived[(rows[complete, WOKE] - arrived) > late_ns]
+    during, none = {}, np.ones(len(late), dtype=bool)
+    for name, spans in work.items():
+        j = np.searchsorted(spans[:, 0], late, side="right") - 1  # the last piece started before
+        inside = (j >= 0) & (spans[np.maximum(j, 0), 1] > late) if len(spans) else np.zeros(len(late), bool)
+        during[name] = int(inside.sum())
+        none &= ~inside
+    return {"samples": int(complete.sum()), "late": int(len(late)), "during": during, "none": int(none.sum())}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hardware_bridge.profile",
                                      description=__doc__.splitlines()[0])
@@ -126,12 +191,20 @@ def main(argv: list[str] | None = None) -> int:
             if tuple(data["points"]) != POINTS:
                 raise ValueError(f"its points are {list(data['points'])}, expected {list(POINTS)}")
             rows, round_trip_ns = data["rows"], data["round_trip_ns"]
+            work = {name: data[f"work_{name}"] for name in WORKERS if f"work_{name}" in data}
     except (OSError, KeyError, ValueError) as exc:
         print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
         return 2
     print(f"{'stage':<52} {'samples':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9}")
     for name, n, p50, p99, peak in stage_table(rows, round_trip_ns, args.timed_only):
         print(f"{name:<52} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f}")
+    if work:
+        w = late_wakes(rows, work)
+        late = max(w["late"], 1)
+        percent = {name: 100 * n / late for name, n in (*w["during"].items(), ("none", w["none"]))}
+        share = ", ".join(f"{WORKERS[name]} {percent[name]:.1f} %" for name in w["during"])
+        print(f"states turned to more than {LATE_WAKE_NS / 1e3:g} µs after their arrival: {w['late']} of "
+              f"{w['samples']}; arrived during {share}; during none {percent['none']:.1f} %")
     return 0
 
 

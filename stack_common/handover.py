@@ -139,6 +139,7 @@ class ObserverOutbox:
         self.busy_s = 0.0  # time spent in fn calls (its thread's share of the GIL, roughly)
         self._thread: threading.Thread | None = None
         self._stop = object()
+        self.work_log = None  # something whose run(fn, *args) calls fn (a profile stamps each item so)
 
     @property
     def backlog(self) -> int:
@@ -174,7 +175,10 @@ class ObserverOutbox:
     def _call(self, fn, args) -> None:
         t0 = time.perf_counter()
         try:
-            fn(*args)
+            if self.work_log is None:
+                fn(*args)
+            else:
+                self.work_log.run(fn, *args)
         except Exception as exc:  # noqa: BLE001 - an observer's failure must not stop the loop
             self._on_error(exc)
         self.busy_s += time.perf_counter() - t0

@@ -149,6 +149,7 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
     with np.load(path) as data:
         assert tuple(data["points"]) == POINTS
         rows, round_trip = data["rows"], data["round_trip_ns"]
+        executor, observers = data["work_executor"], data["work_observers"]
     kept = np.all(rows != UNSET, axis=1)
     assert kept[0] and kept.sum() >= 50 and kept.sum() <= summary["steps"]
     stamped = rows[kept]
@@ -166,9 +167,14 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
     # No command reaches the rig before the controller answered. (Its ``sent`` stamp may come
     # after the rig has the command: the thread may be preempted right after sendto.)
     assert np.all(round_trip[paired] >= rows[paired, ANSWERED] - rows[paired, ARRIVED])
+    # The other threads' work: the executor's intake (every 5 ms) and the observers' items
+    # (two a sample), each piece from its start to its end.
+    assert len(executor) >= 10 and len(observers) >= kept.sum()
+    assert np.all(executor[:, 1] >= executor[:, 0]) and np.all(observers[:, 1] >= observers[:, 0])
     table = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(path)],
                            capture_output=True, text=True, check=True).stdout
     assert "controller's answer" in table and "round trip" in table
+    assert "after their arrival" in table and "an observer's item" in table
 
 
 def test_a_stalled_reference_node_never_delays_a_command(tmp_path):

@@ -21,8 +21,12 @@ from hardware_bridge.profile import (
     UNSET,
     WOKE,
     RigLoopProfile,
+    StampedBeat,
+    WorkLog,
+    late_wakes,
     stage_table,
 )
+from stack_common.handover import NO_BEAT
 
 
 def profile_with_clock(n: int) -> RigLoopProfile:
@@ -109,4 +113,29 @@ def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good)],
                        capture_output=True, text=True)
     assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvfrom"))
+    assert "after their arrival: 0 of 1; arrived during the executor's timed work 0.0 %" in r.stdout
     assert len(POINTS) == 7
+
+
+def test_a_threads_work_is_stamped_from_its_start_to_its_end_up_to_its_capacity():
+    ticks = itertools.count(100, 10)
+    log = WorkLog(2, clock_ns=lambda: next(ticks))
+    assert log.run(lambda a, b: a + b, 1, 2) == 3
+    beat = StampedBeat(NO_BEAT, log)  # the work after the beat's wait, stamped
+    assert beat.after_next(lambda: "diagnostics") == "diagnostics"
+    log.run(lambda: None)  # beyond the capacity: run, not kept
+    np.testing.assert_array_equal(log.kept(), [[100, 110], [120, 130]])
+
+
+def test_a_late_read_state_is_put_down_to_the_work_it_arrived_during():
+    profile = profile_with_clock(5)
+    answer(profile, 0, 0, 10)  # sample 0: left out
+    answer(profile, 1, 1_000, 200_000)  # 199 µs late, during the executor's work
+    answer(profile, 2, 2_000, 2_050)  # on time, during an observer's item: not counted
+    answer(profile, 3, 300_000, 450_000)  # 150 µs late, during nothing stamped
+    answer(profile, 4, 500_000, 700_000)  # late, during both
+    work = {"executor": np.array([[500, 1_500], [499_000, 501_000]]),
+            "observers": np.array([[1_900, 2_100], [499_500, 500_500]])}
+    w = late_wakes(profile.rows, work)
+    assert w == {"samples": 4, "late": 3, "during": {"executor": 2, "observers": 1}, "none": 1}
+    assert late_wakes(profile.rows, {"executor": np.empty((0, 2), dtype=np.int64)})["none"] == 3
