@@ -9,6 +9,7 @@ import threading
 import numpy as np
 
 from stack_common.handover import CommandBeat, LatestValue, ObserverOutbox, ReferenceWindow
+from tests.fake_clock import FakeClock
 from tests.waiting import wait_for
 
 
@@ -142,14 +143,9 @@ def test_a_synchronous_outbox_publishes_reports_inline():
     assert outbox.put_report(out.append, "latched") and out == ["latched"]
 
 
-class _Clock:
-    """The beat's clock, in seconds, set by the test."""
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
+def _seconds(clock: FakeClock):
+    """The beat's clock (seconds) read from the test's (ns)."""
+    return lambda: clock() * 1e-9
 
 
 def _in_a_thread(call) -> tuple[threading.Thread, list]:
@@ -171,11 +167,11 @@ def test_work_on_the_beat_waits_for_the_loops_next_command_then_runs():
 
 
 def test_work_on_the_beat_runs_at_once_while_the_loop_does_not_beat():
-    clock = _Clock()
-    beat = CommandBeat(0.001, clock=clock)
+    clock = FakeClock()
+    beat = CommandBeat(0.001, clock=_seconds(clock))
     assert beat.after_next(lambda: "before the loop runs") == "before the loop runs"
     beat.beat()
-    clock.now = 0.0035  # three and a half periods without a command: the loop stalls
+    clock.advance(0.0035)  # three and a half periods without a command: the loop stalls
     assert beat.after_next(lambda: "stalled") == "stalled"
     assert beat.waited == 0
 
@@ -188,13 +184,13 @@ def test_work_on_the_beat_runs_after_its_bound_when_the_next_command_is_late():
 
 
 def test_short_work_waits_for_the_next_beat_only_when_the_next_state_is_near():
-    clock = _Clock()
-    beat = CommandBeat(1.0, clock=clock)  # guard: the last 0.3 of a period
+    clock = FakeClock()
+    beat = CommandBeat(1.0, clock=_seconds(clock))  # guard: the last 0.3 of a period
     beat.beat()
-    clock.now = 0.5
+    clock.advance(0.5)
     beat.clear_for_work()  # early in the period: at once
     assert beat.waited == 0
-    clock.now = 0.8
+    clock.advance(0.3)  # 0.8 s after the beat
     thread, ran = _in_a_thread(beat.clear_for_work)
     assert wait_for(lambda: beat._waiting == 1) and ran == []
     beat.beat()
@@ -203,15 +199,15 @@ def test_short_work_waits_for_the_next_beat_only_when_the_next_state_is_near():
 
 
 def test_the_observers_thread_holds_an_item_until_it_is_clear_of_the_next_state():
-    clock = _Clock()
-    beat = CommandBeat(1.0, clock=clock)
+    clock = FakeClock()
+    beat = CommandBeat(1.0, clock=_seconds(clock))
     published = []
     outbox = ObserverOutbox(synchronous=False)
     outbox.start(beat=beat)
     beat.beat()
-    clock.now = 0.9  # the next state is due
+    clock.advance(0.9)  # the next state is due
     outbox.put(published.append, "sample")
     assert wait_for(lambda: beat._waiting == 1) and published == []
-    clock.now = 1.0
+    clock.advance(0.1)
     beat.beat()
     assert outbox.close() and published == ["sample"]
