@@ -49,8 +49,8 @@ from stack_common.conversions import (
     joint_state_from_cdr,
     reference_from_cdr,
 )
-from stack_common.diagnostics import ERROR, OK, WARN, diagnostic_array
-from stack_common.handover import NO_BEAT, LatestValue, ReferenceWindow
+from stack_common.diagnostics import ERROR, OK, WARN, diagnostic_cdr
+from stack_common.handover import NO_BEAT, LatestValue, ReferenceWindow, in_pieces
 from stack_common.parameters import (
     FIFO_PRIORITY,
     WAIT_FOR_SUBSCRIBERS,
@@ -178,7 +178,7 @@ class ControllerNode(Node):
             self.create_subscription(JointState, c.JOINT_STATES, self._on_state, inputs, raw=True)
             self.create_timer(period, self._on_watchdog, clock=clock)
             set_fifo_priority(values["fifo_priority"], self.get_logger().warning, whole_process=True)
-        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
+        self.create_timer(0.5, lambda: in_pieces(self.command_beat, self._diagnostics()), clock=clock)
         g = params.gains
         bound = (f"adaptation bound ±{g.adaptation_bound:g} of nominal p̂" if g.adaptation_bound
                  else "p̂ unbounded")
@@ -317,12 +317,18 @@ class ControllerNode(Node):
         self._publish_diagnostics(final)
 
     def _publish_diagnostics(self, final: bool = False) -> None:
+        in_pieces(NO_BEAT, self._diagnostics(final))
+
+    def _diagnostics(self, final: bool = False):
+        """/diagnostics in two pieces (``in_pieces``): the values, then the message."""
         with self._diagnostics_lock:
             if self._reported_final and not final:
                 return  # the final report is the last one
+            stamp = self.get_clock().now().nanoseconds
             level, message = self.counters.status(self.session, OK, WARN, ERROR)
-            self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.CONTROLLER_NODE, level,
-                                                   message, self.counters.values(self.session, final)))
+            values = self.counters.values(self.session, final)
+            yield
+            self.pub_diag.publish(diagnostic_cdr(stamp, c.CONTROLLER_NODE, level, message, values))
 
     def report_final(self) -> None:
         """The last word on /diagnostics (and in the bag) is the run's whole record: the

@@ -54,10 +54,10 @@ from stack_common.conversions import (
     MessageRejected,
     command_from_cdr,
     controller_state_time_from_cdr,
-    stamp_for_sample,
+    stamp_ns,
 )
-from stack_common.diagnostics import ERROR, WARN, LatencyStats, diagnostic_array
-from stack_common.handover import NO_BEAT, LatestValue
+from stack_common.diagnostics import ERROR, WARN, LatencyStats, diagnostic_cdr
+from stack_common.handover import NO_BEAT, LatestValue, in_pieces
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -263,7 +263,7 @@ class HardwareBridge(Node):
         self.command_beat = NO_BEAT
         clock = steady_clock()
         self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
-        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
+        self.create_timer(0.5, lambda: in_pieces(self.command_beat, self._diagnostics()), clock=clock)
         self._stop_io = threading.Event()
         self._io = threading.Thread(target=self._io_loop, name="rig_udp", daemon=True)
         self._io_starts = lambda: None
@@ -586,8 +586,8 @@ class HardwareBridge(Node):
 
     def _send(self, effort, *, safe: bool, close: bool = False) -> None:
         """A command in the session, if there is one. Caller holds the lock."""
-        stamp_ns = int(round(max(self._newest_k, 0) * 1e9 / self.config.rate_hz))
-        data = self.link.command(effort, safe=safe, stamp_ns=stamp_ns, close=close)
+        stamp = stamp_ns(max(self._newest_k, 0), self.config.rate_hz)
+        data = self.link.command(effort, safe=safe, stamp_ns=stamp, close=close)
         if data is None or not self._sendto(data):
             return
         if safe:
@@ -686,6 +686,10 @@ class HardwareBridge(Node):
             **{f"round_trip_{k}": v for k, v in self.round_trip.percentiles_us().items()}})
 
     def _publish_diagnostics(self, final: bool = False) -> None:
+        in_pieces(NO_BEAT, self._diagnostics(final))
+
+    def _diagnostics(self, final: bool = False):
+        """/diagnostics in two pieces (``in_pieces``): the values, then the message."""
         if self.run.finished and not final:
             return  # the final status stays the last one (in the bag too)
         local = self.sock.getsockname() if self.sock.fileno() >= 0 else ("closed", 0)
@@ -722,8 +726,11 @@ class HardwareBridge(Node):
         else:
             state = {"ok": "running", "no_command": "running, zero effort until the first command",
                      "watchdog": "WATCHDOG: no valid command, safe effort"}[out.reason]
-        self.pub_diag.publish(diagnostic_array(stamp_for_sample(max(self.k, 0), self.config.rate_hz),
-                                               NODE_NAME, level, state, values))
+        yield
+        if self.run.finished and not final:
+            return  # the run ended between the pieces: its final status stays the last one
+        self.pub_diag.publish(diagnostic_cdr(stamp_ns(max(self.k, 0), self.config.rate_hz),
+                                             NODE_NAME, level, state, values))
 
     def _end(self, code: int, reason: str | None) -> None:
         """End the run from the UDP thread (_finish blocks on acknowledgements)."""

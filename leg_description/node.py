@@ -29,7 +29,7 @@ from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
 
 from stack_common import contract as c
-from stack_common.diagnostics import OK, WARN, RejectCounter, diagnostic_array
+from stack_common.diagnostics import OK, WARN, RejectCounter, diagnostic_cdr
 from stack_common.parameters import declare
 from stack_common.ros_time import steady_clock
 from stack_contract.cdr import CdrError, read_clock
@@ -121,8 +121,8 @@ class LegDescriptionNode(Node):
                   "tf_skipped": self.session.skipped, **self.rejects.values()}
         level = WARN if self.rejects.total else OK
         message = "publishing" if self.received else "waiting for /joint_states"
-        stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(diagnostic_array(stamp, NODE_NAME, level, message, values))
+        stamp = self.get_clock().now().nanoseconds
+        self.pub_diag.publish(diagnostic_cdr(stamp, NODE_NAME, level, message, values))
 
 
 def main(args=None) -> int:

@@ -33,7 +33,7 @@ from prosthesis_core.gait import GAIT_PERIOD_S, GaitFileError, load_gait
 from prosthesis_core.plant import last_sample_time, sample_time
 from stack_common import contract as c
 from stack_common.conversions import reference_cdr, sample_from_ns
-from stack_common.diagnostics import OK, WARN, RateMeter, RejectCounter, diagnostic_array
+from stack_common.diagnostics import OK, WARN, RateMeter, RejectCounter, diagnostic_cdr
 from stack_common.parameters import FIFO_PRIORITY, WAIT_FOR_SUBSCRIBERS, Spec, declare, integer_at_least
 from stack_common.ros_time import DISCOVERY_SETTLE_S, set_fifo_priority, steady_clock
 from stack_contract.cdr import CdrError, read_clock, read_joint_state
@@ -205,8 +205,8 @@ class ReferenceNode(Node):
         level, message = OK, "publishing ahead"
         if self.rejects.total:
             level, message = WARN, f"{self.rejects.total} followed message(s) rejected"
-        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), c.REFERENCE_NODE, level,
-                                               message, values))
+        self.pub_diag.publish(diagnostic_cdr(self.get_clock().now().nanoseconds, c.REFERENCE_NODE, level,
+                                             message, values))
 
 
 def main(args=None) -> int:

@@ -49,11 +49,11 @@ from stack_common.conversions import (
     MessageRejected,
     command_from_cdr,
     controller_state_time_from_cdr,
-    stamp_for_sample,
+    stamp_ns,
 )
-from stack_common.diagnostics import diagnostic_array
+from stack_common.diagnostics import diagnostic_cdr
 from stack_common.fixed_rate import FixedRateLoop, Overrun
-from stack_common.handover import NO_BEAT
+from stack_common.handover import NO_BEAT, in_pieces
 from stack_common.parameters import (
     CLOCK_EVERY,
     FIFO_PRIORITY,
@@ -197,7 +197,7 @@ class SimNode(Node):
                 self.create_subscription(Float64MultiArray, c.CONTROLLER_STATE, self._on_controller_state,
                                          c.CONTROLLER_STATE_QOS, raw=True)
             self._start_timer = self.create_timer(0.005, self._try_start, clock=clock)
-        self.create_timer(0.5, lambda: self.command_beat.after_next(self._publish_diagnostics), clock=clock)
+        self.create_timer(0.5, lambda: in_pieces(self.command_beat, self._diagnostics()), clock=clock)
         self.get_logger().info(
             f"{cfg.mode}, {cfg.rate_hz:g} Hz, {cfg.settings.substeps} RK4 sub-steps, scale "
             f"{cfg.settings.scale:g}, " + (f"{cfg.n_samples} samples" if cfg.n_samples else "until stopped")
@@ -337,12 +337,19 @@ class SimNode(Node):
         return self.run.summary(time.perf_counter())
 
     def _publish_diagnostics(self, final: bool = False) -> None:
+        in_pieces(NO_BEAT, self._diagnostics(final))
+
+    def _diagnostics(self, final: bool = False):
+        """/diagnostics in two pieces (``in_pieces``): the values, then the message."""
         if self.run.finished and not final:
             return  # the final report is the last one
         level, state = self.run.status()
         values = self.run.diagnostic_values(time.perf_counter(), final)
-        self.pub_diag.publish(diagnostic_array(stamp_for_sample(self.k, self.config.rate_hz),
-                                               c.SIM_NODE, level, state, values))
+        yield
+        if self.run.finished and not final:
+            return  # the run ended between the pieces: its final report stays the last one
+        self.pub_diag.publish(diagnostic_cdr(stamp_ns(self.k, self.config.rate_hz), c.SIM_NODE, level, state,
+                                             values))
 
     def finish(self, code: int) -> None:
         """The run is over: the final report, every reader acknowledged, the summary line."""

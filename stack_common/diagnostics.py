@@ -1,21 +1,29 @@
 """What every node reports on /diagnostics: counters, rates, latency percentiles.
 
-Plain Python (no rclpy) except :func:`diagnostic_array`, which builds the message.
+Plain Python (no rclpy): :func:`diagnostic_cdr` writes the message's bytes, which a node
+publishes as they are.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from array import array
 from collections import Counter
+from typing import TYPE_CHECKING
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-OK = DiagnosticStatus.OK
-WARN = DiagnosticStatus.WARN
-ERROR = DiagnosticStatus.ERROR
+from stack_contract.cdr import diagnostic_array_writer
+
+if TYPE_CHECKING:
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+# diagnostic_msgs/DiagnosticStatus's levels
+OK = 0
+WARN = 1
+ERROR = 2
 
 
 class RejectCounter:
@@ -93,21 +101,25 @@ class LatencyStats:
         return self._n
 
     def percentiles_us(self) -> dict[str, float]:
-        counts = np.frombuffer(self._counts, dtype=np.int64).copy()
-        n, max_us = int(counts.sum()), self._max_us
+        # The cumulative counts straight from the loop's bins (no copy): its last element is
+        # the n it is consistent with. Integer targets: a float one made searchsorted convert
+        # all ~19 500 bins to float, twice per report (cumulative ≥ x ⟺ cumulative ≥ ⌈x⌉).
+        cumulative = np.cumsum(np.frombuffer(self._counts, dtype=np.int64))
+        n, max_us = int(cumulative[-1]), self._max_us
         if n == 0:
             return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
-        cumulative = np.cumsum(counts)
         cap = max_us if max_us > float("-inf") else float("inf")  # read between a bin and the maximum
         out = {}
         for name, q in (("p50_us", 0.50), ("p99_us", 0.99)):
-            i = int(np.searchsorted(cumulative, q * n))  # the bin holding the q-th sample
+            i = int(np.searchsorted(cumulative, math.ceil(q * n)))  # the bin holding the q-th sample
             out[name] = float(min(self._lower_us[i] + self._width_us[i] / 2, cap))
         out["max_us"] = float(max_us) if max_us > float("-inf") else out["p99_us"]
         return out
 
-    def values(self, prefix: str) -> dict[str, str]:
-        return {f"{prefix}_{key}": f"{value:.1f}" for key, value in self.percentiles_us().items()}
+    def values(self, prefix: str, percentiles: dict[str, float] | None = None) -> dict[str, str]:
+        """The report's strings; ``percentiles``: :meth:`percentiles_us` already taken."""
+        percentiles = self.percentiles_us() if percentiles is None else percentiles
+        return {f"{prefix}_{key}": f"{percentiles[key]:.1f}" for key in ("p50_us", "p99_us", "max_us")}
 
 
 class SentStates:
@@ -156,13 +168,13 @@ class RateMeter:
         return hz
 
 
-def diagnostic_array(stamp, name: str, level: int, message: str, values: dict) -> DiagnosticArray:
-    """One DiagnosticStatus named after the node; values become KeyValue pairs."""
-    status = DiagnosticStatus(level=level, name=name, message=message, hardware_id="")
-    status.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
-    msg = DiagnosticArray(status=[status])
-    msg.header.stamp = stamp
-    return msg
+def diagnostic_cdr(stamp_ns: int, name: str, level: int, message: str, values: dict) -> bytes:
+    """A DiagnosticArray of one DiagnosticStatus named after the node, serialized; values
+    become KeyValue pairs (strings). Bytes, not an rclpy message: building one and its
+    conversion when published took ~0.2 ms a report of 80 values (the composed loop's
+    executor thread, beside the loop), the bytes ~0.1 ms."""
+    pairs = [(str(k), str(v)) for k, v in values.items()]
+    return diagnostic_array_writer(stamp_ns, [(level, name, message, "", pairs)]).bytes()
 
 
 def values_from_status(status: DiagnosticStatus) -> dict[str, str]:

@@ -22,7 +22,7 @@ rather than waits. Here:
 * :class:`CommandBeat`: the loop's commands as a beat the other threads start their
   heavier work on (the executor's reference intake and diagnostics): right after a
   command the next state is a period away, so their share of the GIL falls where the loop
-  needs none of it.
+  needs none of it; :func:`in_pieces` runs a longer job a piece per beat.
 
 CPython's GIL makes each list slot and attribute store atomic; what the loop must never
 do is block on a lock a non-real-time thread may hold while it is descheduled.
@@ -314,3 +314,16 @@ class NoBeat:
 
 
 NO_BEAT = NoBeat()
+
+
+_DONE = object()
+
+
+def in_pieces(beat, work) -> None:
+    """Run ``work``, a generator that yields between its pieces, each piece right after a
+    beat of its own (``beat.after_next``): a job longer than a period's quiet part (a
+    diagnostics report: its values, then its message) kept clear of the loop's states as a
+    short one is. With :data:`NO_BEAT`, all of it at once."""
+    pieces = iter(work)
+    while beat.after_next(next, pieces, _DONE) is not _DONE:
+        pass

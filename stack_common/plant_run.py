@@ -206,9 +206,10 @@ class PlantRun:
         if self.ticks:
             values["max_tick_lateness_us"] = f"{s['max_tick_lateness_us']:.1f}"
         values["first_answer_ms"] = "" if s["first_answer_ms"] is None else f"{s['first_answer_ms']:.3f}"
-        values.update(self.latency.values("state_to_command_latency"))
+        values.update(self.latency.values("state_to_command_latency", s))  # the summary's percentiles
         if self._reports_tick_lateness():
-            values.update(self.tick_lateness.values("tick_lateness"))
+            values.update(self.tick_lateness.values(
+                "tick_lateness", {key: s[f"tick_lateness_{key}"] for key in ("p50_us", "p99_us", "max_us")}))
         values.update(plant or {})
         values.update({k: (f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else str(v))
                        for k, v in self.extra.items()})

@@ -306,6 +306,20 @@ def test_diagnostic_array_both_ways(stamp, status):
     assert deserialize_message(written, DiagnosticArray) == msg
 
 
+def test_a_nodes_diagnostics_bytes_are_the_message_rclpy_reads():
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from stack_common.diagnostics import WARN, diagnostic_cdr
+
+    data = diagnostic_cdr(1_500_000_001, "sim_node", WARN, "running", {"steps": 12, "final": "false", 3: 0.5})
+    msg = deserialize_message(data, DiagnosticArray)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1, 500_000_001)
+    [status] = msg.status
+    assert (status.level, status.name, status.message, status.hardware_id) == (bytes([WARN]), "sim_node",
+                                                                               "running", "")
+    assert [(kv.key, kv.value) for kv in status.values] == [("steps", "12"), ("final", "false"), ("3", "0.5")]
+
+
 # --- the batch reader reads as the one-message reader -------------------------------------------
 
 ALL_LAYOUTS = {name: v for name, v in vars(samples).items() if isinstance(v, cdr.FixedLayout)}

@@ -8,7 +8,14 @@ import threading
 
 import numpy as np
 
-from stack_common.handover import CommandBeat, LatestValue, ObserverOutbox, ReferenceWindow
+from stack_common.handover import (
+    NO_BEAT,
+    CommandBeat,
+    LatestValue,
+    ObserverOutbox,
+    ReferenceWindow,
+    in_pieces,
+)
 from tests.fake_clock import FakeClock
 from tests.waiting import wait_for
 
@@ -181,6 +188,32 @@ def test_work_on_the_beat_runs_after_its_bound_when_the_next_command_is_late():
     beat.beat()
     assert beat.after_next(lambda: "late") == "late"
     assert beat.waited == 1 and beat.timed_out == 1
+
+
+def _two_pieces(done: list):
+    done.append("values")
+    yield
+    done.append("message")
+
+
+def test_a_job_in_pieces_runs_each_piece_after_a_beat_of_its_own():
+    beat = CommandBeat(10.0)
+    beat.beat()
+    done = []
+    thread, _ = _in_a_thread(lambda: in_pieces(beat, _two_pieces(done)))
+    assert wait_for(lambda: beat._waiting == 1) and done == []
+    beat.beat()
+    assert wait_for(lambda: done == ["values"] and beat._waiting == 1)  # the second piece waits
+    beat.beat()
+    thread.join(timeout=5.0)
+    assert not thread.is_alive() and done == ["values", "message"]
+    assert beat.waited == 2 and beat.timed_out == 0
+
+
+def test_a_job_in_pieces_without_a_loop_runs_whole_at_once():
+    done = []
+    in_pieces(NO_BEAT, _two_pieces(done))
+    assert done == ["values", "message"]
 
 
 def test_short_work_waits_for_the_next_beat_only_when_the_next_state_is_near():

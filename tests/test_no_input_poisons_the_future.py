@@ -13,7 +13,6 @@ import math
 
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
 
 from analysis.bag import open_bag
 from analysis.synthetic import trial_messages
@@ -34,8 +33,7 @@ from prosthesis_core.plant import PlantConfig, PlantSimulator
 from recorder import summary
 from recorder.bag import BagWriter
 from stack_common import contract as c
-from stack_common.conversions import stamp_for_sample
-from stack_common.diagnostics import OK, diagnostic_array
+from stack_common.diagnostics import OK, diagnostic_cdr
 from stack_contract import cdr, names, samples
 from stack_contract.freshness import ADOPT_AFTER, PlantClock
 from stack_contract.rules import FUTURE_BOUND_S, REFERENCE_WINDOW_SAMPLES
@@ -287,8 +285,8 @@ def _bag_with_reports(path, reports: dict[str, dict]) -> None:
         bag.write(topics[c.CONTROLLER_STATE],
                   samples.controller_state_cdr(k / RATE, np.zeros(20), np.zeros(3), np.zeros(3)), t, t)
     for name, values in reports.items():
-        msg = diagnostic_array(stamp_for_sample(20, RATE), name, OK, "finished", values)
-        bag.write(topics[c.DIAGNOSTICS], serialize_message(msg), 20 * MS, 20 * MS)
+        report = diagnostic_cdr(names.stamp_ns(20, RATE), name, OK, "finished", values)
+        bag.write(topics[c.DIAGNOSTICS], report, 20 * MS, 20 * MS)
     bag.close()
 
 

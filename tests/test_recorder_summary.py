@@ -5,7 +5,6 @@ warning. A complete bag passes; a rejected message is counted."""
 from __future__ import annotations
 
 import numpy as np
-from rclpy.serialization import serialize_message
 
 from recorder import summary
 from recorder.bag import BagWriter
@@ -14,9 +13,9 @@ from stack_common.conversions import (
     controller_state_cdr,
     joint_state_cdr,
     reference_cdr,
-    stamp_for_sample,
+    stamp_ns,
 )
-from stack_common.diagnostics import OK, diagnostic_array
+from stack_common.diagnostics import OK, diagnostic_cdr
 
 RATE = 1000.0
 
@@ -35,9 +34,8 @@ def write_bag(path, mode: str, n: int, lose_controller_state_of: int | None = No
         if k != lose_controller_state_of and not (unanswered_last and k == n - 1):
             bag.write(topics[c.CONTROLLER_STATE],
                       controller_state_cdr(k / RATE, np.zeros(20), np.zeros(3), np.zeros(3)), t, t)
-    report = diagnostic_array(stamp_for_sample(n, RATE), c.SIM_NODE, OK, "finished",
-                              {"mode": mode, "steps": n})
-    bag.write(topics[c.DIAGNOSTICS], serialize_message(report), n * 1_000_000, n * 1_000_000)
+    report = diagnostic_cdr(stamp_ns(n, RATE), c.SIM_NODE, OK, "finished", {"mode": mode, "steps": n})
+    bag.write(topics[c.DIAGNOSTICS], report, n * 1_000_000, n * 1_000_000)
     bag.close()
 
 
