@@ -25,7 +25,7 @@ Beside them, the start and end of each piece of work of the process's other Pyth
 (``WORKERS``: the executor's timed work, the observers' items), which hold the GIL in turns
 with the loop: a state that arrives during one waits for it. The table says, of the states
 the loop turned to more than ``LATE_WAKE_NS`` after their arrival, how many arrived during
-each.
+each, and a second table how long each kind of piece took (named after its function).
 
     python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
 """
@@ -47,12 +47,22 @@ WORKERS = {"executor": "the executor's timed work", "observers": "an observer's 
 LATE_WAKE_NS = 100_000  # a state turned to later than this after its arrival
 
 
+def work_name(fn, args) -> str:
+    """What a piece of work is: its function's name, or for a piece of a job run in pieces
+    (``next`` on the job's generator, :func:`stack_common.handover.in_pieces`), the job's."""
+    target = args[0] if fn is next and args else fn
+    return getattr(target, "__qualname__", type(target).__name__)
+
+
 class WorkLog:
-    """Start and end (ns) of each piece of one thread's work, the first ``capacity`` of them
-    (one thread writes it)."""
+    """Start and end (ns) of each piece of one thread's work, and what it was (an index
+    into ``names``), the first ``capacity`` of them (one thread writes it)."""
 
     def __init__(self, capacity: int, clock_ns=time.monotonic_ns) -> None:
         self.spans = np.full((capacity, 2), UNSET, dtype=np.int64)
+        self.kinds = np.full(capacity, UNSET, dtype=np.int16)
+        self.names: list[str] = []
+        self._index: dict[str, int] = {}
         self.count = 0
         self._clock_ns = clock_ns
 
@@ -64,10 +74,19 @@ class WorkLog:
         finally:
             if self.count < len(self.spans):
                 self.spans[self.count] = (start, self._clock_ns())
+                name = work_name(fn, args)
+                self.kinds[self.count] = self._index.setdefault(name, len(self._index))
+                if len(self.names) < len(self._index):
+                    self.names.append(name)
                 self.count += 1
 
     def kept(self) -> np.ndarray:
         return self.spans[:self.count]
+
+    def arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        """What :meth:`RigLoopProfile.save` keeps of it."""
+        return {prefix: self.kept(), f"{prefix}_kind": self.kinds[:self.count],
+                f"{prefix}_names": np.array(self.names, dtype=str)}
 
 
 class StampedBeat:
@@ -116,8 +135,10 @@ class RigLoopProfile:
             self.round_trip_ns[k] = latency_ns
 
     def save(self, path: Path) -> None:
-        np.savez(path, points=np.array(POINTS), rows=self.rows, round_trip_ns=self.round_trip_ns,
-                 **{f"work_{name}": log.kept() for name, log in self.work.items()})
+        work = {}
+        for name, log in self.work.items():
+            work.update(log.arrays(f"work_{name}"))
+        np.savez(path, points=np.array(POINTS), rows=self.rows, round_trip_ns=self.round_trip_ns, **work)
 
 
 # --- the table ----------------------------------------------------------------------------------
@@ -179,6 +200,16 @@ def late_wakes(rows: np.ndarray, work: dict[str, np.ndarray], late_ns: int = LAT
     return {"samples": int(complete.sum()), "late": int(len(late)), "during": during, "none": int(none.sum())}
 
 
+def work_table(spans: np.ndarray, kinds: np.ndarray, names) -> list[tuple[str, int, float, float, float]]:
+    """(what, pieces, p50, p99, max µs) of each kind of one thread's work, start to end."""
+    table = []
+    for i, name in enumerate(names):
+        us = (spans[kinds == i, 1] - spans[kinds == i, 0]) / 1e3
+        if len(us):
+            table.append((str(name), len(us), *np.percentile(us, [50, 99]), float(us.max())))
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hardware_bridge.profile",
                                      description=__doc__.splitlines()[0])
@@ -192,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"its points are {list(data['points'])}, expected {list(POINTS)}")
             rows, round_trip_ns = data["rows"], data["round_trip_ns"]
             work = {name: data[f"work_{name}"] for name in WORKERS if f"work_{name}" in data}
+            kinds = {name: (data[f"work_{name}_kind"], data[f"work_{name}_names"]) for name in work
+                     if f"work_{name}_kind" in data}
     except (OSError, KeyError, ValueError) as exc:
         print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
         return 2
@@ -205,6 +238,11 @@ def main(argv: list[str] | None = None) -> int:
         share = ", ".join(f"{WORKERS[name]} {percent[name]:.1f} %" for name in w["during"])
         print(f"states turned to more than {LATE_WAKE_NS / 1e3:g} µs after their arrival: {w['late']} of "
               f"{w['samples']}; arrived during {share}; during none {percent['none']:.1f} %")
+    for worker, (kind, names) in kinds.items():
+        title = f"{WORKERS[worker]}, each piece start → end"
+        print(f"\n{title:<52} {'pieces':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9}")
+        for name, n, p50, p99, peak in work_table(work[worker], kind, names):
+            print(f"  {name:<50} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f}")
     return 0
 
 

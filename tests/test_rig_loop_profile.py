@@ -25,8 +25,9 @@ from hardware_bridge.profile import (
     WorkLog,
     late_wakes,
     stage_table,
+    work_table,
 )
-from stack_common.handover import NO_BEAT
+from stack_common.handover import NO_BEAT, in_pieces
 
 
 def profile_with_clock(n: int) -> RigLoopProfile:
@@ -109,11 +110,13 @@ def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
     good = tmp_path / "good.npz"
     profile = profile_with_clock(2)
     answer(profile, 1, 10, 20)
+    profile.work["executor"].run(sorted, [2, 1])
     profile.save(good)
     r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good)],
                        capture_output=True, text=True)
     assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvfrom"))
     assert "after their arrival: 0 of 1; arrived during the executor's timed work 0.0 %" in r.stdout
+    assert "the executor's timed work, each piece start → end" in r.stdout and "  sorted " in r.stdout
     assert len(POINTS) == 7
 
 
@@ -125,6 +128,23 @@ def test_a_threads_work_is_stamped_from_its_start_to_its_end_up_to_its_capacity(
     assert beat.after_next(lambda: "diagnostics") == "diagnostics"
     log.run(lambda: None)  # beyond the capacity: run, not kept
     np.testing.assert_array_equal(log.kept(), [[100, 110], [120, 130]])
+    assert [log.names[i] for i in log.kinds[:log.count]] == [
+        "test_a_threads_work_is_stamped_from_its_start_to_its_end_up_to_its_capacity.<locals>.<lambda>"] * 2
+
+
+def _report():
+    yield
+    yield
+
+
+def test_the_pieces_of_a_job_are_named_after_the_job_and_tabled_by_kind():
+    ticks = itertools.count(0, 1_000)
+    log = WorkLog(8, clock_ns=lambda: next(ticks))
+    in_pieces(StampedBeat(NO_BEAT, log), _report())  # two pieces and the end: three runs of next
+    log.run(sorted, [2, 1])
+    assert log.names == ["_report", "sorted"]
+    table = work_table(log.kept(), log.kinds[:log.count], log.names)
+    assert table == [("_report", 3, 1.0, 1.0, 1.0), ("sorted", 1, 1.0, 1.0, 1.0)]
 
 
 def test_a_late_read_state_is_put_down_to_the_work_it_arrived_during():
