@@ -25,7 +25,8 @@ Beside them, the start and end of each piece of work of the process's other Pyth
 (``WORKERS``: the executor's timed work, the observers' items), which hold the GIL in turns
 with the loop: a state that arrives during one waits for it. The table says, of the states
 the loop turned to more than ``LATE_WAKE_NS`` after their arrival, how many arrived during
-each, and a second table how long each kind of piece took (named after its function).
+each, and a second table how long each kind of piece took (named after its function),
+from its start to its end and in CPU time (its thread's: without its waits for the GIL).
 
     python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
 """
@@ -55,11 +56,14 @@ def work_name(fn, args) -> str:
 
 
 class WorkLog:
-    """Start and end (ns) of each piece of one thread's work, and what it was (an index
-    into ``names``), the first ``capacity`` of them (one thread writes it)."""
+    """Start and end (ns) of each piece of one thread's work, the thread's CPU time in it
+    (what it ran, without its waits for the GIL or the CPU), and what it was (an index into
+    ``names``), the first ``capacity`` of them (one thread writes it)."""
 
-    def __init__(self, capacity: int, clock_ns=time.monotonic_ns) -> None:
+    def __init__(self, capacity: int, clock_ns=time.monotonic_ns, cpu_ns=time.thread_time_ns) -> None:
         self.spans = np.full((capacity, 2), UNSET, dtype=np.int64)
+        self.cpu = np.full(capacity, UNSET, dtype=np.int64)
+        self._cpu_ns = cpu_ns
         self.kinds = np.full(capacity, UNSET, dtype=np.int16)
         self.names: list[str] = []
         self._index: dict[str, int] = {}
@@ -68,11 +72,12 @@ class WorkLog:
 
     def run(self, fn, *args):
         """``fn(*args)``, stamped; its result."""
-        start = self._clock_ns()
+        start, cpu = self._clock_ns(), self._cpu_ns()
         try:
             return fn(*args)
         finally:
             if self.count < len(self.spans):
+                self.cpu[self.count] = self._cpu_ns() - cpu
                 self.spans[self.count] = (start, self._clock_ns())
                 name = work_name(fn, args)
                 self.kinds[self.count] = self._index.setdefault(name, len(self._index))
@@ -86,7 +91,7 @@ class WorkLog:
     def arrays(self, prefix: str) -> dict[str, np.ndarray]:
         """What :meth:`RigLoopProfile.save` keeps of it."""
         return {prefix: self.kept(), f"{prefix}_kind": self.kinds[:self.count],
-                f"{prefix}_names": np.array(self.names, dtype=str)}
+                f"{prefix}_cpu": self.cpu[:self.count], f"{prefix}_names": np.array(self.names, dtype=str)}
 
 
 class StampedBeat:
@@ -200,13 +205,16 @@ def late_wakes(rows: np.ndarray, work: dict[str, np.ndarray], late_ns: int = LAT
     return {"samples": int(complete.sum()), "late": int(len(late)), "during": during, "none": int(none.sum())}
 
 
-def work_table(spans: np.ndarray, kinds: np.ndarray, names) -> list[tuple[str, int, float, float, float]]:
-    """(what, pieces, p50, p99, max µs) of each kind of one thread's work, start to end."""
+def work_table(spans: np.ndarray, kinds: np.ndarray, cpu: np.ndarray, names) -> list[tuple]:
+    """(what, pieces, p50, p99, max of start → end, p50, p99 of the CPU time; µs) of each
+    kind of one thread's work."""
     table = []
     for i, name in enumerate(names):
-        us = (spans[kinds == i, 1] - spans[kinds == i, 0]) / 1e3
+        mine = kinds == i
+        us = (spans[mine, 1] - spans[mine, 0]) / 1e3
         if len(us):
-            table.append((str(name), len(us), *np.percentile(us, [50, 99]), float(us.max())))
+            table.append((str(name), len(us), *np.percentile(us, [50, 99]), float(us.max()),
+                          *np.percentile(cpu[mine] / 1e3, [50, 99])))
     return table
 
 
@@ -223,8 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"its points are {list(data['points'])}, expected {list(POINTS)}")
             rows, round_trip_ns = data["rows"], data["round_trip_ns"]
             work = {name: data[f"work_{name}"] for name in WORKERS if f"work_{name}" in data}
-            kinds = {name: (data[f"work_{name}_kind"], data[f"work_{name}_names"]) for name in work
-                     if f"work_{name}_kind" in data}
+            kinds = {name: (data[f"work_{name}_kind"], data[f"work_{name}_cpu"], data[f"work_{name}_names"])
+                     for name in work if f"work_{name}_kind" in data}
     except (OSError, KeyError, ValueError) as exc:
         print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
         return 2
@@ -238,11 +246,12 @@ def main(argv: list[str] | None = None) -> int:
         share = ", ".join(f"{WORKERS[name]} {percent[name]:.1f} %" for name in w["during"])
         print(f"states turned to more than {LATE_WAKE_NS / 1e3:g} µs after their arrival: {w['late']} of "
               f"{w['samples']}; arrived during {share}; during none {percent['none']:.1f} %")
-    for worker, (kind, names) in kinds.items():
-        title = f"{WORKERS[worker]}, each piece start → end"
-        print(f"\n{title:<52} {'pieces':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9}")
-        for name, n, p50, p99, peak in work_table(work[worker], kind, names):
-            print(f"  {name:<50} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f}")
+    for worker, (kind, cpu, names) in kinds.items():
+        title = f"{WORKERS[worker]}: start → end; CPU"
+        print(f"\n{title:<52} {'pieces':>8} {'p50 µs':>8} {'p99 µs':>8} {'max µs':>9} {'CPU p50':>8} "
+              f"{'CPU p99':>8}")
+        for name, n, p50, p99, peak, cpu50, cpu99 in work_table(work[worker], kind, cpu, names):
+            print(f"  {name:<50} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f} {cpu50:>8.1f} {cpu99:>8.1f}")
     return 0
 
 

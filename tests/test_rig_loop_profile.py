@@ -116,7 +116,7 @@ def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvfrom"))
     assert "after their arrival: 0 of 1; arrived during the executor's timed work 0.0 %" in r.stdout
-    assert "the executor's timed work, each piece start → end" in r.stdout and "  sorted " in r.stdout
+    assert "the executor's timed work: start → end; CPU" in r.stdout and "  sorted " in r.stdout
     assert len(POINTS) == 7
 
 
@@ -138,13 +138,13 @@ def _report():
 
 
 def test_the_pieces_of_a_job_are_named_after_the_job_and_tabled_by_kind():
-    ticks = itertools.count(0, 1_000)
-    log = WorkLog(8, clock_ns=lambda: next(ticks))
+    ticks, cpu = itertools.count(0, 1_000), itertools.count(0, 500)
+    log = WorkLog(8, clock_ns=lambda: next(ticks), cpu_ns=lambda: next(cpu))
     in_pieces(StampedBeat(NO_BEAT, log), _report())  # two pieces and the end: three runs of next
     log.run(sorted, [2, 1])
     assert log.names == ["_report", "sorted"]
-    table = work_table(log.kept(), log.kinds[:log.count], log.names)
-    assert table == [("_report", 3, 1.0, 1.0, 1.0), ("sorted", 1, 1.0, 1.0, 1.0)]
+    table = work_table(log.kept(), log.kinds[:log.count], log.cpu[:log.count], log.names)
+    assert table == [("_report", 3, 1.0, 1.0, 1.0, 0.5, 0.5), ("sorted", 1, 1.0, 1.0, 1.0, 0.5, 0.5)]
 
 
 def test_a_late_read_state_is_put_down_to_the_work_it_arrived_during():
