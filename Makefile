@@ -61,6 +61,7 @@ bench: $(TF2_MSGS)
 	$(PY) benchmarks/bench_ros.py
 	$(PY) benchmarks/bench_bridge.py
 	$(PY) benchmarks/bench_link.py
+	$(PY) benchmarks/bench_diagnostics.py
 	$(PY) benchmarks/bench_gap.py
 	$(PY) benchmarks/bench_live.py --lockstep 10
 

@@ -171,10 +171,10 @@ class RateMeter:
 def diagnostic_cdr(stamp_ns: int, name: str, level: int, message: str, values: dict) -> bytes:
     """A DiagnosticArray of one DiagnosticStatus named after the node, serialized; values
     become KeyValue pairs (strings). Bytes, not an rclpy message: building one and its
-    conversion when published took ~0.2 ms a report of 80 values (the composed loop's
-    executor thread, beside the loop), the bytes ~0.1 ms."""
-    pairs = [(str(k), str(v)) for k, v in values.items()]
-    return diagnostic_array_writer(stamp_ns, [(level, name, message, "", pairs)]).bytes()
+    conversion when published took ~0.23 ms a report of 80 values (the composed loop's
+    executor thread, beside the loop), the bytes ~0.085 ms (``benchmarks/bench_diagnostics.py``)."""
+    status = (level, name, message, "", [(str(k), str(v)) for k, v in values.items()])
+    return diagnostic_array_writer(stamp_ns, [status], record_padding=False).bytes()
 
 
 def values_from_status(status: DiagnosticStatus) -> dict[str, str]:

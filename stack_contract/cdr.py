@@ -126,15 +126,18 @@ class CdrWriter:
 
     _UINT32 = struct.Struct("<I")
 
-    def __init__(self) -> None:
+    def __init__(self, record_padding: bool = True) -> None:
         self._buf = bytearray(LITTLE_ENDIAN_HEADER)
         self.float64_blocks: list[tuple[int, int]] = []  # (offset, count) of each float64s()
-        self.padding: list[tuple[int, int]] = []  # [begin, end) of each alignment gap
+        # [begin, end) of each alignment gap (a FixedLayout's template needs them); None: not
+        # recorded (a message written to be sent, not to be a template)
+        self.padding: list[tuple[int, int]] | None = [] if record_padding else None
 
     def _align(self, size: int) -> None:
         n = -(len(self._buf) - 4) % size
         if n:
-            self.padding.append((len(self._buf), len(self._buf) + n))
+            if self.padding is not None:
+                self.padding.append((len(self._buf), len(self._buf) + n))
             self._buf += bytes(n)
 
     def uint32(self, value: int) -> CdrWriter:
@@ -152,15 +155,49 @@ class CdrWriter:
         return self
 
     def string(self, value: str) -> CdrWriter:
-        encoded = value.encode("utf-8")
-        self.uint32(len(encoded) + 1)
-        self._buf += encoded + b"\x00"
-        return self
+        return self.string_run((value,))
 
     def strings(self, values) -> CdrWriter:
         self.uint32(len(values))
-        for value in values:
-            self.string(value)
+        return self.string_run(values)
+
+    _NUL_AND_GAP = tuple(bytes(1 + gap) for gap in range(4))  # a string's NUL and the padding after it
+
+    def string_run(self, values) -> CdrWriter:
+        """:meth:`string` for each of ``values`` in turn, in one go: a diagnostics report's
+        160 keys and values in ~45 µs without the padding's record, ~70 with it, against
+        ~180 µs a string at a time."""
+        values = list(values)
+        if not values:
+            return self
+        self._align(4)
+        parts, pack, nul_and_gap = [], self._UINT32.pack, self._NUL_AND_GAP
+        append = parts.append
+        if self.padding is None:
+            for value in values:
+                encoded = value.encode("utf-8")
+                n = len(encoded) + 1
+                append(pack(n))
+                append(encoded)
+                append(nul_and_gap[-n % 4])
+        else:
+            pos, gap_at = len(self._buf), self.padding.append
+            for value in values:
+                encoded = value.encode("utf-8")
+                n = len(encoded) + 1
+                gap = -n % 4
+                append(pack(n))
+                append(encoded)
+                append(nul_and_gap[gap])
+                pos += 4 + n
+                if gap:
+                    gap_at((pos, pos + gap))
+                    pos += gap
+            if -n % 4:
+                self.padding.pop()
+        if -n % 4:  # no padding after the last string: only a next uint32 (or wider) aligns
+            parts[-1] = b"\x00"
+        self._buf += b"".join(parts)
         return self
 
     def float64s(self, values) -> CdrWriter:
@@ -460,13 +497,13 @@ def read_diagnostic_array(data: bytes) -> DiagnosticArrayFields:
     return DiagnosticArrayFields(stamp, frame, tuple(status))
 
 
-def diagnostic_array_writer(stamp_ns: int, status, frame_id: str = "") -> CdrWriter:
+def diagnostic_array_writer(stamp_ns: int, status, frame_id: str = "",
+                            record_padding: bool = True) -> CdrWriter:
     """``status``: (level, name, message, hardware_id, [(key, value), ...]) each."""
-    w = CdrWriter().stamp_ns(stamp_ns).string(frame_id).uint32(len(status))
+    w = CdrWriter(record_padding).stamp_ns(stamp_ns).string(frame_id).uint32(len(status))
     for level, name, message, hardware_id, values in status:
         w.uint8(level).string(name).string(message).string(hardware_id).uint32(len(values))
-        for key, value in values:
-            w.string(key).string(value)
+        w.string_run([text for pair in values for text in pair])
     return w
 
 

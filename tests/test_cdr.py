@@ -306,6 +306,29 @@ def test_diagnostic_array_both_ways(stamp, status):
     assert deserialize_message(written, DiagnosticArray) == msg
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 3), st.lists(texts, max_size=6))
+def test_a_run_of_strings_is_written_and_padded_as_one_string_at_a_time(offset, values):
+    """string_run's bookkeeping against the layout rule written out: each string's length
+    aligned to 4 from the header's end, its bytes and NUL, the gaps recorded (or not)."""
+    expected, gaps = bytearray(cdr.LITTLE_ENDIAN_HEADER + bytes(offset)), []
+    for value in values:
+        gap = -(len(expected) - 4) % 4
+        if gap:
+            gaps.append((len(expected), len(expected) + gap))
+            expected += bytes(gap)
+        encoded = value.encode("utf-8")
+        expected += (len(encoded) + 1).to_bytes(4, "little") + encoded + b"\x00"
+    recorded = cdr.CdrWriter()
+    for _ in range(offset):
+        recorded.uint8(0)
+    unrecorded = cdr.CdrWriter(record_padding=False)
+    for _ in range(offset):
+        unrecorded.uint8(0)
+    assert recorded.string_run(values).bytes() == bytes(expected) == unrecorded.string_run(values).bytes()
+    assert recorded.padding == gaps and unrecorded.padding is None
+
+
 def test_a_nodes_diagnostics_bytes_are_the_message_rclpy_reads():
     from diagnostic_msgs.msg import DiagnosticArray
 
