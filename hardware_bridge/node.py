@@ -726,11 +726,11 @@ class HardwareBridge(Node):
         else:
             state = {"ok": "running", "no_command": "running, zero effort until the first command",
                      "watchdog": "WATCHDOG: no valid command, safe effort"}[out.reason]
+        stamp = stamp_ns(max(self.k, 0), self.config.rate_hz)  # the sample the values are of
         yield
         if self.run.finished and not final:
             return  # the run ended between the pieces: its final status stays the last one
-        self.pub_diag.publish(diagnostic_cdr(stamp_ns(max(self.k, 0), self.config.rate_hz),
-                                             NODE_NAME, level, state, values))
+        self.pub_diag.publish(diagnostic_cdr(stamp, NODE_NAME, level, state, values))
 
     def _end(self, code: int, reason: str | None) -> None:
         """End the run from the UDP thread (_finish blocks on acknowledgements)."""

@@ -345,11 +345,11 @@ class SimNode(Node):
             return  # the final report is the last one
         level, state = self.run.status()
         values = self.run.diagnostic_values(time.perf_counter(), final)
+        stamp = stamp_ns(self.k, self.config.rate_hz)  # the sample the values are of
         yield
         if self.run.finished and not final:
             return  # the run ended between the pieces: its final report stays the last one
-        self.pub_diag.publish(diagnostic_cdr(stamp_ns(self.k, self.config.rate_hz), c.SIM_NODE, level, state,
-                                             values))
+        self.pub_diag.publish(diagnostic_cdr(stamp, c.SIM_NODE, level, state, values))
 
     def finish(self, code: int) -> None:
         """The run is over: the final report, every reader acknowledged, the summary line."""
