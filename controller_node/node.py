@@ -67,8 +67,12 @@ from .report import ControllerCounters
 from .session import STARTUP_TIMEOUT_S, ControllerSession
 
 # References taken per watchdog period (5 ms by default): five times the 1 kHz need, so a
-# backlog drains while states go on being answered between the takes.
+# backlog drains while states go on being answered between the takes. Composed, the take
+# runs in pieces of REFERENCE_PIECE, each after a beat of its own (in_pieces): a backlog's
+# 25 at once held the GIL for up to ~0.5 ms, into the next state's arrival. A piece holds
+# more than a period's five, so a take without a backlog is one piece.
 REFERENCE_BATCH = 25
+REFERENCE_PIECE = 8
 GAIN_PARAMETERS = tuple(k for k in ALL_KEYS if k != "use_sim_time")  # rclpy declares use_sim_time
 _DESCRIPTIONS = {
     "Kd": "robust gain Kd per joint, hip_vertical, thigh, knee (Eq. 21)",
@@ -168,7 +172,7 @@ class ControllerNode(Node):
         clock = steady_clock()
         period = values["watchdog_period_s"]
         if composed:
-            self.create_timer(period, lambda: self.command_beat.after_next(self._take_references),
+            self.create_timer(period, lambda: in_pieces(self.command_beat, self._reference_intake()),
                               clock=clock)
         else:
             # Serialized in and out (stack_contract.cdr): rclpy's message conversion was a fifth
@@ -227,23 +231,36 @@ class ControllerNode(Node):
             return
         self._answer(self.session.try_step(now, self._is_ready()), t0)
 
-    def _take_references(self, now: float | None = None, until_k: int | None = None) -> None:
+    def _reference_intake(self):
+        """The timer's take: ``REFERENCE_BATCH`` at most, in pieces of ``REFERENCE_PIECE``
+        at most (``in_pieces``), ending once a piece finds fewer waiting."""
+        left = REFERENCE_BATCH
+        while True:
+            piece = min(REFERENCE_PIECE, left)
+            took = self._take_references(limit=piece)
+            left -= took
+            if took < piece or left == 0:
+                return
+            yield
+
+    def _take_references(self, now: float | None = None, until_k: int | None = None,
+                         limit: int = REFERENCE_BATCH) -> int:
         """/reference messages waiting, oldest first, into the session, or composed into the
         loop's window (a bad one counted, one from the future too: composed, a reference far
         ahead would take the slot of a near one).
 
-        At most ``REFERENCE_BATCH`` a call (the timer's); ``until_k``: as many as it takes
-        for sample until_k's own to be in (a state waiting for it), and no more. The
+        At most ``limit`` a call (the timer's); ``until_k``: as many as it takes for sample
+        until_k's own to be in (a state waiting for it), and no more; how many it took. The
         reference node publishes its whole look-ahead (500) as it starts: taken at once, by
         sample 0's state and the timer, it held the executor for milliseconds at a time and
         the controller saw one state in seven over the realtime loop's first 50 ms (the
         others superseded, the plant holding stale efforts), where the leg was lost."""
         now = time.monotonic() if now is None else now
         rate = self.session.rate_hz
-        left = REFERENCE_BATCH
-        while (left > 0 if until_k is None else until_k not in self.session.references) \
+        took = 0
+        while (took < limit if until_k is None else until_k not in self.session.references) \
                 and (taken := self.sub_reference.take()) is not None:
-            left -= 1
+            took += 1
             try:
                 sample = reference_from_cdr(taken[0], rate)
             except MessageRejected as exc:
@@ -257,6 +274,7 @@ class ControllerNode(Node):
                 rejected = self.session.on_reference(sample, now)
             for reason, detail in rejected:
                 self.counters.reference_rejects.reject("reference_" + reason, detail)
+        return took
 
     def is_ready(self) -> bool:
         """Its readers (the plant and the recorder on the commands, the recorder on
