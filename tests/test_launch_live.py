@@ -86,20 +86,17 @@ def test_the_trial_passes_and_its_bag_equals_the_offline_run(watched):
     np.testing.assert_array_equal(trial.series["x"], offline.x)
 
 
-def test_the_viewer_sees_the_leg_move(watched):
+def test_the_viewer_gets_the_urdf_and_states_only_newer_each_time_in_lockstep(watched):
     code, out, client, _ = watched
     assert client.count("/robot_description") >= 1
     assert leg_urdf().encode() in client.received.messages["/robot_description"][-1][1]
-    states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(n.JOINT_STATES, [])]
-    # How many arrive is the observers' share of two busy cores (SCHED_IDLE: none while the loop
-    # and the recorder want both; benchmarks/bench_live.py counts them on a quiet machine), so
-    # this checks what holds at any share: newer states each time, the leg in motion. Its TF
-    # passes through one more observer (leg_description), whose share may come after the
-    # trial's end: the realtime trial below checks it.
-    assert len(states) >= 2, out
-    ks = [s.k for s in states]
-    assert ks == sorted(set(ks))
-    assert not np.array_equal(states[0].q, states[-1].q)
+    # How many states arrive is the observers' share of two busy cores (SCHED_IDLE: none while
+    # the loop and the recorder want both, which they may for the whole of a 0.6 s lockstep
+    # trial; benchmarks/bench_live.py counts them on a quiet machine), so this checks what holds
+    # at any share, none included: each one newer than the last. The realtime trial below
+    # checks that they come and show the leg moving.
+    ks = [joint_state_from_cdr(p, 1000.0).k for _, p in client.received.messages.get(n.JOINT_STATES, [])]
+    assert ks == sorted(set(ks)), out
 
 
 def test_the_viewer_sees_the_leg_and_its_tf_in_a_realtime_trial(watched_realtime):
@@ -107,6 +104,8 @@ def test_the_viewer_sees_the_leg_and_its_tf_in_a_realtime_trial(watched_realtime
     assert code == 0, out
     states = [joint_state_from_cdr(p, 1000.0) for _, p in client.received.messages.get(n.JOINT_STATES, [])]
     assert len(states) >= 2, out
+    ks = [s.k for s in states]
+    assert ks == sorted(set(ks))
     assert not np.array_equal(states[0].q, states[-1].q)
     assert client.count("/tf") >= 1, out
 
