@@ -167,36 +167,26 @@ class CdrWriter:
         """:meth:`string` for each of ``values`` in turn, in one go: a diagnostics report's
         160 keys and values in ~45 µs without the padding's record, ~70 with it, against
         ~180 µs a string at a time."""
-        values = list(values)
-        if not values:
-            return self
-        self._align(4)
         parts, pack, nul_and_gap = [], self._UINT32.pack, self._NUL_AND_GAP
         append = parts.append
-        if self.padding is None:
-            for value in values:
-                encoded = value.encode("utf-8")
-                n = len(encoded) + 1
-                append(pack(n))
-                append(encoded)
-                append(nul_and_gap[-n % 4])
-        else:
-            pos, gap_at = len(self._buf), self.padding.append
-            for value in values:
-                encoded = value.encode("utf-8")
-                n = len(encoded) + 1
-                gap = -n % 4
-                append(pack(n))
-                append(encoded)
-                append(nul_and_gap[gap])
-                pos += 4 + n
+        for value in values:  # each string: its length, its bytes, its NUL and the gap after it
+            encoded = value.encode("utf-8")
+            n = len(encoded) + 1
+            append(pack(n))
+            append(encoded)
+            append(nul_and_gap[-n % 4])
+        if not parts:
+            return self
+        parts[-1] = b"\x00"  # no gap after the last string: only a next uint32 (or wider) aligns
+        self._align(4)
+        if self.padding is not None:
+            pos = len(self._buf)
+            for i in range(0, len(parts) - 3, 3):  # the gaps, read off the parts
+                pos += 4 + len(parts[i + 1]) + 1
+                gap = len(parts[i + 2]) - 1
                 if gap:
-                    gap_at((pos, pos + gap))
+                    self.padding.append((pos, pos + gap))
                     pos += gap
-            if -n % 4:
-                self.padding.pop()
-        if -n % 4:  # no padding after the last string: only a next uint32 (or wider) aligns
-            parts[-1] = b"\x00"
         self._buf += b"".join(parts)
         return self
 

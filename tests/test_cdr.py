@@ -319,12 +319,10 @@ def test_a_run_of_strings_is_written_and_padded_as_one_string_at_a_time(offset, 
             expected += bytes(gap)
         encoded = value.encode("utf-8")
         expected += (len(encoded) + 1).to_bytes(4, "little") + encoded + b"\x00"
-    recorded = cdr.CdrWriter()
-    for _ in range(offset):
-        recorded.uint8(0)
-    unrecorded = cdr.CdrWriter(record_padding=False)
-    for _ in range(offset):
-        unrecorded.uint8(0)
+    recorded, unrecorded = cdr.CdrWriter(), cdr.CdrWriter(record_padding=False)
+    for writer in (recorded, unrecorded):
+        for _ in range(offset):
+            writer.uint8(0)
     assert recorded.string_run(values).bytes() == bytes(expected) == unrecorded.string_run(values).bytes()
     assert recorded.padding == gaps and unrecorded.padding is None
 
