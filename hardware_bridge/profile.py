@@ -65,8 +65,7 @@ class WorkLog:
         self.cpu = np.full(capacity, UNSET, dtype=np.int64)
         self._cpu_ns = cpu_ns
         self.kinds = np.full(capacity, UNSET, dtype=np.int16)
-        self.names: list[str] = []
-        self._index: dict[str, int] = {}
+        self._index: dict[str, int] = {}  # name -> kind, in the order first seen
         self.count = 0
         self._clock_ns = clock_ns
 
@@ -81,9 +80,12 @@ class WorkLog:
                 self.spans[self.count] = (start, self._clock_ns())
                 name = work_name(fn, args)
                 self.kinds[self.count] = self._index.setdefault(name, len(self._index))
-                if len(self.names) < len(self._index):
-                    self.names.append(name)
                 self.count += 1
+
+    @property
+    def names(self) -> list[str]:
+        """What each kind is (``kinds`` index it)."""
+        return list(self._index)
 
     def kept(self) -> np.ndarray:
         return self.spans[:self.count]
