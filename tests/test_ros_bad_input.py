@@ -4,6 +4,9 @@ non-finite or beyond ``effort_limit``; no valid state for ``state_timeout_s`` gi
 zero effort; invalid parameter sets are refused with the reason, old values kept.
 
 The test node plays plant and reference. ROS domain ids 25–29 are this file's.
+The tests on the ``rig`` fixture are one sequence on one controller, in the file's order:
+each starts from the counts and samples the ones before it left (run the file whole, not
+one such test alone with ``-k``).
 """
 
 from __future__ import annotations
