@@ -29,6 +29,7 @@ each, and a second table how long each kind of piece took (named after its funct
 from its start to its end and in CPU time (its thread's: without its waits for the GIL).
 
     python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
+    python -m hardware_bridge.profile FILE.npz --windows 6       # and the same stages over the run
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from stack_common.cli_args import positive_float
 
 POINTS = ("arrived", "woke", "received", "checked", "answered", "sent", "handed_over")
 ARRIVED, WOKE, RECEIVED, CHECKED, ANSWERED, SENT, HANDED_OVER = range(len(POINTS))
@@ -190,6 +193,41 @@ def stage_table(rows: np.ndarray, round_trip_ns: np.ndarray,
     return table
 
 
+WINDOW_STAGES = STAGES[1:5]  # the loop's own work: no wait in them, only what it runs
+
+
+def window_table(rows: np.ndarray, round_trip_ns: np.ndarray, window_s: float,
+                 timed_only: bool = False, late_ns: int = LATE_WAKE_NS) -> list[tuple]:
+    """The run in windows of ``window_s`` seconds of the states' arrival (from the first's):
+    (start s, samples, % turned to more than ``late_ns`` after arrival, the p50 of each of
+    the loop's own stages (:data:`WINDOW_STAGES`), the round trip's p50 and p99; µs) per
+    window with samples, over the samples :func:`stage_table` takes. Work that costs more
+    in one stretch of the run than in another, with the code the same, is the machine's
+    speed changing under it (or a neighbour's load on the same cores)."""
+    complete = np.all(rows != UNSET, axis=1)
+    if timed_only:
+        complete &= round_trip_ns != UNSET
+    complete[:1] = False
+    if not complete.any():
+        return []
+    arrived = rows[complete, ARRIVED]
+    window = ((arrived - arrived.min()) // int(window_s * 1e9)).astype(np.int64)
+    kept, trips = rows[complete], round_trip_ns[complete]
+    table = []
+    for w in np.unique(window):
+        mine = window == w
+        part = kept[mine]
+        late = 100.0 * float(np.mean((part[:, WOKE] - part[:, ARRIVED]) > late_ns))
+        stages = [float(np.percentile(part[:, end] - part[:, start], 50)) / 1e3
+                  for _, start, end in WINDOW_STAGES]
+        timed = trips[mine]
+        timed = timed[timed != UNSET] / 1e3
+        trip = (float(np.percentile(timed, 50)), float(np.percentile(timed, 99))) if timed.size \
+            else (float("nan"), float("nan"))
+        table.append((float(w * window_s), int(mine.sum()), late, *stages, *trip))
+    return table
+
+
 def late_wakes(rows: np.ndarray, work: dict[str, np.ndarray], late_ns: int = LATE_WAKE_NS) -> dict:
     """Of the samples with every stamp (sample 0 left out), those turned to more than
     ``late_ns`` after their arrival, and how many of those arrived during a piece of each
@@ -226,6 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("profile", type=Path, help="the .npz control_loop --plant hardware --profile wrote")
     parser.add_argument("--timed-only", action="store_true",
                         help="only the samples whose command the rig timed (the leg under control)")
+    parser.add_argument("--windows", type=positive_float, metavar="S",
+                        help="then the run in windows of S seconds: each of the loop's own stages "
+                             "(p50) and the round trip (p50, p99) per window")
     args = parser.parse_args(argv)
     try:
         with np.load(args.profile) as data:
@@ -254,7 +295,19 @@ def main(argv: list[str] | None = None) -> int:
               f"{'CPU p99':>8}")
         for name, n, p50, p99, peak, cpu50, cpu99 in work_table(work[worker], kind, cpu, names):
             print(f"  {name:<50} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f} {cpu50:>8.1f} {cpu99:>8.1f}")
+    if args.windows:
+        print_windows(window_table(rows, round_trip_ns, args.windows, args.timed_only), args.windows)
     return 0
+
+
+def print_windows(table: list[tuple], window_s: float) -> None:
+    short = ("recvfrom", "check", "answer", "sendto")
+    print(f"\nper {window_s:g} s of the run: % of states turned to > {LATE_WAKE_NS / 1e3:g} µs late, the "
+          "loop's own stages p50 (µs), the round trip p50 / p99 (µs)")
+    print(f"{'from s':>7} {'samples':>8} {'late %':>7} " + " ".join(f"{n:>8}" for n in short)
+          + f" {'trip p50':>8} {'trip p99':>8}")
+    for start, n, late, *values in table:
+        print(f"{start:>7.1f} {n:>8} {late:>7.1f} " + " ".join(f"{v:>8.1f}" for v in values))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from hardware_bridge.held_io import HeldGilSocket
 from hardware_bridge.profile import (
@@ -25,6 +26,7 @@ from hardware_bridge.profile import (
     WorkLog,
     late_wakes,
     stage_table,
+    window_table,
     work_table,
 )
 from stack_common.handover import NO_BEAT, in_pieces
@@ -159,3 +161,41 @@ def test_a_late_read_state_is_put_down_to_the_work_it_arrived_during():
     w = late_wakes(profile.rows, work)
     assert w == {"samples": 4, "late": 3, "during": {"executor": 2, "observers": 1}, "none": 1}
     assert late_wakes(profile.rows, {"executor": np.empty((0, 2), dtype=np.int64)})["none"] == 3
+
+
+def test_the_run_in_windows_shows_where_the_loops_own_work_cost_more():
+    """Two seconds of samples, the second with every stage twice as long and one late wake:
+    each window's p50s are its own, the round trip's too; a bad window length exits 2."""
+    rows = np.full((2001, len(POINTS)), UNSET, dtype=np.int64)
+    trips = np.full(2001, UNSET, dtype=np.int64)
+    for k in range(2001):
+        slow = 2 if k > 1000 else 1
+        arrived = k * 1_000_000
+        rows[k] = [arrived + i * 10_000 * slow for i in range(len(POINTS))]
+        trips[k] = 100_000 * slow
+    rows[1500, 1:] += 200_000  # turned to 200 µs after its arrival
+    table = window_table(rows, trips, 1.0)
+    assert [(start, n) for start, n, *_ in table] == [(0.0, 1000), (1.0, 1000)]  # sample 0 left out
+    first, second = table
+    assert first[2] == 0.0 and second[2] == pytest.approx(0.1)
+    assert first[3:7] == (10.0, 10.0, 10.0, 10.0) and second[3:7] == (20.0, 20.0, 20.0, 20.0)
+    assert first[7:] == (100.0, 100.0) and second[7:] == (200.0, 200.0)
+    trips[1:1500] = UNSET  # the rig timed only the later commands
+    assert [(start, n) for start, n, *_ in window_table(rows, trips, 1.0, timed_only=True)] == [(0.0, 501)]
+    assert window_table(np.full((3, len(POINTS)), UNSET), np.full(3, UNSET), 1.0) == []
+
+
+def test_the_windows_flag_prints_the_run_and_refuses_a_bad_length(tmp_path):
+    good = tmp_path / "good.npz"
+    profile = profile_with_clock(3)
+    for k in range(3):
+        answer(profile, k, 10 + k, 20 + k)
+    profile.save(good)
+    r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good), "--windows", "0.5"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "per 0.5 s of the run" in r.stdout, r.stderr
+    assert r.stdout.rstrip().splitlines()[-1].split()[:2] == ["0.0", "2"]
+    for bad in ("0", "-1", "nan", "x"):
+        r = subprocess.run([sys.executable, "-m", "hardware_bridge.profile", str(good), "--windows", bad],
+                           capture_output=True, text=True)
+        assert r.returncode == 2 and "--windows" in r.stderr and "Traceback" not in r.stderr
