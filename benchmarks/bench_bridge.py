@@ -91,7 +91,14 @@ from prosthesis_core.cost import TableII, accumulate_sample, new_accumulator  # 
 from prosthesis_core.gait import load_gait  # noqa: E402
 from rig_emulator.emulator import EmulatorConfig  # noqa: E402
 from stack_common import cpu_latency  # noqa: E402
-from stack_common.cli_args import CommandLine, json_text, positive_float, positive_int  # noqa: E402
+from stack_common.cli_args import (  # noqa: E402
+    CommandLine,
+    int_in,
+    json_text,
+    off_or,
+    positive_float,
+    positive_int,
+)
 
 PY = REPO / ".venv" / "bin" / "python"
 LAUNCH = REPO / "ros2_ws" / "launch.sh"
@@ -739,18 +746,6 @@ def choices_list(names: tuple[str, ...], what: str):
     return parse
 
 
-def int_in(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{text!r} must be in {lo}..{hi}")
-        return value
-    return parse
-
-
 def parse_args(argv=None):
     p = CommandLine(prog="bench_bridge.py", description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=positive_int, default=None, help="trials per topology (default 10)")
@@ -772,8 +767,7 @@ def parse_args(argv=None):
     # launch.sh --plant hardware's own defaults, so the figures are of the defaults
     p.add_argument("--rt-priority", type=int_in(0, 99), default=50,
                    help="launch.sh --rt-priority for every run (and the timer floor); default 50")
-    microseconds = int_in(0, cpu_latency.MAX_US)
-    p.add_argument("--cpu-latency", type=lambda text: None if text == "off" else microseconds(text),
+    p.add_argument("--cpu-latency", type=off_or(int_in(0, cpu_latency.MAX_US)),
                    default=0, help="launch.sh --cpu-latency for every run (and the timer floor); "
                                    "default 0, off: not held")
     p.add_argument("--domain-id", type=int_in(0, 232), default=150)

@@ -156,6 +156,21 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def int_in(lo: int, hi: int):
+    """A whole number in lo..hi."""
+    def parse(text: str) -> int:
+        value = whole_number(text)
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r} must be in {lo}..{hi}")
+        return value
+    return parse
+
+
+def off_or(parse):
+    """``off`` (None: not set), or a value ``parse`` takes."""
+    return lambda text: None if text == "off" else parse(text)
+
+
 def port(text: str) -> int:
     try:
         value = int(text)
