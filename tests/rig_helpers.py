@@ -41,15 +41,6 @@ from stack_common.contract import COMMAND_QOS, COMMANDS
 INSIDE = (0.0, 1.2, 0.3)
 
 
-def hold(state):
-    """A stiff PD about the emulator's initial posture with the leg's weight carried: keeps it
-    in travel for seconds (for tests that play the bridge and need the leg off its stand)."""
-    q0 = (0.0147, 1.17, 0.12)
-    return (-505.0 - 20000.0 * (state.q[0] - q0[0]) - 500.0 * state.dq[0],
-            -200.0 * (state.q[1] - q0[1]) - 10.0 * state.dq[1],
-            -100.0 * (state.q[2] - q0[2]) - 5.0 * state.dq[2])
-
-
 class FakeRig:
     """States sent to the session's peer every ~1 ms, each echoing the newest command's
     effort and seq. ``inject(seq_ahead=..., step_ahead=... or step=...)``: the next state goes

@@ -4,115 +4,31 @@ strictness against forgery, replay and other bridges: tests/test_rig_attacks.py.
 import json
 import math
 import os
-import select
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from rig_helpers import hold
 
 from hardware_bridge import protocol as P
-from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV, RigLink, Session, resolve_key
+from hardware_bridge.link import KEY_ENV, KEY_FILE_ENV
 from prosthesis_core.params import LegParams, TreadmillParams
 from prosthesis_core.plant import PlantConfig, PlantSimulator
 from rig_emulator.emulator import Impairment, command_age_on_rig_time_ns
+from rig_emulator.peer import LinkPeer, hold_posture
 from rig_emulator.process import REPO, EmulatorProcess
 
 pytestmark = pytest.mark.processes  # starts the stack's processes (make test-fast skips it)
 
 
-class Client:
-    """Plays the bridge through the bridge's own link object: a loopback socket that opens
-    a session (``connect``) and answers each state with a command."""
-
-    def __init__(self, rig: EmulatorProcess, key=None) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.addr = (rig.host, rig.port)
-        self.link = RigLink(key or resolve_key(None, {}, rig.host), self.addr, rate_hz=1000.0)
-        self.sent = {}  # seq -> effort
-        self.answered = {}  # seq -> the step of the state it answered
-        self.pending: list[P.StatePacket] = []  # states that arrived while connecting
-
-    def connect(self, timeout_s: float = 10.0) -> Session:
-        """Hellos until welcomed, then SAFE zero commands until the first state: the
-        session is bound (any of these may be lost on an impaired link)."""
-        end = time.monotonic() + timeout_s
-        session = None
-        while time.monotonic() < end:
-            now = time.monotonic()
-            hello = self.link.hello(now)
-            if hello is not None:
-                self.sock.sendto(hello, self.addr)
-            if session is not None and now - self.sent_at >= 0.005:
-                self.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
-            if select.select([self.sock], [], [], 0.005)[0]:
-                data, addr = self.sock.recvfrom(2048)
-                event = self.link.receive(data, addr, time.monotonic())
-                if isinstance(event, Session):
-                    session = event
-                    self.send((0.0, 0.0, 0.0), flags=P.COMMAND_SAFE)
-                elif isinstance(event, P.StatePacket):
-                    return session
-        pytest.fail(f"no session with the emulator: {self.link.status()}, "
-                    f"rejected {dict(self.link.rejected)}")
-
-    def send(self, effort, flags=0):
-        data = self.link.command(effort, safe=bool(flags & P.COMMAND_SAFE), stamp_ns=0)
-        self.sent[self.link.command_seq] = tuple(float(v) for v in effort)
-        self.sock.sendto(data, self.addr)
-        self.sent_at = time.monotonic()
-
-    def states(self, duration_s, answer=None):
-        """Receive states for ``duration_s``; ``answer(state)`` gives an effort to send back
-        (None: no answer)."""
-        out = []
-        end = time.monotonic() + duration_s
-        while time.monotonic() < end:
-            if select.select([self.sock], [], [], 0.02)[0]:
-                data, addr = self.sock.recvfrom(2048)
-                state = self.link.receive(data, addr, time.monotonic())
-                if not isinstance(state, P.StatePacket):
-                    continue
-                out.append(state)
-                effort = None if answer is None else answer(state)
-                if effort is not None:
-                    self.send(effort)
-                    self.answered[self.link.command_seq] = state.step
-        return out
-
-    def until(self, predicate, answer=None, timeout_s: float = 30.0):
-        """States until one satisfies ``predicate`` (answered with ``answer(state)`` if given)."""
-        out = []
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if select.select([self.sock], [], [], 0.02)[0]:
-                data, addr = self.sock.recvfrom(2048)
-                state = self.link.receive(data, addr, time.monotonic())
-                if not isinstance(state, P.StatePacket):
-                    continue
-                out.append(state)
-                if predicate(state):
-                    return out
-                effort = None if answer is None else answer(state)
-                if effort is not None:
-                    self.send(effort)
-        pytest.fail(f"no such state in {timeout_s:g} s; the last: {out[-1:]}")
-
-    def close(self):
-        self.sock.close()
-
-
 def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
     stats = tmp_path / "stats.json"
     with EmulatorProcess("--stats", str(stats)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         session = c.connect()
-        states = c.states(0.5, answer=hold)
+        states = c.states(0.5, answer=hold_posture)
         c.close()
     assert session.held and session.rig_run == rig.run_id
     assert len(states) > 100
@@ -134,9 +50,9 @@ def test_emulator_applies_the_newest_command_and_echoes_it(tmp_path):
 def test_the_record_names_the_state_each_applied_command_answered(tmp_path):
     rec = tmp_path / "rec.npz"
     with EmulatorProcess("--record", str(rec)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()
-        c.states(0.5, answer=hold)
+        c.states(0.5, answer=hold_posture)
         c.close()
     log = np.load(rec)
     answering = log["cmd_seq"] > 0
@@ -153,7 +69,7 @@ def test_the_record_names_the_state_each_applied_command_answered(tmp_path):
 def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
     rec = tmp_path / "rec.npz"
     with EmulatorProcess("--watchdog-ms", "10", "--record", str(rec)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()
         driven = []  # 150 states with a command applied, however long a loaded machine takes
 
@@ -162,7 +78,7 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
                 driven.append(state)
             return len(driven) >= 150
 
-        c.until(driven_150, answer=hold)
+        c.until(driven_150, answer=hold_posture)
         # Silent until the rig has said for 30 states that its watchdog holds (however late the
         # states come in) ...
         tripped = []
@@ -175,7 +91,7 @@ def test_emulator_watchdog_zeroes_effort_and_resumes_on_fresh_command(tmp_path):
         quiet = c.until(thirty_tripped)
         # ... then answering again until a state shows a fresh command applied.
         resumed = c.until(lambda s: s.cmd_seq == c.link.command_seq and not s.faults & P.FAULT_WATCHDOG,
-                          answer=hold)
+                          answer=hold_posture)
         c.close()
     assert quiet[-1].effort == (0.0, 0.0, 0.0) and quiet[-1].cmd_seq == 0
     last = resumed[-1]
@@ -205,17 +121,17 @@ def stalled_run(tmp_path, policy: str):
     rec, stats = tmp_path / "rec.npz", tmp_path / "stats.json"
     with EmulatorProcess("--on-own-stall", policy, "--watchdog-ms", str(STALL_WATCHDOG_MS),
                          "--record", str(rec), "--stats", str(stats)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()
-        states = c.states(0.2, answer=hold)
+        states = c.states(0.2, answer=hold_posture)
         states += c.until(lambda s: s.cmd_seq == c.link.command_seq and not s.faults & P.RIG_HELD,
-                          answer=hold)
+                          answer=hold_posture)
         lost_before = c.link.lost
         os.kill(rig.proc.pid, signal.SIGSTOP)
         time.sleep(STALL_S)
         resumed_ns = time.monotonic_ns()  # the rig's clock is this one: a state after it is new
         os.kill(rig.proc.pid, signal.SIGCONT)
-        states += c.states(0.2, answer=lambda s: hold(s) if s.rig_time_ns > resumed_ns else None)
+        states += c.states(0.2, answer=lambda s: hold_posture(s) if s.rig_time_ns > resumed_ns else None)
         lost = c.link.lost - lost_before
         c.close()
     gaps = np.diff([s.rig_time_ns for s in states])
@@ -283,20 +199,20 @@ def test_the_round_trip_ends_at_the_commands_arrival_not_at_the_rig_reading_it(t
     is the emulator's own (``own_read_ns``)."""
     stats = tmp_path / "stats.json"
     with EmulatorProcess("--stats", str(stats)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()
-        c.states(0.1, answer=hold)
+        c.states(0.1, answer=hold_posture)
         state = c.until(lambda s: not s.faults & P.RIG_HELD)[-1]  # the newest state, unanswered
         os.kill(rig.proc.pid, signal.SIGSTOP)
         while not stopped(rig.proc.pid):
             time.sleep(0.001)
-        c.send(hold(state))
+        c.send(hold_posture(state))
         queued_ns = time.monotonic_ns()  # the kernel queued it within sendto (loopback)
         marker = c.link.command_seq
         time.sleep(0.2)
         resumed_ns = time.monotonic_ns()
         os.kill(rig.proc.pid, signal.SIGCONT)
-        answered = c.until(lambda s: s.cmd_seq == marker, answer=hold)[-1]
+        answered = c.until(lambda s: s.cmd_seq == marker, answer=hold_posture)[-1]
         c.close()
     summary = json.loads(stats.read_text())
     slack_ns = 100_000  # the stamp's shift from the wall clock to the monotonic one, µs at most
@@ -311,7 +227,7 @@ def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
     stats = tmp_path / "stats.json"
     rng = np.random.default_rng(3)
     with EmulatorProcess("--stats", str(stats)) as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()
         c.send((1.0, 1.0, 1.0))
         old = c.link.command((1e6, 1e6, 1e6), safe=False, stamp_ns=0)  # sent below, after a newer one
@@ -343,7 +259,7 @@ def test_emulator_rejects_bad_and_old_packets_and_never_applies_them(tmp_path):
 
 def test_emulator_loss_and_delay_are_seeded_and_take_effect():
     with EmulatorProcess("--loss", "0.3", "--delay-ms", "3", "--seed", "1") as rig:
-        c = Client(rig)
+        c = LinkPeer(rig)
         c.connect()  # hellos and welcomes are lost too: retried
         states = c.states(1.0, answer=lambda s: (1.0, 0.0, 0.0))
         c.close()
