@@ -63,7 +63,9 @@ and the bag: ``recorder.summary``'s samples, answered or not, == S x rate with n
 
 Timings depend on the machine's load: run it on a quiet machine. The machine's own floor
 (benchmarks/timer_floor.py at the same settings, 60 s or the trial if shorter) is measured
-right before the trials.
+right before the trials, then the rig round trip's (benchmarks/rig_floor.py, ``--rig-floor
+S``: the emulator answered at once by a bare link peer, 20 s), the figure the trials' round
+trip is read against.
 """
 
 from __future__ import annotations
@@ -84,6 +86,7 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks import rig_floor  # noqa: E402
 from benchmarks.timer_floor import describe, machine_cpu_s, measure_in_subprocess  # noqa: E402
 from hardware_bridge import protocol  # noqa: E402
 from hardware_bridge.safety import SafetyLayer  # noqa: E402
@@ -95,6 +98,7 @@ from stack_common.cli_args import (  # noqa: E402
     CommandLine,
     int_in,
     json_text,
+    non_negative_float,
     off_or,
     positive_float,
     positive_int,
@@ -770,6 +774,9 @@ def parse_args(argv=None):
     p.add_argument("--cpu-latency", type=off_or(int_in(0, cpu_latency.MAX_US)),
                    default=0, help="launch.sh --cpu-latency for every run (and the timer floor); "
                                    "default 0, off: not held")
+    p.add_argument("--rig-floor", type=non_negative_float, default=20.0, metavar="S",
+                   help="before the trials, the rig round trip's floor for S seconds "
+                        "(benchmarks/rig_floor.py: the emulator and a bare link peer; default 20, 0: none)")
     p.add_argument("--domain-id", type=int_in(0, 232), default=150)
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (progress on stderr)")
     p.add_argument("--delay-study", action="store_true",
@@ -844,6 +851,10 @@ def main(argv=None) -> int:
         floor = measure_in_subprocess(min(duration, FLOOR_MAX_S), args.rt_priority, args.cpu_latency)
         results["timer_floor"] = floor
         say([describe(floor) + "  (just before the runs)"])
+        if args.rig_floor:
+            results["rig_floor"] = rig = rig_floor.measure_in_subprocess(args.rig_floor, args.rt_priority,
+                                                                         args.cpu_latency)
+            say([rig_floor.describe(rig) + "  (just before the runs)"])
         trials, refused = [], {}
         for number in range(1, (1 if args.soak is not None else args.trials) + 1):
             for kind in args.gains:
