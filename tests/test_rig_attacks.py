@@ -38,7 +38,6 @@ from rig_helpers import (
     FakeRig,
     Stack,
     bridge_summary,
-    hold,
     interrupt,
     released,
     rig_record,
@@ -50,6 +49,7 @@ from std_msgs.msg import Float64MultiArray
 from hardware_bridge import protocol as P
 from hardware_bridge.link import PUBLIC_LOOPBACK_KEY, RigLink, Session, read_key_file, write_new_key
 from hardware_bridge.node import HardwareBridge
+from rig_emulator.peer import hold_posture
 from rig_emulator.process import REPO, EmulatorProcess
 from stack_common import contract as c
 from stack_common.conversions import command_msg
@@ -280,7 +280,7 @@ def test_a_fuzzed_stream_of_the_bridges_own_commands_is_rejected_packet_by_packe
         older = []
         state = b.next_state()
         for _ in range(600):
-            effort = tuple(float(v) for v in hold(state))  # keeps the leg in its travel
+            effort = tuple(float(v) for v in hold_posture(state))  # keeps the leg in its travel
             valid.add(effort)
             data = b.command(effort)
             older.append(data)
