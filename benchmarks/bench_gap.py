@@ -130,11 +130,7 @@ def main() -> int:
         parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
     if args.rt_priority and (refusal := fifo_refusal(args.rt_priority)) is not None:
         print(f"bench_gap: {refusal}; normal priority", file=sys.stderr)
-    try:
-        with cpu_latency.held(args.cpu_latency):
-            rows = measure(args.repeats)
-    except cpu_latency.CpuLatencyRefused as exc:
-        parser.exit(1, f"bench_gap: {exc}\n")
+    rows = cpu_latency.held_or_exit(args.cpu_latency, lambda: measure(args.repeats), "bench_gap")
     print(json.dumps(rows) if args.json else table(rows))
     return 0
 

@@ -94,9 +94,9 @@ def describe(floor: dict) -> str:
 
 
 def measure_held(duration_s: float, rt_priority: int, cpu_latency_us: int | None) -> dict:
-    """:func:`measure` with /dev/cpu_dma_latency held at ``cpu_latency_us`` (None: not held)."""
-    with cpu_latency.held(cpu_latency_us):
-        floor = measure(duration_s, rt_priority)
+    """:func:`measure` with /dev/cpu_dma_latency held at ``cpu_latency_us`` (None: not held;
+    refused: exit 1 saying why)."""
+    floor = cpu_latency.held_or_exit(cpu_latency_us, lambda: measure(duration_s, rt_priority), "rig_floor")
     floor["cpu_latency_us"] = cpu_latency_us
     return floor
 
@@ -120,10 +120,7 @@ def main(argv=None) -> int:
                              "(default 0, launch.sh's; off: not held)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    try:
-        floor = measure_held(args.duration, args.rt_priority, args.cpu_latency)
-    except cpu_latency.CpuLatencyRefused as exc:
-        parser.exit(1, f"rig_floor: {exc}\n")
+    floor = measure_held(args.duration, args.rt_priority, args.cpu_latency)
     print(json.dumps(floor) if args.json else describe(floor))
     return 0
 

@@ -104,11 +104,8 @@ def main() -> int:
         parser.error("--rt-priority must be 0..99")
     if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
         parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}")
-    try:
-        with cpu_latency.held(args.cpu_latency):
-            floor = measure(args.duration, args.rt_priority)
-    except cpu_latency.CpuLatencyRefused as exc:
-        parser.exit(1, f"timer_floor: {exc}\n")
+    floor = cpu_latency.held_or_exit(args.cpu_latency, lambda: measure(args.duration, args.rt_priority),
+                                     "timer_floor")
     floor["cpu_latency_us"] = args.cpu_latency
     print(json.dumps(floor) if args.json else describe(floor))
     return 0

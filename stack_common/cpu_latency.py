@@ -63,6 +63,17 @@ def held(microseconds: int | None, device: str = DEVICE):
             os.close(fd)
 
 
+def held_or_exit(microseconds: int | None, work, prog: str, device: str = DEVICE):
+    """``work()`` with the limit held at ``microseconds`` (None: not held), for a command's
+    main: where the machine refuses it, exit 1 saying why (``prog: reason``), before the work."""
+    try:
+        with held(microseconds, device):
+            return work()
+    except CpuLatencyRefused as exc:
+        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m stack_common.cpu_latency", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

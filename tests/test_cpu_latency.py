@@ -49,6 +49,17 @@ def test_a_device_that_cannot_be_opened_is_refused_naming_it(tmp_path):
         pass
 
 
+def test_a_commands_refused_latency_exits_1_saying_why_before_the_work(tmp_path, capsys):
+    missing = str(tmp_path / "no_such_device")
+    done = []
+    with pytest.raises(SystemExit) as exit_:
+        cpu_latency.held_or_exit(0, lambda: done.append(1), "bench", missing)
+    assert exit_.value.code == 1 and not done
+    err = capsys.readouterr().err
+    assert err.startswith("bench: cannot open ") and "no_such_device" in err and err.count("\n") == 1
+    assert cpu_latency.held_or_exit(None, lambda: 42, "bench", missing) == 42  # None: nothing held
+
+
 def device_holders() -> dict[int, bytes]:
     """{pid: environ} of the processes with /dev/cpu_dma_latency open (each holds a request)."""
     found = {}
