@@ -11,7 +11,7 @@ controller, no safety layer, no other thread. The round trip is the emulator's o
 the one bench_bridge checks against its 0.3 ms target (the state handed to the socket → the
 kernel's arrival stamp of the command answering it): what two Python processes passing a
 datagram each way every millisecond cost on this machine, before the stack adds any work.
-The peer's own part (its read of a state to its command handed to the socket) and the
+The peer's own part (a state read and checked to its command handed to the socket) and the
 emulator's (its tick to the state out, a command's arrival to its read) are printed beside it.
 
 Like ``timer_floor.py`` it is a floor to read the stack's figures against, measured in the
@@ -86,7 +86,7 @@ def describe(floor: dict) -> str:
     send, read = floor["rig_own_send_us"], floor["rig_own_read_us"]
     return (f"rig floor (emulator + a bare link peer, {settings}), {floor['answered']} states answered: "
             f"round trip p50 {rt['p50']:.0f} us, p99 {rt['p99']:.0f} us, max {rt['max']:.0f} us; "
-            f"the peer's own read->command p50 {peer['p50']:.0f} us, p99 {peer['p99']:.0f} us; "
+            f"the peer's own state->command p50 {peer['p50']:.0f} us, p99 {peer['p99']:.0f} us; "
             f"the rig's tick->state out p50 {send['p50']:.0f} us, "
             f"command arrival->read p50 {read['p50']:.0f} us; "
             f"rig stalls {floor['rig_stalls']} ({floor['rig_stall_periods']} periods), "

@@ -34,7 +34,7 @@ def hold_posture(state: P.StatePacket) -> tuple[float, float, float]:
 
 class LinkPeer:
     """``sent``: seq → the effort sent; ``answered``: seq → the step of the state it answered;
-    ``answer_ns``: per answered state, its datagram read to the command handed to the socket
+    ``answer_ns``: per answered state, from the state read and checked to the command handed to the socket
     (the peer's own work, ns)."""
 
     def __init__(self, rig: EmulatorProcess, key: RigKey | None = None) -> None:
