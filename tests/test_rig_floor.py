@@ -45,7 +45,7 @@ def test_a_bad_flag_exits_2_naming_it_before_any_work(flags, named):
     assert out.stderr.count("\n") == 1 and named in out.stderr and "rig_floor.py: error:" in out.stderr
 
 
-def test_bench_bridge_runs_the_floor_for_its_flag_and_refuses_a_bad_one(capsys):
+def test_bench_bridge_takes_the_floors_length_and_refuses_a_bad_one(capsys):
     off = ["--cpu-latency", "off"]  # parse_args tries a held value at once
     assert parse_args(off).rig_floor == 20.0
     assert parse_args([*off, "--rig-floor", "0"]).rig_floor == 0.0
