@@ -5,6 +5,7 @@ critical path (state k → control law → command k) in one thread of its own.
                            [--controller NAME=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
                            [--observer-priority below|normal] [--beat on|off] [--profile FILE.npz]
+                           [--loop-cpu N]
                            --ros-args --params-file FILE ...
 
 The plant is sim_node (``--plant sim``, the default: :class:`ComposedLoop`) or the
@@ -29,6 +30,10 @@ Threads (docs/ros_stack.md has the measurements behind each choice):
   it publishes /clock itself (every ``clock_every`` samples, :meth:`Composition.pace`):
   the reference node follows the clock, so the loop's references never wait behind the
   observers;
+* ``--loop-cpu N``: the loop thread alone on CPU N, this process's other threads (the
+  main thread first, so Fast DDS's inherit it; the observers' as it starts) on the other
+  CPUs it may run on; launch.sh puts the stack's other processes there too, so the loop
+  never waits for a CPU behind them;
 * ``observers``: publishes what the loop hands over, SCHED_FIFO one below the loop
   (``--observer-priority``): a thread holding the GIL must not be descheduled by the
   machine's other processes while the loop waits for it;
@@ -64,6 +69,7 @@ from controller_node.node import ControllerNode
 from hardware_bridge.node import HardwareBridge
 from hardware_bridge.profile import StampedBeat
 from sim_node.node import SIM_OVERRUN, SimNode
+from stack_common import cpu_pin
 from stack_common.gc_policy import freeze_startup_heap
 from stack_common.handover import NO_BEAT, CommandBeat, NoBeat, ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
@@ -136,7 +142,18 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--profile", type=Path, default=None,
                         help="write each tick's timestamps to this .npz (the sim: control_loop.loop."
                              "PROFILE_POINTS; the bridge: hardware_bridge.profile.POINTS)")
+    parser.add_argument("--loop-cpu", default=None, metavar="N",
+                        help="the loop thread on CPU N, every other thread of the process on the "
+                             "others it may run on (default: not pinned)")
     args = parser.parse_args(argv)
+    args.rest_cpus = None
+    if args.loop_cpu is not None:
+        if not args.loop_cpu.isdigit():
+            parser.error(f"--loop-cpu must be a CPU number, got {args.loop_cpu!r}")
+        try:
+            args.loop_cpu, args.rest_cpus = cpu_pin.split(int(args.loop_cpu), cpu_pin.allowed_cpus())
+        except ValueError as exc:
+            parser.error(f"--loop-cpu: {exc}")
     if not 1 <= args.switch_interval_us <= 100_000:
         parser.error(f"--switch-interval-us must be in 1..100000, got {args.switch_interval_us}")
     if args.plant == "hardware" and args.sim:
@@ -249,10 +266,14 @@ class Composition:
 
     # --- the loop thread ----------------------------------------------------------------------
     def loop_thread_starts(self) -> None:
-        """First thing in the loop's thread: its name and SCHED_FIFO, the observers' thread
-        one below it, the executor's thread likewise (``--observer-priority``,
-        ``--executor-priority``)."""
+        """First thing in the loop's thread: its name, its CPU (``--loop-cpu``) and
+        SCHED_FIFO, the observers' thread one below it on the other CPUs, the executor's
+        thread likewise (``--observer-priority``, ``--executor-priority``)."""
         name_this_thread(self.loop_name)
+        rest_cpus = self.options.rest_cpus
+        if rest_cpus is not None:
+            cpu_pin.pin_this_thread({self.options.loop_cpu})
+            self.extra["loop_cpu"] = self.options.loop_cpu
         if self.priority > 0 and set_fifo_priority(self.priority, self.plant_node.get_logger().warning):
             self.loop_priority = f"SCHED_FIFO {self.priority}"
         self.extra["loop_priority"] = self.loop_priority
@@ -261,6 +282,8 @@ class Composition:
 
         def observer_thread_starts() -> None:
             name_this_thread("observers")
+            if rest_cpus is not None:  # started by the loop's thread: not on the loop's CPU
+                cpu_pin.pin_this_thread(rest_cpus)
             set_fifo_priority(observer_priority, lambda _text: None)
 
         self.outbox.start(on_start=observer_thread_starts, beat=self.beat)
@@ -435,6 +458,8 @@ def main(args=None) -> int:
     die_with_parent()
     if options.publication is not None:
         os.environ["RMW_FASTRTPS_PUBLICATION_MODE"] = options.publication.upper()
+    if options.rest_cpus is not None:  # before ROS starts its threads: they inherit it
+        cpu_pin.pin_every_thread(options.rest_cpus)
     join_ros(argv)
     sys.setswitchinterval(options.switch_interval_us * 1e-6)
     plant = controller = composed = None

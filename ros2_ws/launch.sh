@@ -6,7 +6,7 @@
 #                     [--topology composed|distributed|single-process] [--params FILE] [--scale K]
 #                     [--gait FILE.csv [--gait-period S]] [--bag DIR] [--domain-id N] [--rt-priority N]
 #                     [--cpu-latency US|off] [--rig HOST:PORT|emulator]   (--rig: with --plant hardware)
-#                     [--clock-every N] [--background-nice N] [--namespace NS]
+#                     [--clock-every N] [--background-nice N] [--namespace NS] [--loop-cpu N|auto|off]
 #                     [--tf] [--live [PORT]]
 #
 # The run ends when the plant exits (the sim after --duration). Ctrl-C stops all nodes and
@@ -17,6 +17,9 @@
 # /dev/cpu_dma_latency at US (0: idle CPUs poll, not halt). In realtime with the sim, and
 # composed with the hardware bridge, both default on (50, 0) where the process may, and a
 # refusal is one warning line; --rt-priority 0 and --cpu-latency off turn them off.
+# --loop-cpu N (composed): the loop thread alone on CPU N, every other thread and process of
+# the stack on the other CPUs (the rig emulator, standing for the rig's own computer, beside
+# the loop); auto: the last CPU, the default composed with the bridge where there are two or more.
 # --plant hardware without --params runs the delay-tolerant gains
 # (config/delay_tolerant_gains.yaml; the paper's: --params ros2_ws/config/paper_gains.yaml).
 # --clock-every N: /clock carries every N-th sample (default 10: 100 Hz sim time).
@@ -60,12 +63,13 @@ CLOCK_EVERY=10
 BACKGROUND_NICE=10
 CPU_LATENCY=""
 NAMESPACE=""
+LOOP_CPU=""
 TF=0
 LIVE=0
 LIVE_PORT=8765
 
 usage() {
-    sed -n '2,37p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+    sed -n '2,40p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
 }
 die_usage() { echo "launch.sh: $*" >&2; echo "try: launch.sh --help" >&2; exit 2; }
 is_positive_number() { [[ "$1" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk -v v="$1" 'BEGIN{exit !(v > 0)}'; }
@@ -90,6 +94,7 @@ while [[ $# -gt 0 ]]; do
         --background-nice) need_value "$@"; BACKGROUND_NICE="$2"; shift 2 ;;
         --cpu-latency) need_value "$@"; CPU_LATENCY="$2"; shift 2 ;;
         --namespace) need_value "$@"; NAMESPACE="$2"; shift 2 ;;
+        --loop-cpu) need_value "$@"; LOOP_CPU="$2"; shift 2 ;;
         --tf) TF=1; shift ;;
         --live) LIVE=1; TF=1
                 if [[ $# -ge 2 && "$2" != --* ]]; then LIVE_PORT="$2"; shift 2; else shift; fi ;;
@@ -160,7 +165,7 @@ start_rig() {  # the emulator for --rig emulator (RIG_EMULATOR_ARGS: extra flags
         export PROSTHESIS_RIG_KEY_FILE="$LOGS/rig.key"
         [[ -n "$GAIT" ]] && gait=(--gait "$GAIT_PATH" --trial-duration "$DURATION" ${GAIT_PERIOD:+--gait-period "$GAIT_PERIOD"})
         # shellcheck disable=SC2086  # RIG_EMULATOR_ARGS is split into flags on purpose
-        start_node rig_emulator "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
+        start_node rig_emulator "${ON_LOOP[@]}" "$PY" -m rig_emulator --port 0 --rate "$RATE" --scale "$SCALE" "${gait[@]}" \
             --rt-priority "$RT_PRIORITY" --stats "$LOGS/rig_emulator_stats.json" ${RIG_EMULATOR_ARGS:-}
         while (( t < 600 )) && [[ -z "$line" ]]; do
             line="$(grep -m1 -o 'listening on [0-9.]*:[0-9]*' "$LOGS/rig_emulator.log" 2>/dev/null)"
@@ -205,6 +210,25 @@ fi
 RT_PRIORITY="${RT_PRIORITY:-0}"
 [[ "$CPU_LATENCY" == off ]] && CPU_LATENCY=""
 [[ -x "$PY" ]] || die_usage "no Python at $PY (run 'make test' once, or set PYTHON)"
+# --- the loop's own CPU: composed only (the other topologies have no loop thread of their own)
+[[ -z "$LOOP_CPU" || "$LOOP_CPU" == off || "$TOPOLOGY" == composed ]] \
+    || die_usage "--loop-cpu pins the composed process's loop thread; --topology $TOPOLOGY has none"
+[[ -z "$LOOP_CPU" && "$TOPOLOGY" == composed && "$PLANT" == hardware ]] && LOOP_CPU=auto
+[[ "$LOOP_CPU" == off ]] && LOOP_CPU=""
+ON_REST=()  # the stack's other processes: on the CPUs the loop leaves them
+ON_LOOP=()  # the rig emulator: beside the loop
+if [[ -n "$LOOP_CPU" ]]; then
+    cpu_plan="$("$PY" -m stack_common.cpu_pin plan "$LOOP_CPU" 2>&1)" \
+        || die_usage "--loop-cpu $LOOP_CPU: ${cpu_plan##*error: }"
+    if [[ "$cpu_plan" == off:* ]]; then
+        echo "launch.sh: --loop-cpu $LOOP_CPU: the loop not pinned: ${cpu_plan#off: }"
+        LOOP_CPU=""
+    else
+        LOOP_CPU="${cpu_plan%% *}"
+        ON_REST=("$PY" -m stack_common.cpu_pin run "${cpu_plan#* }" --)
+        ON_LOOP=("$PY" -m stack_common.cpu_pin run "$LOOP_CPU" --)
+    fi
+fi
 if [[ "$PLANT" == hardware && "$RIG" != emulator ]]; then  # the rig's key, before anything starts
     key_check="$("$PY" -m hardware_bridge.link check "$RIG_HOST" 2>&1)" \
         || die_usage "--rig $RIG: ${key_check##*error: }"
@@ -291,6 +315,7 @@ REFERENCE_ARGS=(--ros-args "${COMMON[@]}" -p use_sim_time:=true "${GAIT_ARG[@]}"
 # a file as its name and content hash (key_sha256), never this machine's path.
 file_data() { echo "$1=$(basename "$2");$1_sha256=$(sha256sum < "$2" | cut -d' ' -f1)"; }
 TRIAL_DATA="scale=$SCALE;duration_s=$DURATION;rate_hz=$RATE;mode=$MODE;topology=$TOPOLOGY;$(file_data params "$PARAMS");clock_every=$CLOCK_EVERY"
+[[ -n "$LOOP_CPU" ]] && TRIAL_DATA+=";loop_cpu=$LOOP_CPU"
 if [[ "$PLANT" == sim || "$PLANT" == hardware ]]; then TRIAL_DATA+=";plant=$PLANT"
 else TRIAL_DATA+=";$(file_data plant "${PLANT_CMD[0]}")"; fi
 [[ -n "$GAIT" ]] && TRIAL_DATA+=";$(file_data gait "$GAIT")"
@@ -375,7 +400,7 @@ apply_rt_settings() {  # what was applied, and what was refused, go into the bag
 PROGRESS_PID=""
 start_progress() {  # the progress line (stack_common/launch_progress.py): on a terminal only, not a node of the run
     [[ -t 1 ]] || return 0
-    "$PY" -m stack_common.launch_progress --ros-args "${NS_ARGS[@]}" 2>"$LOGS/progress.log" &
+    "${ON_REST[@]}" "$PY" -m stack_common.launch_progress --ros-args "${NS_ARGS[@]}" 2>"$LOGS/progress.log" &
     PROGRESS_PID=$!
 }
 stop_progress() {  # ends its line, so what follows starts on a fresh one
@@ -395,12 +420,12 @@ OBSERVER=(env FASTDDS_BUILTIN_TRANSPORTS=UDPv4 chrt --idle 0)
 command -v chrt >/dev/null 2>&1 || OBSERVER=(env FASTDDS_BUILTIN_TRANSPORTS=UDPv4 nice -n 19)
 start_observers() {
     if (( TF )); then
-        start_node leg_description "${OBSERVER[@]}" "$PY" -m leg_description --ros-args "${NS_ARGS[@]}" \
+        start_node leg_description "${ON_REST[@]}" "${OBSERVER[@]}" "$PY" -m leg_description --ros-args "${NS_ARGS[@]}" \
             -p start_on_clock:=true -p use_sim_time:=true
     fi
     (( LIVE )) || return 0
     # shellcheck disable=SC2086  # LIVE_VIEW_ARGS (extra -p flags, e.g. max_rate_hz) is split on purpose
-    start_node live_view "${OBSERVER[@]}" "$PY" -m live_view --ros-args "${NS_ARGS[@]}" -p "port:=$LIVE_PORT" \
+    start_node live_view "${ON_REST[@]}" "${OBSERVER[@]}" "$PY" -m live_view --ros-args "${NS_ARGS[@]}" -p "port:=$LIVE_PORT" \
         -p start_on_clock:=true ${LIVE_VIEW_ARGS:-}
     local url="" t=0
     while (( t < 600 )) && [[ -z "$url" ]]; do
@@ -444,6 +469,7 @@ echo "launch.sh: $MODE, plant $PLANT, $TOPOLOGY, ${DURATION} s, scale $SCALE, pa
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
 apply_rt_settings
+[[ -n "$LOOP_CPU" ]] && echo "launch.sh: the loop on CPU $LOOP_CPU, the rest of the stack on ${cpu_plan#* }"
 plant_params
 start_observers || { stop_all; exit 1; }
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")
@@ -454,8 +480,8 @@ if [[ "$TOPOLOGY" == single-process ]]; then
         --custom-data "$TRIAL_DATA"
     PLANT_NAME=composed
 else
-    start_node recorder "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
-    start_node reference_node "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
+    start_node recorder "${ON_REST[@]}" "${BACKGROUND[@]}" "$PY" -m recorder "${RECORDER_ARGS[@]}"
+    start_node reference_node "${ON_REST[@]}" "$PY" -m reference_node "${REFERENCE_ARGS[@]}"
     if [[ "$PLANT" == hardware ]]; then start_rig || { stop_all; exit 1; }; fi
     if [[ "$TOPOLOGY" == composed ]]; then
         # The plant and the controller in one process (control_loop), each node's parameters its
@@ -467,7 +493,8 @@ else
         per_node "$LOOP_FLAG" "${PLANT_PARAMS[@]}"; LOOP_PLANT=("${PER_NODE[@]}")
         per_node --controller "${CONTROLLER_SETS[@]}"; LOOP_CONTROLLER=("${PER_NODE[@]}")
         # shellcheck disable=SC2086  # CONTROL_LOOP_ARGS is split into flags on purpose
-        start_node "$PLANT_NAME" "$PY" -m control_loop --plant "$PLANT" ${CONTROL_LOOP_ARGS:-} "${LOOP_PLANT[@]}" \
+        start_node "$PLANT_NAME" "$PY" -m control_loop --plant "$PLANT" ${LOOP_CPU:+--loop-cpu "$LOOP_CPU"} \
+            ${CONTROL_LOOP_ARGS:-} "${LOOP_PLANT[@]}" \
             "${LOOP_CONTROLLER[@]}" --ros-args "${NS_ARGS[@]}" --params-file "$CONTROLLER_PARAMS"
     else
         start_node controller_node "$PY" -m controller_node --ros-args "${NS_ARGS[@]}" \

@@ -7,15 +7,18 @@ in-process (private context, own domain) against the real rig emulator
   fresh core controller, replayed on what the nodes published, gives it bit for bit);
 * a stalled reference node never delays a command: every rig state is still answered at
   once (the samples without a reference are counted, one each), the rig holds the newest
-  command, the safety layer's watchdog trips and the rig is held at zero effort.
+  command, the safety layer's watchdog trips and the rig is held at zero effort;
+* ``--loop-cpu N``: the loop's thread runs on CPU N alone, the observers' on the others.
 
 ROS domain ids 180–184 are this file's.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +35,7 @@ from prosthesis_core.gait import load_gait
 from reference_node.node import ReferenceNode
 from rig_emulator.process import EmulatorProcess
 from stack_common import contract as c
+from stack_common import cpu_pin
 from tests.ros_helpers import RATE, Observer, executor_for, ros_context, spin_until, stall_reference_after
 
 pytestmark = pytest.mark.processes  # starts the rig emulator (make test-fast skips it)
@@ -175,6 +179,28 @@ def test_the_profile_stamps_each_answered_sample_stage_by_stage(tmp_path):
                            capture_output=True, text=True, check=True).stdout
     assert "controller's answer" in table and "round trip" in table
     assert "after their arrival" in table and "an observer's item" in table
+
+
+@pytest.mark.skipif(len(cpu_pin.allowed_cpus()) < 2, reason="one CPU: nothing to set the loop apart on")
+def test_the_loop_thread_runs_alone_on_its_cpu_and_the_observers_on_the_others(tmp_path):
+    allowed = cpu_pin.allowed_cpus()
+    loop_cpu = max(allowed)
+    seen: dict[str, set[int]] = {}
+
+    def during(_executor, _nodes):  # the threads' CPUs while the loop runs
+        for task in os.listdir("/proc/self/task"):
+            try:
+                name = Path(f"/proc/self/task/{task}/comm").read_text().strip()
+                if name in ("rig_loop", "observers"):
+                    seen[name] = os.sched_getaffinity(int(task))
+            except (OSError, ProcessLookupError):
+                pass
+        return False
+
+    _, summary, _, _ = run_composed_bridge(tmp_path, 184, 0.3, during=during,
+                                           loop_args=["--loop-cpu", str(loop_cpu)])
+    assert summary["loop_cpu"] == loop_cpu
+    assert seen == {"rig_loop": {loop_cpu}, "observers": allowed - {loop_cpu}}
 
 
 def test_a_stalled_reference_node_never_delays_a_command(tmp_path):
