@@ -1,7 +1,8 @@
 """``ros2_ws/launch.sh --plant hardware``: the whole stack against the rig emulator, which the
 script starts and stops with a fresh key; the bag read back with rosbags; composed (the
 default) the leg walks the whole trial; a latch before sample 1 ends the run with its
-reason; bad options and missing keys exit 2 before any start. ROS domain ids 135–139 are
+reason; composed, the loop on a CPU of its own; bad options and missing keys exit 2 before
+any start. ROS domain ids 135–139 are
 this file's."""
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
@@ -88,6 +90,14 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path, topology, domain):
     assert counts["/effort_controller/commands"] > 0
     assert {"hardware_bridge", "controller_node"} <= names
     assert bridge_summary(logs / "hardware_bridge.log").get("topology", "distributed") == topology
+    # Composed, the loop on the last CPU by default (--loop-cpu auto), the rest of the stack
+    # on the others; the bag and the summary say which.
+    custom = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
+    cpus = sorted(os.sched_getaffinity(0))
+    pinned = topology == "composed" and len(cpus) >= 2
+    assert (f"the loop on CPU {cpus[-1]}, the rest of the stack on" in r.stdout) == pinned
+    assert custom.get("loop_cpu") == (str(cpus[-1]) if pinned else None)
+    assert bridge_summary(logs / "hardware_bridge.log").get("loop_cpu") == (cpus[-1] if pinned else None)
 
 
 @pytest.mark.parametrize("topology,domain", [("composed", 136), ("distributed", 139)])
