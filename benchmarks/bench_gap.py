@@ -2,7 +2,7 @@
 after a gap as a 1 kHz loop leaves one (sleeping, or spinning on the clock).
 
     .venv/bin/python benchmarks/bench_gap.py [--repeats 3000] [--rt-priority 50]
-                                             [--cpu-latency US] [--json]
+                                             [--cpu-latency US|off] [--json]
 
 The work is three pieces of a rig period: a datagram out and in on loopback UDP (the link's
 ``sendto`` and ``recvfrom``), one step of the control law
@@ -15,7 +15,6 @@ composed bridge see (docs/hardware.md, *Where a rig period's time goes*).
 
 from __future__ import annotations
 
-import argparse
 import json
 import socket
 import sys
@@ -27,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from prosthesis_core.controller import AdaptiveImpedanceController, ControllerConfig  # noqa: E402
 from stack_common import cpu_latency  # noqa: E402
+from stack_common.cli_args import CommandLine, int_in, off_or  # noqa: E402
 from stack_common.rt_thread import fifo_refusal  # noqa: E402
 
 # (name, gap µs, spin): 0 is back to back; spin waits on the clock instead of sleeping.
@@ -34,6 +34,7 @@ GAPS = (("back to back", 0, False), ("50 µs sleep", 50, False), ("200 µs sleep
         ("500 µs sleep", 500, False), ("1 ms sleep", 1000, False), ("1 ms spin", 1000, True))
 PIECES = ("udp out and in", "control law step", "python loop")
 DATAGRAM = bytes(120)  # about a state packet's size
+MAX_REPEATS = 10_000_000
 
 
 class Work:
@@ -115,19 +116,15 @@ def table(rows: list[dict]) -> str:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3000, help="timed runs per gap (default 3000)")
-    parser.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority (0: normal)")
-    parser.add_argument("--cpu-latency", type=int, default=None,
-                        help="hold /dev/cpu_dma_latency at this many us during the runs")
+    parser = CommandLine(prog="bench_gap.py", description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int_in(10, MAX_REPEATS), default=3000,
+                        help="timed runs per gap (default 3000)")
+    parser.add_argument("--rt-priority", type=int_in(0, 99), default=0,
+                        help="SCHED_FIFO priority (0: normal)")
+    parser.add_argument("--cpu-latency", type=off_or(int_in(0, cpu_latency.MAX_US)), default=None,
+                        help="hold /dev/cpu_dma_latency at this many us during the runs (default off)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    if args.repeats < 10:
-        parser.error(f"--repeats must be at least 10, got {args.repeats}")
-    if not 0 <= args.rt_priority <= 99:
-        parser.error(f"--rt-priority must be 0..99, got {args.rt_priority}")
-    if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
-        parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}, got {args.cpu_latency}")
     if args.rt_priority and (refusal := fifo_refusal(args.rt_priority)) is not None:
         print(f"bench_gap: {refusal}; normal priority", file=sys.stderr)
     rows = cpu_latency.held_or_exit(args.cpu_latency, lambda: measure(args.repeats), "bench_gap")

@@ -1,7 +1,7 @@
 """The machine's own floor for a 1 kHz loop: a bare timer loop and nothing else.
 
     .venv/bin/python benchmarks/timer_floor.py [--duration 60] [--rt-priority 50]
-                                               [--cpu-latency US] [--json]
+                                               [--cpu-latency US|off] [--json]
 
 The loop is the stack's one fixed-rate loop (``stack_common.fixed_rate.FixedRateLoop``,
 the sim's realtime loop and the composed real-time loop) with nothing in it: sleep to
@@ -13,7 +13,6 @@ bench_ros and bench_bridge run it beside their realtime runs, at the same priori
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -24,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from stack_common import cpu_latency  # noqa: E402
+from stack_common.cli_args import CommandLine, int_in, off_or, positive_float  # noqa: E402
 from stack_common.fixed_rate import CATCH_UP, FixedRateLoop  # noqa: E402
 from stack_common.rt_thread import fifo_refusal  # noqa: E402
 
@@ -91,19 +91,14 @@ def describe(floor: dict) -> str:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=60.0)
-    parser.add_argument("--rt-priority", type=int, default=0)
-    parser.add_argument("--cpu-latency", type=int, default=None,
-                        help="hold /dev/cpu_dma_latency at this many us during the loop")
+    parser = CommandLine(prog="timer_floor.py", description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=positive_float, default=60.0)
+    parser.add_argument("--rt-priority", type=int_in(0, 99), default=0,
+                        help="SCHED_FIFO priority (0: normal)")
+    parser.add_argument("--cpu-latency", type=off_or(int_in(0, cpu_latency.MAX_US)), default=None,
+                        help="hold /dev/cpu_dma_latency at this many us during the loop (default off)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    if not args.duration > 0:
-        parser.error("--duration must be > 0")
-    if not 0 <= args.rt_priority <= 99:
-        parser.error("--rt-priority must be 0..99")
-    if args.cpu_latency is not None and not 0 <= args.cpu_latency <= cpu_latency.MAX_US:
-        parser.error(f"--cpu-latency must be in 0..{cpu_latency.MAX_US}")
     floor = cpu_latency.held_or_exit(args.cpu_latency, lambda: measure(args.duration, args.rt_priority),
                                      "timer_floor")
     floor["cpu_latency_us"] = args.cpu_latency

@@ -32,17 +32,23 @@ def test_a_short_floor_run_answers_the_emulator_and_reads_its_round_trip():
     assert "round trip p50" in line and "normal priority" in line and f"{floor['answered']} states" in line
 
 
-@pytest.mark.parametrize(("flags", "named"), [
-    (["--duration", "0"], "--duration"), (["--duration", "nan"], "--duration"),
-    (["--rt-priority", "100"], "--rt-priority"), (["--rt-priority", "high"], "--rt-priority"),
-    (["--cpu-latency", "-1"], "--cpu-latency"), (["--cpu-latency", "soon"], "--cpu-latency"),
-    (["--colour"], "--colour"),
-])
-def test_a_bad_flag_exits_2_naming_it_before_any_work(flags, named):
-    out = subprocess.run([sys.executable, str(Path(rig_floor.__file__)), *flags],
+FLOORS = Path(rig_floor.__file__).parent
+COMMON_BAD = [(["--rt-priority", "100"], "--rt-priority"), (["--rt-priority", "high"], "--rt-priority"),
+              (["--cpu-latency", "-1"], "--cpu-latency"), (["--cpu-latency", "soon"], "--cpu-latency"),
+              (["--colour"], "--colour")]
+LENGTH_BAD = {"rig_floor.py": [(["--duration", "0"], "--duration"), (["--duration", "nan"], "--duration")],
+              "timer_floor.py": [(["--duration", "0"], "--duration"), (["--duration", "inf"], "--duration")],
+              "bench_gap.py": [(["--repeats", "9"], "--repeats"), (["--repeats", "many"], "--repeats")]}
+
+
+@pytest.mark.parametrize(("script", "flags", "named"), [
+    (script, flags, named) for script, own in LENGTH_BAD.items() for flags, named in [*own, *COMMON_BAD]])
+def test_a_bad_flag_of_a_floor_benchmark_exits_2_naming_it_before_any_work(script, flags, named):
+    """The rig floor, the timer floor and bench_gap share their flags' types (cli_args)."""
+    out = subprocess.run([sys.executable, str(FLOORS / script), *flags],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and out.stdout == ""
-    assert out.stderr.count("\n") == 1 and named in out.stderr and "rig_floor.py: error:" in out.stderr
+    assert out.stderr.count("\n") == 1 and named in out.stderr and f"{script}: error:" in out.stderr
 
 
 def test_bench_bridge_takes_the_floors_length_and_refuses_a_bad_one(capsys):
