@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.timer_floor import floor_in_subprocess  # noqa: E402
 from hardware_bridge.link import resolve_key  # noqa: E402
 from rig_emulator.peer import LinkPeer, hold_posture  # noqa: E402
 from rig_emulator.process import EmulatorProcess  # noqa: E402
@@ -103,11 +103,7 @@ def measure_held(duration_s: float, rt_priority: int, cpu_latency_us: int | None
 
 def measure_in_subprocess(duration_s: float, rt_priority: int = 50, cpu_latency_us: int | None = 0) -> dict:
     """The same in a fresh process, so the priority applies to the run alone."""
-    latency = "off" if cpu_latency_us is None else str(cpu_latency_us)
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--duration", str(duration_s),
-                          "--rt-priority", str(rt_priority), "--cpu-latency", latency, "--json"],
-                         capture_output=True, text=True, check=True, timeout=duration_s * 2 + 90)
-    return json.loads(out.stdout)
+    return floor_in_subprocess(__file__, duration_s, rt_priority, cpu_latency_us, slack_s=90)
 
 
 def main(argv=None) -> int:

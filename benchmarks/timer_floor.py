@@ -70,13 +70,21 @@ def measure(duration_s: float, rt_priority: int = 0) -> dict:
                             "max": float(lateness.max() * 1e6)}}
 
 
+def floor_in_subprocess(script, duration_s: float, rt_priority: int, cpu_latency_us: int | None,
+                        slack_s: float) -> dict:
+    """A floor benchmark (this one, rig_floor.py) run with ``--json`` in a fresh process, so the
+    priority applies to its run alone; its result. ``slack_s``: its start-up and end, beyond
+    twice the duration, before it counts as hung."""
+    latency = "off" if cpu_latency_us is None else str(cpu_latency_us)
+    out = subprocess.run([sys.executable, str(Path(script).resolve()), "--duration", str(duration_s),
+                          "--rt-priority", str(rt_priority), "--cpu-latency", latency, "--json"],
+                         capture_output=True, text=True, check=True, timeout=duration_s * 2 + slack_s)
+    return json.loads(out.stdout)
+
+
 def measure_in_subprocess(duration_s: float, rt_priority: int = 0, cpu_latency_us: int | None = None) -> dict:
     """The same in a fresh process, so the priority applies to the loop alone."""
-    latency = [] if cpu_latency_us is None else ["--cpu-latency", str(cpu_latency_us)]
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--duration", str(duration_s),
-                          "--rt-priority", str(rt_priority), *latency, "--json"],
-                         capture_output=True, text=True, check=True, timeout=duration_s * 2 + 60)
-    return json.loads(out.stdout)
+    return floor_in_subprocess(__file__, duration_s, rt_priority, cpu_latency_us, slack_s=60)
 
 
 def describe(floor: dict) -> str:

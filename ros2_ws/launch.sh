@@ -225,7 +225,8 @@ if [[ -n "$LOOP_CPU" ]]; then
         LOOP_CPU=""
     else
         LOOP_CPU="${cpu_plan%% *}"
-        ON_REST=("$PY" -m stack_common.cpu_pin run "${cpu_plan#* }" --)
+        REST_CPUS="${cpu_plan#* }"
+        ON_REST=("$PY" -m stack_common.cpu_pin run "$REST_CPUS" --)
         ON_LOOP=("$PY" -m stack_common.cpu_pin run "$LOOP_CPU" --)
     fi
 fi
@@ -469,7 +470,7 @@ echo "launch.sh: $MODE, plant $PLANT, $TOPOLOGY, ${DURATION} s, scale $SCALE, pa
 echo "launch.sh: bag $BAG, logs $LOGS"
 echo "launch.sh: gait: $GAIT_INFO"
 apply_rt_settings
-[[ -n "$LOOP_CPU" ]] && echo "launch.sh: the loop on CPU $LOOP_CPU, the rest of the stack on ${cpu_plan#* }"
+[[ -n "$LOOP_CPU" ]] && echo "launch.sh: the loop on CPU $LOOP_CPU, the rest of the stack on $REST_CPUS"
 plant_params
 start_observers || { stop_all; exit 1; }
 RECORDER_ARGS=(--ros-args "${NS_ARGS[@]}" -p "bag:=$BAG" -p "custom_data:=$TRIAL_DATA")

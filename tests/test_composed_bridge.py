@@ -193,7 +193,7 @@ def test_the_loop_thread_runs_alone_on_its_cpu_and_the_observers_on_the_others(t
                 name = Path(f"/proc/self/task/{task}/comm").read_text().strip()
                 if name in ("rig_loop", "observers"):
                     seen[name] = os.sched_getaffinity(int(task))
-            except (OSError, ProcessLookupError):
+            except OSError:  # the thread ended meanwhile (ProcessLookupError among them)
                 pass
         return False
 
