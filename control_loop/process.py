@@ -4,7 +4,8 @@ critical path (state k → control law → command k) in one thread of its own.
     python -m control_loop [--plant sim|hardware] [--sim NAME=VALUE ... | --bridge NAME=VALUE ...]
                            [--controller NAME=VALUE ...]
                            [--switch-interval-us N] [--observers thread|inline]
-                           [--observer-priority below|normal] [--beat on|off] [--profile FILE.npz]
+                           [--observer-priority below|normal] [--executor-priority below|normal]
+                           [--dds-priority below|normal] [--beat on|off] [--profile FILE.npz]
                            [--loop-cpu N]
                            --ros-args --params-file FILE ...
 
@@ -40,6 +41,11 @@ Threads (docs/ros_stack.md has the measurements behind each choice):
 * the main thread: the executor (the /reference intake into the loop's window, the
   diagnostics timers, parameter services), SCHED_FIFO one below the loop
   (``--executor-priority``);
+* Fast DDS's threads but its flow controller's (the receivers, the timed events):
+  SCHED_FIFO one below the loop (``--dds-priority``,
+  :func:`stack_common.ros_time.set_fastdds_priority`): rclpy keeps the GIL through a
+  publish or a take, and one that waits for a lock such a thread holds must not wait
+  behind the other processes on its CPU while the loop waits for the GIL;
 * Python hands the GIL to a waiting thread after ``sys.getswitchinterval()``; the
   process sets it to ``--switch-interval-us`` (default below), so a loop tick that wakes
   while another thread runs Python waits that long at most;
@@ -75,7 +81,7 @@ from stack_common.handover import NO_BEAT, CommandBeat, NoBeat, ObserverOutbox
 from stack_common.node_main import _StopSignals, die_with_parent, flush_publishers, join_ros, make_executor
 from stack_common.plant_endpoints import clock_message
 from stack_common.plant_run import START, TIMED_OUT
-from stack_common.ros_time import set_fifo_priority, steady_clock
+from stack_common.ros_time import set_fastdds_priority, set_fifo_priority, steady_clock
 from stack_common.rt_thread import name_this_thread
 
 from .loop import PROFILE_POINTS, ControlLoop
@@ -132,6 +138,9 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
                         help="the observers' thread: SCHED_FIFO one below the loop (default), or normal")
     parser.add_argument("--executor-priority", choices=OBSERVER_PRIORITIES, default="below",
                         help="the executor's thread (reference intake, diagnostics, parameters): "
+                             "SCHED_FIFO one below the loop (default), or normal")
+    parser.add_argument("--dds-priority", choices=OBSERVER_PRIORITIES, default="below",
+                        help="Fast DDS's threads but its flow controller's (receivers, timed events): "
                              "SCHED_FIFO one below the loop (default), or normal")
     parser.add_argument("--beat", choices=BEAT_CHOICES, default="on",
                         help="realtime: the executor's timed work (reference intake, diagnostics) and "
@@ -268,7 +277,8 @@ class Composition:
     def loop_thread_starts(self) -> None:
         """First thing in the loop's thread: its name, its CPU (``--loop-cpu``) and
         SCHED_FIFO, the observers' thread one below it on the other CPUs, the executor's
-        thread likewise (``--observer-priority``, ``--executor-priority``)."""
+        thread and Fast DDS's likewise (``--observer-priority``, ``--executor-priority``,
+        ``--dds-priority``)."""
         name_this_thread(self.loop_name)
         rest_cpus = self.options.rest_cpus
         if rest_cpus is not None:
@@ -293,6 +303,12 @@ class Composition:
             except OSError as exc:
                 self.plant_node.get_logger().warning(
                     f"the executor's thread stays at normal priority ({exc})")
+        below = self.priority - 1 if self.loop_priority != "normal" else 0
+        if self.options.dds_priority == "below" and below > 0 and set_fastdds_priority(
+                below, self.plant_node.get_logger().warning):
+            self.extra["fastdds_priority"] = f"SCHED_FIFO {below}"
+        else:
+            self.extra["fastdds_priority"] = "normal"
 
     def finishing(self) -> None:
         """The loop is over: what it handed over published (its counters in the summary),

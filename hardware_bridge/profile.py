@@ -35,6 +35,7 @@ from its start to its end and in CPU time (its thread's: without its waits for t
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,15 @@ UNSET = -1
 # The other threads whose work the profile stamps, and what a piece of it is.
 WORKERS = {"executor": "the executor's timed work", "observers": "an observer's item"}
 LATE_WAKE_NS = 100_000  # a state turned to later than this after its arrival
+LONG_OFF_CPU_NS = 1_000_000  # a piece of work off its CPU this long: what took it off (off_cpu_causes)
+
+
+def thread_switches() -> tuple[int, int]:
+    """The calling thread's context switches so far: (voluntary, involuntary). A voluntary
+    one is a wait (for the GIL, a lock, a system call); an involuntary one, the kernel
+    giving its CPU to another thread."""
+    usage = resource.getrusage(resource.RUSAGE_THREAD)
+    return usage.ru_nvcsw, usage.ru_nivcsw
 
 
 def work_name(fn, args) -> str:
@@ -60,13 +70,17 @@ def work_name(fn, args) -> str:
 
 class WorkLog:
     """Start and end (ns) of each piece of one thread's work, the thread's CPU time in it
-    (what it ran, without its waits for the GIL or the CPU), and what it was (an index into
+    (what it ran, without its waits for the GIL or the CPU), its context switches in it
+    (voluntary, involuntary: :func:`thread_switches`), and what it was (an index into
     ``names``), the first ``capacity`` of them (one thread writes it)."""
 
-    def __init__(self, capacity: int, clock_ns=time.monotonic_ns, cpu_ns=time.thread_time_ns) -> None:
+    def __init__(self, capacity: int, clock_ns=time.monotonic_ns, cpu_ns=time.thread_time_ns,
+                 switches=thread_switches) -> None:
         self.spans = np.full((capacity, 2), UNSET, dtype=np.int64)
         self.cpu = np.full(capacity, UNSET, dtype=np.int64)
+        self.switches = np.full((capacity, 2), UNSET, dtype=np.int64)
         self._cpu_ns = cpu_ns
+        self._switches = switches
         self.kinds = np.full(capacity, UNSET, dtype=np.int16)
         self._index: dict[str, int] = {}  # name -> kind, in the order first seen
         self.count = 0
@@ -74,12 +88,14 @@ class WorkLog:
 
     def run(self, fn, *args):
         """``fn(*args)``, stamped; its result."""
+        switched = self._switches()
         start, cpu = self._clock_ns(), self._cpu_ns()
         try:
             return fn(*args)
         finally:
             if self.count < len(self.spans):
                 self.cpu[self.count] = self._cpu_ns() - cpu
+                self.switches[self.count] = np.subtract(self._switches(), switched)
                 self.spans[self.count] = (start, self._clock_ns())
                 name = work_name(fn, args)
                 self.kinds[self.count] = self._index.setdefault(name, len(self._index))
@@ -96,7 +112,8 @@ class WorkLog:
     def arrays(self, prefix: str) -> dict[str, np.ndarray]:
         """What :meth:`RigLoopProfile.save` keeps of it."""
         return {prefix: self.kept(), f"{prefix}_kind": self.kinds[:self.count],
-                f"{prefix}_cpu": self.cpu[:self.count], f"{prefix}_names": np.array(self.names, dtype=str)}
+                f"{prefix}_cpu": self.cpu[:self.count], f"{prefix}_switches": self.switches[:self.count],
+                f"{prefix}_names": np.array(self.names, dtype=str)}
 
 
 class StampedBeat:
@@ -258,6 +275,21 @@ def work_table(spans: np.ndarray, kinds: np.ndarray, cpu: np.ndarray, names) -> 
     return table
 
 
+def off_cpu_causes(spans: np.ndarray, cpu: np.ndarray, switches: np.ndarray,
+                   min_off_ns: int = LONG_OFF_CPU_NS) -> dict[str, int]:
+    """Of one thread's pieces of work that spent more than ``min_off_ns`` off its CPU (start
+    → end minus its CPU time), how many the kernel took the CPU from (``preempted``: an
+    involuntary switch), how many waited of their own accord and were not preempted
+    (``waited``: the GIL, a lock, a system call), and how many neither (``unswitched``:
+    off the CPU without the kernel switching the thread out, i.e. its virtual CPU itself
+    stopped by the host, or time spent in interrupts)."""
+    off = (spans[:, 1] - spans[:, 0]) - cpu > min_off_ns
+    voluntary, involuntary = switches[off, 0], switches[off, 1]
+    return {"pieces": int(off.sum()), "preempted": int((involuntary > 0).sum()),
+            "waited": int(((voluntary > 0) & (involuntary == 0)).sum()),
+            "unswitched": int(((voluntary == 0) & (involuntary == 0)).sum())}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hardware_bridge.profile",
                                      description=__doc__.splitlines()[0])
@@ -276,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
             work = {name: data[f"work_{name}"] for name in WORKERS if f"work_{name}" in data}
             kinds = {name: (data[f"work_{name}_kind"], data[f"work_{name}_cpu"], data[f"work_{name}_names"])
                      for name in work if f"work_{name}_kind" in data}
+            switches = {name: data[f"work_{name}_switches"] for name in kinds
+                        if f"work_{name}_switches" in data}
     except (OSError, KeyError, ValueError) as exc:
         print(f"error: {args.profile}: not a rig loop profile ({exc})", file=sys.stderr)
         return 2
@@ -295,6 +329,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{'CPU p99':>8}")
         for name, n, p50, p99, peak, cpu50, cpu99 in work_table(work[worker], kind, cpu, names):
             print(f"  {name:<50} {n:>8} {p50:>8.1f} {p99:>8.1f} {peak:>9.1f} {cpu50:>8.1f} {cpu99:>8.1f}")
+        if worker in switches:
+            c = off_cpu_causes(work[worker], cpu, switches[worker])
+            print(f"  off the CPU > {LONG_OFF_CPU_NS / 1e6:g} ms: {c['pieces']} pieces; preempted "
+                  f"{c['preempted']}, waited (not preempted) {c['waited']}, neither {c['unswitched']}")
     if args.windows:
         print_windows(window_table(rows, round_trip_ns, args.windows, args.timed_only), args.windows)
     return 0

@@ -1,6 +1,8 @@
 """stack_common.ros_time.set_fifo_priority(whole_process=True): the threads on the message path
 (Python's, Fast DDS's shared-memory receivers) go SCHED_FIFO; Fast DDS's housekeeping
 threads stay at normal priority, so a spin in one of them cannot starve the machine.
+set_fastdds_priority (the composed loop's process): every Fast DDS thread but the flow
+controller's goes SCHED_FIFO, Python's threads are left as they are.
 The reference node takes its fifo_priority once it starts; a refused priority is one line
 saying what it needs, and nothing runs SCHED_FIFO. Runs in a child process
 (SCHED_FIFO needs root; the test process keeps its own policy).
@@ -26,13 +28,17 @@ CHILD = r"""
 import json, os, sys
 import rclpy
 from std_msgs.msg import Float64MultiArray
-from stack_common.ros_time import set_fifo_priority
+from stack_common.ros_time import set_fastdds_priority, set_fifo_priority
 
 rclpy.init(domain_id=42)
 node = rclpy.create_node("fifo_probe")
 node.create_publisher(Float64MultiArray, "/probe", 10)
 node.create_subscription(Float64MultiArray, "/probe", lambda m: None, 10)
-ok = set_fifo_priority(10, lambda text: print(text, file=sys.stderr), whole_process=True)
+log = lambda text: print(text, file=sys.stderr)
+if sys.argv[1] == "whole":
+    ok = set_fifo_priority(10, log, whole_process=True)
+else:
+    ok = set_fastdds_priority(10, log)
 policies = {}
 for task in os.listdir("/proc/self/task"):
     name = open(f"/proc/self/task/{task}/comm").read().strip()
@@ -53,7 +59,7 @@ def can_use_fifo() -> bool:
 
 @pytest.mark.skipif(not can_use_fifo(), reason="SCHED_FIFO needs root here")
 def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
-    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60,
+    out = subprocess.run([sys.executable, "-c", CHILD, "whole"], capture_output=True, text=True, timeout=60,
                          cwd=ROOT, env=CHILD_ENV)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
@@ -67,10 +73,27 @@ def test_housekeeping_threads_stay_normal_and_the_message_path_goes_fifo():
     assert all(threads["python"]), threads  # Python's own threads (executor, loops) are elevated
 
 
-@pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
-def test_a_refused_priority_is_one_line_naming_what_it_needs_and_every_thread_stays_normal():
-    out = subprocess.run([*WITHOUT_SYS_NICE, sys.executable, "-c", CHILD], capture_output=True, text=True,
+@pytest.mark.skipif(not can_use_fifo(), reason="SCHED_FIFO needs root here")
+def test_the_composed_loops_fastdds_threads_go_fifo_but_the_flow_controller_and_pythons_stay():
+    out = subprocess.run([sys.executable, "-c", CHILD, "fastdds"], capture_output=True, text=True,
                          timeout=60, cwd=ROOT, env=CHILD_ENV)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["ok"] and not report["main"]
+    threads = report["threads"]
+    flow = [n for n in threads if n.startswith("dds.asyn.")]
+    fastdds = [n for n in threads if n.startswith("dds.") and n not in flow]
+    assert flow and not any(any(threads[n]) for n in flow), threads
+    assert any(n.startswith("dds.ev") for n in fastdds) and any(n.startswith("dds.shm.") for n in fastdds)
+    assert all(all(threads[n]) for n in fastdds), threads
+    assert not any(threads["python"]), threads  # the loop's, the observers', the executor's: their own
+
+
+@pytest.mark.skipif(not can_drop_sys_nice(), reason="needs root and setpriv to take CAP_SYS_NICE away")
+@pytest.mark.parametrize("how", ["whole", "fastdds"])
+def test_a_refused_priority_is_one_line_naming_what_it_needs_and_every_thread_stays_normal(how):
+    out = subprocess.run([*WITHOUT_SYS_NICE, sys.executable, "-c", CHILD, how], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT, env=CHILD_ENV)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert not report["ok"] and not report["main"]

@@ -25,7 +25,9 @@ from hardware_bridge.profile import (
     StampedBeat,
     WorkLog,
     late_wakes,
+    off_cpu_causes,
     stage_table,
+    thread_switches,
     window_table,
     work_table,
 )
@@ -119,6 +121,7 @@ def test_the_table_command_refuses_a_file_that_is_not_a_profile(tmp_path):
     assert r.returncode == 0 and all(name in r.stdout for name in ("controller's answer", "recvfrom"))
     assert "after their arrival: 0 of 1; arrived during the executor's timed work 0.0 %" in r.stdout
     assert "the executor's timed work: start → end; CPU" in r.stdout and "  sorted " in r.stdout
+    assert "off the CPU > 1 ms: 0 pieces; preempted 0, waited (not preempted) 0, neither 0" in r.stdout
     assert len(POINTS) == 7
 
 
@@ -147,6 +150,24 @@ def test_the_pieces_of_a_job_are_named_after_the_job_and_tabled_by_kind():
     assert log.names == ["_report", "sorted"]
     table = work_table(log.kept(), log.kinds[:log.count], log.cpu[:log.count], log.names)
     assert table == [("_report", 3, 1.0, 1.0, 1.0, 0.5, 0.5), ("sorted", 1, 1.0, 1.0, 1.0, 0.5, 0.5)]
+
+
+def test_a_piece_off_its_cpu_is_told_preempted_waited_or_neither_by_its_context_switches():
+    """Four pieces of 2 ms wall time each, 0.1 ms of CPU: one preempted (an involuntary
+    switch), one that waited (a voluntary one only), one with no switch at all (its virtual
+    CPU stopped), and one of 1.5 ms with 1 ms of CPU (off its CPU 0.5 ms: not counted)."""
+    ticks = iter([0, 2_000_000, 10_000_000, 12_000_000, 20_000_000, 22_000_000, 30_000_000, 31_500_000])
+    cpu = iter([0, 100_000, 0, 100_000, 0, 100_000, 0, 1_000_000])
+    switches = iter([(0, 0), (0, 1), (0, 1), (3, 1), (3, 1), (3, 1), (3, 1), (4, 1)])
+    log = WorkLog(4, clock_ns=lambda: next(ticks), cpu_ns=lambda: next(cpu), switches=lambda: next(switches))
+    for _ in range(4):
+        log.run(lambda: None)
+    np.testing.assert_array_equal(log.switches, [[0, 1], [3, 0], [0, 0], [1, 0]])
+    assert off_cpu_causes(log.kept(), log.cpu, log.switches) == {
+        "pieces": 3, "preempted": 1, "waited": 1, "unswitched": 1}
+    voluntary, involuntary = thread_switches()  # this thread's own, from the kernel
+    time.sleep(0.002)  # a sleep is a voluntary switch
+    assert thread_switches()[0] > voluntary and thread_switches()[1] >= involuntary
 
 
 def test_a_late_read_state_is_put_down_to_the_work_it_arrived_during():
