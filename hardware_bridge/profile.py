@@ -26,7 +26,9 @@ Beside them, the start and end of each piece of work of the process's other Pyth
 with the loop: a state that arrives during one waits for it. The table says, of the states
 the loop turned to more than ``LATE_WAKE_NS`` after their arrival, how many arrived during
 each, and a second table how long each kind of piece took (named after its function),
-from its start to its end and in CPU time (its thread's: without its waits for the GIL).
+from its start to its end and in CPU time (its thread's: without its waits for the GIL),
+then of the pieces more than ``LONG_OFF_CPU_NS`` off the CPU, what took them off
+(:func:`off_cpu_causes`, from each piece's context switches).
 
     python -m hardware_bridge.profile FILE.npz [--timed-only]   # each stage's p50 / p99 / max
     python -m hardware_bridge.profile FILE.npz --windows 6       # and the same stages over the run

@@ -97,7 +97,15 @@ def test_launch_plant_hardware_with_the_emulator(tmp_path, topology, domain):
     pinned = topology == "composed" and len(cpus) >= 2
     assert (f"the loop on CPU {cpus[-1]}, the rest of the stack on" in r.stdout) == pinned
     assert custom.get("loop_cpu") == (str(cpus[-1]) if pinned else None)
-    assert bridge_summary(logs / "hardware_bridge.log").get("loop_cpu") == (cpus[-1] if pinned else None)
+    summary = bridge_summary(logs / "hardware_bridge.log")
+    assert summary.get("loop_cpu") == (cpus[-1] if pinned else None)
+    # Composed, Fast DDS's threads one below the loop where the loop runs SCHED_FIFO.
+    if topology == "composed":
+        below = f"SCHED_FIFO {int(summary['loop_priority'].split()[1]) - 1}" \
+            if summary["loop_priority"] != "normal" else "normal"
+        assert summary["fastdds_priority"] == below
+    else:
+        assert "fastdds_priority" not in summary
 
 
 @pytest.mark.parametrize("topology,domain", [("composed", 136), ("distributed", 139)])

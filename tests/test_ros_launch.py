@@ -435,3 +435,4 @@ def test_refused_real_time_priority_falls_back_with_one_warning_recorded_in_the_
                           capture_output=True, text=True, cwd=ROOT, check=True)
     plant = json.loads(read.stdout)["sim"]
     assert plant["loop_priority"] == "normal" and int(plant["steps"]) == 1000
+    assert plant["fastdds_priority"] == "normal"  # nothing asked of the kernel: no second line
