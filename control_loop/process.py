@@ -287,8 +287,8 @@ class Composition:
         if self.priority > 0 and set_fifo_priority(self.priority, self.plant_node.get_logger().warning):
             self.loop_priority = f"SCHED_FIFO {self.priority}"
         self.extra["loop_priority"] = self.loop_priority
-        observer_priority = self.priority - 1 if (self.options.observer_priority == "below"
-                                                  and self.loop_priority != "normal") else 0
+        below = self.priority - 1 if self.loop_priority != "normal" else 0  # 0: nothing to set
+        observer_priority = below if self.options.observer_priority == "below" else 0
 
         def observer_thread_starts() -> None:
             name_this_thread("observers")
@@ -297,13 +297,12 @@ class Composition:
             set_fifo_priority(observer_priority, lambda _text: None)
 
         self.outbox.start(on_start=observer_thread_starts, beat=self.beat)
-        if self.options.executor_priority == "below" and self.loop_priority != "normal" and self.priority > 1:
+        if self.options.executor_priority == "below" and below > 0:
             try:
-                os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(self.priority - 1))
+                os.sched_setscheduler(self.executor_tid, os.SCHED_FIFO, os.sched_param(below))
             except OSError as exc:
                 self.plant_node.get_logger().warning(
                     f"the executor's thread stays at normal priority ({exc})")
-        below = self.priority - 1 if self.loop_priority != "normal" else 0
         if self.options.dds_priority == "below" and below > 0 and set_fastdds_priority(
                 below, self.plant_node.get_logger().warning):
             self.extra["fastdds_priority"] = f"SCHED_FIFO {below}"

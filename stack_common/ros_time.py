@@ -44,9 +44,7 @@ def set_fifo_priority(priority: int, log, whole_process: bool = False) -> bool:
     not even handle SIGTERM (docs/ros_stack.md)."""
     if priority <= 0:
         return False
-    tasks = [int(t) for t in os.listdir("/proc/self/task")
-             if fastdds_role(_thread_name(t)) in (None, RECEIVER)] if whole_process else [0]
-    return _set_fifo(tasks, priority, log)
+    return _set_fifo(_threads_whose_role_is(None, RECEIVER) if whole_process else [0], priority, log)
 
 
 def set_fastdds_priority(priority: int, log) -> bool:
@@ -60,9 +58,12 @@ def set_fastdds_priority(priority: int, log) -> bool:
     (docs/hardware.md, *Fast DDS's threads one below the loop*)."""
     if priority <= 0:
         return False
-    tasks = [int(t) for t in os.listdir("/proc/self/task")
-             if fastdds_role(_thread_name(t)) in (RECEIVER, HOUSEKEEPING)]
-    return _set_fifo(tasks, priority, log)
+    return _set_fifo(_threads_whose_role_is(RECEIVER, HOUSEKEEPING), priority, log)
+
+
+def _threads_whose_role_is(*roles: str | None) -> list[int]:
+    """This process's threads whose :func:`fastdds_role` is one of ``roles``."""
+    return [int(t) for t in os.listdir("/proc/self/task") if fastdds_role(_thread_name(t)) in roles]
 
 
 def _set_fifo(tasks: list[int], priority: int, log) -> bool:
